@@ -1,0 +1,83 @@
+"""Config-file validation shared by both sides: one clear message naming the field, never a traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config file or block that is malformed: the message names the file, field and problem."""
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping; a missing file or bad YAML becomes a ``ConfigError``."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def check_keys(block: Mapping[str, Any], allowed: set[str] | frozenset[str], where: str,
+               required: set[str] | frozenset[str] = frozenset()) -> None:
+    """Reject unknown keys (typos) and missing required ones, naming them and the alternatives."""
+    if not isinstance(block, Mapping):
+        raise ConfigError(f"{where}: expected a mapping, got {type(block).__name__}")
+    unknown = sorted(set(block) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    missing = sorted(set(required) - set(block))
+    if missing:
+        raise ConfigError(f"{where}: missing key(s) {missing}")
+
+
+def get_number(block: Mapping[str, Any], key: str, where: str, default: float | None = None, *,
+               minimum: float | None = None, maximum: float | None = None, positive: bool = False) -> float:
+    """A real number from a block, range-checked, with the field named in any error."""
+    if key not in block:
+        if default is None:
+            raise ConfigError(f"{where}.{key}: missing")
+        return default
+    v = block[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
+    v = float(v)
+    if positive and not v > 0:
+        raise ConfigError(f"{where}.{key}: must be > 0, got {v:g}")
+    if minimum is not None and v < minimum:
+        raise ConfigError(f"{where}.{key}: must be >= {minimum:g}, got {v:g}")
+    if maximum is not None and v > maximum:
+        raise ConfigError(f"{where}.{key}: must be <= {maximum:g}, got {v:g}")
+    return v
+
+
+def get_vector(block: Mapping[str, Any], key: str, where: str, length: int, default: list[float] | None = None,
+               *, positive: bool = False, nonnegative: bool = False) -> list[float]:
+    """A list of ``length`` numbers, with the field and the offending index named in any error."""
+    if key not in block:
+        if default is None:
+            raise ConfigError(f"{where}.{key}: missing")
+        return list(default)
+    v = block[key]
+    if not isinstance(v, (list, tuple)) or len(v) != length:
+        raise ConfigError(f"{where}.{key}: expected a list of {length} numbers, got {v!r}")
+    out = []
+    for i, x in enumerate(v):
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise ConfigError(f"{where}.{key}[{i}]: expected a number, got {x!r}")
+        if positive and not x > 0:
+            raise ConfigError(f"{where}.{key}[{i}]: must be > 0, got {x}")
+        if nonnegative and x < 0:
+            raise ConfigError(f"{where}.{key}[{i}]: must be >= 0, got {x}")
+        out.append(float(x))
+    return out

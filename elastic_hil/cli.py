@@ -1,0 +1,81 @@
+"""``elastic-hil``: one console script, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from drivers.busload import bus_load, format_report
+from drivers.config import ConfigError, load_yaml
+from drivers.bus import bus_settings_from_mapping, checked_bus_load
+from drivers.errors import BusConfigError, FrameError
+from drivers.frames import CLASSICAL, FD, FrameDatabase
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+DEFAULT_CONFIG = CONFIGS / "default.yaml"
+
+
+def _bus_block(config: Path) -> dict:
+    data = load_yaml(config)
+    return data.get("bus", {})
+
+
+def cmd_bus_load(args: argparse.Namespace) -> int:
+    db = FrameDatabase()
+    settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
+    settings = settings.with_overrides(cycle_hz=args.rate, bitrate=args.bitrate, data_bitrate=args.data_bitrate)
+    # The configured layout is checked against its budget (refused when over); both are printed.
+    checked_bus_load(settings, db)
+    for layout in (CLASSICAL, FD):
+        rep = bus_load(db, layout, settings.cycle_hz, settings.bitrate, settings.data_bitrate if layout.fd else None)
+        active = " (configured)" if layout.name == settings.layout else ""
+        print(format_report(rep).replace(f"layout {layout.name}:", f"layout {layout.name}{active}:", 1))
+        print()
+    return 0
+
+
+def cmd_frames(args: argparse.Namespace) -> int:
+    db = FrameDatabase()
+    print(f"CAN database {db.dbc_path}")
+    print("byte 0 of every frame: CRC-8 SAE J1850 over ID + data[1:]; bits 8-11: alive counter = cycle mod 16")
+    for codec in sorted(db.codecs_by_id.values(), key=lambda c: c.frame_id):
+        period = f"{codec.cycle_time_ms} ms" if codec.cycle_time_ms else "event"
+        kind = "FD" if codec.is_fd else "classical"
+        print(f"\n0x{codec.frame_id:03X} {codec.name}  {kind}, {codec.length} bytes, every {period}")
+        print(f"  {'signal':<14} {'bits':>7} {'type':>4} {'resolution':>12} {'range':>28} unit")
+        for s in codec.signals:
+            typ = f"{'s' if s.signed else 'u'}{s.length_bits}"
+            bits = f"{s.start_bit}..{s.start_bit + s.length_bits - 1}"
+            rng = f"[{s.minimum:g}, {s.maximum:g}]"
+            unit = db.db.get_message_by_name(codec.name).get_signal_by_name(s.name).unit or ""
+            print(f"  {s.name:<14} {bits:>7} {typ:>4} {s.scale:>12g} {rng:>28} {unit}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="elastic-hil", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    bl = sub.add_parser("bus-load", help="worst-case bus load of the classical and FD layouts")
+    bl.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    bl.add_argument("--rate", type=float, help="cycle rate in Hz (default: the config's cycle_hz)")
+    bl.add_argument("--bitrate", type=int, help="nominal bitrate in bit/s")
+    bl.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate in bit/s")
+    bl.set_defaults(func=cmd_bus_load)
+    fr = sub.add_parser("frames", help="the frame catalogue of the CAN database")
+    fr.set_defaults(func=cmd_frames)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, BusConfigError, FrameError) as exc:
+        print(f"elastic-hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,59 @@
+"""Opening buses from configuration with python-can's conventions; bad config gets one clear message."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import can
+import pytest
+
+from drivers.bus import BusSettings, bus_settings_from_mapping, open_bus, python_can_kwargs
+from drivers.config import ConfigError
+from drivers.errors import BusConfigError
+from drivers.frames import FrameDatabase, Sync
+
+
+def test_virtual_bus_carries_a_typed_frame_between_two_nodes(db: FrameDatabase) -> None:
+    s = bus_settings_from_mapping({"interface": "virtual", "channel": "test-cfg"})
+    with open_bus(s) as a, open_bus(s) as b:
+        cid, data = db.encode(Sync(3, 4099))
+        a.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        msg = b.recv(1.0)
+        assert msg is not None and bytes(msg.data) == data
+        assert db.decode(msg.arbitration_id, msg.data) == Sync(3, 4099)
+
+
+def test_unknown_key_is_named() -> None:
+    with pytest.raises(ConfigError, match=r"bus: unknown key\(s\) \['bitrte'\]"):
+        bus_settings_from_mapping({"bitrte": 500000})
+
+
+def test_fd_layout_without_fd_is_refused() -> None:
+    with pytest.raises(ConfigError, match="set fd: true"):
+        bus_settings_from_mapping({"layout": "fd"})
+    assert bus_settings_from_mapping({"fd": True}).layout == "fd"
+
+
+def test_missing_keys_are_left_to_python_can_env_resolution() -> None:
+    s = bus_settings_from_mapping({"interface": None, "channel": None})
+    assert "interface" not in python_can_kwargs(s) and "channel" not in python_can_kwargs(s)
+    code = ("import can; from drivers.bus import *; "
+            "b = open_bus(bus_settings_from_mapping({'interface': None, 'channel': None})); "
+            "print(type(b).__name__, b.channel_info); b.shutdown()")
+    env = {"CAN_INTERFACE": "virtual", "CAN_CHANNEL": "from-env", "PATH": "/usr/bin:/bin"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "VirtualBus" in out.stdout and "from-env" in out.stdout
+
+
+def test_real_adapter_kwargs_carry_bitrates() -> None:
+    s = BusSettings(interface="pcan", channel="PCAN_USBBUS1", fd=True, layout="fd")
+    kw = python_can_kwargs(s)
+    assert kw == {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1_000_000,
+                  "data_bitrate": 2_000_000, "fd": True}
+
+
+def test_unopenable_bus_is_one_clear_error() -> None:
+    with pytest.raises(BusConfigError, match="interface='no_such_iface'"):
+        open_bus(BusSettings(interface="no_such_iface", channel="x"))

@@ -1,0 +1,64 @@
+"""Real SocketCAN: run against vcan0 wherever AF_CAN exists (``pytest -m vcan``, or the QEMU guest)."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from drivers.bus import BusSettings, open_bus
+from drivers.frames import FrameDatabase
+from tests.conftest import has_socketcan
+from tests.test_frames import GOLDEN
+
+pytestmark = [pytest.mark.vcan,
+              pytest.mark.skipif(not has_socketcan("vcan0"), reason="no SocketCAN vcan0 on this kernel")]
+
+
+def _pair(fd: bool):
+    s = BusSettings(interface="socketcan", channel="vcan0", fd=fd, layout="fd" if fd else "classical")
+    return open_bus(s), open_bus(s)
+
+
+def _recv_skip_others(bus: can.BusABC, timeout: float = 2.0) -> can.Message:
+    msg = bus.recv(timeout)
+    assert msg is not None, "frame did not arrive on vcan0"
+    return msg
+
+
+def test_frame_arrives_with_identical_bytes() -> None:
+    a, b = _pair(fd=False)
+    try:
+        sent = can.Message(arbitration_id=0x123, data=bytes(range(8)), is_extended_id=False)
+        a.send(sent)
+        got = _recv_skip_others(b)
+        assert (got.arbitration_id, bytes(got.data), got.dlc, got.is_fd) == (0x123, bytes(range(8)), 8, False)
+    finally:
+        a.shutdown(); b.shutdown()
+
+
+@pytest.mark.parametrize("index", range(len(GOLDEN)), ids=[g[0].NAME for g in GOLDEN])
+def test_every_frame_round_trips_over_socketcan(db: FrameDatabase, index: int) -> None:
+    frame, can_id, hexdata = GOLDEN[index]
+    codec = db.codec(frame.NAME)
+    a, b = _pair(fd=True)
+    try:
+        cid, data = db.encode(frame)
+        a.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
+                           bitrate_switch=codec.is_fd))
+        got = _recv_skip_others(b)
+        assert got.is_fd == codec.is_fd
+        assert got.arbitration_id == can_id and bytes(got.data).hex() == hexdata
+        assert db.decode(got.arbitration_id, bytes(got.data)) == db.decode(can_id, bytes.fromhex(hexdata))
+    finally:
+        a.shutdown(); b.shutdown()
+
+
+def test_fd_frame_of_64_bytes_arrives_whole() -> None:
+    a, b = _pair(fd=True)
+    try:
+        payload = bytes((7 * i) & 0xFF for i in range(64))
+        a.send(can.Message(arbitration_id=0x321, data=payload, is_fd=True, bitrate_switch=True, is_extended_id=False))
+        got = _recv_skip_others(b)
+        assert got.is_fd and got.dlc == 64 and bytes(got.data) == payload
+    finally:
+        a.shutdown(); b.shutdown()
