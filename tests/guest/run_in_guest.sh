@@ -11,9 +11,8 @@ run=$(mktemp -d "$repo/.cache/guest-run.XXXXXX")
 python=${PYTHON:-"$repo/.venv/bin/python"}
 cat > "$run/stage2.sh" <<S2
 #!/bin/sh
-export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin HOME=/tmp
+export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin HOME=$run TMPDIR=$run
 date +%s > "$run/t_stage2"
-mount -t tmpfs tmpfs /tmp 2>/dev/null
 ip link set lo up
 ip link add dev vcan0 type vcan && ip link set dev vcan0 mtu 72 && ip link set up vcan0
 ip -details link show vcan0 > "$run/vcan0.txt" 2>&1
