@@ -17,7 +17,7 @@ import pinocchio as pin
 
 from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
 
-TOP_KEYS = frozenset({"name", "urdf", "gravity_mps2", "joints_simulated", "locked_q_rad", "initial_q_rad",
+TOP_KEYS = frozenset({"name", "urdf", "gravity_mps2", "joints_simulated", "initial_q_rad",
                       "joints", "friction", "coupling", "accelerometer", "torque_sensor"})
 JOINT_KEYS = frozenset({"motor_inertia_kgm2", "stiffness_nm_per_rad", "damping_nms_per_rad", "gear_ratio",
                         "encoder_counts_per_rev", "torque_limit_nm"})
@@ -117,11 +117,9 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     n = int(joints_simulated if joints_simulated is not None else data.get("joints_simulated", nfull))
     if not 1 <= n <= nfull:
         raise ConfigError(f"{w}: joints_simulated must be 1..{nfull}, got {n}")
-    locked = get_vector(data, "locked_q_rad", w, nfull - n, default=[0.0] * (nfull - n)) if n < nfull else []
-    if n < nfull and "locked_q_rad" in data and len(data["locked_q_rad"]) == nfull - 3 and n != 3:
-        locked = list(data["locked_q_rad"])[: nfull - n]
-    q_ref = np.zeros(nfull)
-    q_ref[n:] = locked
+    # joints beyond the simulated ones are locked at their initial positions
+    q_all = np.asarray(get_vector(data, "initial_q_rad", w, nfull, default=[0.0] * nfull))
+    q_ref = q_all.copy()
     model = pin.buildReducedModel(full, list(range(n + 1, nfull + 1)), q_ref) if n < nfull else full
     g = np.asarray(get_vector(data, "gravity_mps2", w, 3, default=[0.0, 0.0, -G0_MPS2]))
     model.gravity.linear = g
@@ -177,7 +175,7 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     tb = data["torque_sensor"]
     tw = f"{w}: torque_sensor"
     check_keys(tb, TORQUE_SENSOR_KEYS, tw, required=TORQUE_SENSOR_KEYS)
-    q0 = np.asarray(get_vector(data, "initial_q_rad", w, nfull, default=[0.0] * nfull)[:n])
+    q0 = q_all[:n].copy()
     lower, upper = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
     if np.any(q0 < lower) or np.any(q0 > upper):
         raise ConfigError(f"{w}: initial_q_rad outside the URDF joint limits")
@@ -205,3 +203,27 @@ def gravity_torque(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarra
 def gravity_jacobian(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndarray:
     """dg/dq, N m/rad (Pinocchio's analytical static-torque derivatives)."""
     return pin.computeGeneralizedGravityDerivatives(model, data, q).copy()
+
+
+def accelerometer_specific_force(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray, dq: np.ndarray,
+                                 ddq: np.ndarray) -> np.ndarray:
+    """Specific force in the sensor frame, De Luca et al. (9): S_R_W (W_p_A'' + W_g0).
+
+    With Pinocchio's gravity vector g (pointing down, ``model.gravity``) g0 = -g, so a sensor at
+    rest reads +|g| along the world's up axis, expressed in its own frame. Stacking the three
+    axes gives y2' = T_A(q) q'' + W_A(q, q') of (10).
+    """
+    pin.forwardKinematics(model, data, q, dq, ddq)
+    pin.updateFramePlacement(model, data, frame_id)
+    acc_local = pin.getFrameClassicalAcceleration(model, data, frame_id, pin.LOCAL).linear
+    R = data.oMf[frame_id].rotation
+    return acc_local - R.T @ model.gravity.linear
+
+
+def accelerometer_jacobians(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray,
+                            dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T_A(q) and W_A(q, q') of De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A."""
+    W = accelerometer_specific_force(model, data, frame_id, q, dq, np.zeros_like(q))
+    pin.computeJointJacobians(model, data, q)
+    J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL)
+    return J[:3, :].copy(), W

@@ -4,17 +4,16 @@
 name: kr15_2
 urdf: kr15_2.urdf                 # KR16-2 kinematics (kuka_experimental), estimated masses/inertias
 gravity_mps2: [0.0, 0.0, -9.81]
-joints_simulated: 3               # 3: joints 4-6 locked at locked_q_rad (the seed's 3 observed joints); 6: all elastic
-locked_q_rad: [0.0, 0.0, 0.0]     # A4..A6 when locked (wrist straight)
-initial_q_rad: [0.0, -1.5708, 1.5708, 0.0, 0.0, 0.0]   # KUKA home: upper arm up, forearm horizontal
+joints_simulated: 3               # 3: A4-A6 locked at their initial_q_rad (the seed's 3 observed joints); 6: all elastic
+initial_q_rad: [0.0, -1.5708, 1.5708, 0.0, 0.0, 0.0]   # KUKA home: upper arm up, forearm horizontal, wrist straight
 joints:                           # A1 .. A6
-  # ESTIMATE: rotor inertia about 1.1e-4, 1.1e-4, 3.3e-5, 2e-5, 2e-5, 1e-5 kg m^2 times gear ratio^2,
+  # ESTIMATE: rotor inertia about 1.1e-4, 1.1e-4, 3.3e-5, 1e-4, 1e-4, 1.2e-4 kg m^2 times gear ratio^2,
   # chosen with K so that the lowest elastic modes of A1-A3 lie in 25-70 rad/s (robot-parameters.md)
-  motor_inertia_kgm2: [40.0, 40.0, 12.0, 0.2, 0.2, 0.025]
+  motor_inertia_kgm2: [40.0, 40.0, 12.0, 1.0, 1.0, 0.3]
   # ESTIMATE: cycloidal gear plus structure; `elastic-hil robot-modes` prints the resulting modes
-  stiffness_nm_per_rad: [1.0e+5, 1.2e+5, 4.0e+4, 8.0e+3, 8.0e+3, 3.0e+3]
+  stiffness_nm_per_rad: [4.0e+4, 5.0e+4, 1.6e+4, 4.0e+3, 4.0e+3, 1.5e+3]
   # ESTIMATE: about 3 % modal damping of the joint mode, 2 zeta sqrt(K B)
-  damping_nms_per_rad: [120.0, 130.0, 40.0, 2.5, 2.5, 0.5]
+  damping_nms_per_rad: [75.0, 85.0, 25.0, 3.0, 3.0, 1.0]
   gear_ratio: [600, 600, 600, 100, 100, 50]          # robot-parameters.md (about; no source given there)
   encoder_counts_per_rev: [16384, 16384, 16384, 16384, 16384, 16384]   # 14-bit per motor rev (robot-parameters.md: 13-16 bits fair)
   torque_limit_nm: [1500.0, 2000.0, 1200.0, 300.0, 300.0, 150.0]       # ESTIMATE, link side; within the wire's +-2048 N m

@@ -4,7 +4,6 @@ name: lwr_axis2
 urdf: lwr_axis2.urdf              # m22 = 10.277 kg m^2, g max = 105.1 N m (Table 1)
 gravity_mps2: [0.0, 0.0, -9.81]
 joints_simulated: 1
-locked_q_rad: []
 initial_q_rad: [0.0]              # link horizontal: full gravity load g max
 joints:
   motor_inertia_kgm2: [4.44]      # J (Table 1)

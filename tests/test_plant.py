@@ -1,0 +1,256 @@
+"""Physics facts of the elastic-joint plant (De Luca et al. (1), (2), (9); Albu-Schaeffer (4), (17))."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.linalg import expm
+
+from drivers.robot_description import load_robot_description, mass_matrix
+from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
+from virtual_robot.plant import ElasticJointPlant, PlantState, friction_torque, rest_state, static_link_position
+from virtual_robot.sensors import SensorModel
+
+ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
+KR15 = ROBOTS / "kr15_2.yaml"
+LWR = ROBOTS / "lwr_axis2.yaml"
+
+
+@pytest.fixture(scope="module")
+def kr15():
+    return load_robot_description(KR15)
+
+
+@pytest.fixture(scope="module")
+def lwr():
+    return load_robot_description(LWR)
+
+
+def test_energy_is_conserved_without_damping_friction_and_input(kr15) -> None:
+    """D = 0, no friction, tau = 0, gravity on: the arm falls and swings; energy drift < 1e-6."""
+    desc = kr15.with_changes(D=np.zeros(3))
+    plant = ElasticJointPlant(desc, friction_enabled=False)  # default step: 1 kHz, 2 substeps
+    plant.state.theta += np.array([0.05, -0.03, 0.04])  # wind the springs up as well
+    e0 = plant.energy()
+    energies, kinetic_peak = [], 0.0
+    for _ in range(10_000):  # 10 s
+        plant.step_cycle(np.zeros(3))
+        energies.append(plant.energy())
+        s = plant.state
+        M = mass_matrix(plant.model, plant._data, s.q)
+        kinetic_peak = max(kinetic_peak, 0.5 * s.dq @ M @ s.dq + 0.5 * s.dtheta @ (desc.B * s.dtheta))
+    drift = np.max(np.abs(np.asarray(energies) - e0))
+    assert kinetic_peak > 100.0  # it really moved
+    assert drift / kinetic_peak < 1e-6
+
+
+def _zero_crossing_frequency(x: np.ndarray, dt: float) -> float:
+    s = np.signbit(x)
+    idx = np.nonzero(s[1:] != s[:-1])[0]
+    # linear interpolation of the crossing instants
+    t = (idx + x[idx] / (x[idx] - x[idx + 1])) * dt
+    half_periods = np.diff(t)
+    return float(np.pi / np.mean(half_periods))
+
+
+def test_single_joint_oscillates_at_sqrt_k_over_b_plus_k_over_m(lwr) -> None:
+    """No gravity, no friction, no damping: omega = sqrt(K (1/B + 1/m)) (LWR axis 2, Table 1)."""
+    desc = lwr.with_changes(D=np.zeros(1))
+    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False)
+    m = mass_matrix(plant.model, plant._data, np.zeros(1))[0, 0]
+    assert m == pytest.approx(10.277, rel=1e-4)
+    plant.state = PlantState(np.zeros(1), np.array([1e-3]), np.zeros(1), np.zeros(1))
+    torsion = []
+    for _ in range(3000):
+        plant.step_cycle(np.zeros(1))
+        torsion.append(plant.state.theta[0] - plant.state.q[0])
+    omega = _zero_crossing_frequency(np.asarray(torsion), 1e-3)
+    expected = np.sqrt(desc.K[0] * (1 / desc.B[0] + 1 / m))
+    assert expected == pytest.approx(67.2, abs=0.1)
+    assert omega == pytest.approx(expected, rel=0.005)
+
+
+def test_damped_single_joint_matches_the_linear_model_exactly(lwr) -> None:
+    """With damping the free response equals the exact solution of the linear model (decay and phase)."""
+    desc = lwr.with_changes(D=np.array([40.0]))
+    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False)
+    m = mass_matrix(plant.model, plant._data, np.zeros(1))[0, 0]
+    B, K, D = desc.B[0], desc.K[0], desc.D[0]
+    A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [-K / m, K / m, -D / m, D / m], [K / B, -K / B, D / B, -D / B]])  # (q, th)
+    x0 = np.array([0.0, 2e-3, 0.0, 0.0])
+    plant.state = PlantState(x0[:1].copy(), x0[1:2].copy(), np.zeros(1), np.zeros(1))
+    errs, amps = [], []
+    for k in range(1, 601):
+        plant.step_cycle(np.zeros(1))
+        x = expm(A * k * 1e-3) @ x0
+        errs.append(abs(plant.state.theta[0] - plant.state.q[0] - (x[1] - x[0])))
+        amps.append(abs(x[1] - x[0]))
+    sigma = -np.max(np.linalg.eigvals(A).real[np.abs(np.linalg.eigvals(A).imag) > 1])
+    assert sigma == pytest.approx(D * (1 / B + 1 / m) / 2, rel=0.02)  # decay rate of the linear model
+    assert max(errs) < 1e-8 * 2e-3 * 1e3  # < 1e-5 relative to the initial torsion
+
+
+def test_statics_theta_equals_q_plus_k_inverse_g(kr15) -> None:
+    """At rest under gravity theta = q + K^-1 g(q) (Albu-Schaeffer (17)) to 1e-9."""
+    for q in (kr15.q_initial_rad, np.array([0.4, -1.0, 0.6]), np.array([-1.2, -0.3, 1.9])):
+        rest = rest_state(kr15, q)
+        plant = ElasticJointPlant(kr15, friction_enabled=False)
+        plant.state = rest
+        data = plant.model.createData()
+        hold = pin.computeGeneralizedGravity(plant.model, data, q).copy()  # tau_m = g(q) holds the motor
+        for _ in range(500):
+            plant.step_cycle(hold)
+        s = plant.state
+        g = pin.computeGeneralizedGravity(plant.model, data, s.q)
+        assert np.max(np.abs(s.theta - (s.q + g / kr15.K))) < 1e-9
+        assert np.max(np.abs(s.q - q)) < 1e-9
+        # and the iterative inverse (link from motor position) recovers q
+        assert np.max(np.abs(static_link_position(kr15, rest.theta) - q)) < 1e-9
+
+
+def test_coupled_model_small_motion_follows_linearized_model(kr15) -> None:
+    """S != 0: small motions about an equilibrium follow the linearization of (2); frequencies agree."""
+    S = np.zeros((3, 3))
+    S[1, 2] = 3.0  # exaggerated so the coupling moves the frequencies
+    desc = kr15.with_changes(S=S, D=np.zeros(3))
+    q0 = np.array([0.3, -1.2, 1.0])
+    plant = ElasticJointPlant(desc, friction_enabled=False)
+    rest = rest_state(desc, q0)
+    data = plant.model.createData()
+    hold = pin.computeGeneralizedGravity(plant.model, data, q0).copy()
+    dx0 = np.array([0, 0, 0, 1e-5, -1e-5, 2e-5])  # motor offsets
+    plant.state = PlantState(rest.q + dx0[:3], rest.theta + dx0[3:], np.zeros(3), np.zeros(3))
+    Mf, Kf = linearized_matrices(desc, q0)
+    Mf0, _ = linearized_matrices(kr15, q0)
+    w_coupled = np.sqrt(np.sort(np.linalg.eigvals(np.linalg.solve(Mf, Kf)).real)[3:])
+    w_plain = np.sqrt(np.sort(np.linalg.eigvals(np.linalg.solve(Mf0, Kf)).real)[3:])
+    assert np.max(np.abs(w_coupled / w_plain - 1)) > 0.01  # S matters here
+    A = np.block([[np.zeros((6, 6)), np.eye(6)], [-np.linalg.solve(Mf, Kf), np.zeros((6, 6))]])
+    x0 = np.concatenate([dx0, np.zeros(6)])
+    worst = 0.0
+    for k in range(1, 301):
+        plant.step_cycle(hold)
+        lin = expm(A * k * 1e-3) @ x0
+        sim = np.concatenate([plant.state.q - rest.q, plant.state.theta - rest.theta])
+        worst = max(worst, np.max(np.abs(sim - lin[:6])))
+    assert worst < 1e-3 * np.max(np.abs(dx0))  # nonlinear terms are second order in 2e-5 rad
+    # modal frequencies of the simulated motion equal the linearized eigenvalues
+    lam, V = np.linalg.eig(np.linalg.solve(Mf, Kf))
+    order = np.argsort(lam.real)
+    hi = order[-1]  # the stiffest elastic mode
+    mode_coord = []
+    plant.state = PlantState(rest.q + V[:3, hi].real * 1e-5, rest.theta + V[3:, hi].real * 1e-5, np.zeros(3), np.zeros(3))
+    for _ in range(400):
+        plant.step_cycle(hold)
+        dx = np.concatenate([plant.state.q - rest.q, plant.state.theta - rest.theta])
+        mode_coord.append(np.linalg.solve(V.real, dx)[hi])
+    assert _zero_crossing_frequency(np.asarray(mode_coord), 1e-3) == pytest.approx(np.sqrt(lam[hi].real), rel=0.005)
+
+
+def test_accelerometer_reads_gravity_at_rest(kr15) -> None:
+    sensors = SensorModel(kr15, noise=False)
+    for q in (kr15.q_initial_rad, np.array([0.7, -0.9, 0.3])):
+        f = sensors.specific_force(q, np.zeros(3), np.zeros(3))
+        data = kr15.model.createData()
+        pin.framesForwardKinematics(kr15.model, data, q)
+        R = data.oMf[kr15.accel_frame_id].rotation
+        assert np.allclose(f, R.T @ np.array([0.0, 0.0, 9.81]), atol=1e-12)
+        assert np.linalg.norm(f) == pytest.approx(9.81)
+
+
+def test_accelerometer_matches_second_difference_of_forward_kinematics(kr15) -> None:
+    """In motion: R^T (p'' - g) with p'' from the second difference of FK positions, De Luca (9)."""
+    plant = ElasticJointPlant(kr15, substeps=8)
+    sensors = SensorModel(kr15, noise=False)
+    data = kr15.model.createData()
+    fid = kr15.accel_frame_id
+    pos, rot, meas = [], [], []
+    data_g = plant.model.createData()
+    for k in range(400):
+        s = plant.state
+        pin.framesForwardKinematics(kr15.model, data, s.q)
+        pos.append(data.oMf[fid].translation.copy())
+        rot.append(data.oMf[fid].rotation.copy())
+        meas.append(sensors.specific_force(s.q, s.dq, plant.ddq))
+        g = pin.computeGeneralizedGravity(plant.model, data_g, s.q)
+        plant.step_cycle(g + np.array([300.0, -400.0, 250.0]) * np.sin(2 * np.pi * 2.0 * k * 1e-3))
+    pos = np.asarray(pos)
+    h = 1e-3
+    worst, scale = 0.0, 0.0
+    for k in range(50, 399):
+        p_dd = (pos[k + 1] - 2 * pos[k] + pos[k - 1]) / h**2
+        f_fd = rot[k].T @ (p_dd - np.array([0, 0, -9.81]))
+        worst = max(worst, np.max(np.abs(f_fd - meas[k])))
+        scale = max(scale, np.max(np.abs(meas[k] - rot[k].T @ np.array([0, 0, 9.81]))))
+    assert scale > 0.5  # there is real motion acceleration
+    assert worst < 0.02 * scale
+
+
+def test_stiff_limit_approaches_the_rigid_robot_with_b_added(lwr) -> None:
+    """As K grows the link follows (M + B) q'' + g = tau (rigid joint, rotor inertia added)."""
+    rigid = lwr.model.copy()
+    rigid.armature = lwr.B.copy()
+    rd = rigid.createData()
+    tau = lambda k: np.array([30.0 * np.sin(2 * np.pi * 1.0 * k * 1e-3)])  # noqa: E731
+    # rigid reference with fine RK4
+    q, v = np.zeros(1), np.zeros(1)
+    g0 = pin.computeGeneralizedGravity(rigid, rd, np.zeros(1)).copy()
+    ref = []
+    for k in range(500):
+        for _ in range(10):
+            f = lambda q_, v_: pin.aba(rigid, rd, q_, v_, tau(k) + g0)  # noqa: E731
+            h = 1e-4
+            k1v = f(q, v); k1q = v
+            k2v = f(q + h / 2 * k1q, v + h / 2 * k1v); k2q = v + h / 2 * k1v
+            k3v = f(q + h / 2 * k2q, v + h / 2 * k2v); k3q = v + h / 2 * k2v
+            k4v = f(q + h * k3q, v + h * k3v); k4q = v + h * k3v
+            q = q + h / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+            v = v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        ref.append(q[0])
+    errors = []
+    for K in (1.4e4, 1.4e5, 1.4e6):
+        desc = lwr.with_changes(K=np.array([K]), D=np.array([2 * 0.3 * np.sqrt(K * 3.0)]))
+        plant = ElasticJointPlant(desc, friction_enabled=False, substeps=16)
+        plant.state = rest_state(desc, np.zeros(1))
+        err = 0.0
+        for k in range(500):
+            plant.step_cycle(tau(k) + g0)
+            err = max(err, abs(plant.state.q[0] - ref[k]))
+        errors.append(err)
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 0.05 * errors[0]
+
+
+def test_stiction_holds_without_chattering_and_breaks_away(kr15) -> None:
+    fr = kr15.friction
+    B = kr15.B
+    h = 1e-3 / 2
+    # below the breakaway torque at rest: friction cancels the drive exactly, velocity stays 0
+    tau_drive = 0.8 * fr.stiction_nm
+    f = friction_torque(fr, np.zeros(3), np.zeros(3), tau_drive, B, h)
+    assert np.allclose(f, tau_drive)
+    # above it: friction saturates at the stiction limit and the motor breaks away
+    f = friction_torque(fr, np.zeros(3), np.zeros(3), 1.5 * fr.stiction_nm, B, h)
+    assert np.allclose(f, fr.stiction_nm)
+    # a plant pushed just below breakaway keeps its motors exactly still (no chatter)
+    plant = ElasticJointPlant(kr15)
+    data = plant.model.createData()
+    g = pin.computeGeneralizedGravity(plant.model, data, plant.state.q).copy()
+    for _ in range(300):
+        plant.step_cycle(g + 0.7 * fr.stiction_nm)
+    assert np.max(np.abs(plant.state.dtheta)) < 1e-9
+    # sliding: Coulomb + torque-dependent + viscous per Albu-Schaeffer (4)
+    v = np.array([0.5, -0.5, 0.5])
+    tau_j = np.array([100.0, -200.0, 50.0])
+    f = friction_torque(fr, v, tau_j, np.zeros(3), B, h)
+    assert np.allclose(f, (fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)) * np.sign(v) + fr.viscous_nms_per_rad * v,
+                       rtol=1e-6)
+
+
+def test_lowest_elastic_modes_lie_in_25_to_70_rad_per_s(kr15) -> None:
+    lo, hi, _ = workspace_mode_range(kr15, samples=200)
+    assert 25.0 <= lo <= hi <= 70.0
+    assert np.all(elastic_frequencies(kr15, kr15.q_initial_rad) < 70.0)

@@ -1,0 +1,83 @@
+"""Fault injection for the virtual robot, per scenario (a schedule) and at run time (``inject``).
+
+Kinds, each active for cycles [start, end) (end None = for ever):
+- ``drop_frame``: frame (name) not sent; ``every`` N-th cycle only, if given.
+- ``delay_frame``: frame sent ``cycles`` cycles late (its content is the old one: stale data).
+- ``stuck_sensor``: ``sensor`` (encoder | torque | accel) keeps its value from the start cycle.
+- ``bias_sensor``: adds ``value`` (per joint / axis list, or scalar) to ``sensor``.
+- ``accel_saturation``: the accelerometer's range shrinks to ``range_mps2``.
+- ``encoder_glitch``: adds ``counts`` encoder counts to joint ``joint`` (1-based) for the window.
+- ``bus_silence``: the robot sends nothing (it still steps, as a robot whose bus died).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from drivers.config import ConfigError, check_keys
+
+FAULT_KINDS = {
+    "drop_frame": {"frame", "every"},
+    "delay_frame": {"frame", "cycles"},
+    "stuck_sensor": {"sensor"},
+    "bias_sensor": {"sensor", "value"},
+    "accel_saturation": {"range_mps2"},
+    "encoder_glitch": {"joint", "counts"},
+    "bus_silence": set(),
+}
+SENSORS = {"encoder", "torque", "accel"}
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    start: int = 0
+    end: int | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def active(self, cycle: int) -> bool:
+        return cycle >= self.start and (self.end is None or cycle < self.end)
+
+
+def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
+    if not isinstance(m, Mapping) or "kind" not in m:
+        raise ConfigError(f"{where}: a fault needs a 'kind', one of {sorted(FAULT_KINDS)}")
+    kind = m["kind"]
+    if kind not in FAULT_KINDS:
+        raise ConfigError(f"{where}.kind: unknown fault {kind!r}; expected one of {sorted(FAULT_KINDS)}")
+    check_keys(m, {"kind", "start", "end"} | FAULT_KINDS[kind], where)
+    params = {k: v for k, v in m.items() if k not in ("kind", "start", "end")}
+    if kind in ("stuck_sensor", "bias_sensor") and params.get("sensor") not in SENSORS:
+        raise ConfigError(f"{where}.sensor: expected one of {sorted(SENSORS)}, got {params.get('sensor')!r}")
+    start, end = int(m.get("start", 0)), m.get("end")
+    return Fault(kind, start, None if end is None else int(end), params)
+
+
+class FaultInjector:
+    """Holds the active faults; the node asks it what to do each cycle."""
+
+    def __init__(self, faults: list[Fault] | None = None) -> None:
+        self.faults: list[Fault] = list(faults or [])
+
+    def inject(self, fault: Fault) -> None:
+        self.faults.append(fault)
+
+    def clear(self) -> None:
+        self.faults.clear()
+
+    def active(self, cycle: int, kind: str) -> list[Fault]:
+        return [f for f in self.faults if f.kind == kind and f.active(cycle)]
+
+    def drops(self, cycle: int, frame: str) -> bool:
+        for f in self.active(cycle, "drop_frame"):
+            if f.params.get("frame") == frame and (cycle - f.start) % int(f.params.get("every", 1)) == 0:
+                return True
+        return False
+
+    def delay_cycles(self, cycle: int, frame: str) -> int:
+        return max((int(f.params.get("cycles", 1)) for f in self.active(cycle, "delay_frame")
+                    if f.params.get("frame") == frame), default=0)
+
+    def silent(self, cycle: int) -> bool:
+        return bool(self.active(cycle, "bus_silence"))

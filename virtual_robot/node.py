@@ -1,0 +1,283 @@
+"""The virtual robot's CAN node: each cycle send the contract's frames, apply the latest valid
+torque command (CRC and counter checked), step the plant.
+
+Two clocks: ``lockstep`` (the robot advances cycle k once the command for k has arrived, or a
+timeout passes: deterministic, and right for the slow QEMU guest) and real time (wall clock,
+1 kHz by default; a command that misses the cycle is counted and the last torque is reused, as in
+libfranka's contract; overruns are counted).
+
+Command watchdog: after ``watchdog_cycles`` cycles without a valid command for the current cycle
+the motor torque goes to zero and the status frame says CMD_TIMEOUT / WATCHDOG_TRIPPED; torque
+flows again only after an explicit re-arm (GW_HEARTBEAT with Rearm = 1).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import can
+import numpy as np
+
+from drivers.errors import FrameError
+from drivers.frames import (
+    ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorPosition,
+    RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
+)
+from drivers.robot_description import RobotDescription
+from virtual_robot.faults import FaultInjector
+from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.sensors import Readings, SensorModel, Truth
+
+COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    cycle_hz: float = 1000.0
+    watchdog_cycles: int = 20  # libfranka stops after 20 lost packets
+    lockstep: bool = False
+    lockstep_timeout_s: float = 1.0
+    substeps: int = 2
+    seed: int = 0
+    noise: bool = True
+    friction: bool = True
+
+
+@dataclass
+class NodeStats:
+    cycles: int = 0
+    commands_fresh: int = 0
+    commands_missed: int = 0  # cycles without a valid command for that cycle
+    commands_bad_crc: int = 0
+    commands_bad_length: int = 0
+    commands_stale: int = 0  # counter not the current cycle's
+    frames_unknown: int = 0
+    overruns: int = 0
+    watchdog_trips: int = 0
+    lockstep_timeouts: int = 0
+    tx_errors: int = 0
+
+
+@dataclass
+class RobotNode:
+    desc: RobotDescription
+    bus: can.BusABC
+    db: FrameDatabase
+    layout: Layout
+    config: NodeConfig = field(default_factory=NodeConfig)
+    faults: FaultInjector = field(default_factory=FaultInjector)
+    truth_sink: Callable[[Truth], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.desc.n > self.layout.joints:
+            raise ValueError(f"robot {self.desc.name} simulates {self.desc.n} joints but bus layout "
+                             f"{self.layout.name} carries {self.layout.joints}; use the fd layout")
+        self.plant = ElasticJointPlant(self.desc, self.config.cycle_hz, self.config.substeps,
+                                       friction_enabled=self.config.friction)
+        self.sensors = SensorModel(self.desc, self.config.seed, self.config.noise)
+        self.cycle = 0
+        self.stats = NodeStats()
+        self.watchdog = WatchdogState.WAITING
+        self.mode = RobotMode.INIT
+        self.fault_bits = RobotFault.NONE
+        self.estop = False
+        self._tau_cmd = np.zeros(self.desc.n)
+        self._enable = False
+        self._cycles_without_cmd = 0
+        self._delayed: deque[tuple[int, can.Message]] = deque()
+        self._stuck: dict[str, np.ndarray] = {}
+        self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
+        self._cmd_id = self.db.frame_id(self._cmd_type)
+        self._hb_id = self.db.frame_id(Heartbeat)
+        self._next_deadline: float | None = None
+        self.last_truth: Truth | None = None
+
+    # ---- one cycle -------------------------------------------------------------------------
+    def step(self) -> None:
+        """Send cycle k's frames, take the command for k, step the plant to k + 1."""
+        k = self.cycle
+        truth, readings = self._sample(k)
+        self.last_truth = truth
+        if self.truth_sink is not None:
+            self.truth_sink(truth)
+        self._send_cycle_frames(k, readings)
+        got_fresh = self._receive_commands(k)
+        self._update_watchdog(got_fresh)
+        tau = self._tau_cmd if (self.watchdog is WatchdogState.ARMED and self._enable and not self.estop) \
+            else np.zeros(self.desc.n)
+        self.mode = self._mode()
+        self.plant.step_cycle(tau)
+        self.cycle += 1
+        self.stats.cycles += 1
+        if not self.config.lockstep:
+            self._wait_real_time()
+
+    def run(self, cycles: int, should_stop: Callable[[], bool] | None = None) -> None:
+        for _ in range(cycles):
+            if should_stop is not None and should_stop():
+                break
+            self.step()
+
+    # ---- pieces -----------------------------------------------------------------------------
+    def _sample(self, k: int) -> tuple[Truth, Readings]:
+        p = self.plant
+        s = p.state
+        tau_j = joint_torque(self.desc.K, self.desc.D, s.q, s.theta, s.dq, s.dtheta)
+        sat_range = None
+        for f in self.faults.active(k, "accel_saturation"):
+            sat_range = float(f.params["range_mps2"])
+        truth, r = self.sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, p.ddq, tau_j, p.tau_m_applied, sat_range)
+        theta, tau, acc = r.theta.copy(), r.tau_j.copy(), r.acc.copy()
+        for f in self.faults.active(k, "encoder_glitch"):
+            j = int(f.params["joint"]) - 1
+            theta[j] += float(f.params["counts"]) * 2 * np.pi / (self.desc.gear_ratio[j] * self.desc.encoder_counts_per_rev[j])
+        values = {"encoder": theta, "torque": tau, "accel": acc}
+        for f in self.faults.active(k, "bias_sensor"):
+            values[f.params["sensor"]] = values[f.params["sensor"]] + np.asarray(f.params["value"], dtype=float)
+        for name in list(self._stuck):
+            if not any(f.params["sensor"] == name for f in self.faults.active(k, "stuck_sensor")):
+                del self._stuck[name]
+        for f in self.faults.active(k, "stuck_sensor"):
+            values[f.params["sensor"]] = self._stuck.setdefault(f.params["sensor"], values[f.params["sensor"]].copy())
+        if r.acc_saturated:
+            self.fault_bits |= RobotFault.ACCEL_SATURATED
+        return truth, Readings(values["encoder"], values["torque"], values["accel"], r.acc_saturated)
+
+    def _pad(self, v: np.ndarray) -> tuple[float, ...]:
+        out = np.zeros(self.layout.joints)
+        out[: self.desc.n] = v
+        return tuple(float(x) for x in out)
+
+    def _frames_for(self, k: int, r: Readings) -> list[object]:
+        a = k % ALIVE_MODULO
+        frames: list[object] = [Sync(a, k % 65536)]
+        acc = tuple(float(x) for x in r.acc)
+        if self.layout.fd:
+            frames.append(FdSensors(a, self._pad(r.theta), self._pad(r.tau_j), acc))  # type: ignore[arg-type]
+        else:
+            frames += [MotorPosition(a, self._pad(r.theta)), JointTorque(a, self._pad(r.tau_j)), Accel(a, acc)]  # type: ignore[arg-type]
+        for name, period, phase in self.layout.periodic_frames:
+            if name == RobotStatus.NAME and k % period == phase:
+                frames.append(RobotStatus(a, self._mode(), self.fault_bits, self.watchdog))
+                self.fault_bits &= RobotFault.CMD_TIMEOUT | RobotFault.ESTOP  # latched ones stay
+        return frames
+
+    def _send_cycle_frames(self, k: int, r: Readings) -> None:
+        out: list[can.Message] = []
+        while self._delayed and self._delayed[0][0] <= k:
+            out.append(self._delayed.popleft()[1])
+        for frame in self._frames_for(k, r):
+            cid, data = self.db.encode(frame)  # type: ignore[arg-type]
+            codec = self.db.codecs_by_id[cid]
+            msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
+                              bitrate_switch=codec.is_fd)
+            if self.faults.drops(k, frame.NAME):  # type: ignore[attr-defined]
+                continue
+            delay = self.faults.delay_cycles(k, frame.NAME)  # type: ignore[attr-defined]
+            if delay:
+                self._delayed.append((k + delay, msg))
+                continue
+            out.append(msg)
+        if self.faults.silent(k):
+            return
+        for msg in out:
+            try:
+                self.bus.send(msg)
+            except can.CanError:
+                self.stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
+
+    def _receive_commands(self, k: int) -> bool:
+        """Drain the bus until the command for cycle k arrives or the window closes.
+
+        Lock-step: the window is ``lockstep_timeout_s``. Real time: the command must arrive within
+        ``COMMAND_WINDOW`` of the cycle (the rest is the plant's compute time), else the last
+        torque is reused and the cycle counts as missed.
+        """
+        if self.config.lockstep:
+            deadline = time.monotonic() + self.config.lockstep_timeout_s
+        else:
+            if self._next_deadline is None:
+                self._next_deadline = time.monotonic()
+            deadline = self._next_deadline + COMMAND_WINDOW / self.config.cycle_hz
+        while True:
+            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                break
+            if self._handle(msg, k):
+                return True
+        if self.config.lockstep:
+            self.stats.lockstep_timeouts += 1
+        return False
+
+    def _handle(self, msg: can.Message, k: int) -> bool:
+        cid = msg.arbitration_id
+        if cid == self._cmd_id:
+            try:
+                cmd = self.db.decode(cid, bytes(msg.data))
+            except FrameError as exc:
+                if "CRC" in str(exc):
+                    self.stats.commands_bad_crc += 1
+                else:
+                    self.stats.commands_bad_length += 1
+                self.fault_bits |= RobotFault.CMD_INVALID
+                return False
+            if cmd.alive != k % ALIVE_MODULO:
+                self.stats.commands_stale += 1
+                self.fault_bits |= RobotFault.CMD_INVALID
+                return False
+            self._tau_cmd = np.asarray(cmd.tau_m_nm[: self.desc.n])  # type: ignore[attr-defined]
+            self._enable = bool(cmd.enable)  # type: ignore[attr-defined]
+            self.stats.commands_fresh += 1
+            return True
+        if cid == self._hb_id:
+            try:
+                hb = self.db.decode(cid, bytes(msg.data))
+            except FrameError:
+                return False
+            if hb.estop:  # type: ignore[attr-defined]
+                self.estop = True
+                self.fault_bits |= RobotFault.ESTOP
+            elif hb.rearm:  # type: ignore[attr-defined]
+                self.estop = False
+                self.fault_bits = RobotFault.NONE
+                self.watchdog = WatchdogState.ARMED
+                self._cycles_without_cmd = 0
+            return False
+        self.stats.frames_unknown += int(cid not in self.db.codecs_by_id)
+        return False
+
+    def _update_watchdog(self, got_fresh: bool) -> None:
+        if got_fresh:
+            self._cycles_without_cmd = 0
+            return
+        self.stats.commands_missed += 1
+        self._cycles_without_cmd += 1
+        if self.watchdog is WatchdogState.ARMED and self._cycles_without_cmd >= self.config.watchdog_cycles:
+            self.watchdog = WatchdogState.TRIPPED
+            self.fault_bits |= RobotFault.CMD_TIMEOUT
+            self.stats.watchdog_trips += 1
+            self._enable = False
+
+    def _mode(self) -> RobotMode:
+        if self.estop:
+            return RobotMode.ESTOP
+        if self.watchdog is WatchdogState.TRIPPED:
+            return RobotMode.WATCHDOG_TRIPPED
+        if self.watchdog is WatchdogState.ARMED and self._enable:
+            return RobotMode.RUNNING
+        return RobotMode.READY
+
+    def _wait_real_time(self) -> None:
+        """Sleep to the start of the next cycle; a cycle that ends past it is an overrun."""
+        assert self._next_deadline is not None
+        self._next_deadline += 1.0 / self.config.cycle_hz
+        now = time.monotonic()
+        if now > self._next_deadline:
+            self.stats.overruns += 1
+            self.fault_bits |= RobotFault.OVERRUN
+            self._next_deadline = now  # skip ahead instead of bursting to catch up
+            return
+        time.sleep(self._next_deadline - now)

@@ -1,0 +1,195 @@
+"""Elastic-joint plant: De Luca et al. (1) and the coupled model (2) with constant S.
+
+    M(q) q'' + S theta'' + C(q, q') q' + g(q) = tau_J                    (link)
+    S^T q'' + B theta'' + tau_J = tau_m - tau_F                           (motor)
+    tau_J = K (theta - q) + D (theta' - q')                               (transmission)
+
+(De Luca writes D(q' - theta') + K(q - theta) on the link side: the same thing.) Link-side
+friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with a Stribeck term.
+Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep, with
+motor torque and friction held over each substep (zero-order hold, as a drive applies them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from drivers.robot_description import Friction, RobotDescription, mass_matrix
+
+
+@dataclass
+class PlantState:
+    """Continuous state of the elastic-joint robot (link side, SI)."""
+
+    q: np.ndarray  # link positions, rad
+    theta: np.ndarray  # motor positions reflected through the gear, rad
+    dq: np.ndarray
+    dtheta: np.ndarray
+    t_s: float = 0.0
+
+    def copy(self) -> "PlantState":
+        return PlantState(self.q.copy(), self.theta.copy(), self.dq.copy(), self.dtheta.copy(), self.t_s)
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([self.q, self.theta, self.dq, self.dtheta])
+
+
+def joint_torque(K: np.ndarray, D: np.ndarray, q: np.ndarray, theta: np.ndarray, dq: np.ndarray,
+                 dtheta: np.ndarray) -> np.ndarray:
+    """Transmitted elastic torque tau_J = K (theta - q) + D (theta' - q'), De Luca (1)."""
+    return K * (theta - q) + D * (dtheta - dq)
+
+
+def static_link_position(desc: RobotDescription, theta: np.ndarray, q_guess: np.ndarray | None = None,
+                         tol: float = 1e-12, max_iter: int = 100) -> np.ndarray:
+    """Link position at rest for motor position theta: q = theta - K^-1 g(q) (Albu-Schaeffer (17)).
+
+    Fixed-point iteration (the iterative algorithm De Luca et al. cite from [7]); it contracts
+    when ||K^-1 dg/dq|| < 1, which the stiffness check of Albu-Schaeffer (27) also requires.
+    """
+    data = desc.model.createData()
+    q = theta.copy() if q_guess is None else q_guess.copy()
+    for _ in range(max_iter):
+        q_new = theta - pin.computeGeneralizedGravity(desc.model, data, q) / desc.K
+        if np.max(np.abs(q_new - q)) < tol:
+            return q_new
+        q = q_new
+    return q
+
+
+def rest_state(desc: RobotDescription, q: np.ndarray) -> PlantState:
+    """The equilibrium with link position q: theta = q + K^-1 g(q) (Albu-Schaeffer (17))."""
+    data = desc.model.createData()
+    theta = q + pin.computeGeneralizedGravity(desc.model, data, q) / desc.K
+    z = np.zeros(desc.n)
+    return PlantState(q.copy(), theta, z.copy(), z.copy())
+
+
+def friction_torque(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, tau_drive: np.ndarray,
+                    B: np.ndarray, h_s: float) -> np.ndarray:
+    """Motor friction of Albu-Schaeffer (4), stick-slip without chattering.
+
+    Sliding: tau_F = (tau_C + mu |tau_J|) sign(theta') + (tau_S - tau_C) exp(-(theta'/v_s)^2) sign(theta')
+    + d_1 theta'. The paper's zero-velocity band |theta'| <= eps is taken as the band in which
+    friction could stop the motor within one substep h (eps = tau_F,max h / B): there the friction
+    is the torque that brings theta' to zero at the end of the substep, if that is within the
+    stiction limit tau_S + mu |tau_J| (stick); otherwise the limit itself opposes the drive (break away).
+    ``tau_drive`` is the net torque on the rotor without friction (tau_m - tau_J).
+    """
+    coulomb = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)
+    static_max = fr.stiction_nm + fr.torque_coeff * np.abs(tau_j)
+    vs = np.maximum(fr.stribeck_velocity_rad_s, 1e-9)
+    sliding = (coulomb + (fr.stiction_nm - fr.coulomb_nm) * np.exp(-(dtheta / vs) ** 2)) * np.sign(dtheta) \
+        + fr.viscous_nms_per_rad * dtheta
+    stop = tau_drive + B * dtheta / h_s  # friction that zeroes theta' after h
+    eps = static_max * h_s / B
+    in_band = np.abs(dtheta) <= eps
+    stick = np.clip(stop, -static_max, static_max)
+    return np.where(in_band, stick, sliding)
+
+
+@dataclass
+class ElasticJointPlant:
+    """Integrates the elastic-joint robot; ``desc`` holds the true parameters."""
+
+    desc: RobotDescription
+    cycle_hz: float = 1000.0
+    substeps: int = 4
+    gravity: bool = True
+    friction_enabled: bool = True
+    state: PlantState = field(init=False)
+    _data: pin.Data = field(init=False, repr=False)
+    _aba_model: pin.Model | None = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.model = self.desc.model.copy()
+        if not self.gravity:
+            self.model.gravity.linear = np.zeros(3)
+        self._data = self.model.createData()
+        self.Binv = 1.0 / self.desc.B
+        SBS = self.desc.S @ np.diag(self.Binv) @ self.desc.S.T
+        self._coupled = bool(np.any(self.desc.S))
+        # S B^-1 S^T diagonal (no two rows of S share a column; the KR15/2's single (2,3) entry):
+        # the Schur complement M - S B^-1 S^T is M with a diagonal "armature", so ABA solves it in O(n).
+        if np.allclose(SBS, np.diag(np.diag(SBS))):
+            self._aba_model = self.model.copy() if self._coupled else self.model
+            if self._coupled:
+                self._aba_model.armature = self.model.armature - np.diag(SBS)
+            self._aba_data = self._aba_model.createData()
+        else:
+            self._aba_model = None
+        self.state = rest_state(self.desc, self.desc.q_initial_rad) if self.gravity else PlantState(
+            self.desc.q_initial_rad.copy(), self.desc.q_initial_rad.copy(), np.zeros(self.desc.n), np.zeros(self.desc.n))
+        self.tau_f = np.zeros(self.desc.n)
+        self.tau_m_applied = np.zeros(self.desc.n)
+        self.ddq = np.zeros(self.desc.n)
+        self.ddtheta = np.zeros(self.desc.n)
+
+    @property
+    def h_s(self) -> float:
+        return 1.0 / (self.cycle_hz * self.substeps)
+
+    def accelerations(self, q: np.ndarray, theta: np.ndarray, dq: np.ndarray, dtheta: np.ndarray,
+                      tau_motor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q'', theta'') of De Luca (2) (of (1) when S = 0); tau_motor = tau_m - tau_F."""
+        d = self.desc
+        tau_j = d.K * (theta - q) + d.D * (dtheta - dq)
+        r_m = tau_motor - tau_j
+        if not self._coupled:
+            ddq = pin.aba(self.model, self._data, q, dq, tau_j)
+            return ddq, r_m * self.Binv
+        if self._aba_model is not None:
+            # (M - S B^-1 S^T) q'' = tau_J - n(q, q') - S B^-1 r_m
+            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - d.S @ (self.Binv * r_m))
+        else:
+            M = mass_matrix(self.model, self._data, q)
+            nle = pin.nonLinearEffects(self.model, self._data, q, dq)
+            SB = d.S * self.Binv
+            ddq = np.linalg.solve(M - SB @ d.S.T, tau_j - nle - SB @ r_m)
+        return ddq, self.Binv * (r_m - d.S.T @ ddq)
+
+    def step_cycle(self, tau_m_nm: np.ndarray) -> PlantState:
+        """Advance one control cycle with motor torque tau_m (saturated at the torque limit)."""
+        d = self.desc
+        tau_m = np.clip(tau_m_nm, -d.torque_limit_nm, d.torque_limit_nm)
+        self.tau_m_applied = tau_m
+        s = self.state
+        h = self.h_s
+        x = np.concatenate([s.q, s.theta, s.dq, s.dtheta])
+        n = d.n
+        for _ in range(self.substeps):
+            q, th, dq, dth = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+            if self.friction_enabled:
+                tau_j = d.K * (th - q) + d.D * (dth - dq)
+                self.tau_f = friction_torque(d.friction, dth, tau_j, tau_m - tau_j, d.B, h)
+            tau_motor = tau_m - self.tau_f
+            x = rk4_step(self._rhs, x, h, tau_motor, n)
+        s.q, s.theta, s.dq, s.dtheta = x[:n].copy(), x[n:2 * n].copy(), x[2 * n:3 * n].copy(), x[3 * n:].copy()
+        s.t_s += 1.0 / self.cycle_hz
+        self.ddq, self.ddtheta = self.accelerations(s.q, s.theta, s.dq, s.dtheta, tau_m - self.tau_f)
+        return s
+
+    def _rhs(self, x: np.ndarray, tau_motor: np.ndarray, n: int) -> np.ndarray:
+        ddq, ddth = self.accelerations(x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:], tau_motor)
+        return np.concatenate([x[2 * n:], ddq, ddth])
+
+    def energy(self, state: PlantState | None = None) -> float:
+        """Total energy: link and motor kinetic (with the S coupling), spring, gravity (J)."""
+        s = state or self.state
+        d = self.desc
+        M = mass_matrix(self.model, self._data, s.q)
+        kin = 0.5 * s.dq @ M @ s.dq + 0.5 * s.dtheta @ (d.B * s.dtheta) + s.dq @ d.S @ s.dtheta
+        spring = 0.5 * (s.theta - s.q) @ (d.K * (s.theta - s.q))
+        return float(kin + spring + pin.computePotentialEnergy(self.model, self._data, s.q))
+
+
+def rk4_step(f, x: np.ndarray, h: float, u: np.ndarray, n: int) -> np.ndarray:
+    """Classical fourth-order Runge-Kutta step of x' = f(x, u) with u held over the step."""
+    k1 = f(x, u, n)
+    k2 = f(x + 0.5 * h * k1, u, n)
+    k3 = f(x + 0.5 * h * k2, u, n)
+    k4 = f(x + h * k3, u, n)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
