@@ -54,6 +54,28 @@ def cmd_frames(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_robot(args: argparse.Namespace) -> int:
+    from virtual_robot.cli import run
+
+    return run(args)
+
+
+def cmd_robot_modes(args: argparse.Namespace) -> int:
+    from drivers.robot_description import load_robot_description
+    from virtual_robot.modes import elastic_frequencies, workspace_mode_range
+
+    desc = load_robot_description(args.robot, args.joints)
+    at_home = elastic_frequencies(desc, desc.q_initial_rad)
+    lo, hi, pose = workspace_mode_range(desc, samples=args.samples)
+    print(f"robot {desc.name}, {desc.n} elastic joints (linearized De Luca (2), gravity stiffness included)")
+    print(f"  elastic modes at the initial pose {desc.q_initial_rad.round(3).tolist()}: "
+          + ", ".join(f"{w:.1f}" for w in at_home) + " rad/s")
+    print(f"  lowest elastic mode over {args.samples} workspace poses: {lo:.1f} .. {hi:.1f} rad/s "
+          f"({lo / (2 * 3.141592653589793):.2f} .. {hi / (2 * 3.141592653589793):.2f} Hz); minimum at q = "
+          f"{pose.round(3).tolist()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="elastic-hil", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -65,6 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
     bl.set_defaults(func=cmd_bus_load)
     fr = sub.add_parser("frames", help="the frame catalogue of the CAN database")
     fr.set_defaults(func=cmd_frames)
+    from virtual_robot.cli import add_arguments as robot_args
+
+    rb = sub.add_parser("robot", help="run the virtual robot's bus node")
+    robot_args(rb)
+    rb.set_defaults(func=cmd_robot)
+    rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")
+    rm.add_argument("--robot", type=Path, default=CONFIGS / "robots" / "kr15_2.yaml")
+    rm.add_argument("--joints", type=int, default=None, help="joints simulated (default: the file's)")
+    rm.add_argument("--samples", type=int, default=400)
+    rm.set_defaults(func=cmd_robot_modes)
     return p
 
 

@@ -254,3 +254,20 @@ def test_lowest_elastic_modes_lie_in_25_to_70_rad_per_s(kr15) -> None:
     lo, hi, _ = workspace_mode_range(kr15, samples=200)
     assert 25.0 <= lo <= hi <= 70.0
     assert np.all(elastic_frequencies(kr15, kr15.q_initial_rad) < 70.0)
+
+
+def test_fast_coupled_path_equals_the_dense_solve(kr15) -> None:
+    """The ABA-with-armature shortcut for a diagonal S B^-1 S^T equals the dense Schur solve of (2)."""
+    S = np.zeros((3, 3))
+    S[1, 2] = 3.0
+    desc = kr15.with_changes(S=S)
+    fast = ElasticJointPlant(desc)
+    dense = ElasticJointPlant(desc)
+    dense._aba_model = None  # force the generic path
+    for p in (fast, dense):
+        p.state.theta += np.array([0.01, -0.02, 0.03])
+    for k in range(200):
+        tau = np.array([50.0, -80.0, 30.0]) * np.sin(0.02 * k)
+        fast.step_cycle(tau)
+        dense.step_cycle(tau)
+    assert np.max(np.abs(fast.state.vector() - dense.state.vector())) < 1e-10

@@ -62,3 +62,13 @@ def test_fd_frame_of_64_bytes_arrives_whole() -> None:
         assert got.is_fd and got.dlc == 64 and bytes(got.data) == payload
     finally:
         a.shutdown(); b.shutdown()
+
+
+def test_robot_node_runs_lockstep_over_socketcan() -> None:
+    from tests.test_robot_node import KR15, run_node
+    from drivers.robot_description import load_robot_description
+    db = FrameDatabase()
+    desc = load_robot_description(KR15)
+    node, resp, applied = run_node(desc, db, 20, interface="socketcan", channel="vcan0")
+    assert node.stats.commands_fresh == 20
+    assert len([m for m in resp.received if m.arbitration_id == 0x080]) == 20

@@ -114,6 +114,12 @@ class ElasticJointPlant:
         self._coupled = bool(np.any(self.desc.S))
         # S B^-1 S^T diagonal (no two rows of S share a column; the KR15/2's single (2,3) entry):
         # the Schur complement M - S B^-1 S^T is M with a diagonal "armature", so ABA solves it in O(n).
+        self._SB = self.desc.S * self.Binv  # S B^-1 (B diagonal)
+        # tau_J = K (theta - q) + D (theta' - q') as one row block acting on x = (q, theta, q', theta')
+        Kd, Dd = np.diag(self.desc.K), np.diag(self.desc.D)
+        self._Kx = np.hstack([-Kd, Kd, -Dd, Dd])
+        if not self._coupled:
+            self._aba_data = self._data
         if np.allclose(SBS, np.diag(np.diag(SBS))):
             self._aba_model = self.model.copy() if self._coupled else self.model
             if self._coupled:
@@ -143,12 +149,11 @@ class ElasticJointPlant:
             return ddq, r_m * self.Binv
         if self._aba_model is not None:
             # (M - S B^-1 S^T) q'' = tau_J - n(q, q') - S B^-1 r_m
-            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - d.S @ (self.Binv * r_m))
+            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - self._SB @ r_m)
         else:
             M = mass_matrix(self.model, self._data, q)
             nle = pin.nonLinearEffects(self.model, self._data, q, dq)
-            SB = d.S * self.Binv
-            ddq = np.linalg.solve(M - SB @ d.S.T, tau_j - nle - SB @ r_m)
+            ddq = np.linalg.solve(M - self._SB @ d.S.T, tau_j - nle - self._SB @ r_m)
         return ddq, self.Binv * (r_m - d.S.T @ ddq)
 
     def step_cycle(self, tau_m_nm: np.ndarray) -> PlantState:
@@ -158,23 +163,44 @@ class ElasticJointPlant:
         self.tau_m_applied = tau_m
         s = self.state
         h = self.h_s
-        x = np.concatenate([s.q, s.theta, s.dq, s.dtheta])
         n = d.n
+        x = np.concatenate([s.q, s.theta, s.dq, s.dtheta])
         for _ in range(self.substeps):
-            q, th, dq, dth = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
             if self.friction_enabled:
-                tau_j = d.K * (th - q) + d.D * (dth - dq)
-                self.tau_f = friction_torque(d.friction, dth, tau_j, tau_m - tau_j, d.B, h)
-            tau_motor = tau_m - self.tau_f
-            x = rk4_step(self._rhs, x, h, tau_motor, n)
+                tau_j = self._Kx @ x
+                self.tau_f = friction_torque(d.friction, x[3 * n:], tau_j, tau_m - tau_j, d.B, h)
+            x = self._rk4(x, h, tau_m - self.tau_f)
         s.q, s.theta, s.dq, s.dtheta = x[:n].copy(), x[n:2 * n].copy(), x[2 * n:3 * n].copy(), x[3 * n:].copy()
         s.t_s += 1.0 / self.cycle_hz
         self.ddq, self.ddtheta = self.accelerations(s.q, s.theta, s.dq, s.dtheta, tau_m - self.tau_f)
         return s
 
-    def _rhs(self, x: np.ndarray, tau_motor: np.ndarray, n: int) -> np.ndarray:
-        ddq, ddth = self.accelerations(x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:], tau_motor)
-        return np.concatenate([x[2 * n:], ddq, ddth])
+    def _rk4(self, x: np.ndarray, h: float, tau_motor: np.ndarray) -> np.ndarray:
+        """Classical RK4 on x = (q, theta, q', theta') with tau_motor held (zero-order hold)."""
+        n = self.desc.n
+        if self._coupled and self._aba_model is None:
+            return self._rk4_generic(x, h, tau_motor)
+        Kx, Binv, SB, ST = self._Kx, self.Binv, self._SB, self.desc.S.T
+        b_m = Binv * tau_motor
+        c = SB @ tau_motor
+        coupled, model, data = self._coupled, self._aba_model or self.model, self._aba_data
+        k = np.empty((4, 4 * n))
+        xs = x
+        for i, a in enumerate((0.5 * h, 0.5 * h, h, 0.0)):
+            tau_j = Kx @ xs
+            ki = k[i]
+            ki[: 2 * n] = xs[2 * n:]
+            if coupled:
+                # (M - S B^-1 S^T) q'' = (I + S B^-1) tau_J - S B^-1 tau_motor - n(q, q')
+                ddq = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j + SB @ tau_j - c)
+                ki[2 * n:3 * n] = ddq
+                ki[3 * n:] = b_m - Binv * tau_j - Binv * (ST @ ddq)
+            else:
+                ki[2 * n:3 * n] = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j)
+                ki[3 * n:] = b_m - Binv * tau_j
+            if a:
+                xs = x + a * ki
+        return x + (h / 6.0) * (k[0] + 2.0 * k[1] + 2.0 * k[2] + k[3])
 
     def energy(self, state: PlantState | None = None) -> float:
         """Total energy: link and motor kinetic (with the S coupling), spring, gravity (J)."""
@@ -185,11 +211,16 @@ class ElasticJointPlant:
         spring = 0.5 * (s.theta - s.q) @ (d.K * (s.theta - s.q))
         return float(kin + spring + pin.computePotentialEnergy(self.model, self._data, s.q))
 
+    def _rk4_generic(self, x: np.ndarray, h: float, tau_motor: np.ndarray) -> np.ndarray:
+        """RK4 through the dense solve, for an S whose S B^-1 S^T is not diagonal."""
+        n = self.desc.n
 
-def rk4_step(f, x: np.ndarray, h: float, u: np.ndarray, n: int) -> np.ndarray:
-    """Classical fourth-order Runge-Kutta step of x' = f(x, u) with u held over the step."""
-    k1 = f(x, u, n)
-    k2 = f(x + 0.5 * h * k1, u, n)
-    k3 = f(x + 0.5 * h * k2, u, n)
-    k4 = f(x + h * k3, u, n)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        def f(z: np.ndarray) -> np.ndarray:
+            ddq, ddth = self.accelerations(z[:n], z[n:2 * n], z[2 * n:3 * n], z[3 * n:], tau_motor)
+            return np.concatenate([z[2 * n:], ddq, ddth])
+
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

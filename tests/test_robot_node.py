@@ -1,0 +1,128 @@
+"""The virtual robot's bus node on a real python-can bus (in-process virtual; socketcan in the guest)."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import can
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from drivers.bus import BusSettings, open_bus
+from drivers.frames import CLASSICAL, FrameDatabase, RobotFault, RobotMode, RobotStatus, WatchdogState
+from drivers.robot_description import load_robot_description
+from tests.responder import Responder
+from virtual_robot.faults import Fault, FaultInjector, fault_from_mapping
+from virtual_robot.node import NodeConfig, RobotNode
+
+KR15 = Path(__file__).resolve().parents[1] / "configs" / "robots" / "kr15_2.yaml"
+_channels = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def kr15():
+    return load_robot_description(KR15)
+
+
+def _buses(interface: str = "virtual", channel: str | None = None):
+    s = BusSettings(interface=interface, channel=channel or f"node-test-{next(_channels)}")
+    return open_bus(s), open_bus(s)
+
+
+def _gravity(desc):
+    data = desc.model.createData()
+    g = pin.computeGeneralizedGravity(desc.model, data, desc.q_initial_rad)
+    return lambda k: tuple(float(x) for x in g)
+
+
+def run_node(desc, db, cycles, responder_kw=None, faults=None, watchdog=20, interface="virtual", channel=None):
+    robot_bus, gw_bus = _buses(interface, channel)
+    node = RobotNode(desc, robot_bus, db, CLASSICAL,
+                     NodeConfig(lockstep=True, lockstep_timeout_s=0.05, watchdog_cycles=watchdog, noise=False),
+                     FaultInjector(faults or []))
+    resp = Responder(gw_bus, db, _gravity(desc), **(responder_kw or {}))
+    resp.start()
+    applied = []
+    try:
+        for _ in range(cycles):
+            node.step()
+            applied.append(node.plant.tau_m_applied.copy())
+    finally:
+        resp.stop_flag.set()
+        resp.join(2)
+        robot_bus.shutdown()
+        gw_bus.shutdown()
+    return node, resp, np.asarray(applied)
+
+
+def _decoded(db, msgs, name):
+    cid = db.codec(name).frame_id
+    return [db.decode(m.arbitration_id, bytes(m.data)) for m in msgs if m.arbitration_id == cid]
+
+
+def test_every_cycle_carries_the_contract_frames_and_commands_apply(kr15) -> None:
+    db = FrameDatabase()
+    node, resp, applied = run_node(kr15, db, 60)
+    syncs = _decoded(db, resp.received, "ROBOT_SYNC")
+    assert [s.cycle for s in syncs] == list(range(60))
+    for name in ("ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL"):
+        frames = _decoded(db, resp.received, name)
+        assert [f.alive for f in frames] == [k % 16 for k in range(60)]
+    assert len(_decoded(db, resp.received, "ROBOT_STATUS")) == 6  # every 10th cycle
+    # first cycle has no arm yet (heartbeat arrives with the first command); then torque flows
+    assert node.stats.commands_fresh == 60
+    assert np.allclose(applied[5:], applied[5], atol=1e-9) and np.linalg.norm(applied[5]) > 100
+    # the arm holds its pose under gravity compensation (to within its elastic sag)
+    assert np.max(np.abs(node.plant.state.q - kr15.q_initial_rad)) < 1e-3
+
+
+def test_watchdog_zeroes_torque_within_n_cycles_and_needs_a_rearm(kr15) -> None:
+    db = FrameDatabase()
+    n = 10
+    node, resp, applied = run_node(kr15, db, 80, {"answer_until": 40}, watchdog=n)
+    assert np.linalg.norm(applied[39]) > 100
+    zero_from = next(k for k in range(40, 80) if np.all(applied[k] == 0))
+    assert zero_from <= 40 + n  # torque zero within N cycles of the last command
+    assert np.all(applied[zero_from:] == 0)
+    assert node.watchdog is WatchdogState.TRIPPED
+    statuses = [s for s in _decoded(db, resp.received, "ROBOT_STATUS")]
+    last = statuses[-1]
+    assert last.mode is RobotMode.WATCHDOG_TRIPPED and RobotFault.CMD_TIMEOUT in last.faults
+    assert last.watchdog is WatchdogState.TRIPPED
+    assert node.stats.watchdog_trips == 1
+
+
+def test_bad_crc_commands_are_rejected_and_counted(kr15) -> None:
+    db = FrameDatabase()
+    node, _, applied = run_node(kr15, db, 30, {"corrupt_cycles": {10, 11, 12}})
+    assert node.stats.commands_bad_crc == 3
+    assert node.stats.commands_fresh == 27
+    # the last valid torque is reused while corrupted commands are dropped (libfranka's contract)
+    assert np.allclose(applied[10:13], applied[9])
+
+
+def test_dropped_accelerometer_frame_is_missing_in_its_cycle(kr15) -> None:
+    db = FrameDatabase()
+    faults = [fault_from_mapping({"kind": "drop_frame", "frame": "ROBOT_ACCEL", "start": 7, "end": 8})]
+    _, resp, _ = run_node(kr15, db, 15, faults=faults)
+    alive = [f.alive for f in _decoded(db, resp.received, "ROBOT_ACCEL")]
+    assert 7 not in alive and len(alive) == 14
+
+
+def test_bus_silence_and_stuck_sensor(kr15) -> None:
+    db = FrameDatabase()
+    faults = [Fault("bus_silence", 5, 8), Fault("stuck_sensor", 10, 20, {"sensor": "accel"})]
+    _, resp, _ = run_node(kr15, db, 25, faults=faults, watchdog=50)
+    sent_cycles = [k for k in range(25) if not 5 <= k < 8]
+    assert [s.cycle for s in _decoded(db, resp.received, "ROBOT_SYNC")] == sent_cycles
+    by_cycle = dict(zip(sent_cycles, _decoded(db, resp.received, "ROBOT_ACCEL")))
+    assert all(by_cycle[k].acc_mps2 == by_cycle[10].acc_mps2 for k in range(10, 20))
+    assert by_cycle[21].acc_mps2 != by_cycle[10].acc_mps2
+
+
+def test_unknown_fault_kind_is_named() -> None:
+    from drivers.config import ConfigError
+    with pytest.raises(ConfigError, match="unknown fault 'explode'"):
+        fault_from_mapping({"kind": "explode"})

@@ -1,0 +1,5 @@
+import sys
+
+from virtual_robot.cli import main
+
+sys.exit(main())

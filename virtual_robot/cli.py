@@ -1,0 +1,82 @@
+"""``elastic-hil robot`` / ``python -m virtual_robot``: run the virtual robot's bus node."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from drivers.bus import checked_bus_load, open_bus
+from drivers.config import ConfigError
+from drivers.errors import BusConfigError
+from drivers.frames import FrameDatabase
+from drivers.zenoh_session import NonBlockingPublisher, open_session
+from virtual_robot.config import load_robot_config
+from virtual_robot.faults import FaultInjector
+from virtual_robot.node import RobotNode
+from virtual_robot.truth import TruthPublisher
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot.yaml"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
+    p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
+    p.add_argument("--lockstep", action="store_true", help="advance a cycle when its command arrives")
+    p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT)")
+    p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_robot_config(args.config)
+    bus_settings = cfg.bus.with_overrides(interface=args.interface, channel=args.channel)
+    node_cfg = cfg.node
+    if args.lockstep:
+        from dataclasses import replace
+        node_cfg = replace(node_cfg, lockstep=True)
+    db = FrameDatabase()
+    checked_bus_load(bus_settings, db)
+    bus = open_bus(bus_settings)
+    session = publisher = None
+    stop = {"flag": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    try:
+        sink = None
+        if cfg.zenoh.enabled and not args.no_zenoh:
+            session = open_session(cfg.zenoh)
+            publisher = NonBlockingPublisher(session, cfg.zenoh.queue_size)
+            sink = TruthPublisher(publisher, cfg.zenoh.prefix, cfg.description.name)
+        node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, FaultInjector(list(cfg.faults)), sink)
+        print(f"robot {cfg.description.name}: {cfg.description.n} elastic joints on {bus_settings.interface}:"
+              f"{bus_settings.channel} ({bus_settings.layout}), {'lock-step' if node_cfg.lockstep else 'real time'} "
+              f"at {node_cfg.cycle_hz:g} Hz", flush=True)
+        t0 = time.monotonic()
+        limit = args.cycles if args.cycles is not None else 1 << 62
+        node.run(limit, lambda: stop["flag"])
+        st = node.stats
+        print(f"robot: {st.cycles} cycles in {time.monotonic() - t0:.1f} s; commands fresh {st.commands_fresh}, "
+              f"missed {st.commands_missed}, bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
+              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns}", flush=True)
+    finally:
+        if publisher is not None:
+            publisher.close()
+        if session is not None:
+            session.close()
+        bus.shutdown()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="elastic-hil robot", description=__doc__)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, BusConfigError, ValueError) as exc:
+        print(f"elastic-hil robot: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,65 @@
+"""The virtual robot's own config file: which robot, which bus, the node's clock and watchdog, Zenoh, faults."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from drivers.bus import BusSettings, bus_settings_from_mapping
+from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from drivers.robot_description import RobotDescription, load_robot_description
+from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
+from virtual_robot.faults import Fault, fault_from_mapping
+from virtual_robot.node import NodeConfig
+
+TOP_KEYS = frozenset({"robot", "joints_simulated", "bus", "node", "zenoh", "faults"})
+NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction"})
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    path: Path
+    description: RobotDescription
+    bus: BusSettings
+    node: NodeConfig
+    zenoh: ZenohSettings
+    faults: tuple[Fault, ...] = field(default_factory=tuple)
+
+
+def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, where: str) -> NodeConfig:
+    block = dict(block or {})
+    check_keys(block, NODE_KEYS, where)
+    d = NodeConfig()
+    for key in ("lockstep", "noise", "friction"):
+        if key in block and not isinstance(block[key], bool):
+            raise ConfigError(f"{where}.{key}: expected true or false, got {block[key]!r}")
+    return NodeConfig(
+        cycle_hz=cycle_hz,
+        watchdog_cycles=int(get_number(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1)),
+        lockstep=block.get("lockstep", d.lockstep),
+        lockstep_timeout_s=get_number(block, "lockstep_timeout_s", where, d.lockstep_timeout_s, positive=True),
+        substeps=int(get_number(block, "substeps", where, d.substeps, minimum=1, maximum=64)),
+        seed=int(get_number(block, "seed", where, d.seed, minimum=0)),
+        noise=block.get("noise", d.noise), friction=block.get("friction", d.friction),
+    )
+
+
+def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> RobotConfig:
+    check_keys(data, TOP_KEYS, where, required={"robot"})
+    robot_path = (base / str(data["robot"])).resolve()
+    n = data.get("joints_simulated")
+    desc = load_robot_description(robot_path, None if n is None else int(n))
+    bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
+    if desc.n > bus.bus_layout.joints:
+        raise ConfigError(f"{where}: robot simulates {desc.n} joints but bus layout {bus.layout!r} carries "
+                          f"{bus.bus_layout.joints}; use layout: fd (with fd: true) for six joints")
+    node = node_config_from_mapping(data.get("node"), bus.cycle_hz, f"{where}: node")
+    zen = zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh")
+    faults = tuple(fault_from_mapping(f, f"{where}: faults[{i}]") for i, f in enumerate(data.get("faults") or []))
+    return RobotConfig(Path(where), desc, bus, node, zen, faults)
+
+
+def load_robot_config(path: str | Path) -> RobotConfig:
+    p = Path(path)
+    return robot_config_from_mapping(load_yaml(p), p.parent, str(p))
