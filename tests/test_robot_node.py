@@ -37,10 +37,11 @@ def _gravity(desc):
     return lambda k: tuple(float(x) for x in g)
 
 
-def run_node(desc, db, cycles, responder_kw=None, faults=None, watchdog=20, interface="virtual", channel=None):
+def run_node(desc, db, cycles, responder_kw=None, faults=None, watchdog=20, interface="virtual", channel=None,
+             noise=False):
     robot_bus, gw_bus = _buses(interface, channel)
     node = RobotNode(desc, robot_bus, db, CLASSICAL,
-                     NodeConfig(lockstep=True, lockstep_timeout_s=0.05, watchdog_cycles=watchdog, noise=False),
+                     NodeConfig(lockstep=True, lockstep_timeout_s=0.05, watchdog_cycles=watchdog, noise=noise),
                      FaultInjector(faults or []))
     resp = Responder(gw_bus, db, _gravity(desc), **(responder_kw or {}))
     resp.start()
@@ -114,7 +115,7 @@ def test_dropped_accelerometer_frame_is_missing_in_its_cycle(kr15) -> None:
 def test_bus_silence_and_stuck_sensor(kr15) -> None:
     db = FrameDatabase()
     faults = [Fault("bus_silence", 5, 8), Fault("stuck_sensor", 10, 20, {"sensor": "accel"})]
-    _, resp, _ = run_node(kr15, db, 25, faults=faults, watchdog=50)
+    _, resp, _ = run_node(kr15, db, 25, faults=faults, watchdog=50, noise=True)
     sent_cycles = [k for k in range(25) if not 5 <= k < 8]
     assert [s.cycle for s in _decoded(db, resp.received, "ROBOT_SYNC")] == sent_cycles
     by_cycle = dict(zip(sent_cycles, _decoded(db, resp.received, "ROBOT_ACCEL")))
