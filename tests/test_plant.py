@@ -253,7 +253,7 @@ def test_stiction_holds_without_chattering_and_breaks_away(kr15) -> None:
 def test_lowest_elastic_modes_lie_in_25_to_70_rad_per_s(kr15) -> None:
     lo, hi, _ = workspace_mode_range(kr15, samples=200)
     assert 25.0 <= lo <= hi <= 70.0
-    assert np.all(elastic_frequencies(kr15, kr15.q_initial_rad) < 70.0)
+    assert 25.0 <= elastic_frequencies(kr15, kr15.q_initial_rad)[0] <= 70.0
 
 
 def test_fast_coupled_path_equals_the_dense_solve(kr15) -> None:

@@ -11,9 +11,9 @@ joints:                           # A1 .. A6
   # chosen with K so that the lowest elastic modes of A1-A3 lie in 25-70 rad/s (robot-parameters.md)
   motor_inertia_kgm2: [40.0, 40.0, 12.0, 1.0, 1.0, 0.3]
   # ESTIMATE: cycloidal gear plus structure; `elastic-hil robot-modes` prints the resulting modes
-  stiffness_nm_per_rad: [4.0e+4, 5.0e+4, 1.6e+4, 4.0e+3, 4.0e+3, 1.5e+3]
+  stiffness_nm_per_rad: [1.0e+5, 1.2e+5, 4.0e+4, 4.0e+3, 4.0e+3, 1.5e+3]
   # ESTIMATE: about 3 % modal damping of the joint mode, 2 zeta sqrt(K B)
-  damping_nms_per_rad: [75.0, 85.0, 25.0, 3.0, 3.0, 1.0]
+  damping_nms_per_rad: [120.0, 130.0, 40.0, 3.0, 3.0, 1.0]
   gear_ratio: [600, 600, 600, 100, 100, 50]          # robot-parameters.md (about; no source given there)
   encoder_counts_per_rev: [16384, 16384, 16384, 16384, 16384, 16384]   # 14-bit per motor rev (robot-parameters.md: 13-16 bits fair)
   torque_limit_nm: [1500.0, 2000.0, 1200.0, 300.0, 300.0, 150.0]       # ESTIMATE, link side; within the wire's +-2048 N m

@@ -1,0 +1,272 @@
+"""Joint controllers for elastic-joint robots, as pure functions of (parameters, state, reference).
+
+- Motor PD with gravity compensation (Tomei [10] / Albu-Schaeffer's baseline):
+      tau_m = K_P (theta_d - theta) + K_D (theta_d' - theta') + tau_ff,
+  tau_ff = g(q_d) for regulation (theta_d = q_d + K^-1 g(q_d), (17)) or tau_d for tracking.
+- Albu-Schaeffer and Hirzinger (6) / (14):
+      tau_m = K_P q1~ - K_D q1' - K_T K^-1 tau - K_S K^-1 tau' + (K + K_T) K^-1 g(q2d) + tau_F,
+  q1 = theta (motor), q2 = q (link), tau = K (q1 - q2) the joint torque, q1d from (17).
+  Checked at start-up against (24), (27) and (36); refused otherwise.
+- De Luca's observer-based full-state controller (13): tau = K_P (x_d - xi) + tau_d, with K_P per
+  joint from pole placement on the linearized joint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from scipy.signal import place_poles
+
+from drivers.robot_description import Friction, gravity_jacobian
+
+
+class UnsafeGainError(ValueError):
+    """Gains that violate a stability condition of Albu-Schaeffer and Hirzinger; names it and the numbers."""
+
+
+# ---- linearized single joint ---------------------------------------------------------------
+
+def joint_state_space(B: float, K: float, D: float, m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b) of one elastic joint with constant link inertia m, state (theta, q, theta', q'), input tau_m."""
+    A = np.array([[0, 0, 1, 0], [0, 0, 0, 1],
+                  [-K / B, K / B, -D / B, D / B], [K / m, -K / m, D / m, -D / m]], dtype=float)
+    b = np.array([[0.0], [0.0], [1.0 / B], [0.0]])
+    return A, b
+
+
+def closed_loop_poles(B: float, K: float, D: float, m: float, k_state: np.ndarray) -> np.ndarray:
+    """Poles of tau = -k_state . x on the linearized joint (x = deviation of (theta, q, theta', q'))."""
+    A, b = joint_state_space(B, K, D, m)
+    return np.linalg.eigvals(A - b @ np.asarray(k_state, dtype=float).reshape(1, 4))
+
+
+def bandwidth(poles: np.ndarray) -> float:
+    """The slowest closed-loop pole's magnitude (rad/s)."""
+    return float(np.min(np.abs(poles)))
+
+
+def min_damping(poles: np.ndarray) -> float:
+    return float(np.min(-poles.real / np.maximum(np.abs(poles), 1e-12)))
+
+
+def full_state_gains(B: float, K: float, D: float, m: float, slow_rad_s: float = 30.0,
+                     fast_rad_s: float | None = None, zeta_slow: float = 0.9, zeta_fast: float = 0.7) -> np.ndarray:
+    """K_P row of (13) for one joint by pole placement: a pair at slow_rad_s and one at fast_rad_s."""
+    A, b = joint_state_space(B, K, D, m)
+    w_el = np.sqrt(K * (1 / B + 1 / m))
+    wf = fast_rad_s if fast_rad_s is not None else max(2.0 * slow_rad_s, w_el)
+    poles = []
+    for w, z in ((slow_rad_s, zeta_slow), (wf, zeta_fast)):
+        poles += [complex(-z * w, w * np.sqrt(1 - z * z)), complex(-z * w, -w * np.sqrt(1 - z * z))]
+    return place_poles(A, b, np.asarray(poles)).gain_matrix.ravel()
+
+
+def _pd_state_gain(kp: float, kd: float) -> np.ndarray:
+    return np.array([kp, 0.0, kd, 0.0])
+
+
+def motor_pd_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s: float) -> tuple[float, float]:
+    """(k_p, k_d) of a motor-only PD whose slowest closed-loop pole is at omega, best damped among those."""
+    best = None
+    for kd in np.geomspace(1.0, 1e5, 300):
+        lo, hi = 1e-3, 1e8
+        for _ in range(80):  # bisection on k_p for bandwidth = omega
+            kp = np.sqrt(lo * hi)
+            if bandwidth(closed_loop_poles(B, K, D, m, _pd_state_gain(kp, kd))) < omega_rad_s:
+                lo = kp
+            else:
+                hi = kp
+        poles = closed_loop_poles(B, K, D, m, _pd_state_gain(hi, kd))
+        if np.max(poles.real) >= 0 or abs(bandwidth(poles) / omega_rad_s - 1) > 1e-3:
+            continue
+        score = min_damping(poles)
+        if best is None or score > best[0]:
+            best = (score, hi, kd)
+    if best is None:
+        raise UnsafeGainError(f"no stable motor PD reaches a bandwidth of {omega_rad_s} rad/s")
+    return best[1], best[2]
+
+
+def albu_state_gain(K: float, kP: float, kD: float, kT: float, kS: float) -> np.ndarray:
+    """(14) as linear state feedback on (theta, q, theta', q') deviations: -(kP + kT) th + kT q - (kD + kS) th' + kS q'."""
+    return np.array([kP + kT, -kT, kD + kS, -kS])
+
+
+def albu_gains_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s: float,
+                             alpha: float) -> tuple[float, float, float, float]:
+    """(k_P, k_D, k_T, k_S) of (14) with bandwidth omega, best damped, satisfying (24), (27), (36).
+
+    k_S = k_T d / k makes the numerator of (36) vanish, so any k_D > 0 is passive; the search runs
+    over k_T (torque feedback: the motor inertia seen by the link shrinks by k / (k + k_T)) and k_D,
+    with k_P set by bisection for the bandwidth.
+    """
+    best = None
+    for kT in np.concatenate([[0.0], np.geomspace(0.05 * K, 20 * K, 40)]):
+        kS = kT * D / K
+        for kD in np.geomspace(1.0, 1e5, 120):
+            lo, hi = 1e-3, 1e8
+            for _ in range(70):
+                kP = np.sqrt(lo * hi)
+                if bandwidth(closed_loop_poles(B, K, D, m, albu_state_gain(K, kP, kD, kT, kS))) < omega_rad_s:
+                    lo = kP
+                else:
+                    hi = kP
+            kP = hi
+            poles = closed_loop_poles(B, K, D, m, albu_state_gain(K, kP, kD, kT, kS))
+            if np.max(poles.real) >= 0 or abs(bandwidth(poles) / omega_rad_s - 1) > 1e-3:
+                continue
+            try:
+                check_albu_schaeffer_gains(np.array([K]), np.array([D]), np.array([kP]), np.array([kD]),
+                                           np.array([kT]), np.array([kS]), alpha)
+            except UnsafeGainError:
+                continue
+            score = min_damping(poles)
+            if best is None or score > best[0]:
+                best = (score, kP, kD, kT, kS)
+    if best is None:
+        raise UnsafeGainError(f"no gains of (14) reach {omega_rad_s} rad/s within (24), (27), (36)")
+    return best[1], best[2], best[3], best[4]
+
+
+# ---- stability conditions of Albu-Schaeffer and Hirzinger -----------------------------------
+
+def gravity_stiffness_bound(model: pin.Model, lower: np.ndarray, upper: np.ndarray, samples: int = 2000,
+                            seed: int = 0) -> float:
+    """alpha of (11)/(12): a bound of ||dg/dq||_2 over the joint limits (sampled, plus the box corners)."""
+    rng = np.random.default_rng(seed)
+    data = model.createData()
+    n = model.nq
+    pts = list(rng.uniform(lower, upper, size=(samples, n)))
+    if n <= 6:
+        for mask in range(1 << n):
+            pts.append(np.where([(mask >> i) & 1 for i in range(n)], upper, lower))
+    alpha = max(np.linalg.norm(gravity_jacobian(model, data, q), 2) for q in pts)
+    return float(alpha) * 1.05  # 5 % margin for what sampling missed
+
+
+def check_albu_schaeffer_gains(K: np.ndarray, D: np.ndarray, kP: np.ndarray, kD: np.ndarray, kT: np.ndarray,
+                               kS: np.ndarray, alpha: float) -> None:
+    """Raise ``UnsafeGainError`` unless (24), (27) and (36) hold for every joint."""
+    for i in range(len(K)):
+        k, d = K[i], D[i]
+        if not k + kT[i] > 0:
+            raise UnsafeGainError(f"joint {i + 1}: (24) needs k + k_T > 0, got {k:g} + {kT[i]:g}")
+        if not kP[i] > 0:
+            raise UnsafeGainError(f"joint {i + 1}: (27) needs k_P > 0, got {kP[i]:g}")
+        if not alpha < k:
+            raise UnsafeGainError(f"joint {i + 1}: (27) needs alpha < k: alpha = {alpha:g} N m/rad, k = {k:g}")
+        bound = k * kP[i] / (kP[i] + kT[i] + k)
+        if not alpha < bound:
+            raise UnsafeGainError(f"joint {i + 1}: (27) needs alpha < k k_P / (k_P + k_T + k) = {bound:g}; "
+                                  f"alpha = {alpha:g} N m/rad (raise k_P = {kP[i]:g})")
+        if d <= 0:
+            if abs(kS[i] * k - kT[i] * d) > 0:
+                raise UnsafeGainError(f"joint {i + 1}: (36) with d = 0 needs k_S k = k_T d (i.e. k_S = 0)")
+            continue
+        need = (kS[i] * k - kT[i] * d) ** 2 / (4 * k * d * (k + kT[i]))
+        if not kD[i] > need:
+            raise UnsafeGainError(f"joint {i + 1}: (36) needs k_D > (k_S k - k_T d)^2 / (4 k d (k + k_T)) = "
+                                  f"{need:g}; k_D = {kD[i]:g} (k_S = {kS[i]:g}, k_T = {kT[i]:g}, k = {k:g}, d = {d:g})")
+
+
+def lyapunov_18(model: pin.Model, data: pin.Data, J: np.ndarray, K: np.ndarray, kP: np.ndarray, kT: np.ndarray,
+                q1: np.ndarray, q2: np.ndarray, dq1: np.ndarray, dq2: np.ndarray, q1d: np.ndarray,
+                q2d: np.ndarray) -> float:
+    """V of Albu-Schaeffer (18); U_G from Pinocchio's potential energy (its gradient is g(q), (10))."""
+    M = pin.crba(model, data, q2)
+    M = np.triu(M) + np.triu(M, 1).T
+    w = K / (K + kT)
+    e1, e2 = q1d - q1, q2d - q2
+    g_d = pin.computeGeneralizedGravity(model, data, q2d).copy()
+    U = pin.computePotentialEnergy(model, data, q2)
+    U_d = pin.computePotentialEnergy(model, data, q2d)
+    return float(0.5 * dq1 @ (w * J * dq1) + 0.5 * dq2 @ M @ dq2 + 0.5 * (e1 - e2) @ (K * (e1 - e2))
+                 + 0.5 * e1 @ (kP * w * e1) + U - U_d + e2 @ g_d)
+
+
+# ---- friction compensation -------------------------------------------------------------------
+
+def friction_compensation(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, velocity_band_rad_s: float = 0.02) -> np.ndarray:
+    """Nominal Albu-Schaeffer (4) sliding friction, smoothed through zero velocity (tanh) so the
+    compensation never chatters on estimation noise."""
+    s = np.tanh(dtheta / velocity_band_rad_s)
+    coulomb = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)
+    return coulomb * s + fr.viscous_nms_per_rad * dtheta
+
+
+# ---- controllers (small stateful classes around the pure laws) -------------------------------
+
+@dataclass(frozen=True)
+class ControlInput:
+    """What a controller may use in one cycle (SI, observed joints)."""
+
+    xi: np.ndarray  # observer estimate (theta, q, theta', q')
+    theta_meas: np.ndarray
+    tau_j_meas: np.ndarray
+    x_d: np.ndarray  # desired (theta, q, theta', q')
+    tau_d: np.ndarray  # nominal torque from INVDYN
+    q_d: np.ndarray  # desired link position (regulation set point)
+
+
+@dataclass
+class MotorPD:
+    """tau = K_P (theta_d - theta) + K_D (theta_d' - theta') + tau_d: motor states only."""
+
+    kp: np.ndarray
+    kd: np.ndarray
+    name: str = "motor_pd"
+
+    def __call__(self, c: ControlInput) -> np.ndarray:
+        n = len(self.kp)
+        return self.kp * (c.x_d[:n] - c.xi[:n]) + self.kd * (c.x_d[2 * n:3 * n] - c.xi[2 * n:3 * n]) + c.tau_d
+
+
+@dataclass
+class FullStateController:
+    """De Luca et al. (13): tau = K_P (x_d - xi) + tau_d, K_P block diagonal (one row of 4 per joint)."""
+
+    k_rows: np.ndarray  # (n, 4) over (theta, q, theta', q')
+    name: str = "full_state"
+
+    def __call__(self, c: ControlInput) -> np.ndarray:
+        n = self.k_rows.shape[0]
+        e = (c.x_d - c.xi).reshape(4, n).T  # per joint (e_theta, e_q, e_dtheta, e_dq)
+        return np.sum(self.k_rows * e, axis=1) + c.tau_d
+
+
+@dataclass
+class AlbuSchaefferController:
+    """(6)/(14) with gravity term (K + K_T) K^-1 g(q2d); torque from the sensor or from the observer."""
+
+    model: pin.Model
+    K: np.ndarray
+    kP: np.ndarray
+    kD: np.ndarray
+    kT: np.ndarray
+    kS: np.ndarray
+    torque_source: str = "observer"  # "sensor": tau from the joint-torque sensor, tau' from the observer
+    name: str = "albu_schaeffer"
+    _data: pin.Data = field(init=False, repr=False)
+    _q2d: np.ndarray | None = field(init=False, default=None, repr=False)
+    _g_d: np.ndarray | None = field(init=False, default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self._data = self.model.createData()
+
+    def reference(self, q2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q1d, g(q2d)) with q1d = q2d + K^-1 g(q2d), (17); cached while q2d is unchanged."""
+        if self._q2d is None or not np.array_equal(q2d, self._q2d):
+            self._q2d = q2d.copy()
+            self._g_d = pin.computeGeneralizedGravity(self.model, self._data, q2d).copy()
+        return q2d + self._g_d / self.K, self._g_d
+
+    def __call__(self, c: ControlInput) -> np.ndarray:
+        n = len(self.K)
+        q1d, g_d = self.reference(c.q_d)
+        q1, q2, dq1, dq2 = c.xi[:n], c.xi[n:2 * n], c.xi[2 * n:3 * n], c.xi[3 * n:]
+        tau = c.tau_j_meas if self.torque_source == "sensor" else self.K * (q1 - q2)
+        dtau = self.K * (dq1 - dq2)
+        return (self.kP * (q1d - q1) - self.kD * dq1 - self.kT / self.K * tau - self.kS / self.K * dtau
+                + (self.K + self.kT) / self.K * g_d)

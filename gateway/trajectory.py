@@ -1,0 +1,112 @@
+"""Rest-to-rest link trajectories and the elastic-joint inverse dynamics that feed De Luca's (13).
+
+q_d(t) is a degree-9 polynomial blend with zero velocity, acceleration, jerk and snap at both
+ends, so its derivatives up to the 4th are smooth: what the inverse dynamics of an elastic joint
+needs (theta_d'' contains q_d'''' when D = 0).
+
+INVDYN for model (2) with visco-elastic joints (De Luca et al. Sec. V.B, [17], [19]):
+    tau_J,d = M(q_d) q_d'' + S theta_d'' + n(q_d, q_d')        (link row of (2))
+    D delta' + K delta = tau_J,d,   delta = theta_d - q_d         (transmission)
+    tau_d = B theta_d'' + S^T q_d'' + tau_J,d                      (motor row of (2))
+With D > 0 the torsion delta follows a stable first-order filter of tau_J,d (integrated exactly
+per sample); with D = 0, delta = K^-1 tau_J,d. S couples theta_d'' back into tau_J,d: it is
+strictly upper triangular and small, resolved by fixed-point passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+# s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
+_BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+def blend(tau: np.ndarray, order: int) -> np.ndarray:
+    """The order-th derivative (with respect to tau) of the degree-9 rest-to-rest blend."""
+    c = np.polyder(_BLEND, order) if order else _BLEND
+    t = np.clip(tau, 0.0, 1.0)
+    out = np.polyval(c, t)
+    return np.where((tau < 0) | (tau > 1), 0.0 if order else np.where(tau > 1, 1.0, 0.0), out)
+
+
+def rest_to_rest(t_s: np.ndarray, duration_s: float, q_start: np.ndarray, q_end: np.ndarray) -> list[np.ndarray]:
+    """[q_d, q_d', q_d'', q_d''', q_d''''] at times t_s (each shape (len(t), n))."""
+    tau = np.asarray(t_s, dtype=float) / duration_s
+    dq = np.asarray(q_end) - np.asarray(q_start)
+    out = []
+    for order in range(5):
+        b = blend(tau, order) / duration_s**order
+        out.append((q_start if order == 0 else 0.0) + np.outer(b, dq))
+    return out
+
+
+@dataclass(frozen=True)
+class ReferenceTable:
+    """Per cycle: desired state x_d = (theta_d, q_d, theta_d', q_d') and nominal torque tau_d."""
+
+    period_s: float
+    x_d: np.ndarray  # (N, 4n)
+    tau_d: np.ndarray  # (N, n)
+    tau_j_d: np.ndarray  # (N, n)
+    q_d: np.ndarray  # (N, n)
+
+    def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        i = min(max(k, 0), len(self.tau_d) - 1)
+        return self.x_d[i], self.tau_d[i]
+
+
+def elastic_inverse_dynamics(model: pin.Model, B: np.ndarray, K: np.ndarray, D: np.ndarray, S: np.ndarray,
+                             derivs: list[np.ndarray], period_s: float, passes: int = 3) -> ReferenceTable:
+    """INVDYN (x_d, tau_d) of the sampled trajectory ``derivs`` = [q, q', q'', q''', q''''] (see module doc)."""
+    q, dq, ddq, d3q, d4q = derivs
+    N, n = q.shape
+    data = model.createData()
+    tau_rigid = np.zeros((N, n))
+    dtau_rigid = np.zeros((N, n))
+    for i in range(N):
+        tau_rigid[i] = pin.rnea(model, data, q[i], dq[i], ddq[i])
+        pin.computeRNEADerivatives(model, data, q[i], dq[i], ddq[i])
+        M = np.triu(data.M) + np.triu(data.M, 1).T
+        dtau_rigid[i] = data.dtau_dq @ dq[i] + data.dtau_dv @ ddq[i] + M @ d3q[i]
+    # d2 tau_rigid / dt2 by central differences of the analytic first derivative
+    d2tau_rigid = np.gradient(dtau_rigid, period_s, axis=0)
+    ddtheta = ddq.copy()
+    for _ in range(passes):
+        tau_j = tau_rigid + ddtheta @ S.T
+        dtau_j = dtau_rigid + np.gradient(ddtheta, period_s, axis=0) @ S.T
+        d2tau_j = d2tau_rigid
+        if np.all(D == 0):
+            delta = tau_j / K
+            ddelta = dtau_j / K
+            dddelta = d2tau_j / K
+        else:
+            delta, ddelta = _torsion_filter(tau_j, dtau_j, K, D, period_s)
+            dddelta = (dtau_j - K * ddelta) / np.where(D > 0, D, 1.0)
+        ddtheta = ddq + dddelta
+    theta = q + delta
+    dtheta = dq + ddelta
+    tau_d = ddtheta * B + ddq @ S + tau_j
+    x_d = np.hstack([theta, q, dtheta, dq])
+    return ReferenceTable(period_s, x_d, tau_d, tau_j, q)
+
+
+def _torsion_filter(tau_j: np.ndarray, dtau_j: np.ndarray, K: np.ndarray, D: np.ndarray,
+                    T: float) -> tuple[np.ndarray, np.ndarray]:
+    """delta with D delta' + K delta = tau_J, from rest (delta(0) = K^-1 tau_J(0)); exact for FOH input."""
+    a = np.where(D > 0, K / np.where(D > 0, D, 1.0), np.inf)
+    N = len(tau_j)
+    delta = np.zeros_like(tau_j)
+    delta[0] = tau_j[0] / K
+    e = np.exp(-a * T)
+    for i in range(1, N):
+        # exact solution with tau_J linear over the sample: particular part follows the ramp
+        slope = (tau_j[i] - tau_j[i - 1]) / T
+        # delta_p(t) = (tau + slope * (t - 1/a)) / K for tau linear
+        dp0 = (tau_j[i - 1] - slope / a) / K
+        dp1 = (tau_j[i] - slope / a) / K
+        delta[i] = dp1 + (delta[i - 1] - dp0) * e
+    ddelta = (tau_j - K * delta) / np.where(D > 0, D, 1.0)
+    return delta, ddelta
