@@ -227,3 +227,15 @@ def accelerometer_jacobians(model: pin.Model, data: pin.Data, frame_id: int, q: 
     pin.computeJointJacobians(model, data, q)
     J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL)
     return J[:3, :].copy(), W
+
+
+def scaled_description(desc: RobotDescription, link_mass: float = 1.0, stiffness: float = 1.0,
+                       motor_inertia: float = 1.0, damping: float = 1.0, friction: float = 1.0) -> RobotDescription:
+    """A description with scaled parameters: how a gateway's nominal model may differ from the truth."""
+    model = desc.model.copy()
+    if link_mass != 1.0:
+        for i in range(1, len(model.inertias)):
+            I = model.inertias[i]
+            model.inertias[i] = pin.Inertia(I.mass * link_mass, I.lever, I.inertia * link_mass)
+    return desc.with_changes(model=model, K=desc.K * stiffness, B=desc.B * motor_inertia, D=desc.D * damping,
+                             friction=desc.friction.scaled(friction), S=desc.S * motor_inertia)

@@ -67,26 +67,30 @@ def _pd_state_gain(kp: float, kd: float) -> np.ndarray:
     return np.array([kp, 0.0, kd, 0.0])
 
 
-def motor_pd_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s: float) -> tuple[float, float]:
-    """(k_p, k_d) of a motor-only PD whose slowest closed-loop pole is at omega, best damped among those."""
-    best = None
-    for kd in np.geomspace(1.0, 1e5, 300):
-        lo, hi = 1e-3, 1e8
-        for _ in range(80):  # bisection on k_p for bandwidth = omega
-            kp = np.sqrt(lo * hi)
-            if bandwidth(closed_loop_poles(B, K, D, m, _pd_state_gain(kp, kd))) < omega_rad_s:
-                lo = kp
-            else:
-                hi = kp
-        poles = closed_loop_poles(B, K, D, m, _pd_state_gain(hi, kd))
-        if np.max(poles.real) >= 0 or abs(bandwidth(poles) / omega_rad_s - 1) > 1e-3:
-            continue
-        score = min_damping(poles)
-        if best is None or score > best[0]:
-            best = (score, hi, kd)
-    if best is None:
-        raise UnsafeGainError(f"no stable motor PD reaches a bandwidth of {omega_rad_s} rad/s")
-    return best[1], best[2]
+def motor_pd_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s: float,
+                           zeta: float = 1.0) -> tuple[float, float]:
+    """(k_p, k_d) of a motor-only PD tuned as industrial PDs are, as if the joint were rigid
+    (inertia B + m, critically damped: k_p = (B + m) w^2, k_d = 2 zeta w (B + m)), with w chosen so
+    that the slowest closed-loop pole of the *elastic* joint is at omega: equal slowest bandwidth."""
+    J = B + m
+
+    def slowest(w: float) -> float:
+        return bandwidth(closed_loop_poles(B, K, D, m, _pd_state_gain(J * w * w, 2 * zeta * w * J)))
+
+    lo, hi = 1e-3, 1e4
+    if slowest(hi) < omega_rad_s:
+        raise UnsafeGainError(f"no motor PD reaches a slowest closed-loop pole of {omega_rad_s} rad/s "
+                              f"(the locked-motor link mode sqrt(K/m) = {np.sqrt(K / m):.1f} rad/s bounds it)")
+    for _ in range(100):
+        w = 0.5 * (lo + hi)
+        if slowest(w) < omega_rad_s:
+            lo = w
+        else:
+            hi = w
+    poles = closed_loop_poles(B, K, D, m, _pd_state_gain(J * hi * hi, 2 * zeta * hi * J))
+    if np.max(poles.real) >= 0:
+        raise UnsafeGainError(f"the motor PD for {omega_rad_s} rad/s is unstable on the elastic joint: poles {poles}")
+    return J * hi * hi, 2 * zeta * hi * J
 
 
 def albu_state_gain(K: float, kP: float, kD: float, kT: float, kS: float) -> np.ndarray:
@@ -103,11 +107,11 @@ def albu_gains_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s
     with k_P set by bisection for the bandwidth.
     """
     best = None
-    for kT in np.concatenate([[0.0], np.geomspace(0.05 * K, 20 * K, 40)]):
+    for kT in np.concatenate([[0.0], np.geomspace(0.05 * K, 20 * K, 24)]):
         kS = kT * D / K
-        for kD in np.geomspace(1.0, 1e5, 120):
+        for kD in np.geomspace(1.0, 1e5, 50):
             lo, hi = 1e-3, 1e8
-            for _ in range(70):
+            for _ in range(50):
                 kP = np.sqrt(lo * hi)
                 if bandwidth(closed_loop_poles(B, K, D, m, albu_state_gain(K, kP, kD, kT, kS))) < omega_rad_s:
                     lo = kP

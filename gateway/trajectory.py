@@ -110,3 +110,19 @@ def _torsion_filter(tau_j: np.ndarray, dtau_j: np.ndarray, K: np.ndarray, D: np.
         delta[i] = dp1 + (delta[i - 1] - dp0) * e
     ddelta = (tau_j - K * delta) / np.where(D > 0, D, 1.0)
     return delta, ddelta
+
+
+def rigid_reference(model: pin.Model, B: np.ndarray, K: np.ndarray, derivs: list[np.ndarray],
+                    period_s: float) -> ReferenceTable:
+    """What a controller that ignores joint elasticity commands: tau_d = (M + B) q_d'' + n(q_d, q_d'),
+    theta_d = q_d + K^-1 g(q_d) (static deflection only), theta_d' = q_d'."""
+    q, dq, ddq = derivs[:3]
+    data = model.createData()
+    N, n = q.shape
+    tau_d = np.zeros((N, n))
+    theta = np.zeros((N, n))
+    for i in range(N):
+        tau_d[i] = pin.rnea(model, data, q[i], dq[i], ddq[i]) + B * ddq[i]
+        theta[i] = q[i] + pin.computeGeneralizedGravity(model, data, q[i]) / K
+    x_d = np.hstack([theta, q, dq, dq])
+    return ReferenceTable(period_s, x_d, tau_d, tau_d - B * ddq, q)

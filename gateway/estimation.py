@@ -1,0 +1,152 @@
+"""One cycle of estimation and control, without any bus: measurements in, torque out.
+
+The gateway runtime calls ``EstimationControl.step`` once per robot cycle; the tests call it on
+the plant directly. Friction: the observer's model (1) assumes motor friction compensated
+(De Luca et al. Sec. II), so the torque fed to the observer is the command minus the nominal
+friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'s tau_F term).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.robot_description import RobotDescription, mass_matrix
+from gateway.control import (
+    AlbuSchaefferController, ControlInput, FullStateController, MotorPD, albu_gains_for_bandwidth,
+    check_albu_schaeffer_gains, friction_compensation, full_state_gains, gravity_stiffness_bound,
+    motor_pd_for_bandwidth,
+)
+from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
+from gateway.trajectory import ReferenceTable, elastic_inverse_dynamics, rest_to_rest, rigid_reference
+
+CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
+
+
+@dataclass(frozen=True)
+class MoveSpec:
+    """A rest-to-rest move of one joint (1-based), relative to the start pose."""
+
+    joint: int = 1
+    amplitude_rad: float = np.deg2rad(30.0)
+    duration_s: float = 1.0
+    start_s: float = 0.2
+    total_s: float = 3.0
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    tau_cmd: np.ndarray
+    estimate: ObserverOutput
+    x_d: np.ndarray
+    q_d: np.ndarray
+
+
+def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
+                       elastic: bool = True) -> ReferenceTable:
+    """The move's reference: elastic INVDYN (for (13)) or the rigid-model one (what a motor PD uses)."""
+    n = nominal.n
+    t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
+    q_end = q_start.copy()
+    if 1 <= move.joint <= n:
+        q_end[move.joint - 1] += move.amplitude_rad
+    derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
+    if not elastic:
+        return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s)
+    return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s)
+
+
+def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, bandwidth_rad_s: float,
+                     torque_source: str = "observer", gains: dict | None = None):
+    """Controller of ``kind`` designed on the nominal model linearized at q_start (m_ii(q_start))."""
+    if kind not in CONTROLLERS:
+        raise ValueError(f"controller kind {kind!r}: expected one of {CONTROLLERS}")
+    n = nominal.n
+    M = mass_matrix(nominal.model, nominal.model.createData(), q_start)
+    m = np.diag(M)
+    B, K, D = nominal.B, nominal.K, nominal.D
+    if kind == "full_state":
+        rows = np.vstack([full_state_gains(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)])
+        return FullStateController(rows)
+    if kind == "motor_pd":
+        pd = [motor_pd_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)]
+        return MotorPD(np.array([p[0] for p in pd]), np.array([p[1] for p in pd]))
+    if kind == "albu_schaeffer":
+        alpha = gravity_stiffness_bound(nominal.model, nominal.q_lower_rad, nominal.q_upper_rad, 500)
+        if gains:
+            kP, kD, kT, kS = (np.asarray(gains[k], dtype=float) for k in ("kP", "kD", "kT", "kS"))
+        else:
+            g = [albu_gains_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s, alpha) for i in range(n)]
+            kP, kD, kT, kS = (np.array([x[j] for x in g]) for j in range(4))
+        check_albu_schaeffer_gains(K, D, kP, kD, kT, kS, alpha)
+        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source)
+    return None
+
+
+class EstimationControl:
+    """Observer (12) + one controller + the reference of the active move."""
+
+    def __init__(self, nominal: RobotDescription, period_s: float, controller_kind: str = "full_state",
+                 bandwidth_rad_s: float = 30.0, observer_omega_rad_s: float = 250.0,
+                 friction_comp: bool = True, torque_source: str = "observer", move: MoveSpec | None = None,
+                 gains: dict | None = None, sigma_min_threshold: float = 0.05,
+                 feedforward: str | None = None) -> None:
+        from gateway.observer import default_observer_eigenvalues
+
+        self.nominal = nominal
+        self.period_s = period_s
+        self.observer = AccelerationObserver(
+            nominal.B, nominal.K, nominal.D, period_s, default_observer_eigenvalues(observer_omega_rad_s), nominal.S,
+            nominal.model, nominal.accel_frame_id, sigma_min_threshold)
+        self.kind = controller_kind
+        self.bandwidth = bandwidth_rad_s
+        self.torque_source = torque_source
+        self.gains = gains
+        self.friction_comp = friction_comp
+        self.move = move or MoveSpec(amplitude_rad=0.0)
+        # the motor-only PD knows no elasticity beyond static deflection (an industrial controller);
+        # full-state control (13) gets De Luca's elastic INVDYN
+        self.feedforward = feedforward or ("rigid" if controller_kind == "motor_pd" else "elastic")
+        if self.feedforward not in ("rigid", "elastic"):
+            raise ValueError(f"feedforward {self.feedforward!r}: expected 'rigid' or 'elastic'")
+        self.controller = None
+        self.reference: ReferenceTable | None = None
+        self.k0: int | None = None
+        self._u_obs_prev = np.zeros(nominal.n)
+
+    def start(self, k: int, theta: np.ndarray) -> None:
+        """Initialize at rest (xi from theta and gravity), design the controller, plan the move."""
+        n = self.nominal.n
+        xi0 = initial_state_from_rest(theta, self.nominal.K, self.nominal.model)
+        self.observer.reset(xi0)
+        q0 = xi0[n:2 * n]
+        self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward == "elastic")
+        self.controller = build_controller(self.kind, self.nominal, q0, self.bandwidth, self.torque_source, self.gains)
+        self.k0 = k
+
+    def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
+             ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None) -> CycleResult:
+        """Cycle k: estimate x_k from theta_k and the accelerometer (or q''), then the command for k."""
+        if self.k0 is None:
+            self.start(k, theta)
+        n = self.nominal.n
+        u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._friction(self.observer.xi)
+        est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
+        x_d, tau_d = self.reference.at(k - self.k0)
+        q_d = x_d[n:2 * n]
+        if self.controller is None:
+            tau = np.zeros(n)
+        else:
+            tau = self.controller(ControlInput(est.xi, theta, tau_j, x_d, tau_d, q_d))
+        tau_f = self._friction(est.xi)
+        cmd = tau + tau_f
+        self._u_obs_prev = tau  # what performs work on theta, per model (1)
+        return CycleResult(cmd, est, x_d, q_d)
+
+    def _friction(self, xi: np.ndarray) -> np.ndarray:
+        if not self.friction_comp:
+            return np.zeros(self.nominal.n)
+        n = self.nominal.n
+        tau_j = self.nominal.K * (xi[:n] - xi[n:2 * n])
+        return friction_compensation(self.nominal.friction, xi[2 * n:3 * n], tau_j)
