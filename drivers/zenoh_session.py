@@ -81,12 +81,13 @@ class NonBlockingPublisher:
     def __init__(self, session: Any, queue_size: int = 4096) -> None:
         self.session = session
         self.stats = SinkStats()
-        self._q: queue.Queue[tuple[str, bytes] | None] = queue.Queue(maxsize=queue_size)
+        self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=queue_size)
         self._pubs: dict[str, Any] = {}
         self._thread = threading.Thread(target=self._run, name="zenoh-publisher", daemon=True)
         self._thread.start()
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: Any) -> None:
+        """Queue bytes, or any JSON-able object (numpy arrays allowed): serialized in the worker."""
         try:
             self._q.put_nowait((key, payload))
         except queue.Full:
@@ -107,6 +108,8 @@ class NonBlockingPublisher:
                 return
             key, payload = item
             try:
+                if not isinstance(payload, (bytes, bytearray)):
+                    payload = json.dumps(payload, default=_jsonable).encode()
                 pub = self._pubs.get(key)
                 if pub is None:
                     pub = self._pubs[key] = self.session.declare_publisher(key)
@@ -122,3 +125,9 @@ class NonBlockingPublisher:
         except queue.Full:
             pass
         self._thread.join(timeout_s)
+
+
+def _jsonable(obj: Any) -> Any:
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(type(obj).__name__)

@@ -1,0 +1,43 @@
+# The gateway. `elastic-hil gateway --config configs/gateway.yaml [-i socketcan -c vcan0] [--log run.mcap]`
+robot: robots/kr15_2.yaml          # the NOMINAL robot the gateway assumes (the virtual robot has its own truth)
+joints_observed: 3                 # the KUKA setup: three extra signals -> joints 1-3 observed
+nominal_scale:                     # nominal = file x scale: how far the gateway's model is off, on purpose
+  link_mass: 1.05
+  stiffness: 0.95
+  motor_inertia: 1.0
+  damping: 1.0
+  friction: 0.8
+bus:
+  interface: virtual
+  channel: elastic-hil
+  bitrate: 1000000
+  fd: false
+  layout: classical
+  cycle_hz: 1000
+observer:
+  omega_rad_s: 250                 # |lambda| of the four observer eigenvalues per joint (De Luca et al. Sec. V.A)
+  sigma_min_threshold: 0.05        # below: T_A near singular, damped inverse and a flag
+controller:
+  kind: full_state                 # full_state (13) | motor_pd | albu_schaeffer (6) | external | none
+  bandwidth_rad_s: 30              # slowest closed-loop poles
+  torque_source: observer          # albu_schaeffer: joint torque from the observer or the sensor
+  friction_compensation: true
+move:                              # rest-to-rest move of one joint, relative to the start pose
+  joint: 1
+  amplitude_deg: 30
+  duration_s: 0.6
+  start_s: 0.2
+safety:
+  torque_rate_limit_nm_per_cycle: 200
+  stale_cycles: 5                  # sensors missing this many cycles in a row -> FAULT, safe command
+  auto_arm: true                   # arm at start-up (false: wait for an arm request on Zenoh)
+  external_timeout_cycles: 20      # external mode: no fresh torque from Zenoh for this long -> FAULT
+zenoh:
+  enabled: true
+  prefix: elastic-hil
+  mode: peer
+  listen: []
+  connect: ["tcp/127.0.0.1:7447"]  # the robot's endpoint (a router in multi-machine set-ups)
+log:
+  mcap: null                       # or a path; --log on the command line overrides
+  flush_s: 0.5

@@ -1,0 +1,66 @@
+"""Wiring: the virtual robot and the gateway in one process on python-can's virtual bus (lock-step
+or real time), the way ``elastic-hil run`` and the tests use them. The bus is the only link."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from drivers.bus import open_bus
+from drivers.frames import FrameDatabase
+from gateway.config import GatewayConfig
+from gateway.mcap_log import McapLog
+from gateway.runtime import Gateway
+from virtual_robot.config import RobotConfig
+from virtual_robot.faults import FaultInjector
+from virtual_robot.node import RobotNode
+
+
+@dataclass
+class InProcessRun:
+    robot: RobotNode
+    gateway: Gateway
+    mcap: McapLog | None
+
+
+def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None,
+                   lockstep: bool = True, channel: str | None = None, truth_to_mcap: bool = True,
+                   progress=None) -> InProcessRun:
+    """Run ``cycles`` robot cycles; returns both nodes (their stats) after closing the log."""
+    db = FrameDatabase()
+    bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
+    bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
+    rb, gb = open_bus(bus_r), open_bus(bus_g)
+    mcap = McapLog(mcap_path) if mcap_path else None
+    node_cfg = replace(robot_cfg.node, lockstep=lockstep)
+    truth_sink = None
+    if mcap is not None and truth_to_mcap:
+        n = gw_cfg.nominal.n
+
+        def truth_sink(t) -> None:  # the in-process stand-in for the robot's Zenoh truth stream
+            import time
+            mcap.log("/truth", time.time_ns(), {"cycle": t.cycle, "theta": t.theta[:n], "q": t.q[:n],
+                                                "dtheta": t.dtheta[:n], "dq": t.dq[:n], "ddq": t.ddq[:n],
+                                                "tau_j": t.tau_j[:n]})
+    robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
+                      truth_sink)
+    if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
+        gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s))
+    gateway = Gateway(gw_cfg, gb, db, mcap)
+    stop = threading.Event()
+    t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)
+    t.start()
+    try:
+        for k in range(cycles):
+            robot.step()
+            if progress is not None:
+                progress(k + 1, cycles)
+    finally:
+        stop.set()
+        t.join(5)
+        if mcap is not None:
+            mcap.close()
+        rb.shutdown()
+        gb.shutdown()
+    return InProcessRun(robot, gateway, mcap)

@@ -1,0 +1,186 @@
+"""Frames in, one sample per robot cycle out: counters and CRC checked; late, missing, repeated and
+out-of-order frames detected and counted (never silently used).
+
+The robot's ROBOT_SYNC opens cycle k; the sensor frames of cycle k carry alive = k mod 16. A
+cycle's sample is complete when all sensor frames of the layout arrived; it is closed incomplete
+(with the missing frames flagged) when the next SYNC arrives or ``timeout_s`` after its SYNC.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
+from drivers.frames import (
+    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorPosition, RobotStatus, Sync,
+)
+
+
+class SampleFlag(enum.IntFlag):
+    OK = 0
+    MISSING_POSITION = 1
+    MISSING_TORQUE = 2
+    MISSING_ACCEL = 4
+    LATE_FRAME = 8  # a frame of an earlier cycle arrived in this one (rejected)
+    REPEATED_FRAME = 16  # the same frame twice in one cycle (second rejected)
+    BAD_FRAME = 32  # CRC, length or unknown ID (rejected)
+    CYCLE_JUMP = 64  # SYNC counter skipped cycles
+    TIMEOUT = 128  # closed by the timeout, not by completion
+
+
+MISSING = SampleFlag.MISSING_POSITION | SampleFlag.MISSING_TORQUE | SampleFlag.MISSING_ACCEL
+
+
+@dataclass
+class Sample:
+    cycle: int  # unwrapped robot cycle counter
+    t_sync_s: float
+    theta: np.ndarray | None = None
+    tau_j: np.ndarray | None = None
+    acc: np.ndarray | None = None
+    flags: SampleFlag = SampleFlag.OK
+    t_complete_s: float = 0.0
+
+
+@dataclass
+class FrameErrorCounts:
+    bad_crc: int = 0
+    bad_length: int = 0
+    unknown_id: int = 0
+    late: int = 0
+    repeated: int = 0
+    missing: int = 0
+    cycle_jumps: int = 0
+    invalid: int = 0
+
+    def total(self) -> int:
+        return (self.bad_crc + self.bad_length + self.unknown_id + self.late + self.repeated + self.missing
+                + self.cycle_jumps + self.invalid)
+
+
+@dataclass
+class CycleAssembler:
+    db: FrameDatabase
+    layout: Layout
+    joints: int
+    timeout_s: float = 0.0005
+    errors: FrameErrorCounts = field(default_factory=FrameErrorCounts)
+    robot_status: RobotStatus | None = None
+
+    def __post_init__(self) -> None:
+        self._sync_id = self.db.frame_id(Sync)
+        self._status_id = self.db.frame_id(RobotStatus)
+        sensor_types = [FdSensors] if self.layout.fd else [MotorPosition, JointTorque, Accel]
+        self._sensor_ids = {self.db.frame_id(t): t for t in sensor_types}
+        self._own_ids = {self.db.codecs_by_name[n].frame_id for n in self.layout.gateway_cycle_frames}
+        self._own_ids.add(self.db.codecs_by_name["GW_HEARTBEAT"].frame_id)
+        self.current: Sample | None = None
+        self._got: set[int] = set()
+        self._last_cycle16: int | None = None
+        self._cycle = -1
+
+    def feed(self, msg: can.Message, t_s: float) -> list[Sample]:
+        """One received frame; returns the samples it closed (0, 1 or 2)."""
+        cid = msg.arbitration_id
+        if cid in self._own_ids:
+            return []  # our own frames (a bus that echoes them)
+        try:
+            frame = self.db.decode(cid, bytes(msg.data))
+        except CrcError:
+            self.errors.bad_crc += 1
+            self._flag(SampleFlag.BAD_FRAME)
+            return []
+        except FrameLengthError:
+            self.errors.bad_length += 1
+            self._flag(SampleFlag.BAD_FRAME)
+            return []
+        except UnknownFrameError:
+            self.errors.unknown_id += 1
+            return []
+        except FrameError:
+            self.errors.invalid += 1
+            self._flag(SampleFlag.BAD_FRAME)
+            return []
+        out: list[Sample] = []
+        if cid == self._sync_id:
+            if self.current is not None:
+                out.append(self._close(t_s))
+            self._open(frame, t_s)  # type: ignore[arg-type]
+            return out
+        if cid == self._status_id:
+            self.robot_status = frame  # type: ignore[assignment]
+            return out
+        if cid in self._sensor_ids:
+            cur = self.current
+            if cur is None or frame.alive != cur.cycle % ALIVE_MODULO:
+                self.errors.late += 1
+                self._flag(SampleFlag.LATE_FRAME)
+                return out
+            if cid in self._got:
+                self.errors.repeated += 1
+                cur.flags |= SampleFlag.REPEATED_FRAME
+                return out
+            self._got.add(cid)
+            self._store(cur, frame)
+            if len(self._got) == len(self._sensor_ids):
+                out.append(self._close(t_s))
+        return out
+
+    def poll(self, t_s: float) -> list[Sample]:
+        """Close the open cycle if its timeout has passed."""
+        if self.current is not None and t_s - self.current.t_sync_s > self.timeout_s:
+            s = self._close(t_s)
+            s.flags |= SampleFlag.TIMEOUT
+            return [s]
+        return []
+
+    def _open(self, sync: Sync, t_s: float) -> None:
+        c16 = sync.cycle
+        flags = SampleFlag.OK
+        if self._last_cycle16 is None:
+            self._cycle = c16
+        else:
+            step = (c16 - self._last_cycle16) % 65536
+            if step == 0:
+                self.errors.repeated += 1
+                flags |= SampleFlag.REPEATED_FRAME
+            elif step != 1:
+                self.errors.cycle_jumps += 1
+                flags |= SampleFlag.CYCLE_JUMP
+            self._cycle += step
+        self._last_cycle16 = c16
+        self.current = Sample(self._cycle, t_s, flags=flags)
+        self._got = set()
+
+    def _store(self, s: Sample, frame: object) -> None:
+        n = self.joints
+        if isinstance(frame, MotorPosition):
+            s.theta = np.asarray(frame.theta_rad[:n])
+        elif isinstance(frame, JointTorque):
+            s.tau_j = np.asarray(frame.tau_j_nm[:n])
+        elif isinstance(frame, Accel):
+            s.acc = np.asarray(frame.acc_mps2)
+        elif isinstance(frame, FdSensors):
+            s.theta = np.asarray(frame.theta_rad[:n])
+            s.tau_j = np.asarray(frame.tau_j_nm[:n])
+            s.acc = np.asarray(frame.acc_mps2)
+
+    def _close(self, t_s: float) -> Sample:
+        s = self.current
+        assert s is not None
+        s.t_complete_s = t_s
+        for missing, flag in ((s.theta is None, SampleFlag.MISSING_POSITION), (s.tau_j is None, SampleFlag.MISSING_TORQUE),
+                              (s.acc is None, SampleFlag.MISSING_ACCEL)):
+            if missing:
+                s.flags |= flag
+                self.errors.missing += 1
+        self.current = None
+        return s
+
+    def _flag(self, flag: SampleFlag) -> None:
+        if self.current is not None:
+            self.current.flags |= flag

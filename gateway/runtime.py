@@ -1,0 +1,329 @@
+"""The gateway's cycle: CAN in -> one sample per robot cycle -> observer -> controller -> CAN out,
+driven by the robot's SYNC (never by a free host timer), with a lifecycle and a safety layer.
+
+Lifecycle (ros2_control's): INACTIVE reads, estimates, publishes and logs but sends no torque;
+ACTIVE commands torque; FAULT sends the safe command (zero torque, enable off) until re-armed.
+Safety: torque and torque-rate limits, stale sensors for N cycles -> FAULT, E-stop, heartbeat.
+Sinks (Zenoh, MCAP) take data through bounded queues: nothing they do can block the cycle.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import queue
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from drivers.frames import (
+    ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode, TorqueCommand,
+)
+from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
+from gateway.config import GatewayConfig
+from gateway.estimation import EstimationControl, MoveSpec
+from gateway.mcap_log import McapLog, frame_record
+
+HEARTBEAT_PHASE = 5
+
+
+class State(enum.Enum):
+    INACTIVE = "INACTIVE"
+    ACTIVE = "ACTIVE"
+    FAULT = "FAULT"
+
+
+_WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState.ACTIVE, State.FAULT: GatewayState.FAULT}
+
+
+@dataclass
+class Stats:
+    cycles: int = 0
+    commands_sent: int = 0
+    overruns: int = 0
+    faults: int = 0
+    incomplete_samples: int = 0
+    latency_us: list[float] = field(default_factory=list)
+    compute_us: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
+        comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
+        return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
+                "faults": self.faults, "incomplete_samples": self.incomplete_samples,
+                "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
+                "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
+                "compute_us_p99": float(np.percentile(comp, 99))}
+
+
+@dataclass(frozen=True)
+class Request:
+    """A request from outside the cycle (Zenoh), applied between cycles and logged on /events."""
+
+    kind: str  # arm | disarm | estop | setpoint | gains | torque
+    payload: dict[str, Any]
+
+
+class Gateway:
+    def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
+                 mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.cfg = config
+        self.bus = bus
+        self.db = db or FrameDatabase()
+        self.layout = config.bus.bus_layout
+        self.n = config.nominal.n
+        self.mcap = mcap
+        self.publish = publish
+        self.clock = clock
+        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s)
+        kind = config.controller if config.controller != "external" else "none"
+        self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
+                                      config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
+                                      config.move, config.gains, config.sigma_min_threshold, config.feedforward)
+        self.state = State.INACTIVE
+        self.fault_reason = ""
+        self.stats = Stats()
+        self.requests: queue.Queue[Request] = queue.Queue(maxsize=1000)
+        self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
+        self._last_tau = np.zeros(self.n)
+        self._applied_prev = np.zeros(self.n)
+        self._stale = 0
+        self._hold: dict[str, np.ndarray] = {}
+        self._external_tau: np.ndarray | None = None
+        self._external_age = 0
+        self._rearm_pending = config.safety.auto_arm
+        self._estop = False
+        self._last_rx_s = clock()
+        self.t0_ns = time.time_ns()
+
+    # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
+    def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
+        try:
+            self.requests.put_nowait(Request(kind, payload or {}))
+            return True
+        except queue.Full:
+            return False
+
+    def status(self) -> dict[str, Any]:
+        return {"state": self.state.value, "fault_reason": self.fault_reason, "controller": self.cfg.controller,
+                "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
+                "frame_errors": self.assembler.errors.__dict__, **self.stats.summary()}
+
+    # ---- the loop ----------------------------------------------------------------------------
+    def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
+        """Serve cycles until ``should_stop()``, ``max_cycles`` samples, or no frame for ``idle_timeout_s``."""
+        while not should_stop():
+            if max_cycles is not None and self.stats.cycles >= max_cycles:
+                return
+            msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
+            now = self.clock()
+            samples: list[Sample] = []
+            if msg is not None:
+                self._last_rx_s = now
+                self._log_frame("/can/rx", msg)
+                samples += self.assembler.feed(msg, now)
+            samples += self.assembler.poll(now)
+            for s in samples:
+                self.process(s)
+            if msg is None:
+                self._check_silence(now, idle_timeout_s)
+                if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
+                    return
+
+    def _check_silence(self, now: float, idle_timeout_s: float | None) -> None:
+        period = 1.0 / self.cfg.bus.cycle_hz
+        if self.state is State.ACTIVE and now - self._last_rx_s > (self.cfg.safety.stale_cycles + 1) * period:
+            self._fault(f"robot silent for more than {self.cfg.safety.stale_cycles} cycles")
+            self._send_heartbeat(None)
+
+    # ---- one cycle ---------------------------------------------------------------------------
+    def process(self, s: Sample) -> None:
+        k = s.cycle
+        t_start = self.clock()
+        self._apply_requests(k)
+        theta, tau_j, acc = self._with_hold(s)
+        if s.flags & MISSING:
+            self.stats.incomplete_samples += 1
+            self._stale += 1
+            if self._stale >= self.cfg.safety.stale_cycles and self.state is not State.FAULT:
+                self._fault(f"sensors stale for {self._stale} cycles ({SampleFlag(s.flags & MISSING)!r})")
+        else:
+            self._stale = 0
+        if theta is None:
+            self.stats.cycles += 1
+            return  # nothing to estimate from yet
+        res = self.core.step(k, theta, tau_j if tau_j is not None else np.zeros(self.n),
+                             acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev)
+        tau = res.tau_cmd
+        if self.cfg.controller == "external":
+            tau = self._external_torque()
+        if not np.all(np.isfinite(tau)):
+            self._fault("controller produced a non-finite torque")
+        tau = self._limit(tau)
+        if self._rearm_pending and not self._estop:
+            self._activate(k)
+        send = self.state is State.ACTIVE
+        cmd_tau = tau if send else np.zeros(self.n)
+        if self.state is State.FAULT or send:
+            self._send_command(k, cmd_tau, enable=send)
+        robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
+        self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
+        self._last_tau = cmd_tau
+        if k % 10 == HEARTBEAT_PHASE:
+            self._send_heartbeat(k)
+        t_end = self.clock()
+        latency = (t_end - s.t_sync_s) * 1e6
+        compute = (t_end - t_start) * 1e6
+        period_us = 1e6 / self.cfg.bus.cycle_hz
+        if latency > period_us:
+            self.stats.overruns += 1
+        self.stats.latency_us.append(latency)
+        self.stats.compute_us.append(compute)
+        self.stats.cycles += 1
+        self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)
+
+    def _with_hold(self, s: Sample):
+        """Missing values are replaced by the last valid ones (flagged in the sample, counted as stale)."""
+        out = []
+        for name in ("theta", "tau_j", "acc"):
+            v = getattr(s, name)
+            if v is None:
+                v = self._hold.get(name)
+            else:
+                self._hold[name] = v
+            out.append(v)
+        return out
+
+    def _limit(self, tau: np.ndarray) -> np.ndarray:
+        lim = self.cfg.safety.torque_limit_nm
+        rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
+        tau = np.clip(tau, -lim, lim)
+        if self.state is State.ACTIVE:
+            tau = np.clip(tau, self._last_tau - rate, self._last_tau + rate)
+        return tau
+
+    def _external_torque(self) -> np.ndarray:
+        self._external_age += 1
+        if self._external_tau is None:
+            return np.zeros(self.n)
+        if self._external_age > self.cfg.safety.external_timeout_cycles and self.state is State.ACTIVE:
+            self._fault(f"external controller silent for {self._external_age} cycles")
+        return self._external_tau
+
+    def _activate(self, k: int) -> None:
+        self.state = State.ACTIVE
+        self._rearm_pending = False
+        self.fault_reason = ""
+        self._stale = 0
+        self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
+        self._send_heartbeat(k, rearm=True)
+        self._event(k, "activated", {})
+
+    def _fault(self, reason: str) -> None:
+        if self.state is not State.FAULT:
+            self.stats.faults += 1
+        self.state = State.FAULT
+        self.fault_reason = reason
+        self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
+
+    def _apply_requests(self, k: int) -> None:
+        while True:
+            try:
+                r = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            if r.kind == "arm":
+                self._rearm_pending = True
+                self._estop = False
+            elif r.kind == "disarm":
+                self.state = State.INACTIVE
+                self._rearm_pending = False
+            elif r.kind == "estop":
+                self._estop = True
+                self._rearm_pending = False
+                self._fault("E-stop requested")
+                self._send_heartbeat(k, estop=True)
+            elif r.kind == "setpoint":
+                self._new_move(k, r.payload)
+            elif r.kind == "torque":
+                self._external_tau = np.asarray(r.payload["tau_m"], dtype=float)[: self.n]
+                self._external_age = 0
+            elif r.kind == "gains" and self.core.controller is not None:
+                for key, value in r.payload.items():
+                    if hasattr(self.core.controller, key):
+                        setattr(self.core.controller, key, np.asarray(value, dtype=float))
+            self._event(k, r.kind, r.payload)
+
+    def _new_move(self, k: int, p: dict[str, Any]) -> None:
+        """Plan a rest-to-rest move from the current reference end point, starting now."""
+        from gateway.estimation import reference_for_move
+
+        core = self.core
+        x_d, _ = core.reference.at(k - core.k0)
+        q_start = x_d[self.n:2 * self.n].copy()
+        move = MoveSpec(int(p.get("joint", 1)), float(np.deg2rad(p.get("amplitude_deg", 0.0))),
+                        float(p.get("duration_s", 1.0)), 0.0, total_s=float(p.get("duration_s", 1.0)) + 0.05)
+        core.reference = reference_for_move(core.nominal, q_start, move, core.period_s, core.feedforward == "elastic")
+        core.k0 = k
+
+    # ---- bus out -----------------------------------------------------------------------------
+    def _send(self, frame) -> None:
+        cid, data = self.db.encode(frame)
+        codec = self.db.codecs_by_id[cid]
+        msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
+                          bitrate_switch=codec.is_fd)
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            self._fault(f"bus send failed: {exc}")
+            return
+        self._log_frame("/can/tx", msg)
+
+    def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> None:
+        full = np.zeros(self.layout.joints)
+        full[: self.n] = tau
+        self._send(self._cmd_type(k % ALIVE_MODULO, tuple(float(x) for x in full), enable))
+        self.stats.commands_sent += 1
+
+    def _send_heartbeat(self, k: int | None, rearm: bool = False, estop: bool = False) -> None:
+        alive = 0 if k is None else k % ALIVE_MODULO
+        self._send(Heartbeat(alive, _WIRE_STATE[self.state], rearm, estop or self._estop))
+
+    # ---- sinks -------------------------------------------------------------------------------
+    def _t_ns(self) -> int:
+        return time.time_ns()
+
+    def _log_frame(self, topic: str, msg: can.Message) -> None:
+        if self.mcap is not None:
+            self.mcap.log(topic, self._t_ns(), frame_record(msg))
+
+    def _event(self, k: int, kind: str, payload: dict[str, Any]) -> None:
+        if self.mcap is not None:
+            self.mcap.log("/events", self._t_ns(), {"cycle": k, "kind": kind, "payload": payload})
+        if self.publish is not None:
+            self.publish("events", {"cycle": k, "kind": kind, "payload": payload})
+
+    def _emit(self, k, s, theta, tau_j, acc, res, tau, latency, compute) -> None:
+        n = self.n
+        xi = res.estimate.xi
+        sig = res.estimate.sigma_min
+        recs = {
+            "measurement": {"cycle": k, "theta": theta, "tau_j": tau_j if tau_j is not None else np.zeros(n),
+                            "acc": acc if acc is not None else np.zeros(3), "flags": int(s.flags)},
+            "estimate": {"cycle": k, "theta": xi[:n], "q": xi[n:2 * n], "dtheta": xi[2 * n:3 * n], "dq": xi[3 * n:],
+                         "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0},
+            "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
+                        "controller": self.cfg.controller},
+            "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,
+                            "frame_errors": self.assembler.errors.total(), "state": self.state.value},
+        }
+        t = self._t_ns()
+        for name, rec in recs.items():
+            if self.mcap is not None:
+                self.mcap.log(f"/{name}", t, rec)
+            if self.publish is not None:
+                self.publish(name, rec)

@@ -1,0 +1,100 @@
+"""The gateway on Zenoh. Key expressions, under ``<prefix>/<robot>/gateway``:
+
+published every cycle (JSON, SI units, arrays over the observed joints):
+  .../measurement   {cycle, theta, tau_j, acc, flags}
+  .../estimate      {cycle, theta, q, dtheta, dq, ddq, sigma_min}
+  .../command       {cycle, tau_m, q_d, mode, controller}
+  .../diagnostics   {cycle, latency_us, compute_us, overruns, frame_errors, state}
+  .../events        {cycle, kind, payload}
+subscribed (requests; applied between cycles, never inside one):
+  .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
+  .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move)
+  .../cmd/gains     {"kp": [...], ...}  (attributes of the active controller)
+  .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog)
+queryable:
+  .../status        the gateway's state, configuration summary and statistics
+and the virtual robot's ground truth ``<prefix>/<robot>/truth`` is recorded on /truth.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
+
+
+def gateway_prefix(settings: ZenohSettings, robot: str) -> str:
+    return f"{settings.prefix}/{robot}/gateway"
+
+
+class GatewayZenoh:
+    def __init__(self, settings: ZenohSettings, robot: str, joints: int) -> None:
+        self.settings = settings
+        self.prefix = gateway_prefix(settings, robot)
+        self.session = open_session(settings)
+        self.publisher = NonBlockingPublisher(self.session, settings.queue_size)
+        self.gateway = None
+        self.mcap = None
+        self.joints = joints
+        self._decls: list[Any] = []
+        s = self.session
+        self._decls.append(s.declare_subscriber(f"{self.prefix}/cmd/*", self._on_request))
+        self._decls.append(s.declare_subscriber(f"{settings.prefix}/{robot}/truth", self._on_truth))
+        self._decls.append(s.declare_queryable(f"{self.prefix}/status", self._on_status))
+
+    def attach(self, gateway, mcap=None) -> None:
+        self.gateway = gateway
+        self.mcap = mcap
+
+    def publish(self, name: str, rec: dict[str, Any]) -> None:
+        self.publisher.put(f"{self.prefix}/{name}", rec)
+
+    def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only enqueue
+        if self.gateway is None:
+            return
+        kind = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            payload = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if kind == "mode":
+            kind, payload = str(payload.get("mode", "")), {}
+        if kind in ("arm", "disarm", "estop", "setpoint", "gains", "torque"):
+            self.gateway.request(kind, payload)
+
+    def _on_truth(self, sample) -> None:
+        if self.mcap is None:
+            return
+        try:
+            t = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        n = self.joints
+        rec = {"cycle": t["cycle"], **{k: t[k][:n] for k in ("theta", "q", "dtheta", "dq", "ddq", "tau_j")}}
+        import time
+        self.mcap.log("/truth", time.time_ns(), rec)
+
+    def _on_status(self, query) -> None:
+        if self.gateway is None:
+            return
+        query.reply(f"{self.prefix}/status", json.dumps(self.gateway.status(), default=_jsonable).encode())
+
+    def close(self) -> None:
+        self.publisher.close()
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    raise TypeError(type(obj).__name__)
