@@ -11,7 +11,7 @@ from drivers.bus import open_bus
 from drivers.frames import FrameDatabase
 from gateway.config import GatewayConfig
 from gateway.mcap_log import McapLog
-from gateway.runtime import Gateway
+from gateway.runtime import Gateway, gateway_metadata
 from virtual_robot.config import RobotConfig
 from virtual_robot.faults import FaultInjector
 from virtual_robot.node import RobotNode
@@ -32,8 +32,10 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
     bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
     rb, gb = open_bus(bus_r), open_bus(bus_g)
-    mcap = McapLog(mcap_path) if mcap_path else None
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
+    if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
+        gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))
+    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg)) if mcap_path else None
     truth_sink = None
     if mcap is not None and truth_to_mcap:
         n = gw_cfg.nominal.n
@@ -45,8 +47,6 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
                                                 "tau_j": t.tau_j[:n]})
     robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
                       truth_sink)
-    if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
-        gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s))
     gateway = Gateway(gw_cfg, gb, db, mcap)
     stop = threading.Event()
     t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)

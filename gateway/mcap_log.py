@@ -56,12 +56,15 @@ def _schema(topic: str) -> bytes:
 class McapLog:
     """Non-blocking MCAP sink: ``log(topic, t_ns, obj)`` queues; a thread serializes and writes."""
 
-    def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000) -> None:
+    def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000,
+                 metadata: dict[str, dict[str, str]] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
         self._w = Writer(self._f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="elastic-hil")
+        for name, values in (metadata or {}).items():
+            self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
         self._channels: dict[str, int] = {}
         self.flush_s = flush_s
         self.count: dict[str, int] = {}

@@ -30,6 +30,13 @@ from gateway.mcap_log import McapLog, frame_record
 HEARTBEAT_PHASE = 5
 
 
+def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
+    """What an MCAP records about the gateway that produced it (replay reads sample_timeout_s)."""
+    return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
+                        "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
+                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s)}}
+
+
 class State(enum.Enum):
     INACTIVE = "INACTIVE"
     ACTIVE = "ACTIVE"
