@@ -26,7 +26,7 @@ class InProcessRun:
 
 def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None,
                    lockstep: bool = True, channel: str | None = None, truth_to_mcap: bool = True,
-                   progress=None) -> InProcessRun:
+                   progress=None, zenoh: bool = False, should_stop=None, robot_hook=None) -> InProcessRun:
     """Run ``cycles`` robot cycles; returns both nodes (their stats) after closing the log."""
     db = FrameDatabase()
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
@@ -47,18 +47,30 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
                                                 "tau_j": t.tau_j[:n]})
     robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
                       truth_sink)
-    gateway = Gateway(gw_cfg, gb, db, mcap)
+    zen = None
+    if zenoh and gw_cfg.zenoh.enabled:
+        from gateway.zenoh_io import GatewayZenoh
+        zen = GatewayZenoh(gw_cfg.zenoh, gw_cfg.nominal.name, gw_cfg.nominal.n)
+    gateway = Gateway(gw_cfg, gb, db, mcap, zen.publish if zen else None)
+    if zen is not None:
+        zen.attach(gateway, mcap)
     stop = threading.Event()
     t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)
     t.start()
     try:
         for k in range(cycles):
+            if should_stop is not None and should_stop():
+                break
+            if robot_hook is not None:
+                robot_hook(k, robot, gateway, stop)
             robot.step()
             if progress is not None:
                 progress(k + 1, cycles)
     finally:
         stop.set()
         t.join(5)
+        if zen is not None:
+            zen.close()
         if mcap is not None:
             mcap.close()
         rb.shutdown()

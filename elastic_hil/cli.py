@@ -76,6 +76,57 @@ def cmd_robot_modes(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gateway(args: argparse.Namespace) -> int:
+    from gateway.cli import run
+
+    return run(args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Both sides in one process on python-can's virtual bus, lock-step; MCAP and a summary in --out."""
+    import json
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from virtual_robot.config import load_robot_config
+
+    rc = load_robot_config(args.robot_config)
+    gc = load_gateway_config(args.gateway_config)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cycles = int(round(args.seconds * gc.bus.cycle_hz))
+
+    def progress(k: int, total: int) -> None:
+        if k % max(total // 20, 1) == 0 or k == total:
+            bar = "#" * (20 * k // total)
+            print(f"\r[{bar:<20}] {k}/{total} cycles", end="", flush=True, file=sys.stderr)
+
+    import signal
+
+    stop = {"flag": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    r = run_in_process(rc, gc, cycles, args.out / "run.mcap", lockstep=True, progress=progress,
+                       should_stop=lambda: stop["flag"])
+    print(file=sys.stderr)
+    summary = {"robot": r.robot.stats.__dict__, "gateway": r.gateway.stats.summary(), "state": r.gateway.state.value,
+               "fault": r.gateway.fault_reason, "frame_errors": r.gateway.assembler.errors.__dict__,
+               "mcap_messages": r.mcap.count if r.mcap else {}}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from gateway.config import load_gateway_config
+    from gateway.replay import replay
+
+    res = replay(args.log, load_gateway_config(args.config))
+    same = res.identical()
+    print(f"replay {args.log}: {len(res.replayed)} estimates replayed, {len(res.recorded)} recorded, "
+          f"{same} identical bit for bit")
+    return 0 if (not res.recorded or same == len(res.recorded)) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="elastic-hil", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -92,6 +143,21 @@ def build_parser() -> argparse.ArgumentParser:
     rb = sub.add_parser("robot", help="run the virtual robot's bus node")
     robot_args(rb)
     rb.set_defaults(func=cmd_robot)
+    from gateway.cli import add_arguments as gateway_args
+
+    gw = sub.add_parser("gateway", help="run the gateway on a bus")
+    gateway_args(gw)
+    gw.set_defaults(func=cmd_gateway)
+    rn = sub.add_parser("run", help="robot and gateway in one process (virtual bus, lock-step); MCAP in --out")
+    rn.add_argument("--robot-config", type=Path, default=CONFIGS / "robot.yaml")
+    rn.add_argument("--gateway-config", type=Path, default=CONFIGS / "gateway.yaml")
+    rn.add_argument("--seconds", type=float, default=2.0)
+    rn.add_argument("--out", type=Path, default=Path("out"))
+    rn.set_defaults(func=cmd_run)
+    rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
+    rp.add_argument("log", type=Path)
+    rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
+    rp.set_defaults(func=cmd_replay)
     rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")
     rm.add_argument("--robot", type=Path, default=CONFIGS / "robots" / "kr15_2.yaml")
     rm.add_argument("--joints", type=int, default=None, help="joints simulated (default: the file's)")
@@ -104,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, BusConfigError, FrameError) as exc:
+    except (ConfigError, BusConfigError, FrameError, ValueError) as exc:
         print(f"elastic-hil {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

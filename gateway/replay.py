@@ -109,7 +109,7 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
     gw.process = process_with_requests  # type: ignore[method-assign]
     for t, msg in frames:
         clock["t"] = t
-        for s in gw.assembler.feed(msg, t) + gw.assembler.poll(t):
+        for s in gw.assembler.poll(t) + gw.assembler.feed(msg, t):
             gw.process(s)
     for s in gw.assembler.poll(float("inf")):
         gw.process(s)

@@ -128,12 +128,13 @@ class Gateway:
                 return
             msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
             now = self.clock()
-            samples: list[Sample] = []
+            # the deadline rule first, then the frame: a frame that arrives after its cycle's
+            # timeout finds the cycle closed (replay applies the same rule to the recorded times)
+            samples: list[Sample] = self.assembler.poll(now)
             if msg is not None:
                 self._last_rx_s = now
                 self._log_frame("/can/rx", msg)
                 samples += self.assembler.feed(msg, now)
-            samples += self.assembler.poll(now)
             for s in samples:
                 self.process(s)
             if msg is None:
@@ -143,7 +144,8 @@ class Gateway:
 
     def _check_silence(self, now: float, idle_timeout_s: float | None) -> None:
         period = 1.0 / self.cfg.bus.cycle_hz
-        if self.state is State.ACTIVE and now - self._last_rx_s > (self.cfg.safety.stale_cycles + 1) * period:
+        limit = (self.cfg.safety.stale_cycles + 1) * period + self.cfg.safety.sample_timeout_s
+        if self.state is State.ACTIVE and now - self._last_rx_s > limit:
             self._fault(f"robot silent for more than {self.cfg.safety.stale_cycles} cycles")
             self._send_heartbeat(None)
 

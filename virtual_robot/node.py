@@ -59,6 +59,7 @@ class NodeStats:
     watchdog_trips: int = 0
     lockstep_timeouts: int = 0
     tx_errors: int = 0
+    frames_sent: int = 0
 
 
 @dataclass
@@ -186,6 +187,7 @@ class RobotNode:
         for msg in out:
             try:
                 self.bus.send(msg)
+                self.stats.frames_sent += 1
             except can.CanError:
                 self.stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
 

@@ -1,0 +1,167 @@
+"""The gateway over a real python-can bus, robot and gateway in lock-step: facts of the runtime."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from elastic_hil.app import run_in_process
+from gateway.assembler import SampleFlag
+from gateway.config import load_gateway_config
+from gateway.replay import replay
+from gateway.runtime import State
+from virtual_robot.config import load_robot_config
+from virtual_robot.faults import Fault
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+_ch = itertools.count()
+
+
+def _configs(lockstep_timeout_s: float = 0.1, **gw_safety):
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=lockstep_timeout_s))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    if gw_safety:
+        gc = replace(gc, safety=replace(gc.safety, **gw_safety))
+    return rc, gc
+
+
+def _read(path: Path) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None  # finalized: summary section written
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema" and json.loads(schema.data)["properties"]
+            out.setdefault(channel.topic, []).append(json.loads(message.data))
+    return out
+
+
+@pytest.fixture(scope="module")
+def closed_loop(tmp_path_factory):
+    path = tmp_path_factory.mktemp("run") / "run.mcap"
+    rc, gc = _configs()
+    run = run_in_process(rc, gc, 2000, path, channel=f"rt-{next(_ch)}")
+    return run, path, _read(path), gc
+
+
+def test_closed_loop_has_an_estimate_and_a_command_every_cycle(closed_loop) -> None:
+    run, _, topics, _ = closed_loop
+    cycles = [m["cycle"] for m in topics["/estimate"]]
+    assert cycles == list(range(2000))
+    assert [m["cycle"] for m in topics["/command"]] == cycles
+    assert run.robot.stats.commands_fresh >= 1998  # the first cycle waits for the controller design
+    q1 = run.robot.plant.state.q[0]
+    assert np.rad2deg(q1 - 0.0) == pytest.approx(30.0, abs=0.2)  # the 30 deg move happened
+
+
+def test_mcap_holds_exactly_the_frames_sent(closed_loop) -> None:
+    run, _, topics, _ = closed_loop
+    assert len(topics["/can/rx"]) == run.robot.stats.frames_sent
+    assert len(topics["/can/tx"]) == run.gateway.stats.commands_sent + sum(
+        1 for m in topics["/can/tx"] if m["id"] == 0x0B1)
+    assert set(topics) >= {"/can/rx", "/can/tx", "/measurement", "/estimate", "/command", "/diagnostics", "/truth"}
+    assert [m["cycle"] for m in topics["/truth"]] == list(range(2000))
+
+
+def test_replay_reproduces_the_estimates_bit_for_bit(closed_loop) -> None:
+    _, path, _, gc = closed_loop
+    res = replay(path, gc)
+    assert len(res.recorded) == 2000 and res.identical() == 2000
+
+
+def test_dropped_accelerometer_frame_is_flagged_in_its_own_cycle(tmp_path) -> None:
+    rc, gc = _configs()
+    rc = replace(rc, faults=(Fault("drop_frame", 300, 301, {"frame": "ROBOT_ACCEL"}),))
+    run = run_in_process(rc, gc, 400, tmp_path / "r.mcap", channel=f"rt-{next(_ch)}")
+    meas = {m["cycle"]: m for m in _read(tmp_path / "r.mcap")["/measurement"]}
+    assert meas[300]["flags"] & SampleFlag.MISSING_ACCEL
+    assert all(meas[k]["flags"] == 0 for k in range(250, 400) if k != 300)
+    assert run.gateway.state is State.ACTIVE  # one missing frame is not a fault
+
+
+def test_silent_sensors_fault_the_gateway_within_n_plus_1_cycles(tmp_path) -> None:
+    n = 5
+    rc, gc = _configs(stale_cycles=n)
+    silent_from = 300
+    rc = replace(rc, faults=tuple(Fault("drop_frame", silent_from, None, {"frame": f})
+                                  for f in ("ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL")))
+    run = run_in_process(rc, gc, 340, tmp_path / "s.mcap", channel=f"rt-{next(_ch)}")
+    cmds = {m["cycle"]: m for m in _read(tmp_path / "s.mcap")["/command"]}
+    first_fault = min(k for k, m in cmds.items() if m["mode"] == "FAULT")
+    assert silent_from < first_fault <= silent_from + n + 1
+    assert all(m["tau_m"] == [0.0, 0.0, 0.0] for k, m in cmds.items() if k >= first_fault)
+    assert run.gateway.state is State.FAULT and "stale" in run.gateway.fault_reason
+    assert np.all(run.robot.plant.tau_m_applied == 0.0)  # the safe command reached the robot
+
+
+def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> None:
+    import can
+    from drivers.bus import BusSettings, open_bus
+    from drivers.frames import Accel, FrameDatabase
+
+    rc, gc = _configs()
+    ch = f"rt-{next(_ch)}"
+    intruder = open_bus(BusSettings(interface="virtual", channel=ch))
+    db = FrameDatabase()
+
+    def inject(k, robot, gateway, stop) -> None:
+        if k == 200:
+            cid, data = db.encode(Accel(5, (0.0, 0.0, 9.8)))
+            intruder.send(can.Message(arbitration_id=cid, data=bytes([data[0] ^ 0x5A]) + data[1:], is_extended_id=False))
+        if k == 210:  # a valid CRC but the counter of another cycle: stale data
+            cid, data = db.encode(Accel((k + 7) % 16, (0.0, 0.0, 9.8)))
+            intruder.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+
+    try:
+        run = run_in_process(rc, gc, 260, tmp_path / "c.mcap", channel=ch, robot_hook=inject)
+    finally:
+        intruder.shutdown()
+    errors = run.gateway.assembler.errors
+    assert errors.bad_crc == 1
+    assert errors.late == 1
+    assert run.gateway.state is State.ACTIVE
+
+
+def test_robot_watchdog_trips_when_the_gateway_stops(tmp_path) -> None:
+    from drivers.frames import WatchdogState
+
+    rc, gc = _configs(lockstep_timeout_s=0.01)
+
+    def stop_gateway(k, robot, gateway, stop) -> None:
+        if k == 200:
+            stop.set()
+
+    run = run_in_process(rc, gc, 260, None, channel=f"rt-{next(_ch)}", robot_hook=stop_gateway)
+    assert run.robot.watchdog is WatchdogState.TRIPPED
+    assert run.robot.stats.watchdog_trips == 1
+    assert np.all(run.robot.plant.tau_m_applied == 0.0)
+
+
+def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
+    out = tmp_path / "sig"
+    proc = subprocess.Popen([sys.executable, "-m", "elastic_hil", "run", "--seconds", "60", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=CONFIGS.parent)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (out / "run.mcap").exists():
+        time.sleep(0.2)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(60)
+    assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
+    topics = _read(out / "run.mcap")
+    n = len(topics["/estimate"])
+    assert 100 < n < 60_000
+    assert json.loads((out / "summary.json").read_text())["gateway"]["cycles"] >= n - 1

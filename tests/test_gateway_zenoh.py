@@ -1,0 +1,91 @@
+"""The gateway on Zenoh (loopback only, multicast scouting off): another process sees estimates and
+sends a setpoint that changes the motion; a slow subscriber does not change the cycle."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from drivers.zenoh_session import ZenohSettings
+from elastic_hil.app import run_in_process
+from gateway.config import load_gateway_config
+from virtual_robot.config import load_robot_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time, zenoh
+    from drivers.zenoh_session import ZenohSettings, open_session
+    port, seconds, slow = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+    s = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    got = []
+    def on(sample):
+        got.append(json.loads(sample.payload.to_bytes())["cycle"])
+        if slow: time.sleep(slow)  # a slow client
+    sub = s.declare_subscriber("elastic-hil/kr15_2/gateway/estimate", on)
+    time.sleep(1.0)
+    s.put("elastic-hil/kr15_2/gateway/cmd/setpoint", json.dumps({"joint": 1, "amplitude_deg": -10.0, "duration_s": 0.5}))
+    t0 = time.time()
+    while time.time() - t0 < seconds: time.sleep(0.05)
+    print(json.dumps({"received": len(got), "first": got[:1], "last": got[-1:]}), flush=True)
+    s.close()
+""")
+
+
+def _run_with_subscriber(tmp_path, slow_s: float):
+    port = _free_port()
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=0.1))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    gc = replace(gc, zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)),
+                 move=replace(gc.move, amplitude_rad=0.0))
+    proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), "6", str(slow_s)], cwd=CONFIGS.parent,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    started = {"t": None}
+
+    def wait_for_client(k, robot, gateway, stop) -> None:
+        if k == 0:
+            time.sleep(0.8)  # let the subscriber connect before the first cycle
+    try:
+        run = run_in_process(rc, gc, 3000, tmp_path / "z.mcap", channel=f"zenoh-{port}", zenoh=True,
+                             robot_hook=wait_for_client)
+    finally:
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-2000:]
+    return run, json.loads(out.strip().splitlines()[-1])
+
+
+def test_subscriber_in_another_process_receives_estimates_and_a_setpoint_moves_the_arm(tmp_path) -> None:
+    run, result = _run_with_subscriber(tmp_path, 0.0)
+    assert result["received"] > 1000
+    q1 = run.robot.plant.state.q[0]
+    assert np.rad2deg(q1) == np.float64(np.rad2deg(q1))  # finite
+    assert abs(np.rad2deg(q1) + 10.0) < 0.5  # the setpoint published by the other process moved joint 1 by -10 deg
+    events = [e for e in run.gateway.stats.__dict__]  # stats exist
+    assert run.gateway.stats.cycles == 3000 and events
+
+
+def test_slow_subscriber_leaves_cycle_timing_unchanged(tmp_path) -> None:
+    fast, _ = _run_with_subscriber(tmp_path, 0.0)
+    slow, res = _run_with_subscriber(tmp_path, 0.01)  # 10 ms per message: 10x slower than the cycle
+    f, s = fast.gateway.stats.summary(), slow.gateway.stats.summary()
+    print(f"\\ncompute p50 {f['compute_us_p50']:.0f} vs {s['compute_us_p50']:.0f} us; "
+          f"p99 {f['compute_us_p99']:.0f} vs {s['compute_us_p99']:.0f} us; slow client got {res['received']}")
+    assert s["compute_us_p50"] < 1.5 * f["compute_us_p50"] + 50
+    assert slow.gateway.stats.cycles == 3000
