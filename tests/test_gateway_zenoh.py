@@ -57,7 +57,6 @@ def _run_with_subscriber(tmp_path, slow_s: float):
                  move=replace(gc.move, amplitude_rad=0.0))
     proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), "6", str(slow_s)], cwd=CONFIGS.parent,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    started = {"t": None}
 
     def wait_for_client(k, robot, gateway, stop) -> None:
         if k == 0:
@@ -75,17 +74,15 @@ def test_subscriber_in_another_process_receives_estimates_and_a_setpoint_moves_t
     run, result = _run_with_subscriber(tmp_path, 0.0)
     assert result["received"] > 1000
     q1 = run.robot.plant.state.q[0]
-    assert np.rad2deg(q1) == np.float64(np.rad2deg(q1))  # finite
     assert abs(np.rad2deg(q1) + 10.0) < 0.5  # the setpoint published by the other process moved joint 1 by -10 deg
-    events = [e for e in run.gateway.stats.__dict__]  # stats exist
-    assert run.gateway.stats.cycles == 3000 and events
+    assert run.gateway.stats.cycles == 3000
 
 
 def test_slow_subscriber_leaves_cycle_timing_unchanged(tmp_path) -> None:
     fast, _ = _run_with_subscriber(tmp_path, 0.0)
     slow, res = _run_with_subscriber(tmp_path, 0.01)  # 10 ms per message: 10x slower than the cycle
     f, s = fast.gateway.stats.summary(), slow.gateway.stats.summary()
-    print(f"\\ncompute p50 {f['compute_us_p50']:.0f} vs {s['compute_us_p50']:.0f} us; "
+    print(f"\ncompute p50 {f['compute_us_p50']:.0f} vs {s['compute_us_p50']:.0f} us; "
           f"p99 {f['compute_us_p99']:.0f} vs {s['compute_us_p99']:.0f} us; slow client got {res['received']}")
     assert s["compute_us_p50"] < 1.5 * f["compute_us_p50"] + 50
     assert slow.gateway.stats.cycles == 3000

@@ -72,3 +72,23 @@ def test_robot_node_runs_lockstep_over_socketcan() -> None:
     node, resp, applied = run_node(desc, db, 20, interface="socketcan", channel="vcan0")
     assert node.stats.commands_fresh == 20
     assert len([m for m in resp.received if m.arbitration_id == 0x080]) == 20
+
+
+def test_robot_and_gateway_close_the_loop_over_socketcan(tmp_path) -> None:
+    from dataclasses import replace
+    from pathlib import Path
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from virtual_robot.config import load_robot_config
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    rc = load_robot_config(configs / "robot.yaml")
+    gc = load_gateway_config(configs / "gateway.yaml")
+    vcan = dict(interface="socketcan", channel="vcan0")
+    rc = replace(rc, bus=replace(rc.bus, **vcan), node=replace(rc.node, lockstep_timeout_s=2.0))
+    gc = replace(gc, bus=replace(gc.bus, **vcan))
+    run = run_in_process(rc, gc, 150, tmp_path / "vcan.mcap")
+    assert run.gateway.stats.cycles == 150
+    assert run.robot.stats.commands_fresh >= 149
+    assert run.mcap.count["/can/rx"] == run.robot.stats.frames_sent
