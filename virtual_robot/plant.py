@@ -97,7 +97,7 @@ class ElasticJointPlant:
 
     desc: RobotDescription
     cycle_hz: float = 1000.0
-    substeps: int = 4
+    substeps: int = 2
     gravity: bool = True
     friction_enabled: bool = True
     state: PlantState = field(init=False)

@@ -1,0 +1,147 @@
+"""Benchmarks that print figures (not tests): run `python tests/benchmarks/bench.py [--seconds S]`.
+
+- plant + sensors real-time factor, 3 and 6 joints, at 1 kHz with the default substeps
+- observer (12) + each controller: cost per cycle, and its ratio to the Pinocchio calls it cannot avoid
+- decode throughput against the 1 Mbit/s worst-case frame rate (about 7,400 frames/s)
+- gateway receive-to-send latency on the in-process bus, and a bare python-can echo loop, same run
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pinocchio as pin
+
+from drivers.busload import classical_frame_bits_worst
+from drivers.frames import FrameDatabase, MotorPosition
+from drivers.robot_description import accelerometer_jacobians, load_robot_description
+from gateway.control import ControlInput
+from gateway.estimation import EstimationControl, MoveSpec
+from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.sensors import SensorModel
+
+ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
+
+
+def bench_plant(joints: int, cycles: int, substeps: int) -> float:
+    desc = load_robot_description(ROBOT, joints)
+    plant = ElasticJointPlant(desc, substeps=substeps)
+    sensors = SensorModel(desc, seed=0)
+    tau = np.zeros(joints)
+    t0 = time.perf_counter()
+    for k in range(cycles):
+        s = plant.state
+        tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        plant.step_cycle(tau)
+    dt = time.perf_counter() - t0
+    return cycles * 1e-3 / dt
+
+
+def bench_gateway_math(cycles: int) -> None:
+    desc = load_robot_description(ROBOT)
+    sensors = SensorModel(desc, seed=0)
+    plant = ElasticJointPlant(desc)
+    s = plant.state
+    _, r = sensors.sample(0, 0.0, s.q, s.theta, s.dq, s.dtheta, plant.ddq, np.zeros(3), np.zeros(3))
+    data = desc.model.createData()
+    t0 = time.perf_counter()
+    for _ in range(cycles):  # what (12) cannot avoid: T_A, W_A (kinematics + frame Jacobian), gravity
+        accelerometer_jacobians(desc.model, data, desc.accel_frame_id, s.q, s.dq)
+        pin.computeGeneralizedGravity(desc.model, data, s.q)
+    pin_us = (time.perf_counter() - t0) / cycles * 1e6
+    print(f"pinocchio floor (T_A, W_A, g): {pin_us:.1f} us/cycle")
+    for kind in ("full_state", "motor_pd", "albu_schaeffer"):
+        ec = EstimationControl(desc, 1e-3, kind, move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0))
+        ec.step(0, r.theta, r.tau_j, r.acc)
+        t0 = time.perf_counter()
+        for k in range(1, cycles + 1):
+            ec.step(k, r.theta, r.tau_j, r.acc)
+        us = (time.perf_counter() - t0) / cycles * 1e6
+        print(f"observer (12) + {kind:<15}: {us:6.1f} us/cycle, {us / pin_us:4.1f}x the Pinocchio floor")
+
+
+def bench_decode(n: int) -> None:
+    db = FrameDatabase()
+    cid, data = db.encode(MotorPosition(3, (0.1, 0.2, 0.3)))
+    t0 = time.perf_counter()
+    for _ in range(n):
+        db.decode(cid, data)
+    rate = n / (time.perf_counter() - t0)
+    limit = 1e6 / classical_frame_bits_worst(8)
+    print(f"decode: {rate:,.0f} frames/s = {rate / limit:.1f}x the 1 Mbit/s worst-case limit ({limit:,.0f} frames/s)")
+
+
+def bench_echo(seconds: float) -> np.ndarray:
+    """A bare python-can echo on the in-process bus: the floor for receive-to-send latency."""
+    a = can.Bus(interface="virtual", channel="bench-echo")
+    b = can.Bus(interface="virtual", channel="bench-echo")
+    stop = threading.Event()
+
+    def echo() -> None:
+        while not stop.is_set():
+            m = b.recv(0.01)
+            if m is not None:
+                b.send(can.Message(arbitration_id=0x90, data=m.data, is_extended_id=False))
+
+    t = threading.Thread(target=echo, daemon=True)
+    t.start()
+    lat = []
+    t_end = time.perf_counter() + seconds
+    next_t = time.perf_counter()
+    while time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        a.send(can.Message(arbitration_id=0x80, data=b"\x00" * 4, is_extended_id=False))
+        m = a.recv(0.1)
+        if m is not None:
+            lat.append((time.perf_counter() - t0) * 1e6)
+        next_t += 1e-3
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+    stop.set()
+    t.join()
+    a.shutdown()
+    b.shutdown()
+    return np.asarray(lat)
+
+
+def bench_latency(seconds: float) -> None:
+    from dataclasses import replace
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from virtual_robot.config import load_robot_config
+
+    cfg = Path(__file__).resolve().parents[2] / "configs"
+    rc = load_robot_config(cfg / "robot.yaml")
+    gc = load_gateway_config(cfg / "gateway.yaml")
+    run = run_in_process(rc, gc, int(seconds * 1000), None, lockstep=False, channel="bench-rt")
+    s = run.gateway.stats.summary()
+    echo = bench_echo(min(seconds, 10.0))
+    print(f"gateway real time {seconds:g} s at 1 kHz: latency p50 {s['latency_us_p50']:.0f} us, p99 "
+          f"{s['latency_us_p99']:.0f} us, max {s['latency_us_max']:.0f} us; compute p50 {s['compute_us_p50']:.0f} us; "
+          f"gateway overruns {s['overruns']}, robot overruns {run.robot.stats.overruns}, "
+          f"missed commands {run.robot.stats.commands_missed}")
+    p99 = float(np.percentile(echo, 99))
+    print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {p99:.0f} us; gateway p99 / (2 x echo p99 + 100 us) = "
+          f"{s['latency_us_p99'] / (2 * p99 + 100):.2f}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--seconds", type=float, default=10.0)
+    a = p.parse_args()
+    n = 2000
+    for joints, sub in ((3, 2), (6, 8)):
+        print(f"plant + sensors, {joints} joints, {sub} substeps: {bench_plant(joints, n, sub):.1f}x real time")
+    bench_gateway_math(2000)
+    bench_decode(100_000)
+    bench_latency(a.seconds)
+
+
+if __name__ == "__main__":
+    main()
