@@ -31,6 +31,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
 
 
+def faults_key(prefix: str, robot: str) -> str:
+    """Run-time fault injection: JSON like the config's faults, with start/end relative to now;
+    ``{"kind": "clear"}`` removes all faults."""
+    return f"{prefix}/{robot}/faults"
+
+
+def _inject(sample, injector: FaultInjector, node: RobotNode) -> None:
+    import json
+
+    from virtual_robot.faults import fault_from_mapping
+
+    try:
+        m = json.loads(sample.payload.to_bytes())
+        if m.get("kind") == "clear":
+            injector.clear()
+            return
+        start = node.cycle + int(m.get("start", 0))
+        end = None if m.get("end") is None else node.cycle + int(m["end"])
+        injector.inject(fault_from_mapping({**m, "start": start, "end": end}, "zenoh fault"))
+    except (ValueError, KeyError) as exc:
+        print(f"robot: ignored fault request: {exc}", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = load_robot_config(args.config)
     bus_settings = cfg.bus.with_overrides(interface=args.interface, channel=args.channel)
@@ -51,7 +74,11 @@ def run(args: argparse.Namespace) -> int:
             session = open_session(cfg.zenoh)
             publisher = NonBlockingPublisher(session, cfg.zenoh.queue_size)
             sink = TruthPublisher(publisher, cfg.zenoh.prefix, cfg.description.name)
-        node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, FaultInjector(list(cfg.faults)), sink)
+        injector = FaultInjector(list(cfg.faults))
+        node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, injector, sink)
+        if session is not None:
+            session.declare_subscriber(faults_key(cfg.zenoh.prefix, cfg.description.name),
+                                       lambda sample: _inject(sample, injector, node))
         print(f"robot {cfg.description.name}: {cfg.description.n} elastic joints on {bus_settings.interface}:"
               f"{bus_settings.channel} ({bus_settings.layout}), {'lock-step' if node_cfg.lockstep else 'real time'} "
               f"at {node_cfg.cycle_hz:g} Hz", flush=True)

@@ -3,6 +3,7 @@
 Key: ``<prefix>/<robot>/truth``; payload: JSON ``{cycle, t_s, theta, q, dtheta, dq, ddq, tau_j, tau_m,
 acc_true}`` (SI: rad, rad/s, rad/s^2, N m, m/s^2; arrays in joint order; ``acc_true`` the noiseless
 specific force in the sensor frame). Published through a non-blocking queue: the cycle never waits.
+Faults are injected at run time on ``<prefix>/<robot>/faults`` (see ``virtual_robot.cli.faults_key``).
 """
 
 from __future__ import annotations
