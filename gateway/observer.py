@@ -155,6 +155,8 @@ class AccelerationObserver:
 
     def ddq_from_accelerometer(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, float, bool]:
         """(11): q'' = T_A^+(q) (y2' - W_A(q, q')); damped least squares near a singularity."""
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)) and np.all(np.isfinite(acc))):
+            return np.zeros(self.n), 0.0, True  # a diverged estimate: flagged, the gateway faults on it
         T, W = accelerometer_jacobians(self.model, self.data, self.frame_id, q, dq)
         U, s, Vt = np.linalg.svd(T, full_matrices=False)
         smin = float(s[-1])

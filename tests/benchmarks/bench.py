@@ -58,10 +58,11 @@ def bench_gateway_math(cycles: int) -> None:
     print(f"pinocchio floor (T_A, W_A, g): {pin_us:.1f} us/cycle")
     for kind in ("full_state", "motor_pd", "albu_schaeffer"):
         ec = EstimationControl(desc, 1e-3, kind, move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0))
-        ec.step(0, r.theta, r.tau_j, r.acc)
+        zero = np.zeros(3)  # the robot is held: constant measurements, no applied torque
+        ec.step(0, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
         t0 = time.perf_counter()
         for k in range(1, cycles + 1):
-            ec.step(k, r.theta, r.tau_j, r.acc)
+            ec.step(k, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
         us = (time.perf_counter() - t0) / cycles * 1e6
         print(f"observer (12) + {kind:<15}: {us:6.1f} us/cycle, {us / pin_us:4.1f}x the Pinocchio floor")
 
