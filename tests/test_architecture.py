@@ -25,4 +25,5 @@ def test_dependency_direction() -> None:
                  "drivers": {"gateway", "virtual_robot", "elastic_hil"}}
     bad = [(f, m) for pkg, banned in forbidden.items() for f, m in _imports(pkg) if m in banned]
     assert bad == []
-    assert any(m == "drivers" for _, m in _imports("virtual_robot") | _imports("gateway")) or True
+    assert any(m == "drivers" for _, m in _imports("virtual_robot"))
+    assert any(m == "drivers" for _, m in _imports("gateway"))
