@@ -19,7 +19,8 @@ TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer",
                  "zenoh", "log"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction"})
 OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
-CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains"})
+CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
+                        "gain_scheduling"})
 MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
 SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_cycles", "auto_arm",
                     "external_timeout_cycles", "sample_timeout_s"})
@@ -55,6 +56,7 @@ class GatewayConfig:
     zenoh: ZenohSettings
     mcap_path: Path | None = None
     flush_s: float = 0.5
+    gain_scheduling: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -112,7 +114,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
-        Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True))
+        Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
+        bool(cb.get("gain_scheduling", False)))
 
 
 def load_gateway_config(path: str | Path) -> GatewayConfig:

@@ -134,6 +134,16 @@ def albu_gains_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s
     return best[1], best[2], best[3], best[4]
 
 
+def stiffness_controller_kp(K: float, kT: float, link_stiffness_nm_per_rad: float) -> float:
+    """k_P of (14) for a stiffness controller: the link then yields to an external torque with the
+    stiffness k k_P / (k_P + k_T + k) (the series of joint and controller springs, cf. (27), (40)),
+    so k_P = k_s (k_T + k) / (k - k_s). Position control is the limit k_s -> k; torque control is
+    k_P = 0 (outside the regulation proof, which needs k_P > 0)."""
+    if not 0 < link_stiffness_nm_per_rad < K:
+        raise UnsafeGainError(f"a link stiffness of {link_stiffness_nm_per_rad:g} N m/rad needs 0 < k_s < k = {K:g}")
+    return link_stiffness_nm_per_rad * (kT + K) / (K - link_stiffness_nm_per_rad)
+
+
 # ---- stability conditions of Albu-Schaeffer and Hirzinger -----------------------------------
 
 def gravity_stiffness_bound(model: pin.Model, lower: np.ndarray, upper: np.ndarray, samples: int = 2000,
@@ -240,6 +250,32 @@ class FullStateController:
         return np.sum(self.k_rows * e, axis=1) + c.tau_d
 
 
+@dataclass(frozen=True)
+class GainSchedule:
+    """Gains of (14) designed on a grid of link inertias m_ii (Albu-Schaeffer and Hirzinger, Fig. 7):
+    per joint, (k_P, k_D, k_T, k_S) for each grid inertia, every point checked against (24), (27), (36);
+    ``at(m)`` interpolates linearly in m (between two passive designs)."""
+
+    m_grid: np.ndarray  # (n, G)
+    gains: np.ndarray  # (n, G, 4)
+
+    def at(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        out = np.empty((len(m), 4))
+        for i in range(len(m)):
+            for j in range(4):
+                out[i, j] = np.interp(m[i], self.m_grid[i], self.gains[i, :, j])
+        return out[:, 0], out[:, 1], out[:, 2], out[:, 3]
+
+
+def design_gain_schedule(B: np.ndarray, K: np.ndarray, D: np.ndarray, m_min: np.ndarray, m_max: np.ndarray,
+                         omega_rad_s: float, alpha: float, points: int = 5) -> GainSchedule:
+    n = len(B)
+    grid = np.vstack([np.geomspace(max(m_min[i], 1e-3), m_max[i], points) for i in range(n)])
+    gains = np.array([[albu_gains_for_bandwidth(B[i], K[i], D[i], m, omega_rad_s, alpha) for m in grid[i]]
+                      for i in range(n)])
+    return GainSchedule(grid, gains)
+
+
 @dataclass
 class AlbuSchaefferController:
     """(6)/(14) with gravity term (K + K_T) K^-1 g(q2d); torque from the sensor or from the observer."""
@@ -252,6 +288,8 @@ class AlbuSchaefferController:
     kS: np.ndarray
     torque_source: str = "observer"  # "sensor": tau from the joint-torque sensor, tau' from the observer
     name: str = "albu_schaeffer"
+    schedule: GainSchedule | None = None  # gain scheduling with m_ii(q) (their Fig. 7), re-read every 10 cycles
+    _calls: int = field(init=False, default=0, repr=False)
     _data: pin.Data = field(init=False, repr=False)
     _q2d: np.ndarray | None = field(init=False, default=None, repr=False)
     _g_d: np.ndarray | None = field(init=False, default=None, repr=False)
@@ -270,6 +308,10 @@ class AlbuSchaefferController:
         n = len(self.K)
         q1d, g_d = self.reference(c.q_d)
         q1, q2, dq1, dq2 = c.xi[:n], c.xi[n:2 * n], c.xi[2 * n:3 * n], c.xi[3 * n:]
+        if self.schedule is not None and self._calls % 10 == 0:
+            M = pin.crba(self.model, self._data, q2)
+            self.kP, self.kD, self.kT, self.kS = self.schedule.at(np.diag(M).copy())
+        self._calls += 1
         tau = c.tau_j_meas if self.torque_source == "sensor" else self.K * (q1 - q2)
         dtau = self.K * (dq1 - dq2)
         return (self.kP * (q1d - q1) - self.kD * dq1 - self.kT / self.K * tau - self.kS / self.K * dtau

@@ -15,8 +15,8 @@ import numpy as np
 from drivers.robot_description import RobotDescription, mass_matrix
 from gateway.control import (
     AlbuSchaefferController, ControlInput, FullStateController, MotorPD, albu_gains_for_bandwidth,
-    check_albu_schaeffer_gains, friction_compensation, full_state_gains, gravity_stiffness_bound,
-    motor_pd_for_bandwidth,
+    check_albu_schaeffer_gains, design_gain_schedule, friction_compensation, full_state_gains,
+    gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
 from gateway.trajectory import ReferenceTable, elastic_inverse_dynamics, rest_to_rest, rigid_reference
@@ -57,8 +57,17 @@ def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: Mov
     return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s)
 
 
+def inertia_range(nominal: RobotDescription, samples: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """min and max of each m_ii(q) over the joint limits (sampled)."""
+    rng = np.random.default_rng(seed)
+    data = nominal.model.createData()
+    diag = np.array([np.diag(mass_matrix(nominal.model, data, q))
+                     for q in rng.uniform(nominal.q_lower_rad, nominal.q_upper_rad, size=(samples, nominal.n))])
+    return diag.min(axis=0), diag.max(axis=0)
+
+
 def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, bandwidth_rad_s: float,
-                     torque_source: str = "observer", gains: dict | None = None):
+                     torque_source: str = "observer", gains: dict | None = None, gain_scheduling: bool = False):
     """Controller of ``kind`` designed on the nominal model linearized at q_start (m_ii(q_start))."""
     if kind not in CONTROLLERS:
         raise ValueError(f"controller kind {kind!r}: expected one of {CONTROLLERS}")
@@ -80,7 +89,11 @@ def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, 
             g = [albu_gains_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s, alpha) for i in range(n)]
             kP, kD, kT, kS = (np.array([x[j] for x in g]) for j in range(4))
         check_albu_schaeffer_gains(K, D, kP, kD, kT, kS, alpha)
-        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source)
+        schedule = None
+        if gain_scheduling:
+            lo, hi = inertia_range(nominal)
+            schedule = design_gain_schedule(B, K, D, lo, hi, bandwidth_rad_s, alpha)
+        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source, schedule=schedule)
     return None
 
 
@@ -91,7 +104,7 @@ class EstimationControl:
                  bandwidth_rad_s: float = 30.0, observer_omega_rad_s: float = 250.0,
                  friction_comp: bool = True, torque_source: str = "observer", move: MoveSpec | None = None,
                  gains: dict | None = None, sigma_min_threshold: float = 0.05,
-                 feedforward: str | None = None) -> None:
+                 feedforward: str | None = None, gain_scheduling: bool = False) -> None:
         from gateway.observer import default_observer_eigenvalues
 
         self.nominal = nominal
@@ -104,6 +117,7 @@ class EstimationControl:
         self.torque_source = torque_source
         self.gains = gains
         self.friction_comp = friction_comp
+        self.gain_scheduling = gain_scheduling
         self.move = move or MoveSpec(amplitude_rad=0.0)
         # the motor-only PD knows no elasticity beyond static deflection (an industrial controller);
         # full-state control (13) gets De Luca's elastic INVDYN
@@ -114,6 +128,7 @@ class EstimationControl:
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
+        self._tau_f_prev = np.zeros(nominal.n)
 
     def start(self, k: int, theta: np.ndarray) -> None:
         """Initialize at rest (xi from theta and gravity), design the controller, plan the move."""
@@ -122,7 +137,8 @@ class EstimationControl:
         self.observer.reset(xi0)
         q0 = xi0[n:2 * n]
         self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward == "elastic")
-        self.controller = build_controller(self.kind, self.nominal, q0, self.bandwidth, self.torque_source, self.gains)
+        self.controller = build_controller(self.kind, self.nominal, q0, self.bandwidth, self.torque_source, self.gains,
+                                           self.gain_scheduling)
         self.k0 = k
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
@@ -131,7 +147,8 @@ class EstimationControl:
         if self.k0 is None:
             self.start(k, theta)
         n = self.nominal.n
-        u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._friction(self.observer.xi)
+        # what performed work on theta last cycle: the applied torque minus the friction compensation in it
+        u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._tau_f_prev
         est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
         x_d, tau_d = self.reference.at(k - self.k0)
         q_d = x_d[n:2 * n]
@@ -140,6 +157,7 @@ class EstimationControl:
         else:
             tau = self.controller(ControlInput(est.xi, theta, tau_j, x_d, tau_d, q_d))
         tau_f = self._friction(est.xi)
+        self._tau_f_prev = tau_f
         cmd = tau + tau_f
         self._u_obs_prev = tau  # what performs work on theta, per model (1)
         return CycleResult(cmd, est, x_d, q_d)

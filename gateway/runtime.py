@@ -90,7 +90,8 @@ class Gateway:
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
-                                      config.move, config.gains, config.sigma_min_threshold, config.feedforward)
+                                      config.move, config.gains, config.sigma_min_threshold, config.feedforward,
+                                      config.gain_scheduling)
         self.state = State.INACTIVE
         self.fault_reason = ""
         self.stats = Stats()

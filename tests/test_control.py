@@ -159,3 +159,40 @@ def test_implementable_observer_errors_on_the_joint1_moves(kr15, amplitude_deg: 
           f"torsion {rms(torsion_err):.2e} rad ({rms(torsion_err) / peak_torsion_change:.2%} of its swing)")
     assert rms(e[:, 9]) <= 0.02 * peak_dq
     assert rms(torsion_err) <= 0.05 * peak_torsion_change
+
+
+def test_gain_schedule_keeps_bandwidth_and_passivity_over_the_inertia_range(lwr) -> None:
+    """Fig. 7: as m_ii varies 10.277 .. 0.1 kg m^2, the scheduled gains keep the bandwidth and (36)."""
+    from gateway.control import design_gain_schedule
+    B, K, D = lwr.B, lwr.K, lwr.D
+    alpha = 105.1 * 1.05
+    sched = design_gain_schedule(B, K, D, np.array([0.1]), np.array([10.277]), 15.0, alpha, points=4)
+    for m in (0.1, 10.277):  # the grid ends: exact designs
+        kP, kD, kT, kS = sched.at(np.array([m]))
+        check_albu_schaeffer_gains(K, D, kP, kD, kT, kS, alpha)
+        p = closed_loop_poles(B[0], K[0], D[0], m, albu_state_gain(K[0], kP[0], kD[0], kT[0], kS[0]))
+        assert bandwidth(p) == pytest.approx(15.0, rel=1e-3) and np.max(p.real) < 0
+    # fixed gains designed for the heavy link, used on the light one: still stable (their finding),
+    # but the scheduled gains at the light inertia are different (that is the point of scheduling)
+    fixed = sched.at(np.array([10.277]))
+    light = sched.at(np.array([0.1]))
+    assert not np.allclose(np.concatenate(fixed), np.concatenate(light))
+    p_fixed_light = closed_loop_poles(B[0], K[0], D[0], 0.1, albu_state_gain(K[0], *(g[0] for g in fixed)))
+    assert np.max(p_fixed_light.real) < 0
+
+
+def test_stiffness_parameterization_gives_the_requested_link_stiffness() -> None:
+    """(14) as a stiffness controller: a static link torque f deflects the link by f / k_s."""
+    from gateway.control import stiffness_controller_kp, joint_state_space
+    B, K, D, m = 4.44, 1.4e4, 0.1075, 10.277
+    kT, kD = 2e4, 800.0
+    kS = kT * D / K
+    for ks in (500.0, 3000.0):
+        kP = stiffness_controller_kp(K, kT, ks)
+        A, b = joint_state_space(B, K, D, m)
+        Acl = A - b @ albu_state_gain(K, kP, kD, kT, kS).reshape(1, 4)
+        f = np.array([0.0, 0.0, 0.0, 1.0 / m])  # unit external torque on the link
+        x_ss = np.linalg.solve(Acl, -f)
+        assert x_ss[1] == pytest.approx(1.0 / ks, rel=1e-9)
+    with pytest.raises(UnsafeGainError):
+        stiffness_controller_kp(K, kT, 2 * K)
