@@ -165,3 +165,81 @@ def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
     n = len(topics["/estimate"])
     assert 100 < n < 60_000
     assert json.loads((out / "summary.json").read_text())["gateway"]["cycles"] >= n - 1
+
+
+def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
+    from drivers.frames import RobotMode
+
+    rc, gc = _configs()
+    seen = {}
+
+    def operator(k, robot, gateway, stop) -> None:
+        if k == 300:
+            gateway.request("estop")
+        if k == 330:
+            seen["after_estop"] = (gateway.state, robot.mode, robot.plant.tau_m_applied.copy())
+            gateway.request("arm")
+        if k == 360:
+            seen["after_arm"] = (gateway.state, robot.mode)
+            gateway.request("disarm")
+        if k == 390:
+            seen["after_disarm"] = gateway.state
+
+    run = run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
+    state, mode, tau = seen["after_estop"]
+    assert state is State.FAULT and mode is RobotMode.ESTOP and np.all(tau == 0.0)
+    assert seen["after_arm"] == (State.ACTIVE, RobotMode.RUNNING)
+    assert seen["after_disarm"] is State.INACTIVE
+    kinds = [e["kind"] for e in _read(tmp_path / "e.mcap")["/events"]]
+    assert kinds[:2] == ["activated", "fault"] and "estop" in kinds and "disarm" in kinds
+
+
+def test_external_controller_torques_are_forwarded_under_the_limits(tmp_path) -> None:
+    rc, gc = _configs()
+    gc = replace(gc, controller="external")
+    big = [5000.0, -300.0, 100.0]
+
+    def external(k, robot, gateway, stop) -> None:
+        if k >= 50 and k % 5 == 0:
+            gateway.request("torque", {"tau_m": big})
+
+    run = run_in_process(rc, gc, 150, tmp_path / "x.mcap", channel=f"rt-{next(_ch)}", robot_hook=external)
+    cmds = {m["cycle"]: m for m in _read(tmp_path / "x.mcap")["/command"]}
+    last = cmds[149]["tau_m"]
+    assert last[0] == pytest.approx(gc.safety.torque_limit_nm[0])  # clipped to the torque limit
+    assert last[1:] == pytest.approx(big[1:])
+    steps = np.diff([cmds[k]["tau_m"][0] for k in range(40, 150)])
+    assert np.max(np.abs(steps)) <= gc.safety.torque_rate_limit_nm_per_cycle + 1e-9  # and the rate limit
+    assert run.gateway.state is State.ACTIVE
+
+
+def test_external_controller_that_goes_silent_faults_the_gateway(tmp_path) -> None:
+    rc, gc = _configs()
+    gc = replace(gc, controller="external")
+
+    def external(k, robot, gateway, stop) -> None:
+        if 20 <= k < 60:
+            gateway.request("torque", {"tau_m": [0.0, -900.0, -300.0]})
+
+    run = run_in_process(rc, gc, 120, None, channel=f"rt-{next(_ch)}", robot_hook=external)
+    assert run.gateway.state is State.FAULT and "external" in run.gateway.fault_reason
+
+
+def test_replay_from_a_candump_log(tmp_path, closed_loop) -> None:
+    """Frames from a candump log (python-can's own writer and reader) replay through the same code."""
+    import can
+    _, path, topics, gc = closed_loop
+    log = tmp_path / "run.log"
+    frames = topics["/can/rx"][:4000]
+    cut = max(i for i, m in enumerate(frames) if m["id"] == 0x080)  # end at a cycle boundary
+    with can.Logger(str(log)) as writer:
+        t = 1000.0
+        for m in frames[:cut]:
+            t += 0.00025
+            writer.on_message_received(can.Message(timestamp=t, arbitration_id=m["id"], data=bytes.fromhex(m["data"]),
+                                                   is_extended_id=m["extended"], is_fd=m["fd"], channel="vcan0"))
+    res = replay(log, replace(gc, safety=replace(gc.safety, sample_timeout_s=0.05)))
+    recorded = {m["cycle"]: m for m in topics["/estimate"]}
+    assert len(res.replayed) >= 950
+    same = sum(1 for r in res.replayed if json.dumps(r, sort_keys=True) == json.dumps(recorded[r["cycle"]], sort_keys=True))
+    assert same == len(res.replayed)
