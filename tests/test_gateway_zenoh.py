@@ -86,3 +86,50 @@ def test_slow_subscriber_leaves_cycle_timing_unchanged(tmp_path) -> None:
           f"p99 {f['compute_us_p99']:.0f} vs {s['compute_us_p99']:.0f} us; slow client got {res['received']}")
     assert s["compute_us_p50"] < 1.5 * f["compute_us_p50"] + 50
     assert slow.gateway.stats.cycles == 3000
+
+
+OPERATOR = textwrap.dedent("""
+    import json, sys, time, zenoh
+    from drivers.zenoh_session import ZenohSettings, open_session
+    port = int(sys.argv[1])
+    s = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    time.sleep(1.5)
+    status = None
+    for _ in range(20):  # the queryable may need a moment to be known
+        replies = list(s.get("elastic-hil/kr15_2/gateway/status", timeout=2.0))
+        ok = [r.ok for r in replies if r.ok is not None]
+        if ok:
+            status = json.loads(ok[0].payload.to_bytes())
+            break
+        time.sleep(0.1)
+    s.put("elastic-hil/kr15_2/gateway/cmd/mode", json.dumps({"mode": "estop"}))
+    time.sleep(1.0)
+    print(json.dumps({"status": status}), flush=True)
+    s.close()
+""")
+
+
+def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
+    from gateway.runtime import State
+    port = _free_port()
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=0.1))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    gc = replace(gc, zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))
+    proc = subprocess.Popen([sys.executable, "-c", OPERATOR, str(port)], cwd=CONFIGS.parent,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def pace(k, robot, gateway, stop) -> None:
+        if k == 0:
+            time.sleep(0.5)
+
+    try:
+        run = run_in_process(rc, gc, 2500, None, channel=f"zenoh-{port}", zenoh=True, robot_hook=pace)
+    finally:
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-2000:]
+    status = json.loads(out.strip().splitlines()[-1])["status"]
+    assert status is not None and status["robot"] == "kr15_2" and status["controller"] == "full_state"
+    assert run.gateway.state is State.FAULT and "E-stop" in run.gateway.fault_reason
+    from drivers.frames import RobotMode
+    assert run.robot.mode is RobotMode.ESTOP
