@@ -83,36 +83,31 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """Both sides in one process on python-can's virtual bus, lock-step; MCAP and a summary in --out."""
+    """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c."""
     import json
-
-    from elastic_hil.app import run_in_process
-    from gateway.config import load_gateway_config
-    from virtual_robot.config import load_robot_config
-
-    rc = load_robot_config(args.robot_config)
-    gc = load_gateway_config(args.gateway_config)
-    args.out.mkdir(parents=True, exist_ok=True)
-    cycles = int(round(args.seconds * gc.bus.cycle_hz))
-
-    def progress(k: int, total: int) -> None:
-        if k % max(total // 20, 1) == 0 or k == total:
-            bar = "#" * (20 * k // total)
-            print(f"\r[{bar:<20}] {k}/{total} cycles", end="", flush=True, file=sys.stderr)
-
     import signal
+
+    from elastic_hil.runs import run_scenario
+    from elastic_hil.scenario import load_scenario
 
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
-    r = run_in_process(rc, gc, cycles, args.out / "run.mcap", lockstep=True, progress=progress,
-                       should_stop=lambda: stop["flag"])
-    print(file=sys.stderr)
-    summary = {"robot": r.robot.stats.__dict__, "gateway": r.gateway.stats.summary(), "state": r.gateway.state.value,
-               "fault": r.gateway.fault_reason, "frame_errors": r.gateway.assembler.errors.__dict__,
-               "mcap_messages": r.mcap.count if r.mcap else {}}
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps(summary, indent=2))
+    sc = load_scenario(args.scenario)
+    if args.seconds is not None:
+        from dataclasses import replace
+        sc = replace(sc, run_s=args.seconds)
+    result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"])
+    print(json.dumps(result["metrics"], indent=2))
+    print(f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from elastic_hil.runs import run_demo
+
+    run_demo(args.out)
+    print(f"wrote {args.out / 'report.md'}")
     return 0
 
 
@@ -148,12 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
     gw = sub.add_parser("gateway", help="run the gateway on a bus")
     gateway_args(gw)
     gw.set_defaults(func=cmd_gateway)
-    rn = sub.add_parser("run", help="robot and gateway in one process (virtual bus, lock-step); MCAP in --out")
-    rn.add_argument("--robot-config", type=Path, default=CONFIGS / "robot.yaml")
-    rn.add_argument("--gateway-config", type=Path, default=CONFIGS / "gateway.yaml")
-    rn.add_argument("--seconds", type=float, default=2.0)
+    rn = sub.add_parser("run", help="one scenario end to end: MCAP, report.md, PNG in --out")
+    rn.add_argument("--scenario", default="control_long_fullstate", help="a scenario file or a standard name")
     rn.add_argument("--out", type=Path, default=Path("out"))
+    rn.add_argument("--seconds", type=float, default=None, help="override the scenario's run length")
+    rn.add_argument("-i", "--interface", help="run robot and gateway as two processes on this python-can interface")
+    rn.add_argument("-c", "--channel", help="python-can channel for -i")
     rn.set_defaults(func=cmd_run)
+    dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
+    dm.add_argument("--out", type=Path, default=Path("out/demo"))
+    dm.set_defaults(func=cmd_demo)
     rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
     rp.add_argument("log", type=Path)
     rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")

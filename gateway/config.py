@@ -82,8 +82,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     if ts not in ("observer", "sensor"):
         raise ConfigError(f"{cw}.torque_source: expected 'observer' or 'sensor', got {ts!r}")
     ff = cb.get("feedforward")
-    if ff not in (None, "rigid", "elastic"):
-        raise ConfigError(f"{cw}.feedforward: expected 'rigid' or 'elastic', got {ff!r}")
+    if ff not in (None, "rigid", "elastic", "gravity"):
+        raise ConfigError(f"{cw}.feedforward: expected 'elastic', 'rigid' or 'gravity', got {ff!r}")
     gains = cb.get("gains")
     if gains is not None:
         check_keys(gains, {"kP", "kD", "kT", "kS"}, f"{cw}.gains", required={"kP", "kD", "kT", "kS"})

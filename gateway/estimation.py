@@ -19,7 +19,9 @@ from gateway.control import (
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
-from gateway.trajectory import ReferenceTable, elastic_inverse_dynamics, rest_to_rest, rigid_reference
+from gateway.trajectory import (
+    ReferenceTable, elastic_inverse_dynamics, gravity_reference, rest_to_rest, rigid_reference,
+)
 
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 
@@ -43,17 +45,23 @@ class CycleResult:
     q_d: np.ndarray
 
 
+FEEDFORWARDS = ("elastic", "rigid", "gravity")
+
+
 def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
-                       elastic: bool = True) -> ReferenceTable:
-    """The move's reference: elastic INVDYN (for (13)) or the rigid-model one (what a motor PD uses)."""
+                       feedforward: str = "elastic") -> ReferenceTable:
+    """The move's reference: elastic INVDYN (for (13)), the rigid-model one (an industrial motor PD),
+    or gravity only (Tomei's PD / a regulator following the set point)."""
     n = nominal.n
     t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
     q_end = q_start.copy()
     if 1 <= move.joint <= n:
         q_end[move.joint - 1] += move.amplitude_rad
     derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
-    if not elastic:
+    if feedforward == "rigid":
         return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s)
+    if feedforward == "gravity":
+        return gravity_reference(nominal.model, nominal.K, derivs, period_s)
     return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s)
 
 
@@ -122,8 +130,8 @@ class EstimationControl:
         # the motor-only PD knows no elasticity beyond static deflection (an industrial controller);
         # full-state control (13) gets De Luca's elastic INVDYN
         self.feedforward = feedforward or ("rigid" if controller_kind == "motor_pd" else "elastic")
-        if self.feedforward not in ("rigid", "elastic"):
-            raise ValueError(f"feedforward {self.feedforward!r}: expected 'rigid' or 'elastic'")
+        if self.feedforward not in FEEDFORWARDS:
+            raise ValueError(f"feedforward {self.feedforward!r}: expected one of {FEEDFORWARDS}")
         self.controller = None
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
@@ -136,7 +144,7 @@ class EstimationControl:
         xi0 = initial_state_from_rest(theta, self.nominal.K, self.nominal.model)
         self.observer.reset(xi0)
         q0 = xi0[n:2 * n]
-        self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward == "elastic")
+        self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward)
         self.controller = build_controller(self.kind, self.nominal, q0, self.bandwidth, self.torque_source, self.gains,
                                            self.gain_scheduling)
         self.k0 = k

@@ -277,7 +277,7 @@ class Gateway:
         q_start = x_d[self.n:2 * self.n].copy()
         move = MoveSpec(int(p.get("joint", 1)), float(np.deg2rad(p.get("amplitude_deg", 0.0))),
                         float(p.get("duration_s", 1.0)), 0.0, total_s=float(p.get("duration_s", 1.0)) + 0.05)
-        core.reference = reference_for_move(core.nominal, q_start, move, core.period_s, core.feedforward == "elastic")
+        core.reference = reference_for_move(core.nominal, q_start, move, core.period_s, core.feedforward)
         core.k0 = k
 
     # ---- bus out -----------------------------------------------------------------------------

@@ -126,3 +126,14 @@ def rigid_reference(model: pin.Model, B: np.ndarray, K: np.ndarray, derivs: list
         theta[i] = q[i] + pin.computeGeneralizedGravity(model, data, q[i]) / K
     x_d = np.hstack([theta, q, dq, dq])
     return ReferenceTable(period_s, x_d, tau_d, tau_d - B * ddq, q)
+
+
+def gravity_reference(model: pin.Model, K: np.ndarray, derivs: list[np.ndarray], period_s: float) -> ReferenceTable:
+    """Tomei's PD with gravity compensation (a regulator following the set point q_d(t)):
+    theta_d = q_d + K^-1 g(q_d) (Albu-Schaeffer (17)), no velocity reference, tau_d = g(q_d)."""
+    q = derivs[0]
+    data = model.createData()
+    N, n = q.shape
+    g = np.array([pin.computeGeneralizedGravity(model, data, q[i]) for i in range(N)])
+    z = np.zeros((N, n))
+    return ReferenceTable(period_s, np.hstack([q + g / K, q, z, z]), g, g, q)

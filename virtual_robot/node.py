@@ -32,6 +32,7 @@ from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import Readings, SensorModel, Truth
 
 COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
+FIRST_COMMAND_TIMEOUT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -199,7 +200,10 @@ class RobotNode:
         torque is reused and the cycle counts as missed.
         """
         if self.config.lockstep:
-            deadline = time.monotonic() + self.config.lockstep_timeout_s
+            # cycle 0 waits for the gateway's start-up (controller design, INVDYN table): lock-step
+            # must not depend on how fast that is, or two runs with the same seed would differ
+            wait = max(self.config.lockstep_timeout_s, FIRST_COMMAND_TIMEOUT_S) if k == 0 else self.config.lockstep_timeout_s
+            deadline = time.monotonic() + wait
         else:
             if self._next_deadline is None:
                 self._next_deadline = time.monotonic()

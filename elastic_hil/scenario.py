@@ -1,0 +1,119 @@
+"""Scenario files (``configs/scenarios/*.yaml``): one HIL run, validated on load.
+
+Schema (all keys but ``name`` optional; paths relative to the scenario file):
+  name: str                       identifier, also the file stem by convention
+  title: str                      what the run shows
+  kind: observer | control        which figures the report draws
+  robot_config: path              the virtual robot's node config   (default ../robot.yaml)
+  gateway_config: path            the gateway's config              (default ../gateway.yaml)
+  robot: {...}                    deep-merged into the robot config (e.g. robot: robots/lwr_axis2.yaml)
+  gateway: {...}                  deep-merged into the gateway config
+  controller: str                 gateway controller.kind
+  bandwidth_rad_s: float          gateway controller.bandwidth_rad_s
+  feedforward: elastic | rigid | gravity
+  trajectory: {joint, amplitude_deg, duration_s, start_s}
+  noise: bool                     sensor noise on the robot
+  seed: int                       the robot's noise seed
+  faults: [ ... ]                 robot faults (virtual_robot.faults)
+  run_s: float                    run length
+  clock: lockstep | realtime
+  bus: {...}                      merged into both bus blocks (interface, channel, ...)
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from gateway.config import GatewayConfig, gateway_config_from_mapping
+from virtual_robot.config import RobotConfig, robot_config_from_mapping
+
+KEYS = frozenset({"name", "title", "kind", "robot_config", "gateway_config", "robot", "gateway", "controller",
+                  "bandwidth_rad_s", "feedforward", "trajectory", "noise", "seed", "faults", "run_s", "clock", "bus"})
+SCENARIOS = Path(__file__).resolve().parents[1] / "configs" / "scenarios"
+STANDARD_SET = ("observer_short", "observer_long", "control_long_pd", "control_long_fullstate",
+                "lwr_axis2_pd", "lwr_axis2_statefeedback")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    title: str
+    kind: str
+    path: Path
+    robot_mapping: dict[str, Any]
+    gateway_mapping: dict[str, Any]
+    robot_base: Path
+    gateway_base: Path
+    run_s: float
+    lockstep: bool
+
+    def robot_config(self) -> RobotConfig:
+        return robot_config_from_mapping(self.robot_mapping, self.robot_base, f"{self.path} (robot)")
+
+    def gateway_config(self) -> GatewayConfig:
+        return gateway_config_from_mapping(self.gateway_mapping, self.gateway_base, f"{self.path} (gateway)")
+
+    def with_bus(self, **bus: Any) -> "Scenario":
+        from dataclasses import replace
+        r, g = copy.deepcopy(self.robot_mapping), copy.deepcopy(self.gateway_mapping)
+        r.setdefault("bus", {}).update(bus)
+        g.setdefault("bus", {}).update(bus)
+        return replace(self, robot_mapping=r, gateway_mapping=g)
+
+
+def deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = Path(path)
+    if not p.exists() and (SCENARIOS / f"{path}.yaml").exists():
+        p = SCENARIOS / f"{path}.yaml"
+    data = load_yaml(p)
+    w = str(p)
+    check_keys(data, KEYS, w, required={"name"})
+    kind = data.get("kind", "control")
+    if kind not in ("observer", "control"):
+        raise ConfigError(f"{w}.kind: expected 'observer' or 'control', got {kind!r}")
+    clock = data.get("clock", "lockstep")
+    if clock not in ("lockstep", "realtime"):
+        raise ConfigError(f"{w}.clock: expected 'lockstep' or 'realtime', got {clock!r}")
+    rpath = (p.parent / str(data.get("robot_config", "../robot.yaml"))).resolve()
+    gpath = (p.parent / str(data.get("gateway_config", "../gateway.yaml"))).resolve()
+    robot = deep_merge(load_yaml(rpath), data.get("robot") or {})
+    gateway = deep_merge(load_yaml(gpath), data.get("gateway") or {})
+    robot["zenoh"] = dict(robot.get("zenoh") or {}, enabled=False)  # in-process runs keep truth in the MCAP
+    gateway["zenoh"] = dict(gateway.get("zenoh") or {}, enabled=False)
+    ctrl = gateway.setdefault("controller", {})
+    for key, target in (("controller", "kind"), ("bandwidth_rad_s", "bandwidth_rad_s"), ("feedforward", "feedforward")):
+        if key in data:
+            ctrl[target] = data[key]
+    if "trajectory" in data:
+        check_keys(data["trajectory"], {"joint", "amplitude_deg", "duration_s", "start_s"}, f"{w}.trajectory")
+        gateway["move"] = dict(data["trajectory"])
+    node = robot.setdefault("node", {})
+    if "noise" in data:
+        if not isinstance(data["noise"], bool):
+            raise ConfigError(f"{w}.noise: expected true or false")
+        node["noise"] = data["noise"]
+    if "seed" in data:
+        node["seed"] = int(data["seed"])
+    if "faults" in data:
+        robot["faults"] = list(data["faults"] or [])
+    for block in (robot, gateway):
+        block.setdefault("bus", {}).update(data.get("bus") or {})
+    sc = Scenario(str(data["name"]), str(data.get("title", data["name"])), kind, p, robot, gateway, rpath.parent,
+                  gpath.parent, get_number(data, "run_s", w, 2.0, positive=True, maximum=600), clock == "lockstep")
+    sc.robot_config()  # validate both now: one clear message naming the field
+    sc.gateway_config()
+    return sc
