@@ -225,7 +225,7 @@ def accelerometer_jacobians(model: pin.Model, data: pin.Data, frame_id: int, q: 
     """T_A(q) and W_A(q, q') of De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A."""
     W = accelerometer_specific_force(model, data, frame_id, q, dq, np.zeros_like(q))
     pin.computeJointJacobians(model, data, q)
-    J = pin.getFrameJacobian(model, data, frame_id, pin.LOCAL)
+    J = np.asarray(pin.getFrameJacobian(model, data, frame_id, pin.LOCAL)).reshape(6, model.nv)  # 1-DOF comes back flat
     return J[:3, :].copy(), W
 
 

@@ -137,7 +137,12 @@ class Gateway:
                 self._log_frame("/can/rx", msg)
                 samples += self.assembler.feed(msg, now)
             for s in samples:
-                self.process(s)
+                try:
+                    self.process(s)
+                except Exception as exc:  # never die silently with the robot waiting: fault, safe command
+                    self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
+                    self._send_command(s.cycle, np.zeros(self.n), enable=False)
+                    self.stats.cycles += 1
             if msg is None:
                 self._check_silence(now, idle_timeout_s)
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
