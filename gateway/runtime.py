@@ -124,6 +124,8 @@ class Gateway:
     # ---- the loop ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
         """Serve cycles until ``should_stop()``, ``max_cycles`` samples, or no frame for ``idle_timeout_s``."""
+        self._send_heartbeat(None)  # "here I am": a lock-step robot starts its cycle 0 on it
+        self._last_rx_s = self.clock()
         while not should_stop():
             if max_cycles is not None and self.stats.cycles >= max_cycles:
                 return

@@ -25,6 +25,8 @@ class Responder(threading.Thread):
 
     def run(self) -> None:
         sync_id = self.db.frame_id(Sync)
+        cid, data = self.db.encode(Heartbeat(0, GatewayState.INACTIVE, False, False))  # the start handshake
+        self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
         while not self.stop_flag.is_set():
             msg = self.bus.recv(0.05)
             if msg is None:

@@ -164,7 +164,7 @@ def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
     topics = _read(out / "run.mcap")
     n = len(topics["/estimate"])
     assert 100 < n < 60_000
-    assert json.loads((out / "summary.json").read_text())["gateway"]["cycles"] >= n - 1
+    assert json.loads((out / "metrics.json").read_text())["run"]["gateway"]["cycles"] >= n - 1
 
 
 def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:

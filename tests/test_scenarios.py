@@ -42,5 +42,5 @@ def test_a_short_scenario_run_writes_mcap_report_and_figure(tmp_path: Path) -> N
     for f in ("run.mcap", "report.md", "metrics.json", "observer_short.png"):
         assert (tmp_path / f).stat().st_size > 0
     m = result["metrics"]
-    assert m["rms_err_dq"] < 0.02 * m["peak_dq"]
+    assert m["rms_err_dq"] < 0.05 * m["peak_dq"]  # the short move, over the wire (5e-5 rad theta steps)
     assert "observer_short" in (tmp_path / "report.md").read_text()

@@ -92,3 +92,34 @@ def test_robot_and_gateway_close_the_loop_over_socketcan(tmp_path) -> None:
     assert run.gateway.stats.cycles == 150
     assert run.robot.stats.commands_fresh >= 149
     assert run.mcap.count["/can/rx"] == run.robot.stats.frames_sent
+
+
+def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path) -> None:
+    """One scenario end to end over SocketCAN vcan0, lock-step, robot and gateway as two processes;
+    its MCAP is checked and its estimates equal those of the in-process run with the same seed."""
+    import json
+    from dataclasses import replace
+
+    from mcap.reader import make_reader
+
+    from elastic_hil.runs import run_scenario
+    from elastic_hil.scenario import load_scenario
+
+    sc = replace(load_scenario("observer_short"), run_s=0.12)
+    run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0")
+    run_scenario(sc, tmp_path / "inproc")
+
+    def estimates(path):
+        out = {}
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None
+            for _s, _c, m in reader.iter_messages(topics=["/estimate"]):
+                o = json.loads(m.data)
+                out[o["cycle"]] = json.dumps(o, sort_keys=True)
+        return out
+
+    over_vcan = estimates(tmp_path / "vcan" / "run.mcap")
+    in_process = estimates(tmp_path / "inproc" / "run.mcap")
+    assert len(over_vcan) == len(in_process) == 120
+    assert over_vcan == in_process

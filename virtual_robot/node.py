@@ -96,11 +96,25 @@ class RobotNode:
         self._hb_id = self.db.frame_id(Heartbeat)
         self._next_deadline: float | None = None
         self.last_truth: Truth | None = None
+        self._started = False
 
     # ---- one cycle -------------------------------------------------------------------------
+    def wait_for_gateway(self, timeout_s: float = FIRST_COMMAND_TIMEOUT_S) -> bool:
+        """Lock-step start handshake: send nothing until the gateway's first heartbeat is seen, so
+        cycle 0 is never lost to a gateway that is still starting (two runs with one seed agree)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.bus.recv(min(0.1, max(deadline - time.monotonic(), 0.0)))
+            if msg is not None and msg.arbitration_id == self._hb_id:
+                return True
+        return False
+
     def step(self) -> None:
         """Send cycle k's frames, take the command for k, step the plant to k + 1."""
         k = self.cycle
+        if k == 0 and self.config.lockstep and not self._started:
+            self._started = True
+            self.wait_for_gateway()
         truth, readings = self._sample(k)
         self.last_truth = truth
         if self.truth_sink is not None:

@@ -16,6 +16,6 @@
     <child link="link_1"/>
     <origin xyz="0 0 0" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-2.0944" upper="2.0944" effort="200" velocity="2.0"/>
+    <limit lower="-2.0944" upper="2.0944" effort="400" velocity="2.0"/>
   </joint>
 </robot>

@@ -11,7 +11,7 @@ joints:
   damping_nms_per_rad: [0.1075]   # d (Table 1)
   gear_ratio: [160]               # Sec. 3: 160 (up to 606 in the first version)
   encoder_counts_per_rev: [16384] # ESTIMATE
-  torque_limit_nm: [200.0]        # ESTIMATE
+  torque_limit_nm: [400.0]        # ESTIMATE
 friction:
   coulomb_nm: [2.0]               # ESTIMATE
   torque_coeff: [0.005]           # ESTIMATE

@@ -12,7 +12,7 @@ gateway:
 controller: motor_pd
 feedforward: gravity
 bandwidth_rad_s: 15
-trajectory: {joint: 1, amplitude_deg: 20, duration_s: 0.05, start_s: 0.2}
+trajectory: {joint: 1, amplitude_deg: 10, duration_s: 0.02, start_s: 0.2}   # a set-point step, as in their Figs. 5-6
 noise: true
 seed: 1
 run_s: 1.5
