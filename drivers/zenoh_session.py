@@ -52,6 +52,10 @@ def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
     c.insert_json5("mode", json.dumps(settings.mode))
     c.insert_json5("scouting/multicast/enabled", "false")  # never scout by multicast (it leaves eth0)
     c.insert_json5("scouting/gossip/enabled", "false")
+    try:  # no POSIX shared memory: not every host has /dev/shm (the QEMU guest has not), and JSON is small
+        c.insert_json5("transport/shared_memory/enabled", "false")
+    except Exception:  # a zenoh build without the shared-memory feature has no such key
+        pass
     c.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     return c

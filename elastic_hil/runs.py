@@ -128,7 +128,7 @@ def run_demo(out: Path) -> list[dict[str, Any]]:
                     "30 deg move: motor PD vs full-state control at 30 rad/s", out / "control_long.png")
     figs["control_long"] = "control_long.png"
     plot_comparison({"PD (Tomei)": runs["lwr_axis2_pd"], "state feedback (6)": runs["lwr_axis2_statefeedback"]}, 1,
-                    "LWR axis 2: PD vs Albu-Schaeffer state feedback at 15 rad/s", out / "lwr_axis2.png")
+                    "LWR axis 2: PD vs Albu-Schaeffer state feedback at 20 rad/s", out / "lwr_axis2.png")
     figs["lwr_axis2"] = "lwr_axis2.png"
     by = {r["scenario"]: r["metrics"] for r in results}
     ol = by["observer_long"]
@@ -142,7 +142,7 @@ def run_demo(out: Path) -> list[dict[str, Any]]:
         f"peak torsion {ol['peak_torsion']:.2e} rad (goal <= 5 %).",
         f"- Full-state vs motor PD at equal bandwidth: residual vibration {ratio:.1f}x smaller (goal >= 5x); overshoot "
         f"{100 * by['control_long_fullstate']['overshoot']:.2f} % vs {100 * by['control_long_pd']['overshoot']:.2f} %.",
-        f"- LWR axis 2, state feedback vs PD at 15 rad/s: overshoot {100 * by['lwr_axis2_statefeedback']['overshoot']:.1f} % "
+        f"- LWR axis 2, state feedback vs PD at 20 rad/s: overshoot {100 * by['lwr_axis2_statefeedback']['overshoot']:.1f} % "
         f"vs {100 * by['lwr_axis2_pd']['overshoot']:.1f} %, settling {by['lwr_axis2_statefeedback']['settling_s']:.3f} s vs "
         f"{by['lwr_axis2_pd']['settling_s']:.3f} s, residual vibration {1e3 * by['lwr_axis2_statefeedback']['residual_p2p']:.3f} "
         f"vs {1e3 * by['lwr_axis2_pd']['residual_p2p']:.3f} mrad.",

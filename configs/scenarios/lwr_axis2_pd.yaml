@@ -11,8 +11,8 @@ gateway:
   controller: {torque_source: sensor}
 controller: motor_pd
 feedforward: gravity
-bandwidth_rad_s: 15
-trajectory: {joint: 1, amplitude_deg: 10, duration_s: 0.02, start_s: 0.2}   # a set-point step, as in their Figs. 5-6
+bandwidth_rad_s: 20
+trajectory: {joint: 1, amplitude_deg: 5, duration_s: 0.02, start_s: 0.2}   # a set-point step, as in their Figs. 5-6
 noise: true
 seed: 1
 run_s: 1.5

@@ -10,8 +10,8 @@ gateway:
   nominal_scale: {link_mass: 1.0, stiffness: 1.0, friction: 1.0}
   controller: {torque_source: sensor}
 controller: albu_schaeffer
-bandwidth_rad_s: 15
-trajectory: {joint: 1, amplitude_deg: 10, duration_s: 0.02, start_s: 0.2}   # a set-point step, as in their Figs. 5-6
+bandwidth_rad_s: 20
+trajectory: {joint: 1, amplitude_deg: 5, duration_s: 0.02, start_s: 0.2}   # a set-point step, as in their Figs. 5-6
 noise: true
 seed: 1
 run_s: 1.5
