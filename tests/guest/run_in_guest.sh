@@ -15,6 +15,8 @@ export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin HOME=$r
 date +%s > "$run/t_stage2"
 ip link set lo up
 mkdir -p /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /dev/shm
+# temporary files on the guest's own tmpfs: 9p does not keep open-but-unlinked files (pytest's capture)
+mkdir -p /dev/shm/tmp && export TMPDIR=/dev/shm/tmp
 ip link add dev vcan0 type vcan && ip link set dev vcan0 mtu 72 && ip link set up vcan0
 ip -details link show vcan0 > "$run/vcan0.txt" 2>&1
 cd "$repo"
