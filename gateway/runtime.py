@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import json
 import queue
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -77,7 +78,7 @@ class Request:
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.time) -> None:
         self.cfg = config
         self.bus = bus
         self.db = db or FrameDatabase()
@@ -130,7 +131,9 @@ class Gateway:
             if max_cycles is not None and self.stats.cycles >= max_cycles:
                 return
             msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
-            now = self.clock()
+            # frames are timed by their arrival (the kernel's timestamp on SocketCAN), not by when this
+            # loop got to them: a loop held up for a moment does not turn complete cycles into timeouts
+            now = (msg.timestamp or self.clock()) if msg is not None else self.clock()
             # the deadline rule first, then the frame: a frame that arrives after its cycle's
             # timeout finds the cycle closed (replay applies the same rule to the recorded times)
             samples: list[Sample] = self.assembler.poll(now)
@@ -142,6 +145,9 @@ class Gateway:
                 try:
                     self.process(s)
                 except Exception as exc:  # never die silently with the robot waiting: fault, safe command
+                    if self.state is not State.FAULT:
+                        print(f"gateway: internal error in cycle {s.cycle}: {exc!r}; FAULT, safe command",
+                              file=sys.stderr, flush=True)
                     self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
                     self._send_command(s.cycle, np.zeros(self.n), enable=False)
                     self.stats.cycles += 1
@@ -160,7 +166,7 @@ class Gateway:
     # ---- one cycle ---------------------------------------------------------------------------
     def process(self, s: Sample) -> None:
         k = s.cycle
-        t_start = self.clock()
+        t_start = time.perf_counter()
         self._apply_requests(k)
         theta, tau_j, acc = self._with_hold(s)
         if s.flags & MISSING:
@@ -192,9 +198,8 @@ class Gateway:
         self._last_tau = cmd_tau
         if k % 10 == HEARTBEAT_PHASE:
             self._send_heartbeat(k)
-        t_end = self.clock()
-        latency = (t_end - s.t_sync_s) * 1e6
-        compute = (t_end - t_start) * 1e6
+        compute = (time.perf_counter() - t_start) * 1e6
+        latency = (self.clock() - s.t_sync_s) * 1e6  # from the SYNC's arrival to the command's send
         period_us = 1e6 / self.cfg.bus.cycle_hz
         if latency > period_us:
             self.stats.overruns += 1
@@ -316,7 +321,8 @@ class Gateway:
 
     def _log_frame(self, topic: str, msg: can.Message) -> None:
         if self.mcap is not None:
-            self.mcap.log(topic, self._t_ns(), frame_record(msg))
+            t_ns = int(msg.timestamp * 1e9) if topic == "/can/rx" and msg.timestamp else self._t_ns()
+            self.mcap.log(topic, t_ns, frame_record(msg))
 
     def _event(self, k: int, kind: str, payload: dict[str, Any]) -> None:
         if self.mcap is not None:

@@ -105,6 +105,11 @@ def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path
     from elastic_hil.runs import run_scenario
     from elastic_hil.scenario import load_scenario
 
+    import os
+    from pathlib import Path
+
+    out = Path(os.environ.get("ELASTIC_HIL_GUEST_RUN", tmp_path))  # kept on the host when run in the guest
+    tmp_path = out
     sc = replace(load_scenario("observer_short"), run_s=0.12)
     run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0")
     run_scenario(sc, tmp_path / "inproc")

@@ -20,7 +20,7 @@ mkdir -p /dev/shm/tmp && export TMPDIR=/dev/shm/tmp
 ip link add dev vcan0 type vcan && ip link set dev vcan0 mtu 72 && ip link set up vcan0
 ip -details link show vcan0 > "$run/vcan0.txt" 2>&1
 cd "$repo"
-ELASTIC_HIL_IN_GUEST=1 "$python" -m pytest -m vcan -p no:cacheprovider -q $* > "$run/pytest.log" 2>&1
+ELASTIC_HIL_IN_GUEST=1 ELASTIC_HIL_GUEST_RUN=$run "$python" -m pytest -m vcan -p no:cacheprovider -q $* > "$run/pytest.log" 2>&1
 echo \$? > "$run/rc"
 date +%s > "$run/t_done"
 sync
