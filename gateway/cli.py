@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(interface=args.interface, channel=args.channel))
     if args.lockstep:
-        cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=0.5))
+        cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=0.5))  # = the robot's lockstep_timeout_s / 2
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     bus = open_bus(cfg.bus)

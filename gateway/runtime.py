@@ -158,7 +158,9 @@ class Gateway:
 
     def _check_silence(self, now: float, idle_timeout_s: float | None) -> None:
         period = 1.0 / self.cfg.bus.cycle_hz
-        limit = (self.cfg.safety.stale_cycles + 1) * period + self.cfg.safety.sample_timeout_s
+        # the robot's pace: 1 ms in real time; in lock-step up to its own timeout per cycle (the
+        # gateway's sample timeout is set from it), so silence means several of those
+        limit = (self.cfg.safety.stale_cycles + 1) * period + 4 * self.cfg.safety.sample_timeout_s
         if self.state is State.ACTIVE and now - self._last_rx_s > limit:
             self._fault(f"robot silent for more than {self.cfg.safety.stale_cycles} cycles")
             self._send_heartbeat(None)
