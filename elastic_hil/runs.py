@@ -72,6 +72,8 @@ def _run_two_processes(sc: Scenario, out: Path, cycles: int) -> dict[str, Any]:
     gateway = _absolute(sc.gateway_mapping, sc.gateway_base)
     robot["zenoh"] = {"enabled": True, "prefix": "elastic-hil", "listen": [f"tcp/127.0.0.1:{port}"], "connect": []}
     gateway["zenoh"] = {"enabled": True, "prefix": "elastic-hil", "listen": [], "connect": [f"tcp/127.0.0.1:{port}"]}
+    lockstep_timeout = float((robot.get("node") or {}).get("lockstep_timeout_s", 1.0))
+    gateway.setdefault("safety", {})["sample_timeout_s"] = lockstep_timeout / 2  # as the in-process run does
     (out / "robot.yaml").write_text(yaml.safe_dump(robot))
     (out / "gateway.yaml").write_text(yaml.safe_dump(gateway))
     py = sys.executable

@@ -36,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(interface=args.interface, channel=args.channel))
     if args.lockstep:
-        cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=0.5))  # = the robot's lockstep_timeout_s / 2
+        # wait for a cycle's frames like a lock-step robot waits for its command (its lockstep_timeout_s / 2)
+        cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     bus = open_bus(cfg.bus)

@@ -107,6 +107,7 @@ class Gateway:
         self._rearm_pending = config.safety.auto_arm
         self._estop = False
         self._last_rx_s = clock()
+        self._busy_until_s = self._last_rx_s
         self.t0_ns = time.time_ns()
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
@@ -141,6 +142,8 @@ class Gateway:
                 self._last_rx_s = now
                 self._log_frame("/can/rx", msg)
                 samples += self.assembler.feed(msg, now)
+            if samples:
+                self._busy_until_s = self.clock()  # silence counts from the end of our own work
             for s in samples:
                 try:
                     self.process(s)
@@ -151,6 +154,8 @@ class Gateway:
                     self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
                     self._send_command(s.cycle, np.zeros(self.n), enable=False)
                     self.stats.cycles += 1
+            if samples:
+                self._busy_until_s = self.clock()
             if msg is None:
                 self._check_silence(now, idle_timeout_s)
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
@@ -161,7 +166,7 @@ class Gateway:
         # the robot's pace: 1 ms in real time; in lock-step up to its own timeout per cycle (the
         # gateway's sample timeout is set from it), so silence means several of those
         limit = (self.cfg.safety.stale_cycles + 1) * period + 4 * self.cfg.safety.sample_timeout_s
-        if self.state is State.ACTIVE and now - self._last_rx_s > limit:
+        if self.state is State.ACTIVE and now - max(self._last_rx_s, self._busy_until_s) > limit:
             self._fault(f"robot silent for more than {self.cfg.safety.stale_cycles} cycles")
             self._send_heartbeat(None)
 

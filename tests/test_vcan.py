@@ -111,6 +111,8 @@ def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path
     out = Path(os.environ.get("ELASTIC_HIL_GUEST_RUN", tmp_path))  # kept on the host when run in the guest
     tmp_path = out
     sc = replace(load_scenario("observer_short"), run_s=0.12)
+    # the emulated guest is ~70x slower: lock-step waits long enough that no cycle ever times out
+    sc.robot_mapping.setdefault("node", {})["lockstep_timeout_s"] = 20.0
     run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0")
     run_scenario(sc, tmp_path / "inproc")
 
