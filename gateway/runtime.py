@@ -127,7 +127,7 @@ class Gateway:
     def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
         """Serve cycles until ``should_stop()``, ``max_cycles`` samples, or no frame for ``idle_timeout_s``."""
         self._send_heartbeat(None)  # "here I am": a lock-step robot starts its cycle 0 on it
-        self._last_rx_s = self.clock()
+        self._last_rx_s = self._last_hello_s = self.clock()
         while not should_stop():
             if max_cycles is not None and self.stats.cycles >= max_cycles:
                 return
@@ -158,6 +158,9 @@ class Gateway:
                 self._busy_until_s = self.clock()
             if msg is None:
                 self._check_silence(now, idle_timeout_s)
+                if self.stats.cycles == 0 and now - self._last_hello_s > 0.5:
+                    self._send_heartbeat(None)  # repeat "here I am" until the robot's first cycle arrives
+                    self._last_hello_s = now
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
                     return
 

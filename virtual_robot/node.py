@@ -32,7 +32,7 @@ from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import Readings, SensorModel, Truth
 
 COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
-FIRST_COMMAND_TIMEOUT_S = 30.0
+FIRST_COMMAND_TIMEOUT_S = 300.0  # a lock-step robot waits this long for its gateway to come up
 
 
 @dataclass(frozen=True)
