@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping, Union
 
@@ -432,7 +432,3 @@ class AliveCounterMonitor:
         if strict:
             raise CounterError(f"0x{can_id:03X}: alive counter {last} -> {alive} ({result.status.value})", can_id)
         return result
-
-
-def field_names(frame_type: type) -> tuple[str, ...]:
-    return tuple(f.name for f in fields(frame_type))

@@ -108,7 +108,6 @@ class Gateway:
         self._estop = False
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
-        self.t0_ns = time.time_ns()
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
@@ -157,14 +156,14 @@ class Gateway:
             if samples:
                 self._busy_until_s = self.clock()
             if msg is None:
-                self._check_silence(now, idle_timeout_s)
+                self._check_silence(now)
                 if self.stats.cycles == 0 and now - self._last_hello_s > 0.5:
                     self._send_heartbeat(None)  # repeat "here I am" until the robot's first cycle arrives
                     self._last_hello_s = now
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
                     return
 
-    def _check_silence(self, now: float, idle_timeout_s: float | None) -> None:
+    def _check_silence(self, now: float) -> None:
         period = 1.0 / self.cfg.bus.cycle_hz
         # the robot's pace: 1 ms in real time; in lock-step up to its own timeout per cycle (the
         # gateway's sample timeout is set from it), so silence means several of those
