@@ -21,7 +21,7 @@ from typing import Callable
 import can
 import numpy as np
 
-from drivers.errors import FrameError
+from drivers.errors import CrcError, FrameError
 from drivers.frames import (
     ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorPosition,
     RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
@@ -238,7 +238,7 @@ class RobotNode:
             try:
                 cmd = self.db.decode(cid, bytes(msg.data))
             except FrameError as exc:
-                if "CRC" in str(exc):
+                if isinstance(exc, CrcError):
                     self.stats.commands_bad_crc += 1
                 else:
                     self.stats.commands_bad_length += 1
