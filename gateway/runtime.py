@@ -14,6 +14,7 @@ import json
 import queue
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -29,6 +30,7 @@ from gateway.estimation import EstimationControl, MoveSpec
 from gateway.mcap_log import McapLog, frame_record
 
 HEARTBEAT_PHASE = 5
+STATS_WINDOW = 600_000
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -54,8 +56,9 @@ class Stats:
     overruns: int = 0
     faults: int = 0
     incomplete_samples: int = 0
-    latency_us: list[float] = field(default_factory=list)
-    compute_us: list[float] = field(default_factory=list)
+    # the last 10 minutes at 1 kHz: percentiles of a long run without memory that grows for ever
+    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
 
     def summary(self) -> dict[str, Any]:
         lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
