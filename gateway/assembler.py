@@ -58,8 +58,7 @@ class FrameErrorCounts:
     invalid: int = 0
 
     def total(self) -> int:
-        return (self.bad_crc + self.bad_length + self.unknown_id + self.late + self.repeated + self.missing
-                + self.cycle_jumps + self.invalid)
+        return sum(vars(self).values())
 
 
 @dataclass
