@@ -220,13 +220,41 @@ def accelerometer_specific_force(model: pin.Model, data: pin.Data, frame_id: int
     return acc_local - R.T @ model.gravity.linear
 
 
-def accelerometer_jacobians(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray,
-                            dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """T_A(q) and W_A(q, q') of De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A."""
-    W = accelerometer_specific_force(model, data, frame_id, q, dq, np.zeros_like(q))
-    pin.computeJointJacobians(model, data, q)
-    J = np.asarray(pin.getFrameJacobian(model, data, frame_id, pin.LOCAL)).reshape(6, model.nv)  # 1-DOF comes back flat
-    return J[:3, :].copy(), W
+class AccelerometerKinematics:
+    """T_A(q) and W_A(q, q') of De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A.
+
+    Observer (12) evaluates them every cycle, so the per-call overhead matters as much as
+    Pinocchio's work: one kinematics pass serves both (the Jacobians reuse its placements), the
+    zero acceleration and the gravity vector are made once, and the sensor's rotation is read
+    through a view into ``data`` (Pinocchio updates it in place; checked here once, with a
+    fallback to reading it each call should a binding ever return copies).
+    """
+
+    def __init__(self, model: pin.Model, frame_id: int, data: pin.Data | None = None) -> None:
+        self.model, self.frame_id = model, frame_id
+        self.data = data if data is not None else model.createData()
+        self._zero = np.zeros(model.nv)
+        self._gravity = model.gravity.linear.copy()
+        self._rotation = self._rotation_view()
+
+    def _rotation_view(self) -> np.ndarray | None:
+        m, d, f = self.model, self.data, self.frame_id
+        view = d.oMf[f].rotation
+        for q in (np.full(m.nq, 0.3), np.zeros(m.nq)):  # the view must follow a new placement
+            pin.framesForwardKinematics(m, d, q)
+            if not np.array_equal(view, d.oMf[f].rotation):
+                return None
+        return view
+
+    def jacobians(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m, d, f = self.model, self.data, self.frame_id
+        pin.forwardKinematics(m, d, q, dq, self._zero)
+        pin.updateFramePlacement(m, d, f)
+        R = self._rotation if self._rotation is not None else d.oMf[f].rotation
+        W = pin.getFrameClassicalAcceleration(m, d, f, pin.LOCAL).linear - R.T @ self._gravity  # (9) at q'' = 0
+        pin.computeJointJacobians(m, d)  # from the placements of forwardKinematics above
+        J = pin.getFrameJacobian(m, d, f, pin.LOCAL)
+        return (J[:3] if J.ndim == 2 else J.reshape(6, m.nv)[:3]), W  # a 1-DOF Jacobian comes back flat
 
 
 def scaled_description(desc: RobotDescription, link_mass: float = 1.0, stiffness: float = 1.0,

@@ -13,7 +13,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -202,18 +205,25 @@ def lyapunov_18(model: pin.Model, data: pin.Data, J: np.ndarray, K: np.ndarray, 
 
 # ---- friction compensation -------------------------------------------------------------------
 
-def friction_compensation(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, velocity_band_rad_s: float = 0.02) -> np.ndarray:
+class FrictionCompensation:
     """Nominal Albu-Schaeffer (4) sliding friction, smoothed through zero velocity (tanh) so the
-    compensation never chatters on estimation noise."""
-    s = np.tanh(dtheta / velocity_band_rad_s)
-    coulomb = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)
-    return coulomb * s + fr.viscous_nms_per_rad * dtheta
+    compensation never chatters on estimation noise:
+        tau_F = (c + a |tau_j|) tanh(theta' / band) + v theta'.
+    Plain floats per joint, parameters unpacked once: on three joints a third of numpy's cost."""
+
+    def __init__(self, fr: Friction, velocity_band_rad_s: float = 0.02) -> None:
+        self.params = list(zip(fr.coulomb_nm.tolist(), fr.torque_coeff.tolist(), fr.viscous_nms_per_rad.tolist()))
+        self.band = velocity_band_rad_s
+
+    def __call__(self, dtheta: Sequence[float], tau_j: Sequence[float]) -> np.ndarray:
+        band = self.band
+        return np.array([(c + a * abs(t)) * math.tanh(w / band) + v * w
+                         for (c, a, v), w, t in zip(self.params, dtheta, tau_j)])
 
 
 # ---- controllers (small stateful classes around the pure laws) -------------------------------
 
-@dataclass(frozen=True)
-class ControlInput:
+class ControlInput(NamedTuple):
     """What a controller may use in one cycle (SI, observed joints)."""
 
     xi: np.ndarray  # observer estimate (theta, q, theta', q')
@@ -224,30 +234,133 @@ class ControlInput:
     q_d: np.ndarray  # desired link position (regulation set point)
 
 
-@dataclass
-class MotorPD:
+def state_feedback_matrix(k_rows: np.ndarray) -> np.ndarray:
+    """The n x 4n matrix of per-joint rows (k_theta, k_q, k_theta', k_q') acting on the stacked
+    xi = (theta, q, theta', q'): block diagonal per joint, so the law stays decentralized."""
+    k_rows = np.asarray(k_rows, dtype=float)
+    n = k_rows.shape[0]
+    F = np.zeros((n, 4 * n))
+    idx = np.arange(n)
+    for j in range(4):
+        F[idx, j * n + idx] = k_rows[:, j]
+    return F
+
+
+@dataclass(frozen=True)
+class LinearizedJoints:
+    """The per-joint models (B, K, D, m_ii at the design pose) a controller was designed on: gains
+    changed at run time are checked on them before they are applied."""
+
+    B: np.ndarray
+    K: np.ndarray
+    D: np.ndarray
+    m: np.ndarray
+
+    def check_stable(self, k_rows: np.ndarray, what: str) -> None:
+        """Raise ``UnsafeGainError`` unless tau = -k_rows . x is asymptotically stable on every joint."""
+        for i in range(len(self.B)):
+            poles = closed_loop_poles(self.B[i], self.K[i], self.D[i], self.m[i], k_rows[i])
+            if not np.max(poles.real) < 0:
+                raise UnsafeGainError(f"joint {i + 1}: {what} gains {np.round(k_rows[i], 6).tolist()} leave the "
+                                      f"linearized joint unstable (closed-loop poles {np.round(poles, 3).tolist()})")
+
+
+def _gain_vector(payload: dict[str, Any], key: str, n: int, default: np.ndarray) -> np.ndarray:
+    if key not in payload:
+        return default
+    v = np.asarray(payload[key], dtype=float).ravel()
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise UnsafeGainError(f"gain {key!r}: expected {n} finite numbers, got {payload[key]!r}")
+    return v
+
+
+def _check_gain_keys(payload: dict[str, Any], allowed: tuple[str, ...], name: str) -> None:
+    unknown = sorted(set(payload) - set(allowed))
+    if unknown:
+        raise UnsafeGainError(f"{name} has no gains {unknown}; its gains are {list(allowed)}")
+
+
+class _TrackingStateFeedback:
+    """tau = F (x_d - xi) + tau_d with a block-diagonal F: motor PD and (13) alike."""
+
+    name = "state_feedback"
+
+    def __init__(self, k_rows: np.ndarray, joints: LinearizedJoints | None) -> None:
+        self.joints = joints
+        self._k_rows = np.asarray(k_rows, dtype=float)
+        self._F = state_feedback_matrix(self._k_rows)
+
+    @property
+    def k_rows(self) -> np.ndarray:
+        return self._k_rows.copy()
+
+    def _set_rows(self, k_rows: np.ndarray) -> None:
+        if self.joints is not None:
+            self.joints.check_stable(k_rows, self.name)
+        self._k_rows = k_rows
+        self._F = state_feedback_matrix(k_rows)
+
+    def __call__(self, c: ControlInput) -> np.ndarray:
+        return self._F @ (c.x_d - c.xi) + c.tau_d
+
+
+class MotorPD(_TrackingStateFeedback):
     """tau = K_P (theta_d - theta) + K_D (theta_d' - theta') + tau_d: motor states only."""
 
-    kp: np.ndarray
-    kd: np.ndarray
-    name: str = "motor_pd"
+    name = "motor_pd"
+    GAINS = ("kp", "kd")
 
-    def __call__(self, c: ControlInput) -> np.ndarray:
-        n = len(self.kp)
-        return self.kp * (c.x_d[:n] - c.xi[:n]) + self.kd * (c.x_d[2 * n:3 * n] - c.xi[2 * n:3 * n]) + c.tau_d
+    def __init__(self, kp: np.ndarray, kd: np.ndarray, joints: LinearizedJoints | None = None) -> None:
+        super().__init__(self._rows(np.asarray(kp, dtype=float), np.asarray(kd, dtype=float)), joints)
+
+    @staticmethod
+    def _rows(kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
+        z = np.zeros_like(kp)
+        return np.column_stack([kp, z, kd, z])
+
+    @property
+    def kp(self) -> np.ndarray:
+        return self._k_rows[:, 0].copy()
+
+    @property
+    def kd(self) -> np.ndarray:
+        return self._k_rows[:, 2].copy()
+
+    @property
+    def gains(self) -> dict[str, np.ndarray]:
+        return {"kp": self.kp, "kd": self.kd}
+
+    def set_gains(self, payload: dict[str, Any]) -> None:
+        """{"kp": [...], "kd": [...]} (either or both); refused unless positive and stable."""
+        _check_gain_keys(payload, self.GAINS, self.name)
+        n = len(self._k_rows)
+        kp, kd = (_gain_vector(payload, k, n, v) for k, v in (("kp", self.kp), ("kd", self.kd)))
+        if not (np.all(kp > 0) and np.all(kd > 0)):
+            raise UnsafeGainError(f"motor PD needs k_p > 0 and k_d > 0, got kp {kp.tolist()}, kd {kd.tolist()}")
+        self._set_rows(self._rows(kp, kd))
 
 
-@dataclass
-class FullStateController:
+class FullStateController(_TrackingStateFeedback):
     """De Luca et al. (13): tau = K_P (x_d - xi) + tau_d, K_P block diagonal (one row of 4 per joint)."""
 
-    k_rows: np.ndarray  # (n, 4) over (theta, q, theta', q')
-    name: str = "full_state"
+    name = "full_state"
+    GAINS = ("k_rows",)
 
-    def __call__(self, c: ControlInput) -> np.ndarray:
-        n = self.k_rows.shape[0]
-        e = (c.x_d - c.xi).reshape(4, n).T  # per joint (e_theta, e_q, e_dtheta, e_dq)
-        return np.sum(self.k_rows * e, axis=1) + c.tau_d
+    def __init__(self, k_rows: np.ndarray, joints: LinearizedJoints | None = None) -> None:
+        super().__init__(k_rows, joints)
+
+    @property
+    def gains(self) -> dict[str, np.ndarray]:
+        return {"k_rows": self.k_rows}
+
+    def set_gains(self, payload: dict[str, Any]) -> None:
+        """{"k_rows": [[k_theta, k_q, k_theta', k_q'], ...]} per joint; refused unless stable."""
+        _check_gain_keys(payload, self.GAINS, self.name)
+        rows = np.asarray(payload.get("k_rows", self._k_rows), dtype=float)
+        if rows.shape != self._k_rows.shape or not np.all(np.isfinite(rows)):
+            raise UnsafeGainError(f"gain 'k_rows': expected {self._k_rows.shape[0]} rows of 4 finite numbers, "
+                                  f"got {payload.get('k_rows')!r}")
+        self._set_rows(rows)
 
 
 @dataclass(frozen=True)
@@ -276,43 +389,82 @@ def design_gain_schedule(B: np.ndarray, K: np.ndarray, D: np.ndarray, m_min: np.
     return GainSchedule(grid, gains)
 
 
-@dataclass
 class AlbuSchaefferController:
-    """(6)/(14) with gravity term (K + K_T) K^-1 g(q2d); torque from the sensor or from the observer."""
+    """(6)/(14) with gravity term (K + K_T) K^-1 g(q2d); torque from the sensor or from the observer.
 
-    model: pin.Model
-    K: np.ndarray
-    kP: np.ndarray
-    kD: np.ndarray
-    kT: np.ndarray
-    kS: np.ndarray
-    torque_source: str = "observer"  # "sensor": tau from the joint-torque sensor, tau' from the observer
-    name: str = "albu_schaeffer"
-    schedule: GainSchedule | None = None  # gain scheduling with m_ii(q) (their Fig. 7), re-read every 10 cycles
-    _calls: int = field(init=False, default=0, repr=False)
-    _data: pin.Data = field(init=False, repr=False)
-    _q2d: np.ndarray | None = field(init=False, default=None, repr=False)
-    _g_d: np.ndarray | None = field(init=False, default=None, repr=False)
+    Linear in the estimate for fixed gains and set point, so a cycle is one product: with
+    tau = K (q1 - q2) and tau' = K (q1' - q2'),
+        tau_m = -(k_P + k_T) q1 + k_T q2 - (k_D + k_S) q1' + k_S q2' + k_P q1d + (K + k_T) K^-1 g(q2d),
+    (with the sensor's tau: -k_P q1 - k_T K^-1 tau_meas - ...). The matrix is rebuilt when the gains
+    change (run-time change, or the schedule of Fig. 7 every 10 cycles), the offset when q2d does.
+    """
 
-    def __post_init__(self) -> None:
-        self._data = self.model.createData()
+    name = "albu_schaeffer"
+    GAINS = ("kP", "kD", "kT", "kS")
+
+    def __init__(self, model: pin.Model, K: np.ndarray, kP: np.ndarray, kD: np.ndarray, kT: np.ndarray,
+                 kS: np.ndarray, torque_source: str = "observer", schedule: GainSchedule | None = None,
+                 alpha: float | None = None, D: np.ndarray | None = None) -> None:
+        if torque_source not in ("observer", "sensor"):
+            raise ValueError(f"torque_source {torque_source!r}: expected 'observer' or 'sensor'")
+        self.model = model
+        self.K = np.asarray(K, dtype=float)
+        self.torque_source = torque_source  # "sensor": tau from the joint-torque sensor, tau' from the observer
+        self.schedule = schedule  # gain scheduling with m_ii(q) (their Fig. 7), re-read every 10 cycles
+        self.alpha = alpha  # the gravity-stiffness bound of (27), for checking run-time gain changes
+        self.D = D
+        self._data = model.createData()
+        self._calls = 0
+        self._q2d_key: bytes | None = None
+        self._g_d = np.zeros(len(self.K))
+        self._q1d = np.zeros(len(self.K))
+        self._apply(*(np.asarray(g, dtype=float) for g in (kP, kD, kT, kS)))
+
+    @property
+    def gains(self) -> dict[str, np.ndarray]:
+        return {"kP": self.kP.copy(), "kD": self.kD.copy(), "kT": self.kT.copy(), "kS": self.kS.copy()}
+
+    def _apply(self, kP: np.ndarray, kD: np.ndarray, kT: np.ndarray, kS: np.ndarray) -> None:
+        self.kP, self.kD, self.kT, self.kS = kP, kD, kT, kS
+        sensor = self.torque_source == "sensor"
+        # rows over (q1, q2, q1', q2'), as in albu_state_gain (which is the observer-torque case)
+        rows = np.column_stack([kP if sensor else kP + kT, np.zeros_like(kT) if sensor else -kT, kD + kS, -kS])
+        self._F = -state_feedback_matrix(rows)
+        self._tau_gain = -kT / self.K if sensor else None
+        self._offset = None  # rebuilt with the set point
+
+    def set_gains(self, payload: dict[str, Any]) -> None:
+        """{"kP": [...], "kD": ..., "kT": ..., "kS": ...} (any subset); refused unless (24), (27), (36) hold."""
+        _check_gain_keys(payload, self.GAINS, self.name)
+        n = len(self.K)
+        new = {k: _gain_vector(payload, k, n, v) for k, v in self.gains.items()}
+        if self.alpha is None or self.D is None:
+            raise UnsafeGainError("this controller was built without alpha and D: (27) and (36) cannot be checked, "
+                                  "so run-time gain changes are refused")
+        check_albu_schaeffer_gains(self.K, self.D, new["kP"], new["kD"], new["kT"], new["kS"], self.alpha)
+        self.schedule = None  # gains set by hand override the schedule
+        self._apply(new["kP"], new["kD"], new["kT"], new["kS"])
 
     def reference(self, q2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(q1d, g(q2d)) with q1d = q2d + K^-1 g(q2d), (17); cached while q2d is unchanged."""
-        if self._q2d is None or not np.array_equal(q2d, self._q2d):
-            self._q2d = q2d.copy()
+        key = q2d.tobytes()  # an exact comparison at a fifth of np.array_equal's cost
+        if key != self._q2d_key:
+            self._q2d_key = key
             self._g_d = pin.computeGeneralizedGravity(self.model, self._data, q2d).copy()
-        return q2d + self._g_d / self.K, self._g_d
+            self._q1d = q2d + self._g_d / self.K
+            self._offset = None
+        return self._q1d, self._g_d
 
     def __call__(self, c: ControlInput) -> np.ndarray:
-        n = len(self.K)
-        q1d, g_d = self.reference(c.q_d)
-        q1, q2, dq1, dq2 = c.xi[:n], c.xi[n:2 * n], c.xi[2 * n:3 * n], c.xi[3 * n:]
         if self.schedule is not None and self._calls % 10 == 0:
-            M = pin.crba(self.model, self._data, q2)
-            self.kP, self.kD, self.kT, self.kS = self.schedule.at(np.diag(M).copy())
+            n = len(self.K)
+            M = pin.crba(self.model, self._data, c.xi[n:2 * n])
+            self._apply(*self.schedule.at(np.diag(M).copy()))
         self._calls += 1
-        tau = c.tau_j_meas if self.torque_source == "sensor" else self.K * (q1 - q2)
-        dtau = self.K * (dq1 - dq2)
-        return (self.kP * (q1d - q1) - self.kD * dq1 - self.kT / self.K * tau - self.kS / self.K * dtau
-                + (self.K + self.kT) / self.K * g_d)
+        q1d, g_d = self.reference(c.q_d)
+        if self._offset is None:
+            self._offset = self.kP * q1d + (self.K + self.kT) / self.K * g_d
+        tau = self._F @ c.xi + self._offset
+        if self._tau_gain is not None:
+            tau += self._tau_gain * c.tau_j_meas
+        return tau

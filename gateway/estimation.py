@@ -9,13 +9,14 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from drivers.robot_description import RobotDescription, mass_matrix
 from gateway.control import (
-    AlbuSchaefferController, ControlInput, FullStateController, MotorPD, albu_gains_for_bandwidth,
-    check_albu_schaeffer_gains, design_gain_schedule, friction_compensation, full_state_gains,
+    AlbuSchaefferController, ControlInput, FullStateController, LinearizedJoints, MotorPD, albu_gains_for_bandwidth,
+    FrictionCompensation, check_albu_schaeffer_gains, design_gain_schedule, full_state_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
@@ -37,8 +38,7 @@ class MoveSpec:
     total_s: float = 3.0
 
 
-@dataclass(frozen=True)
-class CycleResult:
+class CycleResult(NamedTuple):
     tau_cmd: np.ndarray
     estimate: ObserverOutput
     x_d: np.ndarray
@@ -83,12 +83,13 @@ def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, 
     M = mass_matrix(nominal.model, nominal.model.createData(), q_start)
     m = np.diag(M)
     B, K, D = nominal.B, nominal.K, nominal.D
+    joints = LinearizedJoints(B, K, D, m)
     if kind == "full_state":
         rows = np.vstack([full_state_gains(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)])
-        return FullStateController(rows)
+        return FullStateController(rows, joints)
     if kind == "motor_pd":
         pd = [motor_pd_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)]
-        return MotorPD(np.array([p[0] for p in pd]), np.array([p[1] for p in pd]))
+        return MotorPD(np.array([p[0] for p in pd]), np.array([p[1] for p in pd]), joints)
     if kind == "albu_schaeffer":
         alpha = gravity_stiffness_bound(nominal.model, nominal.q_lower_rad, nominal.q_upper_rad, 500)
         if gains:
@@ -101,7 +102,8 @@ def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, 
         if gain_scheduling:
             lo, hi = inertia_range(nominal)
             schedule = design_gain_schedule(B, K, D, lo, hi, bandwidth_rad_s, alpha)
-        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source, schedule=schedule)
+        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source, schedule=schedule,
+                                       alpha=alpha, D=D)
     return None
 
 
@@ -137,6 +139,8 @@ class EstimationControl:
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
+        self._K_list = nominal.K.tolist()
+        self._friction_law = FrictionCompensation(nominal.friction)
 
     def start(self, k: int, theta: np.ndarray) -> None:
         """Initialize at rest (xi from theta and gravity), design the controller, plan the move."""
@@ -174,5 +178,6 @@ class EstimationControl:
         if not self.friction_comp:
             return np.zeros(self.nominal.n)
         n = self.nominal.n
-        tau_j = self.nominal.K * (xi[:n] - xi[n:2 * n])
-        return friction_compensation(self.nominal.friction, xi[2 * n:3 * n], tau_j)
+        x = xi.tolist()
+        tau_j = [k * (th - q) for k, th, q in zip(self._K_list, x[:n], x[n:2 * n])]  # K (theta - q)
+        return self._friction_law(x[2 * n:3 * n], tau_j)

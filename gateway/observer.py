@@ -24,13 +24,16 @@ y1 = theta, y2 = q'' (3).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import expm
 
-from drivers.robot_description import accelerometer_jacobians
+from drivers.robot_description import AccelerometerKinematics
+from gateway.least_squares import damped_least_squares
 
 
 def char_poly_coefficients(eigenvalues: np.ndarray) -> np.ndarray:
@@ -115,8 +118,7 @@ def discretize(A_obs: np.ndarray, Bu: np.ndarray, Bv: np.ndarray, T: float) -> D
     return DiscreteObserver(A_obs, Phi, Gu, Gam1 - Gam2, Gam2, T)
 
 
-@dataclass(frozen=True)
-class ObserverOutput:
+class ObserverOutput(NamedTuple):
     xi: np.ndarray  # (theta, q, theta', q') estimate, 4n
     ddq: np.ndarray  # the link acceleration fed in (11)
     sigma_min: float  # smallest singular value of T_A (inf for the ideal observer)
@@ -124,7 +126,11 @@ class ObserverOutput:
 
 
 class AccelerationObserver:
-    """The implementable observer (12) (or the ideal one, (6)/(7), when q'' is given)."""
+    """The implementable observer (12) (or the ideal one, (6)/(7), when q'' is given).
+
+    One cycle is two matrix-vector products: the prediction with last cycle's q'' (for T_A, W_A at
+    the predicted state), then its correction by the FOH input matrix times the change of q''.
+    """
 
     def __init__(self, B: np.ndarray, K: np.ndarray, D: np.ndarray, period_s: float,
                  eigenvalues: np.ndarray | None = None, S: np.ndarray | None = None,
@@ -139,60 +145,71 @@ class AccelerationObserver:
         A0, G, C, E = observer_matrices(B, K, D, self.S)
         self.L = gain_matrix(self.L_per_joint)
         self.A_obs = A0 - self.L @ C
-        self.disc = discretize(self.A_obs, G, np.hstack([self.L, E]), period_s)
+        d = self.disc = discretize(self.A_obs, G, np.hstack([self.L, E]), period_s)
+        # xi_k = [Phi Gu G0 G1] [xi_{k-1}; u_{k-1}; v_{k-1}; v_k] with v = (y1, y2): one product
+        self._transition = np.hstack([d.Phi, d.Gu, d.G0, d.G1])
+        self._G1_y2 = d.G1[:, n:].copy()
+        self._z = np.zeros(self._transition.shape[1])  # the stacked input above, reused every cycle
         self.model = model
         self.data = model.createData() if model is not None else None
         self.frame_id = accel_frame_id
+        self._accelerometer = AccelerometerKinematics(model, accel_frame_id, self.data) if model is not None else None
         self.sigma_min_threshold = sigma_min_threshold
         self.xi = np.zeros(4 * n)
-        self._v_prev: np.ndarray | None = None
-        self._u_prev = np.zeros(n)
+        self._started = False
         self.singular_cycles = 0
 
     def reset(self, xi0: np.ndarray) -> None:
         self.xi = np.asarray(xi0, dtype=float).copy()
-        self._v_prev = None
+        self._started = False
 
     def ddq_from_accelerometer(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, float, bool]:
         """(11): q'' = T_A^+(q) (y2' - W_A(q, q')); damped least squares near a singularity."""
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)) and np.all(np.isfinite(acc))):
-            return np.zeros(self.n), 0.0, True  # a diverged estimate: flagged, the gateway faults on it
-        T, W = accelerometer_jacobians(self.model, self.data, self.frame_id, q, dq)
-        U, s, Vt = np.linalg.svd(T, full_matrices=False)
-        smin = float(s[-1])
-        singular = smin < self.sigma_min_threshold
-        # Tikhonov-damped inverse: exact pseudo-inverse away from singularity, bounded near it
-        lam2 = self.sigma_min_threshold**2 if singular else 0.0
-        ddq = Vt.T @ ((s / (s**2 + lam2)) * (U.T @ (acc - W)))
+        T, W = self._accelerometer.jacobians(q, dq)
+        if self.n <= 3:
+            x, smin, singular = damped_least_squares(T.tolist(), (acc - W).tolist(), self.sigma_min_threshold)
+            finite = math.isfinite(smin) and math.isfinite(sum(x))
+            ddq = np.array(x)
+        else:  # more joints than the sensor has axes: T_A is rank deficient by construction
+            U, s, Vt = np.linalg.svd(T, full_matrices=False)
+            smin = float(s[-1])
+            singular = smin < self.sigma_min_threshold
+            lam2 = self.sigma_min_threshold**2 if singular else 0.0
+            ddq = Vt.T @ ((s / (s**2 + lam2)) * (U.T @ (acc - W)))
+            finite = math.isfinite(smin) and bool(np.all(np.isfinite(ddq)))
+        if not finite:
+            # a diverged estimate or a non-finite reading (NaN propagates through T_A, W_A and the
+            # solve): flagged, the gateway faults on it
+            return np.zeros(self.n), 0.0, True
         return ddq, smin, singular
 
     def update(self, theta: np.ndarray, u_prev: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None) -> ObserverOutput:
         """One cycle: measurements of cycle k (theta, accelerometer or q''), torque of cycle k-1."""
-        d, n = self.disc, self.n
-        if self._v_prev is None:
-            v_prev = None
+        n, z = self.n, self._z
+        if self._started:
+            # the state predicted with this cycle's theta and last cycle's q'' (theta must be
+            # first-order held too: the gains L are large, half a sample of theta change times
+            # L4 T / 2 would be a velocity error of order 0.1 rad/s)
+            z[:4 * n] = self.xi
+            z[4 * n:5 * n] = u_prev
+            z[5 * n:7 * n] = z[7 * n:9 * n]  # v_{k-1}
+            z[7 * n:8 * n] = theta
+            pred = self._transition @ z
         else:
-            v_prev = self._v_prev
-        xi = self.xi
+            pred = self.xi
         smin, singular = float("inf"), False
         if ddq is None:
-            # evaluate T_A, W_A at the state predicted with this cycle's theta and the last q''
-            # (theta must be first-order held too: the gains L are large, half a sample of theta
-            # change times L4 T / 2 would be a velocity error of order 0.1 rad/s)
-            if v_prev is None:
-                pred = xi
-            else:
-                v_pred = np.concatenate([theta, v_prev[n:]])
-                pred = d.Phi @ xi + d.Gu @ u_prev + d.G0 @ v_prev + d.G1 @ v_pred
             ddq, smin, singular = self.ddq_from_accelerometer(acc, pred[n:2 * n], pred[3 * n:])
             if singular:
                 self.singular_cycles += 1
-        v = np.concatenate([theta, ddq])
-        if v_prev is not None:
-            self.xi = d.Phi @ xi + d.Gu @ u_prev + d.G0 @ v_prev + d.G1 @ v
-        self._v_prev = v
-        return ObserverOutput(self.xi.copy(), ddq, smin, singular)
+        if self._started:
+            # xi_k: the prediction corrected by the FOH input of the q'' actually measured now
+            self.xi = pred + self._G1_y2 @ (ddq - z[8 * n:9 * n])
+        z[7 * n:8 * n] = theta
+        z[8 * n:9 * n] = ddq
+        self._started = True
+        return ObserverOutput(self.xi, ddq, smin, singular)
 
 
 def initial_state_from_rest(theta: np.ndarray, K: np.ndarray, model: pin.Model, tol: float = 1e-12,

@@ -26,6 +26,7 @@ from drivers.frames import (
 )
 from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
 from gateway.config import GatewayConfig
+from gateway.control import UnsafeGainError
 from gateway.estimation import EstimationControl, MoveSpec
 from gateway.mcap_log import McapLog, frame_record
 
@@ -123,7 +124,11 @@ class Gateway:
     def status(self) -> dict[str, Any]:
         return {"state": self.state.value, "fault_reason": self.fault_reason, "controller": self.cfg.controller,
                 "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
-                "frame_errors": self.assembler.errors.__dict__, **self.stats.summary()}
+                "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(), **self.stats.summary()}
+
+    def _gains(self) -> dict[str, Any]:
+        ctrl = self.core.controller
+        return {} if ctrl is None else {k: np.asarray(v).tolist() for k, v in ctrl.gains.items()}
 
     # ---- the loop ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
@@ -286,11 +291,25 @@ class Gateway:
             elif r.kind == "torque":
                 self._external_tau = np.asarray(r.payload["tau_m"], dtype=float)[: self.n]
                 self._external_age = 0
-            elif r.kind == "gains" and self.core.controller is not None:
-                for key, value in r.payload.items():
-                    if hasattr(self.core.controller, key):
-                        setattr(self.core.controller, key, np.asarray(value, dtype=float))
+            elif r.kind == "gains":
+                refusal = self._set_gains(r.payload)
+                if refusal:  # the old gains stay; one event says which condition and numbers
+                    self._event(k, "gains_refused", {"reason": refusal, "requested": r.payload})
+                    continue
             self._event(k, r.kind, r.payload)
+
+    def _set_gains(self, payload: Any) -> str:
+        """Apply a run-time gain change to the active controller; the reason it was refused, or ''."""
+        ctrl = self.core.controller
+        if ctrl is None:
+            return f"no controller takes gains (controller {self.cfg.controller!r}, or before the first cycle)"
+        if not isinstance(payload, dict):
+            return f"gains must be a JSON object of gain name to per-joint values, got {payload!r}"
+        try:
+            ctrl.set_gains(payload)
+        except (UnsafeGainError, ValueError, TypeError) as e:
+            return str(e)
+        return ""
 
     def _new_move(self, k: int, p: dict[str, Any]) -> None:
         """Plan a rest-to-rest move from the current reference end point, starting now."""

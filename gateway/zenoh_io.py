@@ -9,7 +9,10 @@ published every cycle (JSON, SI units, arrays over the observed joints):
 subscribed (requests; applied between cycles, never inside one):
   .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move)
-  .../cmd/gains     {"kp": [...], ...}  (attributes of the active controller)
+  .../cmd/gains     per-joint gains of the active controller, any subset: motor_pd {"kp", "kd"},
+                    full_state {"k_rows": [[k_theta, k_q, k_theta', k_q'], ...]}, albu_schaeffer
+                    {"kP", "kD", "kT", "kS"}; checked first ((24), (27), (36), or closed-loop
+                    stability on the linearized joints), refused with a `gains_refused` event
   .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog)
 queryable:
   .../status        the gateway's state, configuration summary and statistics

@@ -196,3 +196,35 @@ def test_stiffness_parameterization_gives_the_requested_link_stiffness() -> None
         assert x_ss[1] == pytest.approx(1.0 / ks, rel=1e-9)
     with pytest.raises(UnsafeGainError):
         stiffness_controller_kp(K, kT, 2 * K)
+
+
+def test_run_time_gain_changes_are_checked_like_start_up_gains(lwr, kr15) -> None:
+    """A gain change is refused with the condition and its numbers ((36) here), or when it leaves
+    the linearized joint unstable; the controller keeps its old gains. Safe changes take effect."""
+    from gateway.estimation import build_controller
+
+    albu = build_controller("albu_schaeffer", lwr, lwr.q_initial_rad, 15.0)
+    before = albu.gains
+    bad_kS = before["kS"] + 10 * lwr.K  # breaks (36): k_D > (k_S k - k_T d)^2 / (4 k d (k + k_T))
+    with pytest.raises(UnsafeGainError, match=r"\(36\)"):
+        albu.set_gains({"kS": bad_kS.tolist()})
+    with pytest.raises(UnsafeGainError, match="has no gains"):
+        albu.set_gains({"kp": [1.0]})
+    assert all(np.array_equal(albu.gains[k], before[k]) for k in before)
+    albu.set_gains({"kP": (before["kP"] * 1.5).tolist()})
+    assert np.array_equal(albu.kP, before["kP"] * 1.5)
+
+    pd = build_controller("motor_pd", kr15, kr15.q_initial_rad, 30.0)
+    with pytest.raises(UnsafeGainError, match="k_p > 0"):
+        pd.set_gains({"kp": [-1.0, 1.0, 1.0]})
+    fs = build_controller("full_state", kr15, kr15.q_initial_rad, 30.0)
+    rows = fs.k_rows
+    flipped = rows.copy()
+    flipped[1, 1] = -10 * abs(rows[1, 1]) - 10 * kr15.K[1]  # positive feedback on the link angle of joint 2
+    with pytest.raises(UnsafeGainError, match="joint 2: .*unstable"):
+        fs.set_gains({"k_rows": flipped.tolist()})
+    assert np.array_equal(fs.k_rows, rows)
+    xi = np.arange(12.0) * 0.01
+    c = ControlInput(xi, xi[:3], np.zeros(3), np.zeros(12), np.ones(3), np.zeros(3))
+    fs.set_gains({"k_rows": (rows * 0.9).tolist()})
+    assert np.allclose(fs(c), np.sum(0.9 * rows * (-xi).reshape(4, 3).T, axis=1) + 1.0, rtol=1e-12)

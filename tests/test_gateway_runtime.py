@@ -243,3 +243,28 @@ def test_replay_from_a_candump_log(tmp_path, closed_loop) -> None:
     assert len(res.replayed) >= 950
     same = sum(1 for r in res.replayed if json.dumps(r, sort_keys=True) == json.dumps(recorded[r["cycle"]], sort_keys=True))
     assert same == len(res.replayed)
+
+
+def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_path) -> None:
+    rc, gc = _configs()
+    gc = replace(gc, controller="motor_pd")
+    seen = {}
+
+    def tuner(k, robot, gateway, stop) -> None:
+        if k == 50:
+            seen["kp"] = gateway.status()["gains"]["kp"]
+            gateway.request("gains", {"kp": [-1.0, 1.0, 1.0]})  # unsafe: refused, nothing changes
+            gateway.request("gains", {"k_p": [1.0, 1.0, 1.0]})  # no such gain: refused
+        if k == 60:
+            seen["after_refusal"] = gateway.status()["gains"]["kp"]
+            gateway.request("gains", {"kp": [0.9 * v for v in seen["kp"]]})
+        if k == 70:
+            seen["after_change"] = gateway.status()["gains"]["kp"]
+
+    run_in_process(rc, gc, 80, tmp_path / "g.mcap", channel=f"rt-{next(_ch)}", robot_hook=tuner)
+    assert seen["after_refusal"] == seen["kp"]
+    assert seen["after_change"] == pytest.approx([0.9 * v for v in seen["kp"]])
+    events = _read(tmp_path / "g.mcap")["/events"]
+    refused = [e["payload"]["reason"] for e in events if e["kind"] == "gains_refused"]
+    assert len(refused) == 2 and "k_p > 0" in refused[0] and "'k_p'" in refused[1]
+    assert [e["kind"] for e in events].count("gains") == 1

@@ -150,3 +150,48 @@ def test_implementable_observer_flags_the_singular_pose_and_stays_bounded() -> N
     ddq_home, smin_home, sing_home = obs.ddq_from_accelerometer(
         sensors.specific_force(desc.q_initial_rad, np.zeros(3), np.zeros(3)), desc.q_initial_rad, np.zeros(3))
     assert not sing_home and np.max(np.abs(ddq_home)) < 1e-9
+
+
+@pytest.mark.parametrize("cols", [1, 2, 3])
+def test_float_least_squares_equals_the_damped_svd_pseudo_inverse(cols: int) -> None:
+    """(11)'s solve in plain floats: sigma_min and the (damped) T^+ r match numpy's SVD, also
+    within a hair of a singularity, where the damping bounds |x| by |r| / (2 lambda)."""
+    from gateway.least_squares import damped_least_squares
+
+    rng = np.random.default_rng(cols)
+    thr = 0.05
+    for trial in range(300):
+        U, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        V, _ = np.linalg.qr(rng.normal(size=(cols, cols)))
+        s = np.sort(rng.uniform(0.1, 2.0, cols))[::-1]
+        if trial % 3 == 0:
+            s[-1] = rng.choice([0.0, 1e-9, 1e-4, 0.049, 0.051])  # at, near and just around the threshold
+        T = U[:, :cols] @ np.diag(s) @ V.T
+        r = rng.normal(size=3)
+        x, smin, singular = damped_least_squares(T.tolist(), r.tolist(), thr)
+        Us, ss, Vts = np.linalg.svd(T, full_matrices=False)
+        assert smin == pytest.approx(ss[-1], abs=1e-7, rel=1e-9)  # sqrt(eps) sigma_max at a singularity
+        assert singular == (ss[-1] < thr)
+        lam2 = thr**2 if singular else 0.0
+        x_ref = Vts.T @ ((ss / (ss**2 + lam2)) * (Us.T @ r))
+        assert np.allclose(x, x_ref, rtol=1e-8, atol=1e-10 * np.linalg.norm(r) / thr)
+        if singular:
+            assert np.linalg.norm(x) <= np.linalg.norm(r) / (2 * thr) * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("robot", ["kr15_2", "lwr_axis2"])
+def test_accelerometer_kinematics_satisfy_10_at_random_states(robot: str) -> None:
+    """(10): y2' = T_A(q) q'' + W_A(q, q') equals the specific force (9) of the sensor model at any
+    (q, q', q''), evaluated in any order (the cached rotation follows every new placement)."""
+    from drivers.robot_description import AccelerometerKinematics
+
+    desc = load_robot_description(KR15.parent / f"{robot}.yaml")
+    kin = AccelerometerKinematics(desc.model, desc.accel_frame_id)
+    sensors = SensorModel(desc, noise=False)
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        q = rng.uniform(desc.q_lower_rad, desc.q_upper_rad)
+        dq, ddq = rng.normal(0, 1.5, desc.n), rng.normal(0, 20, desc.n)
+        T, W = kin.jacobians(q, dq)
+        assert T.shape == (3, desc.n)
+        assert np.allclose(T @ ddq + W, sensors.specific_force(q, dq, ddq), atol=1e-10)

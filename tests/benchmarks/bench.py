@@ -19,7 +19,7 @@ import pinocchio as pin
 
 from drivers.busload import classical_frame_bits_worst
 from drivers.frames import FrameDatabase, MotorPosition
-from drivers.robot_description import accelerometer_jacobians, load_robot_description
+from drivers.robot_description import AccelerometerKinematics, load_robot_description
 from gateway.control import ControlInput
 from gateway.estimation import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
@@ -49,13 +49,25 @@ def bench_gateway_math(cycles: int) -> None:
     plant = ElasticJointPlant(desc)
     s = plant.state
     _, r = sensors.sample(0, 0.0, s.q, s.theta, s.dq, s.dtheta, plant.ddq, np.zeros(3), np.zeros(3))
-    data = desc.model.createData()
+    model, f = desc.model, desc.accel_frame_id
+    data = model.createData()
+    zero = np.zeros(model.nv)
     t0 = time.perf_counter()
-    for _ in range(cycles):  # what (12) cannot avoid: T_A, W_A (kinematics + frame Jacobian), gravity
-        accelerometer_jacobians(desc.model, data, desc.accel_frame_id, s.q, s.dq)
-        pin.computeGeneralizedGravity(desc.model, data, s.q)
+    for _ in range(cycles):  # what (12) cannot avoid, bare: kinematics, frame acceleration and Jacobian, gravity
+        pin.forwardKinematics(model, data, s.q, s.dq, zero)
+        pin.updateFramePlacement(model, data, f)
+        pin.getFrameClassicalAcceleration(model, data, f, pin.LOCAL)
+        pin.computeJointJacobians(model, data)
+        pin.getFrameJacobian(model, data, f, pin.LOCAL)
+        pin.computeGeneralizedGravity(model, data, s.q)
     pin_us = (time.perf_counter() - t0) / cycles * 1e6
-    print(f"pinocchio floor (T_A, W_A, g): {pin_us:.1f} us/cycle")
+    kin = AccelerometerKinematics(model, f)
+    t0 = time.perf_counter()
+    for _ in range(cycles):  # the same as (10) needs them: T_A, W_A with the sensor rotation, and g
+        kin.jacobians(s.q, s.dq)
+        pin.computeGeneralizedGravity(model, kin.data, s.q)
+    ta_us = (time.perf_counter() - t0) / cycles * 1e6
+    print(f"pinocchio floor: bare calls {pin_us:.1f} us/cycle; as T_A, W_A (10) and g {ta_us:.1f} us/cycle")
     for kind in ("full_state", "motor_pd", "albu_schaeffer"):
         ec = EstimationControl(desc, 1e-3, kind, move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0))
         zero = np.zeros(3)  # the robot is held: constant measurements, no applied torque
@@ -64,7 +76,8 @@ def bench_gateway_math(cycles: int) -> None:
         for k in range(1, cycles + 1):
             ec.step(k, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
         us = (time.perf_counter() - t0) / cycles * 1e6
-        print(f"observer (12) + {kind:<15}: {us:6.1f} us/cycle, {us / pin_us:4.1f}x the Pinocchio floor")
+        print(f"observer (12) + {kind:<15}: {us:6.1f} us/cycle, {us / pin_us:4.1f}x the bare Pinocchio calls, "
+              f"{us / ta_us:4.1f}x T_A, W_A and g")
 
 
 def bench_decode(n: int) -> None:
