@@ -249,25 +249,44 @@ class MessageCodec:
                                         float(s.offset), lo, hi, is_int))
         self.signals: tuple[SignalLayout, ...] = tuple(layouts)
         self._by_name = {s.name: s for s in layouts}
+        # raw values of in-range inputs also lie in the raw range: the DBC ranges are checked to
+        # map inside it below, so only the slow path needs the raw clamp
+        self._pack_plan = tuple(
+            (s.name, s.start_bit, (1 << s.length_bits) - 1, s.minimum, s.maximum, s.scale, s.offset, s)
+            for s in layouts if s.name != "CRC" and self._range_fits_raw(s)
+        ) + tuple(
+            (s.name, s.start_bit, (1 << s.length_bits) - 1, math.inf, -math.inf, s.scale, s.offset, s)
+            for s in layouts if s.name != "CRC" and not self._range_fits_raw(s)
+        )
         self._unpack_plan = tuple(
             (s.name, s.start_bit, (1 << s.length_bits) - 1, (1 << (s.length_bits - 1)) if s.signed else 0,
              s.scale, s.offset, s.is_integer) for s in layouts if s.name not in ("CRC",)
         )
 
+    @staticmethod
+    def _range_fits_raw(s: SignalLayout) -> bool:
+        raws = [int(round((v - s.offset) / s.scale)) for v in (s.minimum, s.maximum)]
+        return all(s.raw_min <= r <= s.raw_max for r in raws)
+
     def signal(self, name: str) -> SignalLayout:
         return self._by_name[name]
 
     def pack(self, values: Mapping[str, float], saturate: bool = True) -> tuple[bytes, tuple[str, ...]]:
-        """Signal values -> data bytes with the CRC in byte 0; also the names of saturated signals."""
+        """Signal values -> data bytes with the CRC in byte 0; also the names of saturated signals.
+
+        The common case (every value within its range) runs on a precompiled plan, the same
+        arithmetic as ``SignalLayout.to_raw``; any out-of-range or NaN value takes that slow path."""
         word = 0
-        saturated = []
-        for s in self.signals:
-            if s.name == "CRC":
-                continue
-            raw, sat = s.to_raw(values.get(s.name, 0), saturate)
-            if sat:
-                saturated.append(s.name)
-            word |= (raw & ((1 << s.length_bits) - 1)) << s.start_bit
+        saturated: list[str] = []
+        for name, start, mask, lo, hi, scale, offset, s in self._pack_plan:
+            value = values.get(name, 0)
+            if lo <= value <= hi:  # False for NaN as well
+                raw = int(round((value - offset) / scale))
+            else:
+                raw, sat = s.to_raw(value, saturate)
+                if sat:
+                    saturated.append(name)
+            word |= (raw & mask) << start
         data = bytearray(word.to_bytes(self.length, "little"))
         data[0] = frame_crc(self.frame_id, data)
         return bytes(data), tuple(saturated)

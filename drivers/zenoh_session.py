@@ -8,12 +8,12 @@ endpoints (or whatever the config names). A multi-machine set-up uses a router
 from __future__ import annotations
 
 import json
-import queue
-import threading
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from drivers.config import ConfigError, check_keys
+from drivers.jsonenc import dumps
+from drivers.sink_worker import SinkWorker
 
 ZENOH_KEYS = frozenset({"enabled", "prefix", "mode", "listen", "connect", "queue_size"})
 
@@ -80,58 +80,33 @@ class SinkStats:
 
 
 class NonBlockingPublisher:
-    """Puts (key, payload) on a bounded queue; a worker thread publishes. ``put`` never blocks."""
+    """Hands (key, payload) to a worker thread that serializes and publishes; ``put`` never blocks,
+    and a full hand-off drops the oldest sample (a live stream wants the latest)."""
 
-    def __init__(self, session: Any, queue_size: int = 4096) -> None:
+    def __init__(self, session: Any, queue_size: int = 4096, poll_s: float = 0.001) -> None:
         self.session = session
-        self.stats = SinkStats()
-        self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=queue_size)
         self._pubs: dict[str, Any] = {}
-        self._thread = threading.Thread(target=self._run, name="zenoh-publisher", daemon=True)
-        self._thread.start()
+        self._worker = SinkWorker(self._publish, "zenoh-publisher", queue_size, poll_s, drop_oldest=True)
+
+    @property
+    def stats(self) -> SinkStats:
+        w = self._worker
+        return SinkStats(w.handled, w.dropped, w.errors, w.last_error)
 
     def put(self, key: str, payload: Any) -> None:
-        """Queue bytes, or any JSON-able object (numpy arrays allowed): serialized in the worker."""
-        try:
-            self._q.put_nowait((key, payload))
-        except queue.Full:
-            try:
-                self._q.get_nowait()
-                self.stats.dropped += 1
-            except queue.Empty:
-                pass
-            try:
-                self._q.put_nowait((key, payload))
-            except queue.Full:
-                self.stats.dropped += 1
+        """Hand over bytes, or any JSON-able object (numpy arrays allowed): serialized in the worker."""
+        self._worker.put((key, payload))
 
-    def _run(self) -> None:
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            key, payload = item
-            try:
-                if not isinstance(payload, (bytes, bytearray)):
-                    payload = json.dumps(payload, default=_jsonable).encode()
-                pub = self._pubs.get(key)
-                if pub is None:
-                    pub = self._pubs[key] = self.session.declare_publisher(key)
-                pub.put(payload)
-                self.stats.published += 1
-            except Exception as exc:  # a failing sink is reported, never fatal
-                self.stats.errors += 1
-                self.stats.last_error = str(exc)
+    def _publish(self, item: tuple[str, Any]) -> None:
+        key, payload = item
+        if not isinstance(payload, (bytes, bytearray)):
+            payload = dumps(payload)
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key)
+        pub.put(payload)
 
     def close(self, timeout_s: float = 2.0) -> None:
-        try:
-            self._q.put(None, timeout=timeout_s)
-        except queue.Full:
-            pass
-        self._thread.join(timeout_s)
+        self._worker.close(timeout_s)
 
 
-def _jsonable(obj: Any) -> Any:
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    raise TypeError(type(obj).__name__)

@@ -135,6 +135,7 @@ class EstimationControl:
         if self.feedforward not in FEEDFORWARDS:
             raise ValueError(f"feedforward {self.feedforward!r}: expected one of {FEEDFORWARDS}")
         self.controller = None
+        self._designed = False
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
@@ -142,15 +143,24 @@ class EstimationControl:
         self._K_list = nominal.K.tolist()
         self._friction_law = FrictionCompensation(nominal.friction)
 
+    def design(self, q_design: np.ndarray) -> None:
+        """Design the controller on the nominal model linearized at q_design. The gateway calls it
+        before its first cycle (at the configured initial pose), since a design takes from
+        milliseconds (pole placement) to seconds (the gain search under (24), (27), (36)), which
+        no cycle can wait for; otherwise ``start`` designs at the measured start pose."""
+        self.controller = build_controller(self.kind, self.nominal, np.asarray(q_design, dtype=float), self.bandwidth,
+                                           self.torque_source, self.gains, self.gain_scheduling)
+        self._designed = True
+
     def start(self, k: int, theta: np.ndarray) -> None:
-        """Initialize at rest (xi from theta and gravity), design the controller, plan the move."""
+        """Initialize at rest (xi from theta and gravity), plan the move (and design, if not yet)."""
         n = self.nominal.n
         xi0 = initial_state_from_rest(theta, self.nominal.K, self.nominal.model)
         self.observer.reset(xi0)
         q0 = xi0[n:2 * n]
         self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward)
-        self.controller = build_controller(self.kind, self.nominal, q0, self.bandwidth, self.torque_source, self.gains,
-                                           self.gain_scheduling)
+        if not self._designed:
+            self.design(q0)
         self.k0 = k
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,

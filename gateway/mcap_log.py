@@ -10,19 +10,20 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
   /truth             {cycle, theta, q, dtheta, dq, ddq, tau_j}  (the virtual robot's, via Zenoh)
   /events            {cycle, kind, payload}                   arm/disarm/E-stop/setpoints/gains as applied
 Chunks are flushed every ``flush_s`` (default 0.5 s): a hard kill loses at most that much plus the
-queue; SIGINT/SIGTERM finalize the file (summary and index written).
+hand-off (the writer drains it every 2 ms); SIGINT/SIGTERM finalize the file (summary and index).
 """
 
 from __future__ import annotations
 
 import json
-import queue
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
+
+from drivers.jsonenc import dumps
+from drivers.sink_worker import SinkWorker
 
 _NUM = {"type": "number"}
 _ARR = {"type": "array", "items": _NUM}
@@ -54,10 +55,10 @@ def _schema(topic: str) -> bytes:
 
 
 class McapLog:
-    """Non-blocking MCAP sink: ``log(topic, t_ns, obj)`` queues; a thread serializes and writes."""
+    """Non-blocking MCAP sink: ``log(topic, t_ns, obj)`` hands over; a thread serializes and writes."""
 
     def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000,
-                 metadata: dict[str, dict[str, str]] | None = None) -> None:
+                 metadata: dict[str, dict[str, str]] | None = None, poll_s: float = 0.002) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
@@ -68,18 +69,20 @@ class McapLog:
         self._channels: dict[str, int] = {}
         self.flush_s = flush_s
         self.count: dict[str, int] = {}
-        self.dropped = 0
-        self.errors = 0
-        self._q: queue.Queue[tuple[str, int, Any] | None] = queue.Queue(maxsize=queue_size)
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._last_flush = time.monotonic()
         self._closed = False
-        self._thread.start()
+        self._worker = SinkWorker(self._write, "mcap-writer", queue_size, poll_s, on_idle=self._maybe_flush)
+
+    @property
+    def dropped(self) -> int:
+        return self._worker.dropped
+
+    @property
+    def errors(self) -> int:
+        return self._worker.errors
 
     def log(self, topic: str, t_ns: int, obj: Any) -> None:
-        try:
-            self._q.put_nowait((topic, t_ns, obj))
-        except queue.Full:
-            self.dropped += 1
+        self._worker.put((topic, t_ns, obj))
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
@@ -88,42 +91,24 @@ class McapLog:
             cid = self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         return cid
 
-    def _run(self) -> None:
-        last_flush = time.monotonic()
-        while True:
-            try:
-                item = self._q.get(timeout=self.flush_s / 2)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                break
-            if item:
-                topic, t_ns, obj = item
-                try:
-                    data = json.dumps(obj, default=_to_json).encode()
-                    self._w.add_message(self._channel(topic), log_time=t_ns, data=data, publish_time=t_ns)
-                    self.count[topic] = self.count.get(topic, 0) + 1
-                except Exception:  # a failing sink is reported, never fatal
-                    self.errors += 1
-            if time.monotonic() - last_flush >= self.flush_s:
-                self._w.flush()
-                last_flush = time.monotonic()
+    def _write(self, item: tuple[str, int, Any]) -> None:
+        topic, t_ns, obj = item
+        self._w.add_message(self._channel(topic), log_time=t_ns, data=dumps(obj), publish_time=t_ns)
+        self.count[topic] = self.count.get(topic, 0) + 1
+
+    def _maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self.flush_s:
+            self._w.flush()
+            self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Drain the queue, write the summary and close the file (idempotent)."""
+        """Write what is pending, the summary and close the file (idempotent)."""
         if self._closed:
             return
         self._closed = True
-        self._q.put(None)
-        self._thread.join()
+        self._worker.close()
         self._w.finish()
         self._f.close()
-
-
-def _to_json(obj: Any) -> Any:
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
-    raise TypeError(type(obj).__name__)
 
 
 def frame_record(msg) -> dict[str, Any]:

@@ -7,14 +7,15 @@ clock, so a replay of an MCAP under the same config reproduces the recorded /est
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
 import can
-import json
 
 from drivers.frames import FrameDatabase
+from drivers.jsonenc import dumps
 from gateway.config import GatewayConfig
 from gateway.runtime import Gateway
 
@@ -95,7 +96,7 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
 
     def publish(name: str, rec: dict[str, Any]) -> None:
         if name == "estimate":
-            estimates.append(json.loads(json.dumps(rec, default=lambda o: o.tolist())))
+            estimates.append(json.loads(dumps(rec)))  # as the MCAP sink writes it
 
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), None, publish, clock=lambda: clock["t"])

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import enum
 import json
-import queue
 import sys
 import time
 from collections import deque
@@ -32,6 +31,8 @@ from gateway.mcap_log import McapLog, frame_record
 
 HEARTBEAT_PHASE = 5
 STATS_WINDOW = 600_000
+MAX_PENDING_REQUESTS = 1000
+GIL_SWITCH_INTERVAL_S = 2e-4
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -97,17 +98,23 @@ class Gateway:
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
                                       config.gain_scheduling)
+        self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         self.state = State.INACTIVE
         self.fault_reason = ""
         self.stats = Stats()
-        self.requests: queue.Queue[Request] = queue.Queue(maxsize=1000)
+        # a deque: append and popleft are atomic under the GIL, and an empty check costs nothing,
+        # where queue.Queue takes a lock and raises Empty on every cycle
+        self.requests: deque[Request] = deque()
         self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
+        self._unobserved_zeros = (0.0,) * (self.layout.joints - self.n)
         self._last_tau = np.zeros(self.n)
+        self._torque_limit = np.broadcast_to(config.safety.torque_limit_nm, (self.n,)).tolist()
         self._applied_prev = np.zeros(self.n)
         self._stale = 0
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
+        self._t_command_s: float | None = None
         self._rearm_pending = config.safety.auto_arm
         self._estop = False
         self._last_rx_s = clock()
@@ -115,11 +122,10 @@ class Gateway:
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
-        try:
-            self.requests.put_nowait(Request(kind, payload or {}))
-            return True
-        except queue.Full:
-            return False
+        if len(self.requests) >= MAX_PENDING_REQUESTS:
+            return False  # a flooding client is refused, never queued without bound
+        self.requests.append(Request(kind, payload or {}))
+        return True
 
     def status(self) -> dict[str, Any]:
         return {"state": self.state.value, "fault_reason": self.fault_reason, "controller": self.cfg.controller,
@@ -133,6 +139,10 @@ class Gateway:
     # ---- the loop ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
         """Serve cycles until ``should_stop()``, ``max_cycles`` samples, or no frame for ``idle_timeout_s``."""
+        # a sink thread (MCAP, Zenoh) that holds the GIL when a frame arrives would keep the cycle
+        # waiting up to CPython's switch interval, 5 ms by default: five cycles
+        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._send_heartbeat(None)  # "here I am": a lock-step robot starts its cycle 0 on it
         self._last_rx_s = self._last_hello_s = self.clock()
         while not should_stop():
@@ -210,13 +220,18 @@ class Gateway:
         cmd_tau = tau if send else np.zeros(self.n)
         if self.state is State.FAULT or send:
             self._send_command(k, cmd_tau, enable=send)
+        if not (self.state is State.FAULT or send):
+            self._t_command_s = None
         robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
         self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
         if k % 10 == HEARTBEAT_PHASE:
             self._send_heartbeat(k)
         compute = (time.perf_counter() - t_start) * 1e6
-        latency = (self.clock() - s.t_sync_s) * 1e6  # from the SYNC's arrival to the command's send
+        # from the SYNC's arrival to the moment the command went to the bus (not to when send()
+        # returned: the wake-up of a receiver in this process can hold the GIL for a while)
+        t_out = self._t_command_s if self._t_command_s is not None else self.clock()
+        latency = (t_out - s.t_sync_s) * 1e6
         period_us = 1e6 / self.cfg.bus.cycle_hz
         if latency > period_us:
             self.stats.overruns += 1
@@ -238,12 +253,12 @@ class Gateway:
         return out
 
     def _limit(self, tau: np.ndarray) -> np.ndarray:
-        lim = self.cfg.safety.torque_limit_nm
+        """The torque limit, then (while ACTIVE) the rate limit against the last command sent."""
         rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
-        tau = np.clip(tau, -lim, lim)
+        out = [min(max(t, -lim), lim) for t, lim in zip(tau.tolist(), self._torque_limit)]
         if self.state is State.ACTIVE:
-            tau = np.clip(tau, self._last_tau - rate, self._last_tau + rate)
-        return tau
+            out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
+        return np.array(out)
 
     def _external_torque(self) -> np.ndarray:
         self._external_age += 1
@@ -270,11 +285,8 @@ class Gateway:
         self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
 
     def _apply_requests(self, k: int) -> None:
-        while True:
-            try:
-                r = self.requests.get_nowait()
-            except queue.Empty:
-                return
+        while self.requests:
+            r = self.requests.popleft()
             if r.kind == "arm":
                 self._rearm_pending = True
                 self._estop = False
@@ -324,11 +336,13 @@ class Gateway:
         core.k0 = k
 
     # ---- bus out -----------------------------------------------------------------------------
-    def _send(self, frame) -> None:
+    def _send(self, frame, mark_time: bool = False) -> None:
         cid, data = self.db.encode(frame)
         codec = self.db.codecs_by_id[cid]
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
                           bitrate_switch=codec.is_fd)
+        if mark_time:
+            self._t_command_s = self.clock()
         try:
             self.bus.send(msg)
         except can.CanError as exc:
@@ -337,9 +351,8 @@ class Gateway:
         self._log_frame("/can/tx", msg)
 
     def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> None:
-        full = np.zeros(self.layout.joints)
-        full[: self.n] = tau
-        self._send(self._cmd_type(k % ALIVE_MODULO, tuple(float(x) for x in full), enable))
+        full = tuple(tau.tolist()) + self._unobserved_zeros  # joints beyond the observed ones get 0
+        self._send(self._cmd_type(k % ALIVE_MODULO, full, enable), mark_time=True)
         self.stats.commands_sent += 1
 
     def _send_heartbeat(self, k: int | None, rearm: bool = False, estop: bool = False) -> None:
@@ -362,6 +375,8 @@ class Gateway:
             self.publish("events", {"cycle": k, "kind": kind, "payload": payload})
 
     def _emit(self, k, s, theta, tau_j, acc, res, tau, latency, compute) -> None:
+        if self.mcap is None and self.publish is None:
+            return
         n = self.n
         xi = res.estimate.xi
         sig = res.estimate.sigma_min

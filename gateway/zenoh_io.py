@@ -24,8 +24,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-import numpy as np
-
+from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
 
 
@@ -83,7 +82,7 @@ class GatewayZenoh:
     def _on_status(self, query) -> None:
         if self.gateway is None:
             return
-        query.reply(f"{self.prefix}/status", json.dumps(self.gateway.status(), default=_jsonable).encode())
+        query.reply(f"{self.prefix}/status", dumps(self.gateway.status()))
 
     def close(self) -> None:
         self.publisher.close()
@@ -93,11 +92,3 @@ class GatewayZenoh:
             except Exception:
                 pass
         self.session.close()
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    raise TypeError(type(obj).__name__)

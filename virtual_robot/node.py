@@ -115,7 +115,7 @@ class RobotNode:
         if k == 0 and self.config.lockstep and not self._started:
             self._started = True
             self.wait_for_gateway()
-        truth, readings = self._sample(k)
+        truth, readings = self.sample(k)
         self.last_truth = truth
         if self.truth_sink is not None:
             self.truth_sink(truth)
@@ -138,7 +138,8 @@ class RobotNode:
             self.step()
 
     # ---- pieces -----------------------------------------------------------------------------
-    def _sample(self, k: int) -> tuple[Truth, Readings]:
+    def sample(self, k: int) -> tuple[Truth, Readings]:
+        """Ground truth and the (faulted) sensor readings of cycle k, from the plant's present state."""
         p = self.plant
         s = p.state
         tau_j = joint_torque(self.desc.K, self.desc.D, s.q, s.theta, s.dq, s.dtheta)
@@ -181,15 +182,22 @@ class RobotNode:
                 self.fault_bits &= RobotFault.CMD_TIMEOUT | RobotFault.ESTOP  # latched ones stay
         return frames
 
+    def _message(self, frame) -> can.Message:
+        cid, data = self.db.encode(frame)
+        codec = self.db.codecs_by_id[cid]
+        return can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
+                           bitrate_switch=codec.is_fd)
+
+    def cycle_messages(self, k: int, r: Readings) -> list[can.Message]:
+        """Cycle k's frames (SYNC first) as CAN messages, before any injected fault."""
+        return [self._message(f) for f in self._frames_for(k, r)]
+
     def _send_cycle_frames(self, k: int, r: Readings) -> None:
         out: list[can.Message] = []
         while self._delayed and self._delayed[0][0] <= k:
             out.append(self._delayed.popleft()[1])
         for frame in self._frames_for(k, r):
-            cid, data = self.db.encode(frame)  # type: ignore[arg-type]
-            codec = self.db.codecs_by_id[cid]
-            msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
-                              bitrate_switch=codec.is_fd)
+            msg = self._message(frame)
             if self.faults.drops(k, frame.NAME):  # type: ignore[attr-defined]
                 continue
             delay = self.faults.delay_cycles(k, frame.NAME)  # type: ignore[attr-defined]

@@ -8,8 +8,7 @@ Faults are injected at run time on ``<prefix>/<robot>/faults`` (see ``virtual_ro
 
 from __future__ import annotations
 
-import json
-
+from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher
 from virtual_robot.sensors import Truth
 
@@ -19,11 +18,8 @@ def truth_key(prefix: str, robot: str) -> str:
 
 
 def truth_payload(t: Truth) -> bytes:
-    return json.dumps({
-        "cycle": t.cycle, "t_s": t.t_s, "theta": t.theta.tolist(), "q": t.q.tolist(), "dtheta": t.dtheta.tolist(),
-        "dq": t.dq.tolist(), "ddq": t.ddq.tolist(), "tau_j": t.tau_j.tolist(), "tau_m": t.tau_m.tolist(),
-        "acc_true": t.acc_true.tolist(),
-    }).encode()
+    return dumps({"cycle": t.cycle, "t_s": t.t_s, "theta": t.theta, "q": t.q, "dtheta": t.dtheta, "dq": t.dq,
+                  "ddq": t.ddq, "tau_j": t.tau_j, "tau_m": t.tau_m, "acc_true": t.acc_true})
 
 
 class TruthPublisher:

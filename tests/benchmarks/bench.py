@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -25,7 +26,8 @@ from gateway.estimation import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
-ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+ROBOT = CONFIGS / "robots" / "kr15_2.yaml"
 
 
 def bench_plant(joints: int, cycles: int, substeps: int) -> float:
@@ -123,31 +125,109 @@ def bench_echo(seconds: float) -> np.ndarray:
     return np.asarray(lat)
 
 
-def bench_latency(seconds: float) -> None:
-    from dataclasses import replace
-
-    from elastic_hil.app import run_in_process
-    from gateway.config import load_gateway_config
+def robot_frames_at_rest(cycles: int) -> list[list[can.Message]]:
+    """The virtual robot's own frames (SYNC, sensors, status; counters and CRC) for ``cycles``
+    cycles of its plant held at rest, the sensor noise fresh every cycle: made before the clock
+    starts, so the stand-in robot that sends them costs the gateway's process no more than the
+    echo's sender does."""
+    from drivers.frames import FrameDatabase
     from virtual_robot.config import load_robot_config
+    from virtual_robot.faults import FaultInjector
+    from virtual_robot.node import RobotNode
 
-    cfg = Path(__file__).resolve().parents[2] / "configs"
-    rc = load_robot_config(cfg / "robot.yaml")
-    gc = load_gateway_config(cfg / "gateway.yaml")
-    run = run_in_process(rc, gc, int(seconds * 1000), None, lockstep=False, channel="bench-rt")
-    s = run.gateway.stats.summary()
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    bus = can.Bus(interface="virtual", channel="bench-frames")
+    node = RobotNode(rc.description, bus, FrameDatabase(), rc.bus.bus_layout, rc.node, FaultInjector([]), None)
+    out = []
+    for k in range(cycles):
+        _, readings = node.sample(k)
+        out.append(node.cycle_messages(k, readings))
+    bus.shutdown()
+    return out
+
+
+def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
+    """The gateway in its thread on the in-process bus, a stand-in robot in this one sending each
+    cycle's frames at 1 kHz and timing the command's return (as the echo is timed)."""
+    import tempfile
+
+    from drivers.bus import open_bus
+    from drivers.frames import ALIVE_MODULO, FrameDatabase, TorqueCommand
+    from gateway.config import load_gateway_config
+    from gateway.mcap_log import McapLog
+    from gateway.runtime import Gateway, gateway_metadata
+
+    cycles = int(seconds * 1000)
+    frames = robot_frames_at_rest(cycles)
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    channel = f"bench-gw-{int(log_mcap)}"
+    robot_bus = can.Bus(interface="virtual", channel=channel)
+    gw_bus = open_bus(replace(gc.bus, channel=channel))
+    db = FrameDatabase()
+    tmp = tempfile.TemporaryDirectory()
+    mcap = McapLog(Path(tmp.name) / "bench.mcap", metadata=gateway_metadata(gc)) if log_mcap else None
+    gw = Gateway(gc, gw_bus, db, mcap, None)
+    stop = threading.Event()
+    t = threading.Thread(target=gw.run, args=(stop.is_set,), name="gateway", daemon=True)
+    t.start()
+    cmd_id = db.frame_id(TorqueCommand)
+    time.sleep(0.2)  # the gateway's hello heartbeat
+    while robot_bus.recv(0) is not None:
+        pass
+    rtt, missed, late = [], 0, 0
+    next_t = time.perf_counter()
+    for k, msgs in enumerate(frames):
+        t0 = time.perf_counter()
+        for m in msgs:
+            robot_bus.send(m)
+        deadline = next_t + 1e-3
+        while True:  # the command of this cycle, or the cycle is over
+            m = robot_bus.recv(max(0.0, deadline - time.perf_counter()))
+            if m is None:
+                missed += 1
+                break
+            if m.arbitration_id == cmd_id and db.decode(m.arbitration_id, m.data).alive == k % ALIVE_MODULO:
+                rtt.append((time.perf_counter() - t0) * 1e6)
+                break
+        next_t = deadline
+        slack = next_t - time.perf_counter()
+        if slack > 0:
+            time.sleep(slack)
+        else:
+            late += 1  # the stand-in robot itself fell behind: start the next cycle now
+            next_t = time.perf_counter()
+    stop.set()
+    t.join(5)
+    if mcap is not None:
+        mcap.close()
+    robot_bus.shutdown()
+    gw_bus.shutdown()
+    tmp.cleanup()
+    s = gw.stats.summary()
+    r = np.asarray(rtt)
+    return {**s, "rtt_p50": float(np.percentile(r, 50)), "rtt_p99": float(np.percentile(r, 99)),
+            "rtt_max": float(r.max()), "missed": missed, "robot_late": late,
+            "logged": sum(mcap.count.values()) if mcap else 0, "dropped": mcap.dropped if mcap else 0}
+
+
+def bench_latency(seconds: float) -> None:
     echo = bench_echo(min(seconds, 10.0))
-    print(f"gateway real time {seconds:g} s at 1 kHz: latency p50 {s['latency_us_p50']:.0f} us, p99 "
-          f"{s['latency_us_p99']:.0f} us, max {s['latency_us_max']:.0f} us; compute p50 {s['compute_us_p50']:.0f} us; "
-          f"gateway overruns {s['overruns']}, robot overruns {run.robot.stats.overruns}, "
-          f"missed commands {run.robot.stats.commands_missed}")
-    p99 = float(np.percentile(echo, 99))
-    print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {p99:.0f} us; gateway p99 / (2 x echo p99 + 100 us) = "
-          f"{s['latency_us_p99'] / (2 * p99 + 100):.2f}")
+    e99 = float(np.percentile(echo, 99))
+    print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {e99:.0f} us, max {echo.max():.0f} us")
+    for log_mcap in (False, True):
+        s = bench_gateway_on_time(seconds, log_mcap)
+        print(f"gateway at 1 kHz for {seconds:g} s ({'MCAP log on' if log_mcap else 'no sinks'}): "
+              f"SYNC-to-command latency p50 {s['latency_us_p50']:.0f} us, p99 {s['latency_us_p99']:.0f} us, "
+              f"max {s['latency_us_max']:.0f} us; compute p50 {s['compute_us_p50']:.0f} us, p99 {s['compute_us_p99']:.0f} us; "
+              f"overruns {s['overruns']} of {s['cycles']} cycles")
+        print(f"  round trip at the robot: p50 {s['rtt_p50']:.0f} us, p99 {s['rtt_p99']:.0f} us, max {s['rtt_max']:.0f} us; "
+              f"commands missed {s['missed']}; p99 / (2 x echo p99 + 100 us) = {s['rtt_p99'] / (2 * e99 + 100):.2f}"
+              + (f"; MCAP messages {s['logged']}, dropped {s['dropped']}" if log_mcap else ""))
 
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each real-time latency run")
     a = p.parse_args()
     n = 2000
     for joints, sub in ((3, 2), (6, 8)):

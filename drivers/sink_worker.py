@@ -1,0 +1,80 @@
+"""The hand-off from the cycle thread to a sink's thread (MCAP writer, Zenoh publisher).
+
+The cycle only appends to a bounded deque: atomic under the GIL, no lock, no wake-up call,
+about a tenth of a microsecond (``queue.Queue.put`` takes a lock and notifies a condition on
+every item). The worker polls every ``poll_s``, drains in slices and yields the GIL after each
+slice, so a cycle that wakes while the sink is busy waits for at most one slice, not a burst.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import Any, Callable
+
+SLICE = 16  # items between two voluntary GIL hand-overs
+
+
+class SinkWorker:
+    """``put`` never blocks; when ``max_items`` are pending it drops the new item, or the oldest
+    (``drop_oldest``: a live stream wants the latest data), and counts it."""
+
+    def __init__(self, handle: Callable[[Any], None], name: str, max_items: int, poll_s: float,
+                 drop_oldest: bool = False, on_idle: Callable[[], None] | None = None) -> None:
+        self._handle = handle
+        self._on_idle = on_idle
+        self._items: deque[Any] = deque()
+        self.max_items = max_items
+        self.poll_s = poll_s
+        self.drop_oldest = drop_oldest
+        self.handled = 0
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, item: Any) -> bool:
+        if len(self._items) >= self.max_items:
+            self.dropped += 1
+            if not self.drop_oldest:
+                return False
+            try:
+                self._items.popleft()
+            except IndexError:
+                pass
+        self._items.append(item)
+        return True
+
+    def _run(self) -> None:
+        items = self._items
+        while True:
+            n = 0
+            while items:
+                item = items.popleft()
+                try:
+                    self._handle(item)
+                    self.handled += 1
+                except Exception as exc:  # a failing sink is reported, never fatal
+                    self.errors += 1
+                    self.last_error = str(exc)
+                n += 1
+                if n % SLICE == 0:
+                    time.sleep(0)  # let a waiting cycle thread take the GIL
+            if self._on_idle is not None:
+                try:
+                    self._on_idle()
+                except Exception as exc:
+                    self.errors += 1
+                    self.last_error = str(exc)
+            if self._closing and not items:
+                return
+            time.sleep(self.poll_s)
+
+    def close(self, timeout_s: float | None = None) -> bool:
+        """Handle what is pending, then stop; True if the worker finished within ``timeout_s``."""
+        self._closing = True
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
