@@ -229,13 +229,14 @@ class Gateway:
             self._send_heartbeat(k)
         compute = (time.perf_counter() - t_start) * 1e6
         # from the SYNC's arrival to the moment the command went to the bus (not to when send()
-        # returned: the wake-up of a receiver in this process can hold the GIL for a while)
-        t_out = self._t_command_s if self._t_command_s is not None else self.clock()
-        latency = (t_out - s.t_sync_s) * 1e6
-        period_us = 1e6 / self.cfg.bus.cycle_hz
-        if latency > period_us:
-            self.stats.overruns += 1
-        self.stats.latency_us.append(latency)
+        # returned: the wake-up of a receiver in this process can hold the GIL for a while). Only a
+        # cycle that sends a command has a deadline: INACTIVE cycles show their processing time
+        sent = self._t_command_s is not None
+        latency = ((self._t_command_s if sent else self.clock()) - s.t_sync_s) * 1e6
+        if sent:
+            if latency > 1e6 / self.cfg.bus.cycle_hz:
+                self.stats.overruns += 1
+            self.stats.latency_us.append(latency)
         self.stats.compute_us.append(compute)
         self.stats.cycles += 1
         self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)

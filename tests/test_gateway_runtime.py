@@ -268,3 +268,27 @@ def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_
     refused = [e["payload"]["reason"] for e in events if e["kind"] == "gains_refused"]
     assert len(refused) == 2 and "k_p > 0" in refused[0] and "'k_p'" in refused[1]
     assert [e["kind"] for e in events].count("gains") == 1
+
+
+def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> None:
+    """SIGKILL gives the gateway no chance to close its log; the writer process sees the pipe
+    close, writes what it was handed and finalizes: the file reads back with its summary."""
+    out = tmp_path / "kill"
+    proc = subprocess.Popen([sys.executable, "-m", "elastic_hil", "run", "--seconds", "60", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=CONFIGS.parent)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (out / "run.mcap").exists():
+        time.sleep(0.2)
+    time.sleep(3.0)
+    proc.kill()
+    proc.wait(60)
+    end = time.time() + 30  # the writer finishes on its own after its parent is gone
+    topics = None
+    while time.time() < end:
+        try:
+            topics = _read(out / "run.mcap")
+            break
+        except Exception:
+            time.sleep(0.5)
+    assert topics is not None, "the MCAP was not finalized after a hard kill"
+    assert len(topics["/estimate"]) > 100

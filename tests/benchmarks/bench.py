@@ -177,6 +177,8 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     rtt, missed, late = [], 0, 0
     next_t = time.perf_counter()
     for k, msgs in enumerate(frames):
+        while robot_bus.recv(0) is not None:  # what came after its cycle ended (counted as missed)
+            pass
         t0 = time.perf_counter()
         for m in msgs:
             robot_bus.send(m)
@@ -204,7 +206,10 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     gw_bus.shutdown()
     tmp.cleanup()
     s = gw.stats.summary()
-    r = np.asarray(rtt)
+    steady = np.asarray(gw.stats.latency_us)[1000:]  # after the first second: the first cycle plans the move
+    s.update(steady_p50=float(np.percentile(steady, 50)), steady_p99=float(np.percentile(steady, 99)),
+             steady_max=float(steady.max()), steady_overruns=int(np.sum(steady > 1000.0)), steady_cycles=len(steady))
+    r = np.asarray(rtt[1000:])
     return {**s, "rtt_p50": float(np.percentile(r, 50)), "rtt_p99": float(np.percentile(r, 99)),
             "rtt_max": float(r.max()), "missed": missed, "robot_late": late,
             "logged": sum(mcap.count.values()) if mcap else 0, "dropped": mcap.dropped if mcap else 0}
@@ -220,8 +225,12 @@ def bench_latency(seconds: float) -> None:
               f"SYNC-to-command latency p50 {s['latency_us_p50']:.0f} us, p99 {s['latency_us_p99']:.0f} us, "
               f"max {s['latency_us_max']:.0f} us; compute p50 {s['compute_us_p50']:.0f} us, p99 {s['compute_us_p99']:.0f} us; "
               f"overruns {s['overruns']} of {s['cycles']} cycles")
-        print(f"  round trip at the robot: p50 {s['rtt_p50']:.0f} us, p99 {s['rtt_p99']:.0f} us, max {s['rtt_max']:.0f} us; "
-              f"commands missed {s['missed']}; p99 / (2 x echo p99 + 100 us) = {s['rtt_p99'] / (2 * e99 + 100):.2f}"
+        print(f"  after the first second: latency p50 {s['steady_p50']:.0f} us, p99 {s['steady_p99']:.0f} us, max "
+              f"{s['steady_max']:.0f} us, overruns {s['steady_overruns']} of {s['steady_cycles']}; "
+              f"p99 / (2 x echo p99 + 100 us) = {s['steady_p99'] / (2 * e99 + 100):.2f}")
+        print(f"  round trip at the robot (after 1 s): p50 {s['rtt_p50']:.0f} us, p99 {s['rtt_p99']:.0f} us, max "
+              f"{s['rtt_max']:.0f} us; commands missed {s['missed']} (whole run); "
+              f"p99 / (2 x echo p99 + 100 us) = {s['rtt_p99'] / (2 * e99 + 100):.2f}"
               + (f"; MCAP messages {s['logged']}, dropped {s['dropped']}" if log_mcap else ""))
 
 
