@@ -8,6 +8,7 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -25,6 +26,7 @@ from gateway.trajectory import (
 )
 
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
+PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
 
 @dataclass(frozen=True)
@@ -136,6 +138,8 @@ class EstimationControl:
             raise ValueError(f"feedforward {self.feedforward!r}: expected one of {FEEDFORWARDS}")
         self.controller = None
         self._designed = False
+        self._planner: ThreadPoolExecutor | None = None
+        self._pending: list[tuple[int, int, Future[ReferenceTable]]] = []  # (switch cycle, k0, plan), in order
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
@@ -158,10 +162,58 @@ class EstimationControl:
         xi0 = initial_state_from_rest(theta, self.nominal.K, self.nominal.model)
         self.observer.reset(xi0)
         q0 = xi0[n:2 * n]
-        self.reference = reference_for_move(self.nominal, q0, self.move, self.period_s, self.feedforward)
         if not self._designed:
             self.design(q0)
-        self.k0 = k
+        self.reference, self.k0 = self._hold(q0), k
+        self._schedule(k + int(round(self.move.start_s / self.period_s)), k, q0, self.move)
+
+    def plan_move(self, k: int, joint: int, amplitude_rad: float, duration_s: float,
+                  lead_s: float = PLAN_LEAD_S) -> int:
+        """A rest-to-rest move from where the reference will be ``lead_s`` from now; it starts then,
+        and the reference runs on unchanged until then. Returns the cycle the move starts in."""
+        if self.reference is None or self.k0 is None:
+            raise ValueError("no reference yet: a move can be planned from the first cycle on")
+        if not 1 <= joint <= self.nominal.n:
+            raise ValueError(f"joint {joint}: expected 1 .. {self.nominal.n}")
+        if not (np.isfinite(amplitude_rad) and np.isfinite(duration_s) and duration_s > 0):
+            raise ValueError(f"a move needs a finite amplitude and a duration > 0 s, got {amplitude_rad} rad, "
+                             f"{duration_s} s")
+        k_start = k + int(round(lead_s / self.period_s))
+        table, k0 = self._table_for(k_start)
+        q_start = table.at(k_start - k0)[0][self.nominal.n:2 * self.nominal.n].copy()
+        self._schedule(k_start, k_start, q_start, MoveSpec(joint, amplitude_rad, duration_s, 0.0, duration_s + 0.05))
+        return k_start
+
+    def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one
+        (waited for if its planning is not done: the values never depend on timing)."""
+        while self._pending and k >= self._pending[0][0]:
+            _, self.k0, future = self._pending.pop(0)
+            self.reference = future.result()
+        return self.reference.at(k - self.k0)
+
+    def _table_for(self, k: int) -> tuple[ReferenceTable, int]:
+        """The table (and its k0) that will serve cycle k, without switching to it."""
+        table, k0 = self.reference, self.k0
+        for k_switch, k0_p, future in self._pending:
+            if k >= k_switch:
+                table, k0 = future.result(), k0_p
+        return table, k0
+
+    def _hold(self, q: np.ndarray) -> ReferenceTable:
+        """Rest at q under the same feedforward as a move (a few samples: INVDYN takes derivatives)."""
+        still = MoveSpec(self.move.joint, 0.0, 1.0, 1.0, 2.0 * self.period_s)
+        return reference_for_move(self.nominal, q, still, self.period_s, self.feedforward)
+
+    def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec) -> None:
+        """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) in the planner thread; it
+        replaces any planned move that would start at or after it."""
+        if move.amplitude_rad == 0.0 or not 1 <= move.joint <= self.nominal.n:
+            return
+        if self._planner is None:
+            self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
+        future = self._planner.submit(reference_for_move, self.nominal, q_start, move, self.period_s, self.feedforward)
+        self._pending = [p for p in self._pending if p[0] < k_switch] + [(k_switch, k0, future)]
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
              ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None) -> CycleResult:
@@ -172,7 +224,7 @@ class EstimationControl:
         # what performed work on theta last cycle: the applied torque minus the friction compensation in it
         u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._tau_f_prev
         est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
-        x_d, tau_d = self.reference.at(k - self.k0)
+        x_d, tau_d = self.reference_at(k)
         q_d = x_d[n:2 * n]
         if self.controller is None:
             tau = np.zeros(n)

@@ -26,7 +26,7 @@ from drivers.frames import (
 from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
 from gateway.config import GatewayConfig
 from gateway.control import UnsafeGainError
-from gateway.estimation import EstimationControl, MoveSpec
+from gateway.estimation import EstimationControl
 from gateway.mcap_log import McapLog, frame_record
 
 HEARTBEAT_PHASE = 5
@@ -300,7 +300,10 @@ class Gateway:
                 self._fault("E-stop requested")
                 self._send_heartbeat(k, estop=True)
             elif r.kind == "setpoint":
-                self._new_move(k, r.payload)
+                refusal = self._new_move(k, r.payload)
+                if refusal:
+                    self._event(k, "setpoint_refused", {"reason": refusal, "requested": r.payload})
+                    continue
             elif r.kind == "torque":
                 self._external_tau = np.asarray(r.payload["tau_m"], dtype=float)[: self.n]
                 self._external_age = 0
@@ -324,17 +327,17 @@ class Gateway:
             return str(e)
         return ""
 
-    def _new_move(self, k: int, p: dict[str, Any]) -> None:
-        """Plan a rest-to-rest move from the current reference end point, starting now."""
-        from gateway.estimation import reference_for_move
-
-        core = self.core
-        x_d, _ = core.reference.at(k - core.k0)
-        q_start = x_d[self.n:2 * self.n].copy()
-        move = MoveSpec(int(p.get("joint", 1)), float(np.deg2rad(p.get("amplitude_deg", 0.0))),
-                        float(p.get("duration_s", 1.0)), 0.0, total_s=float(p.get("duration_s", 1.0)) + 0.05)
-        core.reference = reference_for_move(core.nominal, q_start, move, core.period_s, core.feedforward)
-        core.k0 = k
+    def _new_move(self, k: int, p: Any) -> str:
+        """A rest-to-rest move from where the reference will be when it starts (PLAN_LEAD_S from
+        now: it is planned off the cycle meanwhile); the reason it was refused, or ''."""
+        try:
+            if not isinstance(p, dict):
+                raise ValueError(f"a setpoint is a JSON object {{joint, amplitude_deg, duration_s}}, got {p!r}")
+            self.core.plan_move(k, int(p.get("joint", 1)), float(np.deg2rad(float(p.get("amplitude_deg", 0.0)))),
+                                float(p.get("duration_s", 1.0)))
+        except (ValueError, TypeError) as e:
+            return str(e)
+        return ""
 
     # ---- bus out -----------------------------------------------------------------------------
     def _send(self, frame, mark_time: bool = False) -> None:

@@ -228,3 +228,36 @@ def test_run_time_gain_changes_are_checked_like_start_up_gains(lwr, kr15) -> Non
     c = ControlInput(xi, xi[:3], np.zeros(3), np.zeros(12), np.ones(3), np.zeros(3))
     fs.set_gains({"k_rows": (rows * 0.9).tolist()})
     assert np.allclose(fs(c), np.sum(0.9 * rows * (-xi).reshape(4, 3).T, axis=1) + 1.0, rtol=1e-12)
+
+
+def test_moves_are_planned_off_the_cycle_and_start_on_their_cycle(kr15) -> None:
+    """The first cycle only holds the rest reference while INVDYN is planned in a thread; from the
+    move's start cycle on, the reference is the full plan (the same values as planning in the cycle);
+    a run-time move starts PLAN_LEAD_S after its request, from where the reference is then."""
+    from gateway.estimation import PLAN_LEAD_S, reference_for_move
+
+    move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
+    ec = EstimationControl(kr15, 1e-3, "full_state", move=move)
+    ec.design(kr15.q_initial_rad)
+    plant = ElasticJointPlant(kr15)
+    ec.start(0, plant.state.theta)
+    assert len(ec.reference.tau_d) == 3  # the hold table: nothing heavy ran in the cycle
+    q0 = ec.reference.q_d[0]
+    full = reference_for_move(kr15, q0, move, 1e-3, "elastic")
+    for k in (0, 150, 199):
+        x_d, _ = ec.reference_at(k)
+        assert np.allclose(x_d, full.at(k)[0], atol=1e-12)
+    for k in (200, 201, 500, 999):
+        x_d, tau_d = ec.reference_at(k)
+        assert np.array_equal(x_d, full.at(k)[0]) and np.array_equal(tau_d, full.at(k)[1])
+
+    with pytest.raises(ValueError, match="joint 7"):
+        ec.plan_move(1000, 7, 0.1, 1.0)
+    with pytest.raises(ValueError, match="duration"):
+        ec.plan_move(1000, 2, 0.1, 0.0)
+    before = ec.reference_at(1099)[0].copy()
+    k_start = ec.plan_move(1000, 2, 0.1, 0.5)
+    assert k_start == 1000 + round(PLAN_LEAD_S / 1e-3)
+    assert np.array_equal(ec.reference_at(1099)[0], before)  # unchanged until the move starts
+    assert np.allclose(ec.reference_at(k_start)[0][3:6], before[3:6], atol=1e-12)
+    assert ec.reference_at(k_start + 600)[0][4] == pytest.approx(before[4] + 0.1, abs=1e-12)
