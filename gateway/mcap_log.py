@@ -17,14 +17,17 @@ sees its pipe close), which loses only the records not yet handed over (about 2 
 from __future__ import annotations
 
 import json
-import multiprocessing
+import os
+import select
 import signal
 import struct
+import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from drivers.jsonenc import dumps
@@ -59,17 +62,21 @@ def _schema(topic: str) -> bytes:
                        "required": list(props)}).encode()
 
 
-_RECORD = struct.Struct("<HQI")  # topic length, log time (ns), data length; then topic, data
+WRITER_NICENESS = 10
+_FRAME = struct.Struct("<I")  # on the pipe: batch length, then the batch; length 0 ends the file
 
 
 class McapLog:
     """Non-blocking MCAP sink. ``log(topic, t_ns, obj)`` only appends to a hand-off; a thread here
-    serializes (orjson) and pipes batches to a writer *process* that owns the file.
+    serializes (orjson) and pipes batches to a writer *process* (``python -m gateway.mcap_log``)
+    that owns the file.
 
     Why a process: the MCAP writer costs about 8 us of Python per message and a cycle logs about
     ten; in a thread that time competes for the GIL with the cycle itself. Out of process, the
-    file also survives a hard kill of the gateway: the writer sees the pipe close, writes what
+    file also survives a hard kill of the gateway: the writer sees its stdin close, writes what
     it got and finalizes (summary and index), so a crash loses only the last hand-off (2 ms).
+    The writer runs in its own session and ignores SIGINT/SIGTERM: a Ctrl-C to the terminal's
+    process group reaches the gateway, which then closes the log in order.
     """
 
     def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000,
@@ -79,15 +86,15 @@ class McapLog:
         open(self.path, "wb").close()  # a path that cannot be written fails here, not in the writer
         self.flush_s = flush_s
         self.count: dict[str, int] = {}
-        ctx = multiprocessing.get_context("spawn")  # nothing of this process's threads or locks
-        recv_end, self._conn = ctx.Pipe(duplex=False)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])  # the writer imports this package, installed or not
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self._proc = subprocess.Popen([sys.executable, "-m", "gateway.mcap_log", str(self.path), repr(flush_s)],
+                                      stdin=subprocess.PIPE, env=env, start_new_session=True)
         meta = {name: {k: str(v) for k, v in values.items()} for name, values in (metadata or {}).items()}
-        self._proc = ctx.Process(target=write_mcap_from_pipe, args=(str(self.path), flush_s, meta, recv_end),
-                                 name="mcap-writer", daemon=False)
-        self._proc.start()
-        recv_end.close()
-        self._batch = bytearray()
+        self._batch: list[tuple[str, int, Any]] = []
         self._closed = False
+        self._write_pipe(json.dumps(meta).encode())
         self._worker = SinkWorker(self._pack, "mcap-serializer", queue_size, poll_s, on_idle=self._send_batch)
 
     @property
@@ -103,40 +110,82 @@ class McapLog:
 
     def _pack(self, item: tuple[str, int, Any]) -> None:
         topic, t_ns, obj = item
-        data, name = dumps(obj), topic.encode()
-        self._batch += _RECORD.pack(len(name), t_ns, len(data))
-        self._batch += name
-        self._batch += data
+        if not isinstance(obj, dict):
+            obj = frame_record(obj)  # a raw CAN frame: formatted here, off the cycle thread
+        self._batch.append((topic, t_ns, obj))
         self.count[topic] = self.count.get(topic, 0) + 1
 
     def _send_batch(self) -> None:
+        """All records drained since the last batch as one JSON array: one serializer call here
+        (the writer process splits it into messages)."""
         if self._batch:
-            batch, self._batch = self._batch, bytearray()
-            self._conn.send_bytes(batch)
+            batch, self._batch = self._batch, []
+            self._write_pipe(dumps(batch))
+
+    def _write_pipe(self, blob: bytes | bytearray) -> None:
+        """One framed batch to the writer (from the serializer thread: a slow disk never reaches the cycle)."""
+        if self._proc.poll() is not None:
+            raise OSError(f"the MCAP writer exited with {self._proc.returncode}; records are lost")
+        self._proc.stdin.write(_FRAME.pack(len(blob)))
+        self._proc.stdin.write(blob)
+        self._proc.stdin.flush()
 
     def close(self, timeout_s: float = 60.0) -> None:
         """Hand over what is pending; the writer finalizes the file (idempotent)."""
         if self._closed:
             return
         self._closed = True
-        self._worker.close()
+        if not self._worker.close(timeout_s):  # a writer that stopped reading: do not hang on it
+            self._proc.kill()
         try:
-            self._conn.send_bytes(b"")  # the end: finalize
+            self._proc.stdin.write(_FRAME.pack(0))  # the end: finalize
+            self._proc.stdin.close()
         except OSError:
-            pass  # the writer is gone; it finalized when the pipe broke
-        self._conn.close()
-        self._proc.join(timeout_s)
-        if self._proc.exitcode not in (0, None):
+            pass  # the writer is gone; it finalized when its stdin broke
+        try:
+            self._proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        if self._proc.returncode != 0:
             self._worker.errors += 1
-            self._worker.last_error = f"MCAP writer exited with {self._proc.exitcode}"
+            self._worker.last_error = f"MCAP writer exited with {self._proc.returncode}"
 
 
-def write_mcap_from_pipe(path: str, flush_s: float, metadata: dict[str, dict[str, str]], conn: Any) -> None:
-    """The writer process: records from ``conn`` to ``path`` until the end marker or the pipe closes,
-    chunks flushed every ``flush_s``; then the summary and index. Deaf to SIGINT and SIGTERM: a
-    Ctrl-C or a TERM to the process group must not cut the file before the gateway has finished."""
+def write_mcap_from_stdin(path: str, flush_s: float) -> None:
+    """The writer process: framed batches from stdin to ``path`` until the end marker or EOF,
+    chunks flushed every ``flush_s``; then the summary and index."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        os.nice(WRITER_NICENESS)  # where CPUs are few, the control cycle goes first; the log catches up
+    except OSError:
+        pass
+    fd = sys.stdin.buffer.fileno()
+    buf = bytearray()
+    frames: list[bytes] = []
+
+    def read_more(timeout_s: float) -> bool:
+        """Read what is there (waiting up to timeout_s) into frames; False at EOF."""
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        if not ready:
+            return True
+        chunk = os.read(fd, 1 << 20)
+        if not chunk:
+            return False
+        buf.extend(chunk)
+        while len(buf) >= _FRAME.size:
+            (n,) = _FRAME.unpack_from(buf, 0)
+            if len(buf) < _FRAME.size + n:
+                break
+            frames.append(bytes(buf[_FRAME.size:_FRAME.size + n]))
+            del buf[:_FRAME.size + n]
+        return True
+
+    open_ = True
+    while open_ and not frames:
+        open_ = read_more(1.0)
+    metadata = json.loads(frames.pop(0)) if frames else {}
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         w.start(profile="", library="elastic-hil")
@@ -146,17 +195,18 @@ def write_mcap_from_pipe(path: str, flush_s: float, metadata: dict[str, dict[str
         last_flush = time.monotonic()
         try:
             while True:
-                if conn.poll(flush_s):
-                    try:
-                        blob = conn.recv_bytes()
-                    except EOFError:
-                        break
+                while frames:
+                    blob = frames.pop(0)
                     if not blob:
+                        open_ = False
                         break
                     try:
                         _write_batch(w, channels, blob)
                     except Exception as exc:  # one bad batch must not cost the rest of the file
                         print(f"mcap writer: a batch was lost: {exc!r}", file=sys.stderr, flush=True)
+                if not open_:
+                    break
+                open_ = read_more(flush_s)
                 if time.monotonic() - last_flush >= flush_s:
                     w.flush()
                     last_flush = time.monotonic()
@@ -165,22 +215,19 @@ def write_mcap_from_pipe(path: str, flush_s: float, metadata: dict[str, dict[str
 
 
 def _write_batch(w: Writer, channels: dict[str, int], blob: bytes) -> None:
-    view, pos, size = memoryview(blob), 0, _RECORD.size
-    while pos < len(blob):
-        n_topic, t_ns, n_data = _RECORD.unpack_from(blob, pos)
-        pos += size
-        topic = bytes(view[pos:pos + n_topic]).decode()
-        pos += n_topic
-        data = bytes(view[pos:pos + n_data])
-        pos += n_data
+    for topic, t_ns, obj in orjson.loads(blob):
         cid = channels.get(topic)
         if cid is None:
             sid = w.register_schema(name=topic.strip("/").replace("/", "_"), encoding="jsonschema",
                                     data=_schema(topic))
             cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        w.add_message(cid, log_time=t_ns, data=data, publish_time=t_ns)
+        w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
 
 
 def frame_record(msg) -> dict[str, Any]:
     return {"id": msg.arbitration_id, "extended": bool(msg.is_extended_id), "fd": bool(msg.is_fd),
             "dlc": len(msg.data), "data": bytes(msg.data).hex()}
+
+
+if __name__ == "__main__":
+    write_mcap_from_stdin(sys.argv[1], float(sys.argv[2]))

@@ -27,7 +27,7 @@ from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
 from gateway.config import GatewayConfig
 from gateway.control import UnsafeGainError
 from gateway.estimation import EstimationControl
-from gateway.mcap_log import McapLog, frame_record
+from gateway.mcap_log import McapLog
 
 HEARTBEAT_PHASE = 5
 STATS_WINDOW = 600_000
@@ -370,7 +370,7 @@ class Gateway:
     def _log_frame(self, topic: str, msg: can.Message) -> None:
         if self.mcap is not None:
             t_ns = int(msg.timestamp * 1e9) if topic == "/can/rx" and msg.timestamp else self._t_ns()
-            self.mcap.log(topic, t_ns, frame_record(msg))
+            self.mcap.log(topic, t_ns, msg)  # formatted by the log's thread (frame_record)
 
     def _event(self, k: int, kind: str, payload: dict[str, Any]) -> None:
         if self.mcap is not None:
