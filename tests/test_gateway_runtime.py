@@ -150,14 +150,20 @@ def test_robot_watchdog_trips_when_the_gateway_stops(tmp_path) -> None:
     assert np.all(run.robot.plant.tau_m_applied == 0.0)
 
 
-def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
-    out = tmp_path / "sig"
+def _run_for_three_seconds(out: Path) -> subprocess.Popen:
+    """`elastic-hil run` in its own process, three seconds into its run (its MCAP open)."""
     proc = subprocess.Popen([sys.executable, "-m", "elastic_hil", "run", "--seconds", "60", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=CONFIGS.parent)
     deadline = time.time() + 60
     while time.time() < deadline and not (out / "run.mcap").exists():
         time.sleep(0.2)
     time.sleep(3.0)
+    return proc
+
+
+def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
+    out = tmp_path / "sig"
+    proc = _run_for_three_seconds(out)
     proc.send_signal(signal.SIGTERM)
     proc.wait(60)
     assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
@@ -274,12 +280,7 @@ def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> Non
     """SIGKILL gives the gateway no chance to close its log; the writer process sees the pipe
     close, writes what it was handed and finalizes: the file reads back with its summary."""
     out = tmp_path / "kill"
-    proc = subprocess.Popen([sys.executable, "-m", "elastic_hil", "run", "--seconds", "60", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=CONFIGS.parent)
-    deadline = time.time() + 60
-    while time.time() < deadline and not (out / "run.mcap").exists():
-        time.sleep(0.2)
-    time.sleep(3.0)
+    proc = _run_for_three_seconds(out)
     proc.kill()
     proc.wait(60)
     end = time.time() + 30  # the writer finishes on its own after its parent is gone
