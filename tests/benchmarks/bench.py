@@ -215,16 +215,35 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
             "logged": sum(mcap.count.values()) if mcap else 0, "dropped": mcap.dropped if mcap else 0}
 
 
+def cpu_times() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat (Linux), to say how much of a run the
+    hypervisor took away: on a shared virtual machine that, not the code, sets the worst cycles."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7] if len(fields) > 7 else 0), sum(fields)
+
+
+def steal_percent(before: tuple[int, int] | None) -> str:
+    after = cpu_times()
+    if before is None or after is None or after[1] == before[1]:
+        return "steal n/a"
+    return f"CPU steal {100.0 * (after[0] - before[0]) / (after[1] - before[1]):.1f} %"
+
+
 def bench_latency(seconds: float) -> None:
     echo = bench_echo(min(seconds, 10.0))
     e99 = float(np.percentile(echo, 99))
     print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {e99:.0f} us, max {echo.max():.0f} us")
     for log_mcap in (False, True):
+        t_cpu = cpu_times()
         s = bench_gateway_on_time(seconds, log_mcap)
+        steal = steal_percent(t_cpu)
         print(f"gateway at 1 kHz for {seconds:g} s ({'MCAP log on' if log_mcap else 'no sinks'}): "
               f"SYNC-to-command latency p50 {s['latency_us_p50']:.0f} us, p99 {s['latency_us_p99']:.0f} us, "
               f"max {s['latency_us_max']:.0f} us; compute p50 {s['compute_us_p50']:.0f} us, p99 {s['compute_us_p99']:.0f} us; "
-              f"overruns {s['overruns']} of {s['cycles']} cycles")
+              f"overruns {s['overruns']} of {s['cycles']} cycles; {steal} (frames made before the clock included)")
         print(f"  after the first second: latency p50 {s['steady_p50']:.0f} us, p99 {s['steady_p99']:.0f} us, max "
               f"{s['steady_max']:.0f} us, overruns {s['steady_overruns']} of {s['steady_cycles']}; "
               f"p99 / (2 x echo p99 + 100 us) = {s['steady_p99'] / (2 * e99 + 100):.2f}")
