@@ -208,17 +208,18 @@ def lyapunov_18(model: pin.Model, data: pin.Data, J: np.ndarray, K: np.ndarray, 
 class FrictionCompensation:
     """Nominal Albu-Schaeffer (4) sliding friction, smoothed through zero velocity (tanh) so the
     compensation never chatters on estimation noise:
-        tau_F = (c + a |tau_j|) tanh(theta' / band) + v theta'.
+        tau_F = (c + a |tau_j|) tanh(theta' / band) + v theta',   tau_j = K (theta - q).
     Plain floats per joint, parameters unpacked once: on three joints a third of numpy's cost."""
 
-    def __init__(self, fr: Friction, velocity_band_rad_s: float = 0.02) -> None:
-        self.params = list(zip(fr.coulomb_nm.tolist(), fr.torque_coeff.tolist(), fr.viscous_nms_per_rad.tolist()))
+    def __init__(self, fr: Friction, K: np.ndarray, velocity_band_rad_s: float = 0.02) -> None:
+        self.params = list(zip(fr.coulomb_nm.tolist(), fr.torque_coeff.tolist(), fr.viscous_nms_per_rad.tolist(),
+                               np.asarray(K, dtype=float).tolist()))
         self.band = velocity_band_rad_s
 
-    def __call__(self, dtheta: Sequence[float], tau_j: Sequence[float]) -> np.ndarray:
+    def __call__(self, dtheta: Sequence[float], theta: Sequence[float], q: Sequence[float]) -> np.ndarray:
         band = self.band
-        return np.array([(c + a * abs(t)) * math.tanh(w / band) + v * w
-                         for (c, a, v), w, t in zip(self.params, dtheta, tau_j)])
+        return np.array([(c + a * abs(k * (th - qq))) * math.tanh(w / band) + v * w
+                         for (c, a, v, k), w, th, qq in zip(self.params, dtheta, theta, q)])
 
 
 # ---- controllers (small stateful classes around the pure laws) -------------------------------

@@ -144,8 +144,7 @@ class EstimationControl:
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
-        self._K_list = nominal.K.tolist()
-        self._friction_law = FrictionCompensation(nominal.friction)
+        self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
 
     def design(self, q_design: np.ndarray) -> None:
         """Design the controller on the nominal model linearized at q_design. The gateway calls it
@@ -191,6 +190,11 @@ class EstimationControl:
             _, self.k0, future = self._pending.pop(0)
             self.reference = future.result()
         return self.reference.at(k - self.k0)
+
+    def wait_planned(self) -> None:
+        """Block until every planned move is computed (benchmarks; the cycle never needs to)."""
+        for _, _, future in self._pending:
+            future.result()
 
     def _table_for(self, k: int) -> tuple[ReferenceTable, int]:
         """The table (and its k0) that will serve cycle k, without switching to it."""
@@ -241,5 +245,4 @@ class EstimationControl:
             return np.zeros(self.nominal.n)
         n = self.nominal.n
         x = xi.tolist()
-        tau_j = [k * (th - q) for k, th, q in zip(self._K_list, x[:n], x[n:2 * n])]  # K (theta - q)
-        return self._friction_law(x[2 * n:3 * n], tau_j)
+        return self._friction_law(x[2 * n:3 * n], x[:n], x[n:2 * n])

@@ -149,19 +149,18 @@ class AccelerationObserver:
         # xi_k = [Phi Gu G0 G1] [xi_{k-1}; u_{k-1}; v_{k-1}; v_k] with v = (y1, y2): one product
         self._transition = np.hstack([d.Phi, d.Gu, d.G0, d.G1])
         self._G1_y2 = d.G1[:, n:].copy()
-        self._z = np.zeros(self._transition.shape[1])  # the stacked input above, reused every cycle
         self.model = model
         self.data = model.createData() if model is not None else None
         self.frame_id = accel_frame_id
         self._accelerometer = AccelerometerKinematics(model, accel_frame_id, self.data) if model is not None else None
         self.sigma_min_threshold = sigma_min_threshold
         self.xi = np.zeros(4 * n)
-        self._started = False
+        self._v_prev: np.ndarray | None = None  # (y1, y2) of the last cycle
         self.singular_cycles = 0
 
     def reset(self, xi0: np.ndarray) -> None:
         self.xi = np.asarray(xi0, dtype=float).copy()
-        self._started = False
+        self._v_prev = None
 
     def ddq_from_accelerometer(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, float, bool]:
         """(11): q'' = T_A^+(q) (y2' - W_A(q, q')); damped least squares near a singularity."""
@@ -186,16 +185,13 @@ class AccelerationObserver:
     def update(self, theta: np.ndarray, u_prev: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None) -> ObserverOutput:
         """One cycle: measurements of cycle k (theta, accelerometer or q''), torque of cycle k-1."""
-        n, z = self.n, self._z
-        if self._started:
+        n = self.n
+        v_prev = self._v_prev
+        if v_prev is not None:
             # the state predicted with this cycle's theta and last cycle's q'' (theta must be
             # first-order held too: the gains L are large, half a sample of theta change times
             # L4 T / 2 would be a velocity error of order 0.1 rad/s)
-            z[:4 * n] = self.xi
-            z[4 * n:5 * n] = u_prev
-            z[5 * n:7 * n] = z[7 * n:9 * n]  # v_{k-1}
-            z[7 * n:8 * n] = theta
-            pred = self._transition @ z
+            pred = self._transition @ np.concatenate((self.xi, u_prev, v_prev, theta, v_prev[n:]))
         else:
             pred = self.xi
         smin, singular = float("inf"), False
@@ -203,12 +199,11 @@ class AccelerationObserver:
             ddq, smin, singular = self.ddq_from_accelerometer(acc, pred[n:2 * n], pred[3 * n:])
             if singular:
                 self.singular_cycles += 1
-        if self._started:
+        if v_prev is not None:
             # xi_k: the prediction corrected by the FOH input of the q'' actually measured now
-            self.xi = pred + self._G1_y2 @ (ddq - z[8 * n:9 * n])
-        z[7 * n:8 * n] = theta
-        z[8 * n:9 * n] = ddq
-        self._started = True
+            self.xi = pred + self._G1_y2 @ (ddq - v_prev[n:])
+        self._v_prev = v = np.concatenate((theta, ddq))  # a copy: callers may reuse their arrays
+        ddq = v[n:]
         return ObserverOutput(self.xi, ddq, smin, singular)
 
 

@@ -74,6 +74,7 @@ def bench_gateway_math(cycles: int) -> None:
         ec = EstimationControl(desc, 1e-3, kind, move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0))
         zero = np.zeros(3)  # the robot is held: constant measurements, no applied torque
         ec.step(0, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
+        ec.wait_planned()  # the move's INVDYN runs in the planner thread: not part of a cycle
         t0 = time.perf_counter()
         for k in range(1, cycles + 1):
             ec.step(k, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
