@@ -234,9 +234,12 @@ def steal_percent(before: tuple[int, int] | None) -> str:
 
 
 def bench_latency(seconds: float) -> None:
+    t_cpu = cpu_times()
     echo = bench_echo(min(seconds, 10.0))
     e99 = float(np.percentile(echo, 99))
-    print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {e99:.0f} us, max {echo.max():.0f} us")
+    print(f"bare python-can echo: p50 {np.percentile(echo, 50):.0f} us, p99 {e99:.0f} us, max {echo.max():.0f} us; "
+          f"round trips over 1 ms: {int(np.sum(echo > 1000.0))} of {len(echo)} (the machine's own deadline misses); "
+          f"{steal_percent(t_cpu)}")
     for log_mcap in (False, True):
         t_cpu = cpu_times()
         s = bench_gateway_on_time(seconds, log_mcap)
