@@ -150,6 +150,9 @@ class McapLog:
         if self._proc.returncode != 0:
             self._worker.errors += 1
             self._worker.last_error = f"MCAP writer exited with {self._proc.returncode}"
+        if self.errors or self.dropped:  # one clear line: the log is not complete
+            print(f"mcap: {self.path}: {self.dropped} records dropped (hand-off full), {self.errors} batches "
+                  f"not written (last error: {self._worker.last_error or 'none'})", file=sys.stderr, flush=True)
 
 
 def write_mcap_from_stdin(path: str, flush_s: float) -> None:

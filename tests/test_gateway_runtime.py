@@ -293,3 +293,23 @@ def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> Non
             time.sleep(0.5)
     assert topics is not None, "the MCAP was not finalized after a hard kill"
     assert len(topics["/estimate"]) > 100
+
+
+def test_a_dead_mcap_writer_is_reported_and_never_hangs_the_gateway(tmp_path, capsys) -> None:
+    """The writer process killed mid-run (a disk-full or OOM stand-in): logging goes on without
+    blocking, close() returns, and one line on stderr says the log is incomplete."""
+    from gateway.mcap_log import McapLog
+
+    log = McapLog(tmp_path / "dead.mcap", poll_s=0.001)
+    for i in range(100):
+        log.log("/events", i, {"cycle": i, "kind": "x", "payload": {}})
+    time.sleep(0.2)
+    log._proc.kill()  # the fault: the writer is gone
+    log._proc.wait(10)
+    t0 = time.time()
+    for i in range(100, 5000):
+        log.log("/events", i, {"cycle": i, "kind": "x", "payload": {}})
+    log.close()
+    assert time.time() - t0 < 30
+    assert log.errors > 0
+    assert "not written" in capsys.readouterr().err
