@@ -19,14 +19,14 @@ observer:
   sigma_min_threshold: 0.05        # below: T_A near singular, damped inverse and a flag
 controller:
   kind: full_state                 # full_state (13) | motor_pd | albu_schaeffer (6) | external | none
-  bandwidth_rad_s: 30              # slowest closed-loop poles
+  bandwidth_rad_s: 30              # slowest closed-loop poles (gains designed before the first cycle, at the robot's initial_q_rad)
   torque_source: observer          # albu_schaeffer: joint torque from the observer or the sensor
   friction_compensation: true
-move:                              # rest-to-rest move of one joint, relative to the start pose
+move:                              # rest-to-rest move of one joint, relative to the start pose (planned off the cycle)
   joint: 1
   amplitude_deg: 30
   duration_s: 0.6
-  start_s: 0.2
+  start_s: 0.2                     # the robot holds its start pose until then (the planning time)
 safety:
   torque_rate_limit_nm_per_cycle: 200
   stale_cycles: 5                  # sensors missing this many cycles in a row -> FAULT, safe command
@@ -39,5 +39,5 @@ zenoh:
   listen: []
   connect: ["tcp/127.0.0.1:7447"]  # the robot's endpoint (a router in multi-machine set-ups)
 log:
-  mcap: null                       # or a path; --log on the command line overrides
-  flush_s: 0.5
+  mcap: null                       # or a path; --log on the command line overrides (written by a separate process)
+  flush_s: 0.5                     # chunks flushed this often; the file is finalized even after a hard kill

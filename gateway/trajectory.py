@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.signal import lfilter
 
 # s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
 _BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -65,12 +66,15 @@ def elastic_inverse_dynamics(model: pin.Model, B: np.ndarray, K: np.ndarray, D: 
     N, n = q.shape
     data = model.createData()
     tau_rigid = np.zeros((N, n))
-    dtau_rigid = np.zeros((N, n))
+    dtau_dq, dtau_dv, M_upper = (np.zeros((N, n, n)) for _ in range(3))
     for i in range(N):
         tau_rigid[i] = pin.rnea(model, data, q[i], dq[i], ddq[i])
         pin.computeRNEADerivatives(model, data, q[i], dq[i], ddq[i])
-        M = np.triu(data.M) + np.triu(data.M, 1).T
-        dtau_rigid[i] = data.dtau_dq @ dq[i] + data.dtau_dv @ ddq[i] + M @ d3q[i]
+        dtau_dq[i], dtau_dv[i], M_upper[i] = data.dtau_dq, data.dtau_dv, data.M  # M: upper triangle only
+    M = np.triu(M_upper) + np.swapaxes(np.triu(M_upper, 1), 1, 2)
+    # d tau_rigid / dt = dtau/dq q' + dtau/dq' q'' + M q''' (all samples at once)
+    dtau_rigid = (np.einsum("kij,kj->ki", dtau_dq, dq) + np.einsum("kij,kj->ki", dtau_dv, ddq)
+                  + np.einsum("kij,kj->ki", M, d3q))
     # d2 tau_rigid / dt2 by central differences of the analytic first derivative
     d2tau_rigid = np.gradient(dtau_rigid, period_s, axis=0)
     ddtheta = ddq.copy()
@@ -97,17 +101,18 @@ def _torsion_filter(tau_j: np.ndarray, dtau_j: np.ndarray, K: np.ndarray, D: np.
                     T: float) -> tuple[np.ndarray, np.ndarray]:
     """delta with D delta' + K delta = tau_J, from rest (delta(0) = K^-1 tau_J(0)); exact for FOH input."""
     a = np.where(D > 0, K / np.where(D > 0, D, 1.0), np.inf)
-    N = len(tau_j)
-    delta = np.zeros_like(tau_j)
-    delta[0] = tau_j[0] / K
+    # exact solution with tau_J linear over each sample: the particular part follows the ramp,
+    # delta_p(t) = (tau + slope (t - 1/a)) / K, so delta_i = dp1_i + (delta_{i-1} - dp0_i) e:
+    # the first-order recursion delta_i = e delta_{i-1} + (dp1_i - e dp0_i), run by lfilter
     e = np.exp(-a * T)
-    for i in range(1, N):
-        # exact solution with tau_J linear over the sample: particular part follows the ramp
-        slope = (tau_j[i] - tau_j[i - 1]) / T
-        # delta_p(t) = (tau + slope * (t - 1/a)) / K for tau linear
-        dp0 = (tau_j[i - 1] - slope / a) / K
-        dp1 = (tau_j[i] - slope / a) / K
-        delta[i] = dp1 + (delta[i - 1] - dp0) * e
+    slope = np.diff(tau_j, axis=0) / T
+    dp0 = (tau_j[:-1] - slope / a) / K
+    dp1 = (tau_j[1:] - slope / a) / K
+    delta = np.empty_like(tau_j)
+    delta[0] = tau_j[0] / K
+    for j in range(tau_j.shape[1]):
+        zi = np.array([e[j] * delta[0, j]])
+        delta[1:, j], _ = lfilter([1.0], [1.0, -e[j]], dp1[:, j] - e[j] * dp0[:, j], zi=zi)
     ddelta = (tau_j - K * delta) / np.where(D > 0, D, 1.0)
     return delta, ddelta
 
