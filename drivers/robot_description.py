@@ -205,29 +205,15 @@ def gravity_jacobian(model: pin.Model, data: pin.Data, q: np.ndarray) -> np.ndar
     return pin.computeGeneralizedGravityDerivatives(model, data, q).copy()
 
 
-def accelerometer_specific_force(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray, dq: np.ndarray,
-                                 ddq: np.ndarray) -> np.ndarray:
-    """Specific force in the sensor frame, De Luca et al. (9): S_R_W (W_p_A'' + W_g0).
-
-    With Pinocchio's gravity vector g (pointing down, ``model.gravity``) g0 = -g, so a sensor at
-    rest reads +|g| along the world's up axis, expressed in its own frame. Stacking the three
-    axes gives y2' = T_A(q) q'' + W_A(q, q') of (10).
-    """
-    pin.forwardKinematics(model, data, q, dq, ddq)
-    pin.updateFramePlacement(model, data, frame_id)
-    acc_local = pin.getFrameClassicalAcceleration(model, data, frame_id, pin.LOCAL).linear
-    R = data.oMf[frame_id].rotation
-    return acc_local - R.T @ model.gravity.linear
-
-
 class AccelerometerKinematics:
-    """T_A(q) and W_A(q, q') of De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A.
+    """The accelerometer's kinematics: its specific force (9) and T_A(q), W_A(q, q') of
+    De Luca et al. (10), in the sensor frame: y2' = T_A q'' + W_A.
 
-    Observer (12) evaluates them every cycle, so the per-call overhead matters as much as
-    Pinocchio's work: one kinematics pass serves both (the Jacobians reuse its placements), the
-    zero acceleration and the gravity vector are made once, and the sensor's rotation is read
-    through a view into ``data`` (Pinocchio updates it in place; checked here once, with a
-    fallback to reading it each call should a binding ever return copies).
+    Observer (12) and the sensor model evaluate them every cycle, so the per-call overhead matters
+    as much as Pinocchio's work: one kinematics pass serves W_A and T_A (the Jacobians reuse its
+    placements), the zero acceleration and the gravity vector are made once, and the sensor's
+    rotation is read through a view into ``data`` (Pinocchio updates it in place; checked here
+    once, with a fallback to reading it each call should a binding ever return copies).
     """
 
     def __init__(self, model: pin.Model, frame_id: int, data: pin.Data | None = None) -> None:
@@ -246,12 +232,22 @@ class AccelerometerKinematics:
                 return None
         return view
 
-    def jacobians(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def specific_force(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """Specific force in the sensor frame, De Luca et al. (9): S_R_W (W_p_A'' + W_g0).
+
+        With Pinocchio's gravity vector g (pointing down, ``model.gravity``) g0 = -g, so a sensor
+        at rest reads +|g| along the world's up axis, expressed in its own frame.
+        """
         m, d, f = self.model, self.data, self.frame_id
-        pin.forwardKinematics(m, d, q, dq, self._zero)
+        pin.forwardKinematics(m, d, q, dq, ddq)
         pin.updateFramePlacement(m, d, f)
         R = self._rotation if self._rotation is not None else d.oMf[f].rotation
-        W = pin.getFrameClassicalAcceleration(m, d, f, pin.LOCAL).linear - R.T @ self._gravity  # (9) at q'' = 0
+        return pin.getFrameClassicalAcceleration(m, d, f, pin.LOCAL).linear - R.T @ self._gravity
+
+    def jacobians(self, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T_A, W_A) of (10): W_A is (9) at q'' = 0, T_A the linear rows of the frame Jacobian."""
+        m, d, f = self.model, self.data, self.frame_id
+        W = self.specific_force(q, dq, self._zero)
         pin.computeJointJacobians(m, d)  # from the placements of forwardKinematics above
         J = pin.getFrameJacobian(m, d, f, pin.LOCAL)
         return (J[:3] if J.ndim == 2 else J.reshape(6, m.nv)[:3]), W  # a 1-DOF Jacobian comes back flat

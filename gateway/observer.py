@@ -149,10 +149,7 @@ class AccelerationObserver:
         # xi_k = [Phi Gu G0 G1] [xi_{k-1}; u_{k-1}; v_{k-1}; v_k] with v = (y1, y2): one product
         self._transition = np.hstack([d.Phi, d.Gu, d.G0, d.G1])
         self._G1_y2 = d.G1[:, n:].copy()
-        self.model = model
-        self.data = model.createData() if model is not None else None
-        self.frame_id = accel_frame_id
-        self._accelerometer = AccelerometerKinematics(model, accel_frame_id, self.data) if model is not None else None
+        self._accelerometer = AccelerometerKinematics(model, accel_frame_id) if model is not None else None
         self.sigma_min_threshold = sigma_min_threshold
         self.xi = np.zeros(4 * n)
         self._v_prev: np.ndarray | None = None  # (y1, y2) of the last cycle

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.robot_description import AccelerometerSpec, RobotDescription, accelerometer_specific_force
+from drivers.robot_description import AccelerometerKinematics, AccelerometerSpec, RobotDescription
 
 
 @dataclass(frozen=True)
@@ -61,13 +61,12 @@ class SensorModel:
         self.desc = desc
         self.rng = np.random.default_rng(seed)
         self.noise = noise
-        self._data = desc.model.createData()
+        self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self.acc_bias = desc.accelerometer.bias_mps2 if noise else np.zeros(3)
         self.tau_offset = desc.torque_offset_nm if noise else np.zeros(desc.n)
 
     def specific_force(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
-        d = self.desc
-        return accelerometer_specific_force(d.model, self._data, d.accel_frame_id, q, dq, ddq)
+        return self._accelerometer.specific_force(q, dq, ddq)
 
     def sample(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray, dtheta: np.ndarray,
                ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray,
