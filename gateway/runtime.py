@@ -10,7 +10,6 @@ Sinks (Zenoh, MCAP) take data through bounded queues: nothing they do can block 
 from __future__ import annotations
 
 import enum
-import json
 import sys
 import time
 from collections import deque
@@ -114,7 +113,6 @@ class Gateway:
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
-        self._t_command_s: float | None = None
         self._rearm_pending = config.safety.auto_arm
         self._estop = False
         self._last_rx_s = clock()
@@ -159,8 +157,6 @@ class Gateway:
                 self._last_rx_s = now
                 self._log_frame("/can/rx", msg)
                 samples += self.assembler.feed(msg, now)
-            if samples:
-                self._busy_until_s = self.clock()  # silence counts from the end of our own work
             for s in samples:
                 try:
                     self.process(s)
@@ -172,7 +168,7 @@ class Gateway:
                     self._send_command(s.cycle, np.zeros(self.n), enable=False)
                     self.stats.cycles += 1
             if samples:
-                self._busy_until_s = self.clock()
+                self._busy_until_s = self.clock()  # silence counts from the end of our own work
             if msg is None:
                 self._check_silence(now)
                 if self.stats.cycles == 0 and now - self._last_hello_s > 0.5:
@@ -218,22 +214,19 @@ class Gateway:
             self._activate(k)
         send = self.state is State.ACTIVE
         cmd_tau = tau if send else np.zeros(self.n)
-        if self.state is State.FAULT or send:
-            self._send_command(k, cmd_tau, enable=send)
-        if not (self.state is State.FAULT or send):
-            self._t_command_s = None
+        # the moment the command went to the bus (not when send() returned: the wake-up of a
+        # receiver in this process can hold the GIL for a while); None when none is due
+        t_command_s = self._send_command(k, cmd_tau, enable=send) if (self.state is State.FAULT or send) else None
         robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
         self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
         if k % 10 == HEARTBEAT_PHASE:
             self._send_heartbeat(k)
         compute = (time.perf_counter() - t_start) * 1e6
-        # from the SYNC's arrival to the moment the command went to the bus (not to when send()
-        # returned: the wake-up of a receiver in this process can hold the GIL for a while). Only a
-        # cycle that sends a command has a deadline: INACTIVE cycles show their processing time
-        sent = self._t_command_s is not None
-        latency = ((self._t_command_s if sent else self.clock()) - s.t_sync_s) * 1e6
-        if sent:
+        # from the SYNC's arrival to the command's hand-off. Only a cycle that sends a command has a
+        # deadline: INACTIVE cycles show their processing time
+        latency = ((t_command_s if t_command_s is not None else self.clock()) - s.t_sync_s) * 1e6
+        if t_command_s is not None:
             if latency > 1e6 / self.cfg.bus.cycle_hz:
                 self.stats.overruns += 1
             self.stats.latency_us.append(latency)
@@ -340,24 +333,26 @@ class Gateway:
         return ""
 
     # ---- bus out -----------------------------------------------------------------------------
-    def _send(self, frame, mark_time: bool = False) -> None:
+    def _send(self, frame) -> float:
+        """Encode and send ``frame``; returns the clock when it was handed to the bus."""
         cid, data = self.db.encode(frame)
         codec = self.db.codecs_by_id[cid]
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
                           bitrate_switch=codec.is_fd)
-        if mark_time:
-            self._t_command_s = self.clock()
+        t_s = self.clock()
         try:
             self.bus.send(msg)
         except can.CanError as exc:
             self._fault(f"bus send failed: {exc}")
-            return
+            return t_s
         self._log_frame("/can/tx", msg)
+        return t_s
 
-    def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> None:
+    def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> float:
         full = tuple(tau.tolist()) + self._unobserved_zeros  # joints beyond the observed ones get 0
-        self._send(self._cmd_type(k % ALIVE_MODULO, full, enable), mark_time=True)
+        t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
         self.stats.commands_sent += 1
+        return t_s
 
     def _send_heartbeat(self, k: int | None, rearm: bool = False, estop: bool = False) -> None:
         alive = 0 if k is None else k % ALIVE_MODULO
