@@ -249,14 +249,12 @@ class MessageCodec:
                                         float(s.offset), lo, hi, is_int))
         self.signals: tuple[SignalLayout, ...] = tuple(layouts)
         self._by_name = {s.name: s for s in layouts}
-        # raw values of in-range inputs also lie in the raw range: the DBC ranges are checked to
-        # map inside it below, so only the slow path needs the raw clamp
+        # values within the physical range take the fast path only where that range maps inside
+        # the raw range (checked here); elsewhere an empty range sends every value to to_raw
         self._pack_plan = tuple(
-            (s.name, s.start_bit, (1 << s.length_bits) - 1, s.minimum, s.maximum, s.scale, s.offset, s)
-            for s in layouts if s.name != "CRC" and self._range_fits_raw(s)
-        ) + tuple(
-            (s.name, s.start_bit, (1 << s.length_bits) - 1, math.inf, -math.inf, s.scale, s.offset, s)
-            for s in layouts if s.name != "CRC" and not self._range_fits_raw(s)
+            (s.name, s.start_bit, (1 << s.length_bits) - 1,
+             *((s.minimum, s.maximum) if self._range_fits_raw(s) else (math.inf, -math.inf)), s.scale, s.offset, s)
+            for s in layouts if s.name != "CRC"
         )
         self._unpack_plan = tuple(
             (s.name, s.start_bit, (1 << s.length_bits) - 1, (1 << (s.length_bits - 1)) if s.signed else 0,

@@ -13,7 +13,7 @@ from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, MoveSpec
+from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log"})
@@ -82,8 +82,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     if ts not in ("observer", "sensor"):
         raise ConfigError(f"{cw}.torque_source: expected 'observer' or 'sensor', got {ts!r}")
     ff = cb.get("feedforward")
-    if ff not in (None, "rigid", "elastic", "gravity"):
-        raise ConfigError(f"{cw}.feedforward: expected 'elastic', 'rigid' or 'gravity', got {ff!r}")
+    if ff is not None and ff not in FEEDFORWARDS:
+        raise ConfigError(f"{cw}.feedforward: expected one of {list(FEEDFORWARDS)}, got {ff!r}")
     gains = cb.get("gains")
     if gains is not None:
         check_keys(gains, {"kP", "kD", "kT", "kS"}, f"{cw}.gains", required={"kP", "kD", "kT", "kS"})

@@ -96,8 +96,10 @@ def motor_pd_for_bandwidth(B: float, K: float, D: float, m: float, omega_rad_s: 
     return J * hi * hi, 2 * zeta * hi * J
 
 
-def albu_state_gain(K: float, kP: float, kD: float, kT: float, kS: float) -> np.ndarray:
-    """(14) as linear state feedback on (theta, q, theta', q') deviations: -(kP + kT) th + kT q - (kD + kS) th' + kS q'."""
+def albu_state_gain(K: float | np.ndarray, kP: float | np.ndarray, kD: float | np.ndarray, kT: float | np.ndarray,
+                    kS: float | np.ndarray) -> np.ndarray:
+    """(14) as linear state feedback on (theta, q, theta', q') deviations: -(kP + kT) th + kT q - (kD + kS) th' + kS q'
+    (per-joint arrays give one column per joint)."""
     return np.array([kP + kT, -kT, kD + kS, -kS])
 
 
@@ -428,8 +430,10 @@ class AlbuSchaefferController:
     def _apply(self, kP: np.ndarray, kD: np.ndarray, kT: np.ndarray, kS: np.ndarray) -> None:
         self.kP, self.kD, self.kT, self.kS = kP, kD, kT, kS
         sensor = self.torque_source == "sensor"
-        # rows over (q1, q2, q1', q2'), as in albu_state_gain (which is the observer-torque case)
-        rows = np.column_stack([kP if sensor else kP + kT, np.zeros_like(kT) if sensor else -kT, kD + kS, -kS])
+        rows = albu_state_gain(self.K, kP, kD, kT, kS).T  # (14) on (q1, q2, q1', q2'), tau = K (q1 - q2)
+        if sensor:  # -k_T K^-1 tau from the torque sensor instead of from K (q1 - q2)
+            rows[:, 0] -= kT
+            rows[:, 1] += kT
         self._F = -state_feedback_matrix(rows)
         self._tau_gain = -kT / self.K if sensor else None
         self._offset = None  # rebuilt with the set point
