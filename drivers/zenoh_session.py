@@ -8,7 +8,7 @@ endpoints (or whatever the config names). A multi-machine set-up uses a router
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from drivers.config import ConfigError, check_keys

@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
-from elastic_hil.report import RunData, load_run, metrics, plot_comparison, plot_observer
+from elastic_hil.report import load_run, metrics, plot_comparison, plot_observer
 from elastic_hil.scenario import STANDARD_SET, Scenario, load_scenario
 
 

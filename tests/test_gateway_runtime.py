@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -191,7 +190,7 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
         if k == 390:
             seen["after_disarm"] = gateway.state
 
-    run = run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
+    run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
     state, mode, tau = seen["after_estop"]
     assert state is State.FAULT and mode is RobotMode.ESTOP and np.all(tau == 0.0)
     assert seen["after_arm"] == (State.ACTIVE, RobotMode.RUNNING)

@@ -3,7 +3,6 @@ sends a setpoint that changes the motion; a slow subscriber does not change the 
 
 from __future__ import annotations
 
-import itertools
 import json
 import socket
 import subprocess

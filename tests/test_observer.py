@@ -11,10 +11,10 @@ from scipy.signal import place_poles
 
 from drivers.robot_description import load_robot_description
 from gateway.observer import (
-    AccelerationObserver, char_poly_coefficients, default_observer_eigenvalues, discretize, gain_matrix,
+    AccelerationObserver, char_poly_coefficients, default_observer_eigenvalues, gain_matrix,
     initial_state_from_rest, observer_matrices, remark3_gains,
 )
-from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import SensorModel
 
 KR15 = Path(__file__).resolve().parents[1] / "configs" / "robots" / "kr15_2.yaml"

@@ -222,7 +222,7 @@ class RobotNode:
         torque is reused and the cycle counts as missed.
         """
         if self.config.lockstep:
-            # cycle 0 waits for the gateway's start-up (controller design, INVDYN table): lock-step
+            # cycle 0 waits for whatever start-up work a gateway does in its first cycle: lock-step
             # must not depend on how fast that is, or two runs with the same seed would differ
             wait = max(self.config.lockstep_timeout_s, FIRST_COMMAND_TIMEOUT_S) if k == 0 else self.config.lockstep_timeout_s
             deadline = time.monotonic() + wait

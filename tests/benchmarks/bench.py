@@ -21,7 +21,6 @@ import pinocchio as pin
 from drivers.busload import classical_frame_bits_worst
 from drivers.frames import FrameDatabase, MotorPosition
 from drivers.robot_description import AccelerometerKinematics, load_robot_description
-from gateway.control import ControlInput
 from gateway.estimation import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
