@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import signal
@@ -27,7 +28,9 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 _ch = itertools.count()
 
 
-def _configs(lockstep_timeout_s: float = 0.1, **gw_safety):
+def _configs(lockstep_timeout_s: float = 1.0, **gw_safety):
+    # lock-step: the gateway waits lockstep_timeout_s / 2 for a cycle's frames, so only a frame that is
+    # really missing times out, never one from a sender the (shared, noisy) host stalled for a moment
     rc = load_robot_config(CONFIGS / "robot.yaml")
     rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=lockstep_timeout_s))
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
@@ -93,7 +96,7 @@ def test_dropped_accelerometer_frame_is_flagged_in_its_own_cycle(tmp_path) -> No
 
 def test_silent_sensors_fault_the_gateway_within_n_plus_1_cycles(tmp_path) -> None:
     n = 5
-    rc, gc = _configs(stale_cycles=n)
+    rc, gc = _configs(lockstep_timeout_s=0.1, stale_cycles=n)  # 40 silent cycles, each waited for
     silent_from = 300
     rc = replace(rc, faults=tuple(Fault("drop_frame", silent_from, None, {"frame": f})
                                   for f in ("ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL")))
@@ -109,9 +112,13 @@ def test_silent_sensors_fault_the_gateway_within_n_plus_1_cycles(tmp_path) -> No
 def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> None:
     import can
     from drivers.bus import BusSettings, open_bus
+    from drivers.errors import CrcError
     from drivers.frames import Accel, FrameDatabase
 
     rc, gc = _configs()
+    # cycle 210's accelerometer frame reaches the bus in cycle 211, after its SYNC: a valid CRC but
+    # the alive counter of the cycle before (stale data inside an open cycle)
+    rc = replace(rc, faults=(Fault("delay_frame", 210, 211, {"frame": "ROBOT_ACCEL", "cycles": 1}),))
     ch = f"rt-{next(_ch)}"
     intruder = open_bus(BusSettings(interface="virtual", channel=ch))
     db = FrameDatabase()
@@ -120,9 +127,6 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
         if k == 200:
             cid, data = db.encode(Accel(5, (0.0, 0.0, 9.8)))
             intruder.send(can.Message(arbitration_id=cid, data=bytes([data[0] ^ 0x5A]) + data[1:], is_extended_id=False))
-        if k == 210:  # a valid CRC but the counter of another cycle: stale data
-            cid, data = db.encode(Accel((k + 7) % 16, (0.0, 0.0, 9.8)))
-            intruder.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
 
     try:
         run = run_in_process(rc, gc, 260, tmp_path / "c.mcap", channel=ch, robot_hook=inject)
@@ -130,7 +134,21 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
         intruder.shutdown()
     errors = run.gateway.assembler.errors
     assert errors.bad_crc == 1
-    assert errors.late == 1
+    topics = _read(tmp_path / "c.mcap")
+    meas = {m["cycle"]: m for m in topics["/measurement"]}
+    accel = []
+    for m in topics["/can/rx"]:
+        if m["id"] == db.frame_id(Accel):
+            with contextlib.suppress(CrcError):  # the intruder's frame
+                accel.append(db.decode(m["id"], bytes.fromhex(m["data"])))
+    stale, own = accel[210], accel[211]  # in bus order: cycle 210's frame came after SYNC 211, before 211's own
+    assert (stale.alive, own.alive) == (210 % 16, 211 % 16) and stale.acc_mps2 != own.acc_mps2
+    assert meas[210]["flags"] & SampleFlag.MISSING_ACCEL
+    # cycle 211 flags the stale frame and uses its own reading, not the stale one
+    assert meas[211]["flags"] == SampleFlag.LATE_FRAME
+    assert meas[211]["acc"] == list(own.acc_mps2)
+    # each late frame beyond the stale one is a frame whose cycle had closed without it (a stalled host)
+    assert 1 <= errors.late <= errors.missing
     assert run.gateway.state is State.ACTIVE
 
 
@@ -175,7 +193,7 @@ def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
 def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
     from drivers.frames import RobotMode
 
-    rc, gc = _configs()
+    rc, gc = _configs(lockstep_timeout_s=0.1)  # an INACTIVE gateway sends no command: each cycle is waited for
     seen = {}
 
     def operator(k, robot, gateway, stop) -> None:

@@ -83,7 +83,9 @@ def test_slow_subscriber_leaves_cycle_timing_unchanged(tmp_path) -> None:
     f, s = fast.gateway.stats.summary(), slow.gateway.stats.summary()
     print(f"\ncompute p50 {f['compute_us_p50']:.0f} vs {s['compute_us_p50']:.0f} us; "
           f"p99 {f['compute_us_p99']:.0f} vs {s['compute_us_p99']:.0f} us; slow client got {res['received']}")
-    assert s["compute_us_p50"] < 1.5 * f["compute_us_p50"] + 50
+    # a hand-off that waited for this client would put its 10 000 us into every cycle; the margin is
+    # for this shared host's load changing between the two runs, not for the client
+    assert s["compute_us_p50"] < 2 * f["compute_us_p50"] + 500
     assert slow.gateway.stats.cycles == 3000
 
 

@@ -38,10 +38,13 @@ def _gravity(desc):
 
 
 def run_node(desc, db, cycles, responder_kw=None, faults=None, watchdog=20, interface="virtual", channel=None,
-             noise=False):
+             noise=False, lockstep_timeout_s=0.5):
+    # lock-step: a cycle waits at most lockstep_timeout_s for its command, so a cycle without one costs
+    # that much; a short timeout would count an answer the (shared, noisy) host delayed as missing
     robot_bus, gw_bus = _buses(interface, channel)
     node = RobotNode(desc, robot_bus, db, CLASSICAL,
-                     NodeConfig(lockstep=True, lockstep_timeout_s=0.05, watchdog_cycles=watchdog, noise=noise),
+                     NodeConfig(lockstep=True, lockstep_timeout_s=lockstep_timeout_s, watchdog_cycles=watchdog,
+                                noise=noise),
                      FaultInjector(faults or []))
     resp = Responder(gw_bus, db, _gravity(desc), **(responder_kw or {}))
     resp.start()
@@ -82,7 +85,7 @@ def test_every_cycle_carries_the_contract_frames_and_commands_apply(kr15) -> Non
 def test_watchdog_zeroes_torque_within_n_cycles_and_needs_a_rearm(kr15) -> None:
     db = FrameDatabase()
     n = 10
-    node, resp, applied = run_node(kr15, db, 80, {"answer_until": 40}, watchdog=n)
+    node, resp, applied = run_node(kr15, db, 80, {"answer_until": 40}, watchdog=n, lockstep_timeout_s=0.05)
     assert np.linalg.norm(applied[39]) > 100
     zero_from = next(k for k in range(40, 80) if np.all(applied[k] == 0))
     assert zero_from <= 40 + n  # torque zero within N cycles of the last command

@@ -27,10 +27,11 @@ def test_a_stuck_sink_never_blocks_put_and_drops_the_right_end(drop_oldest: bool
     deadline = time.time() + 5
     while len(w._items) and time.time() < deadline:
         time.sleep(0.001)  # until the worker has taken item 0 and is stuck in it
-    t0 = time.perf_counter()
-    for i in range(1, 26):
-        w.put(i)
-    assert time.perf_counter() - t0 < 0.05  # 25 puts against a stuck sink: no waiting
+    producer = threading.Thread(target=lambda: [w.put(i) for i in range(1, 26)])
+    producer.start()
+    producer.join(5)
+    # all 25 puts returned while the sink is still stuck in item 0: put never waits for the sink
+    assert not producer.is_alive() and seen == [] and not release.is_set()
     release.set()
     assert w.close(5)
     assert w.dropped == 15 and w.handled == 11

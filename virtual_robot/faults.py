@@ -2,7 +2,8 @@
 
 Kinds, each active for cycles [start, end) (end None = for ever):
 - ``drop_frame``: frame (name) not sent; ``every`` N-th cycle only, if given.
-- ``delay_frame``: frame sent ``cycles`` cycles late (its content is the old one: stale data).
+- ``delay_frame``: frame sent ``cycles`` cycles late, right after that cycle's SYNC (its content and
+  alive counter are the old ones: stale data inside an open cycle).
 - ``stuck_sensor``: ``sensor`` (encoder | torque | accel) keeps its value from the start cycle.
 - ``bias_sensor``: adds ``value`` (per joint / axis list, or scalar) to ``sensor``.
 - ``accel_saturation``: the accelerometer's range shrinks to ``range_mps2``.

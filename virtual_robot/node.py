@@ -14,7 +14,6 @@ flows again only after an explicit re-arm (GW_HEARTBEAT with Rearm = 1).
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -89,11 +88,12 @@ class RobotNode:
         self._tau_cmd = np.zeros(self.desc.n)
         self._enable = False
         self._cycles_without_cmd = 0
-        self._delayed: deque[tuple[int, can.Message]] = deque()
+        self._delayed: list[tuple[int, can.Message]] = []  # (cycle to send in, frame)
         self._stuck: dict[str, np.ndarray] = {}
         self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
         self._cmd_id = self.db.frame_id(self._cmd_type)
         self._hb_id = self.db.frame_id(Heartbeat)
+        self._sync_id = self.db.frame_id(Sync)
         self._next_deadline: float | None = None
         self.last_truth: Truth | None = None
         self._started = False
@@ -194,8 +194,6 @@ class RobotNode:
 
     def _send_cycle_frames(self, k: int, r: Readings) -> None:
         out: list[can.Message] = []
-        while self._delayed and self._delayed[0][0] <= k:
-            out.append(self._delayed.popleft()[1])
         for frame in self._frames_for(k, r):
             msg = self._message(frame)
             if self.faults.drops(k, frame.NAME):  # type: ignore[attr-defined]
@@ -205,6 +203,13 @@ class RobotNode:
                 self._delayed.append((k + delay, msg))
                 continue
             out.append(msg)
+        due = [m for c, m in self._delayed if c <= k]
+        if due:
+            self._delayed = [(c, m) for c, m in self._delayed if c > k]
+            # a frame held back in a TX queue goes out once the cycle's SYNC (the lowest ID) has won
+            # arbitration: it lands inside the open cycle, where only its alive counter betrays it
+            at = 1 if out and out[0].arbitration_id == self._sync_id else 0
+            out[at:at] = due
         if self.faults.silent(k):
             return
         for msg in out:
