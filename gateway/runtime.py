@@ -279,8 +279,14 @@ class Gateway:
         self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
 
     def _apply_requests(self, k: int) -> None:
+        before_first_cycle: list[Request] = []
         while self.requests:
             r = self.requests.popleft()
+            if r.kind == "setpoint" and self.core.k0 is None:
+                # a move starts from the reference the first cycle sets up: one sent while the
+                # gateway waited for the robot is applied in the cycle after, not refused
+                before_first_cycle.append(r)
+                continue
             if r.kind == "arm":
                 self._rearm_pending = True
                 self._estop = False
@@ -306,6 +312,7 @@ class Gateway:
                     self._event(k, "gains_refused", {"reason": refusal, "requested": r.payload})
                     continue
             self._event(k, r.kind, r.payload)
+        self.requests.extendleft(reversed(before_first_cycle))
 
     def _set_gains(self, payload: Any) -> str:
         """Apply a run-time gain change to the active controller; the reason it was refused, or ''."""

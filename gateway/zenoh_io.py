@@ -9,8 +9,8 @@ published every cycle (JSON, SI units, arrays over the observed joints):
 subscribed (requests; applied between cycles, never inside one):
   .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move,
-                    planned off the cycle; it starts 0.1 s after the request; a bad one is refused
-                    with a `setpoint_refused` event)
+                    planned off the cycle; it starts 0.1 s after the request (one sent before the
+                    first cycle: in cycle 1); a bad one is refused with a `setpoint_refused` event)
   .../cmd/gains     per-joint gains of the active controller, any subset: motor_pd {"kp", "kd"},
                     full_state {"k_rows": [[k_theta, k_q, k_theta', k_q'], ...]}, albu_schaeffer
                     {"kP", "kD", "kT", "kS"}; checked first ((24), (27), (36), or closed-loop

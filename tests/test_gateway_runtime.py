@@ -293,6 +293,26 @@ def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_
     assert [e["kind"] for e in events].count("gains") == 1
 
 
+def test_a_setpoint_sent_before_the_first_cycle_is_applied_once_the_reference_exists(tmp_path) -> None:
+    """A client may publish a setpoint while the gateway still waits for the robot: the move is
+    planned in cycle 1 (from the reference cycle 0 set up), not refused, and it moves the arm."""
+    from gateway.estimation import PLAN_LEAD_S
+
+    rc, gc = _configs()
+    gc = replace(gc, move=replace(gc.move, amplitude_rad=0.0))
+
+    def early_client(k, robot, gateway, stop) -> None:
+        if k == 0:  # before the robot's first frame
+            gateway.request("setpoint", {"joint": 2, "amplitude_deg": 5.0, "duration_s": 0.3})
+
+    run = run_in_process(rc, gc, 700, tmp_path / "p.mcap", channel=f"rt-{next(_ch)}", robot_hook=early_client)
+    events = _read(tmp_path / "p.mcap")["/events"]
+    assert [(e["cycle"], e["kind"]) for e in events if "setpoint" in e["kind"]] == [(1, "setpoint")]
+    q2 = run.robot.plant.state.q[1] - rc.description.q_initial_rad[1]
+    assert np.rad2deg(q2) == pytest.approx(5.0, abs=0.2)  # started at 1 + PLAN_LEAD_S, done by 700
+    assert 1 + round(PLAN_LEAD_S * 1000) + 300 < 700
+
+
 def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> None:
     """SIGKILL gives the gateway no chance to close its log; the writer process sees the pipe
     close, writes what it was handed and finalizes: the file reads back with its summary."""

@@ -40,11 +40,21 @@ SUBSCRIBER = textwrap.dedent("""
     sub = s.declare_subscriber("elastic-hil/kr15_2/gateway/estimate", on)
     time.sleep(1.0)
     s.put("elastic-hil/kr15_2/gateway/cmd/setpoint", json.dumps({"joint": 1, "amplitude_deg": -10.0, "duration_s": 0.5}))
+    print("sent", flush=True)
     t0 = time.time()
     while time.time() - t0 < seconds: time.sleep(0.05)
     print(json.dumps({"received": len(got), "first": got[:1], "last": got[-1:]}), flush=True)
     s.close()
 """)
+
+
+def _wait_for_line(proc: subprocess.Popen, line: str) -> None:
+    """Hold the (lock-step) robot until the client process says ``line``: the test's timing is the
+    client's progress, not a guess at how fast this host starts a Python process."""
+    while True:
+        got = proc.stdout.readline()
+        if got == "" or got.strip() == line:  # "" is EOF: the client died, its stderr says why
+            return
 
 
 def _run_with_subscriber(tmp_path, slow_s: float):
@@ -59,7 +69,7 @@ def _run_with_subscriber(tmp_path, slow_s: float):
 
     def wait_for_client(k, robot, gateway, stop) -> None:
         if k == 0:
-            time.sleep(0.8)  # let the subscriber connect before the first cycle
+            _wait_for_line(proc, "sent")  # the subscriber is connected and its setpoint is on the way
     try:
         run = run_in_process(rc, gc, 3000, tmp_path / "z.mcap", channel=f"zenoh-{port}", zenoh=True,
                              robot_hook=wait_for_client)
@@ -104,6 +114,7 @@ OPERATOR = textwrap.dedent("""
             break
         time.sleep(0.1)
     s.put("elastic-hil/kr15_2/gateway/cmd/mode", json.dumps({"mode": "estop"}))
+    print("sent", flush=True)
     time.sleep(1.0)
     print(json.dumps({"status": status}), flush=True)
     s.close()
@@ -121,8 +132,8 @@ def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def pace(k, robot, gateway, stop) -> None:
-        if k == 0:
-            time.sleep(0.5)
+        if k == 100:
+            _wait_for_line(proc, "sent")  # the status was queried and the E-stop is on the way
 
     try:
         run = run_in_process(rc, gc, 2500, None, channel=f"zenoh-{port}", zenoh=True, robot_hook=pace)
