@@ -11,3 +11,5 @@ bus:
   layout: classical       # classical: joints 1-3 on 8-byte frames; fd: joints 1-6 on 64-byte frames
   cycle_hz: 1000
   max_load: 0.70          # a config whose busiest cycle needs more is refused
+  receive_all: false      # true: every frame on the bus reaches the node (and the gateway's /can/rx log)
+  rx_buffer_bytes: 4194304  # socketcan receive buffer (the kernel default holds ~300 frames, 50 ms here)

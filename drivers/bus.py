@@ -6,12 +6,19 @@ are resolved by python-can itself from the ``CAN_INTERFACE``, ``CAN_CHANNEL``, `
 ``CAN_CONFIG`` environment variables and from ``can.conf`` / ``~/.canrc``, exactly as python-can
 documents (keyword arguments > environment > config file). Interface-specific options go in
 ``options`` and are passed through untouched.
+
+What a node receives: only the contract's frames meant for it (``receive_ids``), as kernel filters on
+SocketCAN (python-can filters in software elsewhere), unless ``receive_all``. On SocketCAN the socket's
+receive buffer is raised to ``rx_buffer_bytes``: the kernel's default (about 320 frames, python-can
+#657) is 50 ms of this contract's traffic, and a host that holds the reader up longer would lose frames.
 """
 
 from __future__ import annotations
 
+import socket
+import sys
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import can
 
@@ -21,7 +28,8 @@ from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase, Layout, layout_by_name
 
 BUS_KEYS = frozenset({"interface", "channel", "bitrate", "data_bitrate", "fd", "layout", "cycle_hz",
-                      "max_load", "options"})
+                      "max_load", "receive_all", "rx_buffer_bytes", "options"})
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux: past net.core.rmem_max, needs CAP_NET_ADMIN
 
 
 @dataclass(frozen=True)
@@ -34,6 +42,8 @@ class BusSettings:
     layout: str = "classical"
     cycle_hz: float = 1000.0
     max_load: float = 0.70
+    receive_all: bool = False  # true: no ID filter, every frame on the bus reaches the node (and its log)
+    rx_buffer_bytes: int = 4 * 1024 * 1024  # SocketCAN receive buffer: about 1 s of this contract's frames
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -53,8 +63,9 @@ def bus_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "bus
         if key in block and block[key] is not None and not isinstance(block[key], str):
             raise ConfigError(f"{where}.{key}: expected a python-can name (string), got {block[key]!r}")
     fd = block.get("fd", d.fd)
-    if not isinstance(fd, bool):
-        raise ConfigError(f"{where}.fd: expected true or false, got {fd!r}")
+    for key in ("fd", "receive_all"):
+        if not isinstance(block.get(key, False), bool):
+            raise ConfigError(f"{where}.{key}: expected true or false, got {block[key]!r}")
     layout = block.get("layout", "fd" if fd else d.layout)
     try:
         lay = layout_by_name(layout)
@@ -74,6 +85,9 @@ def bus_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "bus
         layout=layout,
         cycle_hz=get_number(block, "cycle_hz", where, d.cycle_hz, positive=True, maximum=10_000),
         max_load=get_number(block, "max_load", where, d.max_load, positive=True, maximum=1.0),
+        receive_all=block.get("receive_all", d.receive_all),
+        rx_buffer_bytes=int(get_number(block, "rx_buffer_bytes", where, d.rx_buffer_bytes, positive=True,
+                                       maximum=1 << 30)),
         options=dict(options),
     )
 
@@ -102,13 +116,38 @@ def python_can_kwargs(settings: BusSettings) -> dict[str, Any]:
     return kw
 
 
-def open_bus(settings: BusSettings) -> can.BusABC:
-    """Open the configured bus; any failure becomes one ``BusConfigError`` naming interface and channel."""
+def open_bus(settings: BusSettings, receive_ids: Iterable[int] | None = None) -> can.BusABC:
+    """Open the configured bus; any failure becomes one ``BusConfigError`` naming interface and channel.
+
+    ``receive_ids``: the 11-bit IDs this node reads (``FrameDatabase.received_by``); the bus delivers
+    only those unless ``settings.receive_all``. None: everything."""
     kw = python_can_kwargs(settings)
     try:
-        return can.Bus(**kw)
+        bus = can.Bus(**kw)
     except (can.CanError, OSError, ImportError, ValueError, TypeError, NotImplementedError) as exc:
         raise BusConfigError(
             f"cannot open CAN bus interface={kw.get('interface', '<from env/can.conf>')!r} "
             f"channel={kw.get('channel', '<from env/can.conf>')!r}: {exc}"
         ) from None
+    if receive_ids is not None and not settings.receive_all:
+        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(receive_ids))])
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket):
+        got = raise_receive_buffer(sock, settings.rx_buffer_bytes)
+        if got < settings.rx_buffer_bytes:
+            print(f"bus {settings.interface}:{settings.channel}: receive buffer {got} bytes, asked "
+                  f"{settings.rx_buffer_bytes}: raise net.core.rmem_max or give the process CAP_NET_ADMIN",
+                  file=sys.stderr, flush=True)
+    return bus
+
+
+def raise_receive_buffer(sock: socket.socket, n_bytes: int) -> int:
+    """Ask for an n_bytes receive buffer (forced past rmem_max where allowed); returns what the kernel
+    grants, in the units asked (it books twice the value for its own overhead and reports that)."""
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, n_bytes)
+            break
+        except OSError:  # PermissionError without CAP_NET_ADMIN: the capped SO_RCVBUF is next
+            continue
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2

@@ -234,6 +234,7 @@ class MessageCodec:
         self.is_fd: bool = bool(message.is_fd)
         self.is_extended: bool = bool(message.is_extended_frame)
         self.cycle_time_ms: int | None = message.cycle_time
+        self.senders: tuple[str, ...] = tuple(message.senders)  # the DBC's BU_ nodes: ROBOT, GATEWAY
         layouts = []
         for s in message.signals:
             if s.byte_order != "little_endian":
@@ -354,6 +355,15 @@ class FrameDatabase:
 
     def frame_id(self, frame_type: type) -> int:
         return self.codecs_by_name[frame_type.NAME].frame_id  # type: ignore[attr-defined]
+
+    def received_by(self, node: str, layout: Layout) -> tuple[int, ...]:
+        """The IDs that ``node`` (a DBC node: ROBOT or GATEWAY) reads in ``layout``: the layout's
+        frames that the other node sends."""
+        if not any(node in c.senders for c in self.codecs_by_name.values()):
+            raise FrameError(f"unknown bus node {node!r}; the DBC's senders are "
+                             f"{sorted({n for c in self.codecs_by_name.values() for n in c.senders})}")
+        return tuple(sorted(self.codecs_by_name[n].frame_id for n in layout.all_frames()
+                            if node not in self.codecs_by_name[n].senders))
 
     def encode(self, frame: TypedFrame, saturate: bool = True) -> tuple[int, bytes]:
         """Typed frame -> (CAN ID, data). Values beyond a signal's range saturate (or raise)."""

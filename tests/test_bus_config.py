@@ -57,3 +57,35 @@ def test_real_adapter_kwargs_carry_bitrates() -> None:
 def test_unopenable_bus_is_one_clear_error() -> None:
     with pytest.raises(BusConfigError, match="interface='no_such_iface'"):
         open_bus(BusSettings(interface="no_such_iface", channel="x"))
+
+
+@pytest.mark.parametrize("receive_all", [False, True])
+def test_a_node_receives_only_the_contract_frames_meant_for_it(db: FrameDatabase, receive_all: bool) -> None:
+    from drivers.frames import CLASSICAL, TorqueCommand
+    s = BusSettings(interface="virtual", channel=f"test-filter-{receive_all}", receive_all=receive_all)
+    with open_bus(s) as other, open_bus(s, db.received_by("GATEWAY", CLASSICAL)) as gateway:
+        sync, cmd = db.encode(Sync(1, 1)), db.encode(TorqueCommand(1, (0.0, 0.0, 0.0), False))
+        for cid, data in (cmd, (0x555, bytes(8)), sync):  # another gateway's command, foreign traffic, SYNC
+            other.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        got = []
+        while (m := gateway.recv(0.2)) is not None:
+            got.append(m.arbitration_id)
+    assert got == ([cmd[0], 0x555, sync[0]] if receive_all else [sync[0]])
+
+
+def test_receive_ids_follow_the_dbc_senders(db: FrameDatabase) -> None:
+    from drivers.errors import FrameError
+    from drivers.frames import CLASSICAL, FD
+    assert db.received_by("GATEWAY", CLASSICAL) == (0x080, 0x0A0, 0x0A1, 0x0A2, 0x0B0)
+    assert db.received_by("ROBOT", CLASSICAL) == (0x090, 0x0B1)
+    assert db.received_by("GATEWAY", FD) == (0x080, 0x0A8, 0x0B0) and db.received_by("ROBOT", FD) == (0x098, 0x0B1)
+    with pytest.raises(FrameError, match="unknown bus node 'PLC'"):
+        db.received_by("PLC", CLASSICAL)
+
+
+def test_receive_keys_are_checked() -> None:
+    with pytest.raises(ConfigError, match="receive_all: expected true or false"):
+        bus_settings_from_mapping({"receive_all": "yes"})
+    with pytest.raises(ConfigError, match="rx_buffer_bytes"):
+        bus_settings_from_mapping({"rx_buffer_bytes": -1})
+    assert bus_settings_from_mapping({"rx_buffer_bytes": 1 << 20}).rx_buffer_bytes == 1 << 20

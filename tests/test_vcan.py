@@ -64,6 +64,42 @@ def test_fd_frame_of_64_bytes_arrives_whole() -> None:
         a.shutdown(); b.shutdown()
 
 
+def test_the_gateway_socket_holds_a_burst_that_python_cans_default_drops() -> None:
+    """python-can #657: a SocketCAN socket holds about 320 frames by default, 50 ms of this contract's
+    traffic. The gateway's socket (rx_buffer_bytes, kernel ID filters) keeps all of a burst its
+    reader did not get to, and never sees the frames that are not meant for it."""
+    from drivers.bus import raise_receive_buffer
+    from drivers.frames import CLASSICAL, Sync, TorqueCommand
+
+    db = FrameDatabase()
+    settings = BusSettings(interface="socketcan", channel="vcan0")
+    ours = open_bus(settings, db.received_by("GATEWAY", CLASSICAL))
+    default = can.Bus(interface="socketcan", channel="vcan0")  # python-can as it comes
+    default.set_filters([{"can_id": 0x080, "can_mask": 0x7FF, "extended": False}])
+    sender = can.Bus(interface="socketcan", channel="vcan0")
+    n = 3000  # half a second of the contract's frames, none read meanwhile
+    try:
+        assert raise_receive_buffer(ours.socket, settings.rx_buffer_bytes) >= settings.rx_buffer_bytes
+        cid, data = db.encode(Sync(0, 0))
+        foreign = db.encode(TorqueCommand(0, (0.0, 0.0, 0.0), False))
+        for i in range(n):
+            sender.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+            if i % 100 == 0:  # a command of another node: filtered in the kernel, never queued for us
+                sender.send(can.Message(arbitration_id=foreign[0], data=foreign[1], is_extended_id=False))
+        got = {}
+        for name, bus in (("ours", ours), ("default", default)):
+            ids = []
+            while (m := bus.recv(0.2)) is not None:
+                ids.append(m.arbitration_id)
+            got[name] = ids
+        print(f"\nburst of {n}: gateway socket kept {len(got['ours'])}, python-can default {len(got['default'])}")
+        assert got["ours"] == [cid] * n
+        assert len(got["default"]) < n  # the complaint is real on this kernel
+    finally:
+        for b in (ours, default, sender):
+            b.shutdown()
+
+
 def test_robot_node_runs_lockstep_over_socketcan() -> None:
     from tests.test_robot_node import KR15, run_node
     from drivers.robot_description import load_robot_description

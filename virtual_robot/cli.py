@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         node_cfg = replace(node_cfg, lockstep=True)
     db = FrameDatabase()
     checked_bus_load(bus_settings, db)
-    bus = open_bus(bus_settings)
+    bus = open_bus(bus_settings, db.received_by("ROBOT", bus_settings.bus_layout))
     session = publisher = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))

@@ -162,8 +162,8 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
     channel = f"bench-gw-{int(log_mcap)}"
     robot_bus = can.Bus(interface="virtual", channel=channel)
-    gw_bus = open_bus(replace(gc.bus, channel=channel))
     db = FrameDatabase()
+    gw_bus = open_bus(replace(gc.bus, channel=channel), db.received_by("GATEWAY", gc.bus.bus_layout))
     tmp = tempfile.TemporaryDirectory()
     mcap = McapLog(Path(tmp.name) / "bench.mcap", metadata=gateway_metadata(gc)) if log_mcap else None
     gw = Gateway(gc, gw_bus, db, mcap, None)
