@@ -118,7 +118,10 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
     rc, gc = _configs()
     # cycle 210's accelerometer frame reaches the bus in cycle 211, after its SYNC: a valid CRC but
     # the alive counter of the cycle before (stale data inside an open cycle)
-    rc = replace(rc, faults=(Fault("delay_frame", 210, 211, {"frame": "ROBOT_ACCEL", "cycles": 1}),))
+    rc = replace(rc, faults=(Fault("delay_frame", 210, 211, {"frame": "ROBOT_ACCEL", "cycles": 1}),
+                             # the robot's own disturbances: a bit error, and a counter 5 cycles off with a valid CRC
+                             Fault("corrupt_crc", 220, 221, {"frame": "ROBOT_MOTOR_POS"}),
+                             Fault("bad_counter", 230, 231, {"frame": "ROBOT_JOINT_TORQUE", "offset": 5})))
     ch = f"rt-{next(_ch)}"
     intruder = open_bus(BusSettings(interface="virtual", channel=ch))
     db = FrameDatabase()
@@ -133,7 +136,7 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
     finally:
         intruder.shutdown()
     errors = run.gateway.assembler.errors
-    assert errors.bad_crc == 1
+    assert errors.bad_crc == 2  # the intruder's and the robot's
     topics = _read(tmp_path / "c.mcap")
     meas = {m["cycle"]: m for m in topics["/measurement"]}
     accel = []
@@ -147,8 +150,14 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
     # cycle 211 flags the stale frame and uses its own reading, not the stale one
     assert meas[211]["flags"] == SampleFlag.LATE_FRAME
     assert meas[211]["acc"] == list(own.acc_mps2)
-    # each late frame beyond the stale one is a frame whose cycle had closed without it (a stalled host)
-    assert 1 <= errors.late <= errors.missing
+    assert meas[220]["flags"] & (SampleFlag.BAD_FRAME | SampleFlag.MISSING_POSITION) == \
+        SampleFlag.BAD_FRAME | SampleFlag.MISSING_POSITION
+    assert meas[230]["flags"] & (SampleFlag.LATE_FRAME | SampleFlag.MISSING_TORQUE) == \
+        SampleFlag.LATE_FRAME | SampleFlag.MISSING_TORQUE
+    assert all(meas[k]["flags"] == 0 for k in (219, 221, 229, 231))
+    # each late frame beyond the stale one and the off counter is a frame whose cycle had closed
+    # without it (a host that stalled the sender)
+    assert 2 <= errors.late <= errors.missing
     assert run.gateway.state is State.ACTIVE
 
 

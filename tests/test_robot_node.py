@@ -126,6 +126,28 @@ def test_bus_silence_and_stuck_sensor(kr15) -> None:
     assert by_cycle[21].acc_mps2 != by_cycle[10].acc_mps2
 
 
+def test_corrupt_crc_and_bad_counter_faults_on_the_wire(kr15) -> None:
+    from drivers.errors import CrcError
+    db = FrameDatabase()
+    faults = [fault_from_mapping({"kind": "corrupt_crc", "frame": "ROBOT_ACCEL", "start": 4, "end": 5}),
+              fault_from_mapping({"kind": "bad_counter", "frame": "ROBOT_MOTOR_POS", "offset": 3, "start": 6, "end": 8})]
+    _, resp, _ = run_node(kr15, db, 10, faults=faults)
+    accel = [m for m in resp.received if m.arbitration_id == db.codec("ROBOT_ACCEL").frame_id]
+    with pytest.raises(CrcError):
+        db.decode(accel[4].arbitration_id, bytes(accel[4].data))
+    assert [db.decode(m.arbitration_id, bytes(m.data)).alive for i, m in enumerate(accel) if i != 4] == \
+        [k for k in range(10) if k != 4]
+    assert [f.alive for f in _decoded(db, resp.received, "ROBOT_MOTOR_POS")] == [0, 1, 2, 3, 4, 5, 9, 10, 8, 9]
+
+
+def test_a_fault_on_a_frame_the_robot_does_not_send_is_named() -> None:
+    from drivers.config import ConfigError
+    with pytest.raises(ConfigError, match="frame the robot sends.*got 'ROBOT_ACEL'"):
+        fault_from_mapping({"kind": "drop_frame", "frame": "ROBOT_ACEL"})
+    with pytest.raises(ConfigError, match="offset"):
+        fault_from_mapping({"kind": "bad_counter", "frame": "ROBOT_ACCEL", "offset": 16})
+
+
 def test_unknown_fault_kind_is_named() -> None:
     from drivers.config import ConfigError
     with pytest.raises(ConfigError, match="unknown fault 'explode'"):

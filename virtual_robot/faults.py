@@ -9,14 +9,20 @@ Kinds, each active for cycles [start, end) (end None = for ever):
 - ``accel_saturation``: the accelerometer's range shrinks to ``range_mps2``.
 - ``encoder_glitch``: adds ``counts`` encoder counts to joint ``joint`` (1-based) for the window.
 - ``bus_silence``: the robot sends nothing (it still steps, as a robot whose bus died).
+- ``corrupt_crc``: frame sent with its CRC byte inverted (a bit error the CRC catches).
+- ``bad_counter``: frame sent with its alive counter shifted by ``offset`` (default 1) and a valid
+  CRC: only the counter betrays it (CANoe's interaction layer disturbs counters the same way).
+``frame`` names a frame the robot sends in the DBC; anything else is refused by name.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys
+from drivers.config import ConfigError, check_keys, get_number
+from drivers.frames import ALIVE_MODULO, FrameDatabase
 
 FAULT_KINDS = {
     "drop_frame": {"frame", "every"},
@@ -26,7 +32,10 @@ FAULT_KINDS = {
     "accel_saturation": {"range_mps2"},
     "encoder_glitch": {"joint", "counts"},
     "bus_silence": set(),
+    "corrupt_crc": {"frame"},
+    "bad_counter": {"frame", "offset"},
 }
+FRAME_FAULTS = {"drop_frame", "delay_frame", "corrupt_crc", "bad_counter"}
 SENSORS = {"encoder", "torque", "accel"}
 
 
@@ -51,6 +60,15 @@ def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
     params = {k: v for k, v in m.items() if k not in ("kind", "start", "end")}
     if kind in ("stuck_sensor", "bias_sensor") and params.get("sensor") not in SENSORS:
         raise ConfigError(f"{where}.sensor: expected one of {sorted(SENSORS)}, got {params.get('sensor')!r}")
+    if kind in FRAME_FAULTS and params.get("frame") not in robot_frames():
+        raise ConfigError(f"{where}.frame: expected a frame the robot sends, one of {sorted(robot_frames())}, "
+                          f"got {params.get('frame')!r}")
+    if kind == "bad_counter":
+        offset = get_number(params, "offset", where, 1)
+        if not float(offset).is_integer() or offset % ALIVE_MODULO == 0:
+            raise ConfigError(f"{where}.offset: expected a whole number of cycles that is not a multiple of "
+                              f"{ALIVE_MODULO} (that would leave the alive counter unchanged), got {offset:g}")
+        params["offset"] = int(offset)
     start, end = int(m.get("start", 0)), m.get("end")
     return Fault(kind, start, None if end is None else int(end), params)
 
@@ -82,3 +100,16 @@ class FaultInjector:
 
     def silent(self, cycle: int) -> bool:
         return bool(self.active(cycle, "bus_silence"))
+
+    def corrupts_crc(self, cycle: int, frame: str) -> bool:
+        return any(f.params.get("frame") == frame for f in self.active(cycle, "corrupt_crc"))
+
+    def counter_offset(self, cycle: int, frame: str) -> int:
+        return sum(int(f.params.get("offset", 1)) for f in self.active(cycle, "bad_counter")
+                   if f.params.get("frame") == frame)
+
+
+@lru_cache(maxsize=1)
+def robot_frames() -> frozenset[str]:
+    """The names of the frames the ROBOT node sends in the contract's DBC."""
+    return frozenset(c.name for c in FrameDatabase().codecs_by_name.values() if "ROBOT" in c.senders)

@@ -13,6 +13,7 @@ flows again only after an explicit re-arm (GW_HEARTBEAT with Rearm = 1).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -195,7 +196,13 @@ class RobotNode:
     def _send_cycle_frames(self, k: int, r: Readings) -> None:
         out: list[can.Message] = []
         for frame in self._frames_for(k, r):
+            name = frame.NAME  # type: ignore[attr-defined]
+            offset = self.faults.counter_offset(k, name)
+            if offset:  # encoded with the wrong counter: the CRC is valid, only the counter is off
+                frame = dataclasses.replace(frame, alive=(frame.alive + offset) % ALIVE_MODULO)  # type: ignore[attr-defined]
             msg = self._message(frame)
+            if self.faults.corrupts_crc(k, name):
+                msg.data = bytearray([msg.data[0] ^ 0xFF]) + msg.data[1:]
             if self.faults.drops(k, frame.NAME):  # type: ignore[attr-defined]
                 continue
             delay = self.faults.delay_cycles(k, frame.NAME)  # type: ignore[attr-defined]
