@@ -13,9 +13,8 @@ flows again only after an explicit re-arm (GW_HEARTBEAT with Rearm = 1).
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import can
@@ -199,13 +198,13 @@ class RobotNode:
             name = frame.NAME  # type: ignore[attr-defined]
             offset = self.faults.counter_offset(k, name)
             if offset:  # encoded with the wrong counter: the CRC is valid, only the counter is off
-                frame = dataclasses.replace(frame, alive=(frame.alive + offset) % ALIVE_MODULO)  # type: ignore[attr-defined]
+                frame = replace(frame, alive=(frame.alive + offset) % ALIVE_MODULO)  # type: ignore[attr-defined]
             msg = self._message(frame)
             if self.faults.corrupts_crc(k, name):
                 msg.data = bytearray([msg.data[0] ^ 0xFF]) + msg.data[1:]
-            if self.faults.drops(k, frame.NAME):  # type: ignore[attr-defined]
+            if self.faults.drops(k, name):
                 continue
-            delay = self.faults.delay_cycles(k, frame.NAME)  # type: ignore[attr-defined]
+            delay = self.faults.delay_cycles(k, name)
             if delay:
                 self._delayed.append((k + delay, msg))
                 continue
