@@ -32,6 +32,7 @@ HEARTBEAT_PHASE = 5
 STATS_WINDOW = 600_000
 MAX_PENDING_REQUESTS = 1000
 GIL_SWITCH_INTERVAL_S = 2e-4
+BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -57,6 +58,7 @@ class Stats:
     overruns: int = 0
     faults: int = 0
     incomplete_samples: int = 0
+    bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
     # the last 10 minutes at 1 kHz: percentiles of a long run without memory that grows for ever
     latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
     compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
@@ -65,7 +67,7 @@ class Stats:
         lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
         comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
         return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
-                "faults": self.faults, "incomplete_samples": self.incomplete_samples,
+                "faults": self.faults, "incomplete_samples": self.incomplete_samples, "bus_errors": self.bus_errors,
                 "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
                 "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
                 "compute_us_p99": float(np.percentile(comp, 99))}
@@ -100,6 +102,7 @@ class Gateway:
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         self.state = State.INACTIVE
         self.fault_reason = ""
+        self._fault_causes: list[str] = []  # of the present FAULT, first (fault_reason) first
         self.stats = Stats()
         # a deque: append and popleft are atomic under the GIL, and an empty check costs nothing,
         # where queue.Queue takes a lock and raises Empty on every cycle
@@ -126,7 +129,8 @@ class Gateway:
         return True
 
     def status(self) -> dict[str, Any]:
-        return {"state": self.state.value, "fault_reason": self.fault_reason, "controller": self.cfg.controller,
+        return {"state": self.state.value, "fault_reason": self.fault_reason, "fault_causes": list(self._fault_causes),
+                "controller": self.cfg.controller,
                 "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
                 "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(), **self.stats.summary()}
 
@@ -146,7 +150,12 @@ class Gateway:
         while not should_stop():
             if max_cycles is not None and self.stats.cycles >= max_cycles:
                 return
-            msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
+            try:
+                msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
+            except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
+                self._bus_error("receive", exc)
+                time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
+                msg = None
             # frames are timed by their arrival (the kernel's timestamp on SocketCAN), not by when this
             # loop got to them: a loop held up for a moment does not turn complete cycles into timeouts
             now = (msg.timestamp or self.clock()) if msg is not None else self.clock()
@@ -266,17 +275,34 @@ class Gateway:
         self.state = State.ACTIVE
         self._rearm_pending = False
         self.fault_reason = ""
+        self._fault_causes = []
         self._stale = 0
         self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
         self._send_heartbeat(k, rearm=True)
         self._event(k, "activated", {})
 
     def _fault(self, reason: str) -> None:
+        """FAULT with its first cause kept as ``fault_reason``; each new cause is one event (a cause
+        that repeats every cycle, like a dead bus, is not)."""
+        if self.state is State.FAULT and reason in self._fault_causes:
+            return
         if self.state is not State.FAULT:
             self.stats.faults += 1
+            self.fault_reason = reason
+            self._fault_causes = []
         self.state = State.FAULT
-        self.fault_reason = reason
+        self._fault_causes.append(reason)
         self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
+
+    def _bus_error(self, direction: str, exc: Exception) -> None:
+        """A failed receive or send: FAULT (the robot's watchdog zeroes its torque when our commands
+        stop), one line on stderr per new cause, the count in the stats."""
+        self.stats.bus_errors += 1
+        reason = f"bus {direction} failed on {self.cfg.bus.interface}:{self.cfg.bus.channel}: {exc}"
+        if reason not in self._fault_causes or self.state is not State.FAULT:
+            print(f"gateway: {reason}; FAULT, retrying the bus (torque again only after a re-arm)",
+                  file=sys.stderr, flush=True)
+        self._fault(reason)
 
     def _apply_requests(self, k: int) -> None:
         before_first_cycle: list[Request] = []
@@ -350,7 +376,7 @@ class Gateway:
         try:
             self.bus.send(msg)
         except can.CanError as exc:
-            self._fault(f"bus send failed: {exc}")
+            self._bus_error("send", exc)
             return t_s
         self._log_frame("/can/tx", msg)
         return t_s

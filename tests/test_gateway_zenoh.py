@@ -132,7 +132,7 @@ def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def pace(k, robot, gateway, stop) -> None:
-        if k == 100:
+        if k == 0:  # before the first cycle: a robot held later would be a silent robot (a fault of its own)
             _wait_for_line(proc, "sent")  # the status was queried and the E-stop is on the way
 
     try:

@@ -130,6 +130,52 @@ def test_robot_and_gateway_close_the_loop_over_socketcan(tmp_path) -> None:
     assert run.mcap.count["/can/rx"] == run.robot.stats.frames_sent
 
 
+def test_an_adapter_that_goes_down_faults_the_gateway_once_and_it_recovers_the_bus(tmp_path, capsys) -> None:
+    """The interface goes down mid-run (an unplugged adapter; here `ip link set vcan0 down`) and comes
+    back: neither node dies, the gateway faults once with one line naming the bus, sends torque
+    again only after a re-arm, and its log is whole."""
+    import subprocess
+    from dataclasses import replace
+    from pathlib import Path
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from gateway.runtime import State
+    from tests.test_gateway_runtime import _read
+    from virtual_robot.config import load_robot_config
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    rc = load_robot_config(configs / "robot.yaml")
+    gc = load_gateway_config(configs / "gateway.yaml")
+    vcan = dict(interface="socketcan", channel="vcan0")
+    rc = replace(rc, bus=replace(rc.bus, **vcan), node=replace(rc.node, lockstep_timeout_s=0.2))
+    gc = replace(gc, bus=replace(gc.bus, **vcan))
+    seen = {}
+
+    def unplug(k, robot, gateway, stop) -> None:
+        if k == 100:
+            subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        if k == 130:
+            subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+        if k == 160:
+            seen["state_after_outage"] = gateway.state
+            gateway.request("arm")
+
+    try:
+        run = run_in_process(rc, gc, 260, tmp_path / "down.mcap", robot_hook=unplug)
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=False)
+    err = capsys.readouterr().err
+    print(err)
+    assert seen["state_after_outage"] is State.FAULT
+    assert run.gateway.state is State.ACTIVE  # re-armed once the bus was back
+    assert run.robot.stats.tx_errors > 0 and run.robot.stats.watchdog_trips >= 1
+    assert len([line for line in err.splitlines() if "vcan0" in line]) <= 2  # the outage, not a line per cycle
+    events = _read(tmp_path / "down.mcap")["/events"]
+    assert 1 <= [e["kind"] for e in events].count("fault") <= 3
+    assert run.gateway.stats.cycles > 200
+
+
 def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path) -> None:
     """One scenario end to end over SocketCAN vcan0, lock-step, robot and gateway as two processes;
     its MCAP is checked and its estimates equal those of the in-process run with the same seed."""

@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         st = node.stats
         print(f"robot: {st.cycles} cycles in {time.monotonic() - t0:.1f} s; commands fresh {st.commands_fresh}, "
               f"missed {st.commands_missed}, bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
-              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns}", flush=True)
+              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns}; bus errors rx {st.rx_errors} "
+              f"tx {st.tx_errors}", flush=True)
     finally:
         if publisher is not None:
             publisher.close()

@@ -59,6 +59,7 @@ class NodeStats:
     watchdog_trips: int = 0
     lockstep_timeouts: int = 0
     tx_errors: int = 0
+    rx_errors: int = 0  # failed receives (the adapter went down)
     frames_sent: int = 0
 
 
@@ -104,7 +105,7 @@ class RobotNode:
         cycle 0 is never lost to a gateway that is still starting (two runs with one seed agree)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            msg = self.bus.recv(min(0.1, max(deadline - time.monotonic(), 0.0)))
+            msg = self._recv(min(0.1, max(deadline - time.monotonic(), 0.0)))
             if msg is not None and msg.arbitration_id == self._hb_id:
                 return True
         return False
@@ -242,14 +243,26 @@ class RobotNode:
                 self._next_deadline = time.monotonic()
             deadline = self._next_deadline + COMMAND_WINDOW / self.config.cycle_hz
         while True:
-            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+            msg = self._recv(max(deadline - time.monotonic(), 0.0))
             if msg is None:
+                if time.monotonic() < deadline:
+                    continue  # a failed receive, not the end of the window
                 break
             if self._handle(msg, k):
                 return True
         if self.config.lockstep:
             self.stats.lockstep_timeouts += 1
         return False
+
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        """One receive; a failed one (the adapter went down) is counted, waited out briefly, and None:
+        the plant steps on and the watchdog zeroes the torque, as a drive does when its bus dies."""
+        try:
+            return self.bus.recv(timeout_s)
+        except can.CanError:
+            self.stats.rx_errors += 1
+            time.sleep(min(timeout_s, 0.01))
+            return None
 
     def _handle(self, msg: can.Message, k: int) -> bool:
         cid = msg.arbitration_id
