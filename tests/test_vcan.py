@@ -19,6 +19,22 @@ def _pair(fd: bool):
     return open_bus(s), open_bus(s)
 
 
+def _configs_on_vcan0(lockstep_timeout_s: float):
+    """The shipped robot and gateway configs, both on vcan0; the robot lock-step with this timeout."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from gateway.config import load_gateway_config
+    from virtual_robot.config import load_robot_config
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    rc = load_robot_config(configs / "robot.yaml")
+    gc = load_gateway_config(configs / "gateway.yaml")
+    vcan = dict(interface="socketcan", channel="vcan0")
+    rc = replace(rc, bus=replace(rc.bus, **vcan), node=replace(rc.node, lockstep_timeout_s=lockstep_timeout_s))
+    return rc, replace(gc, bus=replace(gc.bus, **vcan))
+
+
 def _recv_skip_others(bus: can.BusABC, timeout: float = 2.0) -> can.Message:
     msg = bus.recv(timeout)
     assert msg is not None, "frame did not arrive on vcan0"
@@ -111,19 +127,9 @@ def test_robot_node_runs_lockstep_over_socketcan() -> None:
 
 
 def test_robot_and_gateway_close_the_loop_over_socketcan(tmp_path) -> None:
-    from dataclasses import replace
-    from pathlib import Path
-
     from elastic_hil.app import run_in_process
-    from gateway.config import load_gateway_config
-    from virtual_robot.config import load_robot_config
 
-    configs = Path(__file__).resolve().parents[1] / "configs"
-    rc = load_robot_config(configs / "robot.yaml")
-    gc = load_gateway_config(configs / "gateway.yaml")
-    vcan = dict(interface="socketcan", channel="vcan0")
-    rc = replace(rc, bus=replace(rc.bus, **vcan), node=replace(rc.node, lockstep_timeout_s=2.0))
-    gc = replace(gc, bus=replace(gc.bus, **vcan))
+    rc, gc = _configs_on_vcan0(lockstep_timeout_s=2.0)
     run = run_in_process(rc, gc, 150, tmp_path / "vcan.mcap")
     assert run.gateway.stats.cycles == 150
     assert run.robot.stats.commands_fresh >= 149
@@ -135,21 +141,12 @@ def test_an_adapter_that_goes_down_faults_the_gateway_once_and_it_recovers_the_b
     back: neither node dies, the gateway faults once with one line naming the bus, sends torque
     again only after a re-arm, and its log is whole."""
     import subprocess
-    from dataclasses import replace
-    from pathlib import Path
 
     from elastic_hil.app import run_in_process
-    from gateway.config import load_gateway_config
     from gateway.runtime import State
     from tests.test_gateway_runtime import _read
-    from virtual_robot.config import load_robot_config
 
-    configs = Path(__file__).resolve().parents[1] / "configs"
-    rc = load_robot_config(configs / "robot.yaml")
-    gc = load_gateway_config(configs / "gateway.yaml")
-    vcan = dict(interface="socketcan", channel="vcan0")
-    rc = replace(rc, bus=replace(rc.bus, **vcan), node=replace(rc.node, lockstep_timeout_s=0.2))
-    gc = replace(gc, bus=replace(gc.bus, **vcan))
+    rc, gc = _configs_on_vcan0(lockstep_timeout_s=0.2)
     seen = {}
 
     def unplug(k, robot, gateway, stop) -> None:
