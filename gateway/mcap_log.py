@@ -8,7 +8,8 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
   /command           {cycle, tau_m, q_d, mode, controller}
   /diagnostics       {cycle, latency_us, compute_us, overruns, frame_errors, state}
   /truth             {cycle, theta, q, dtheta, dq, ddq, tau_j}  (the virtual robot's, via Zenoh)
-  /events            {cycle, kind, payload}                   arm/disarm/E-stop/setpoints/gains as applied
+  /events            {cycle, kind, payload}                   arm/disarm/E-stop/setpoints/gains as applied,
+                                                             faults, CAN controller state changes
 Written by a separate process (``McapLog``): chunks flushed every ``flush_s`` (default 0.5 s);
 SIGINT/SIGTERM of the gateway finalize the file, and so does a hard kill of the gateway (the writer
 sees its pipe close), which loses only the records not yet handed over (about 2 ms).

@@ -19,6 +19,7 @@ from typing import Any, Callable
 import can
 import numpy as np
 
+from drivers.can_errors import ControllerState, decode_error_frame
 from drivers.frames import (
     ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode, TorqueCommand,
 )
@@ -59,6 +60,7 @@ class Stats:
     faults: int = 0
     incomplete_samples: int = 0
     bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
+    error_frames: int = 0  # the CAN controller's error reports (SocketCAN error frames)
     # the last 10 minutes at 1 kHz: percentiles of a long run without memory that grows for ever
     latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
     compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
@@ -68,6 +70,7 @@ class Stats:
         comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
         return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
                 "faults": self.faults, "incomplete_samples": self.incomplete_samples, "bus_errors": self.bus_errors,
+                "error_frames": self.error_frames,
                 "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
                 "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
                 "compute_us_p99": float(np.percentile(comp, 99))}
@@ -103,6 +106,7 @@ class Gateway:
         self.state = State.INACTIVE
         self.fault_reason = ""
         self._fault_causes: list[str] = []  # of the present FAULT, first (fault_reason) first
+        self.can_controller = ControllerState.ERROR_ACTIVE  # as its error frames report it
         self.stats = Stats()
         # a deque: append and popleft are atomic under the GIL, and an empty check costs nothing,
         # where queue.Queue takes a lock and raises Empty on every cycle
@@ -130,7 +134,7 @@ class Gateway:
 
     def status(self) -> dict[str, Any]:
         return {"state": self.state.value, "fault_reason": self.fault_reason, "fault_causes": list(self._fault_causes),
-                "controller": self.cfg.controller,
+                "controller": self.cfg.controller, "can_controller": self.can_controller.value,
                 "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
                 "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(), **self.stats.summary()}
 
@@ -155,6 +159,9 @@ class Gateway:
             except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
                 self._bus_error("receive", exc)
                 time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
+                msg = None
+            if msg is not None and msg.is_error_frame:  # the controller's report, not a frame of the contract
+                self._controller_report(msg)
                 msg = None
             # frames are timed by their arrival (the kernel's timestamp on SocketCAN), not by when this
             # loop got to them: a loop held up for a moment does not turn complete cycles into timeouts
@@ -293,6 +300,21 @@ class Gateway:
         self.state = State.FAULT
         self._fault_causes.append(reason)
         self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
+
+    def _controller_report(self, msg: can.Message) -> None:
+        """A SocketCAN error frame: counted; a change of the controller's state is one event; bus-off
+        is a FAULT (nothing we send reaches the robot until the controller restarts)."""
+        self.stats.error_frames += 1
+        report = decode_error_frame(msg.arbitration_id, bytes(msg.data))
+        if report.state is None or report.state is self.can_controller:
+            return
+        self.can_controller = report.state
+        k = self.assembler.current.cycle if self.assembler.current else -1
+        self._event(k, "can_controller", {"state": report.state.value, "classes": list(report.classes)})
+        if report.state is ControllerState.BUS_OFF:
+            reason = f"CAN controller bus-off on {self.cfg.bus.interface}:{self.cfg.bus.channel}"
+            print(f"gateway: {reason}; FAULT (torque again only after a re-arm)", file=sys.stderr, flush=True)
+            self._fault(reason)
 
     def _bus_error(self, direction: str, exc: Exception) -> None:
         """A failed receive or send: FAULT (the robot's watchdog zeroes its torque when our commands

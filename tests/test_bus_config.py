@@ -89,3 +89,16 @@ def test_receive_keys_are_checked() -> None:
     with pytest.raises(ConfigError, match="rx_buffer_bytes"):
         bus_settings_from_mapping({"rx_buffer_bytes": -1})
     assert bus_settings_from_mapping({"rx_buffer_bytes": 1 << 20}).rx_buffer_bytes == 1 << 20
+
+
+def test_socketcan_error_frames_decode_to_the_controller_state() -> None:
+    """linux/can/error.h: the classes in the ID, the controller status in data[1]."""
+    from drivers.can_errors import ControllerState, decode_error_frame
+    off = decode_error_frame(0x040, bytes(8))
+    assert off.state is ControllerState.BUS_OFF and off.classes == ("bus_off",)
+    passive = decode_error_frame(0x004 | 0x020, bytes([0, 0x20, 0, 0, 0, 0, 0x80, 0x7F]))  # TX passive, no ACK
+    assert passive.state is ControllerState.ERROR_PASSIVE and passive.classes == ("controller", "no_ack")
+    warning = decode_error_frame(0x004, bytes([0, 0x04 | 0x01, 0, 0, 0, 0, 0, 0]))
+    assert warning.state is ControllerState.ERROR_WARNING and warning.rx_overflow
+    assert decode_error_frame(0x100, bytes(8)).state is ControllerState.ERROR_ACTIVE  # restarted
+    assert decode_error_frame(0x008, bytes(8)).state is None  # a protocol error alone reports no state

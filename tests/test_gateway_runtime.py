@@ -161,6 +161,43 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
     assert run.gateway.state is State.ACTIVE
 
 
+def test_a_bus_off_report_faults_the_gateway_and_a_re_arm_needs_the_controller_back(tmp_path, capsys) -> None:
+    """The CAN controller's error frames (SocketCAN's format, on a real python-can bus): a change of
+    its state is one event, bus-off is a FAULT with one line, after the restart a re-arm resumes."""
+    import can
+    from drivers.bus import BusSettings, open_bus
+
+    rc, gc = _configs()
+    ch = f"rt-{next(_ch)}"
+    gc = replace(gc, bus=replace(gc.bus, receive_all=True))  # python-can's software filters drop error frames
+    controller = open_bus(BusSettings(interface="virtual", channel=ch))
+    reports = {100: (0x004, 0x20), 101: (0x004, 0x20), 110: (0x040, 0), 111: (0x040, 0), 130: (0x100, 0)}
+    seen = {}
+
+    def bus_trouble(k, robot, gateway, stop) -> None:
+        if k in reports:
+            cid, status = reports[k]
+            controller.send(can.Message(arbitration_id=cid, is_error_frame=True, is_extended_id=False,
+                                        data=bytes([0, status, 0, 0, 0, 0, 0, 0])))
+        if k == 125:
+            seen["during"] = (gateway.state, gateway.status()["can_controller"])
+        if k == 140:
+            gateway.request("arm")
+
+    try:
+        run = run_in_process(rc, gc, 200, tmp_path / "off.mcap", channel=ch, robot_hook=bus_trouble)
+    finally:
+        controller.shutdown()
+    assert seen["during"] == (State.FAULT, "bus_off")
+    assert run.gateway.state is State.ACTIVE and run.gateway.fault_reason == ""
+    assert run.gateway.stats.error_frames == 5 and run.gateway.assembler.errors.unknown_id == 0
+    assert run.robot.stats.frames_unknown == 0  # the robot ignores them too
+    events = _read(tmp_path / "off.mcap")["/events"]
+    assert [e["payload"]["state"] for e in events if e["kind"] == "can_controller"] == \
+        ["error_passive", "bus_off", "error_active"]
+    assert capsys.readouterr().err.count("bus-off") == 1
+
+
 def test_robot_watchdog_trips_when_the_gateway_stops(tmp_path) -> None:
     from drivers.frames import WatchdogState
 

@@ -116,6 +116,23 @@ def test_the_gateway_socket_holds_a_burst_that_python_cans_default_drops() -> No
             b.shutdown()
 
 
+def test_the_controllers_error_frames_reach_the_gateway_through_its_filters() -> None:
+    """The kernel passes error frames whatever the ID filters: the gateway's socket sees a bus-off."""
+    from drivers.can_errors import ControllerState, decode_error_frame
+    from drivers.frames import CLASSICAL
+
+    db = FrameDatabase()
+    gateway = open_bus(BusSettings(interface="socketcan", channel="vcan0"), db.received_by("GATEWAY", CLASSICAL))
+    controller = can.Bus(interface="socketcan", channel="vcan0")
+    try:
+        controller.send(can.Message(arbitration_id=0x040, is_error_frame=True, is_extended_id=False, data=bytes(8)))
+        got = _recv_skip_others(gateway)
+        assert got.is_error_frame and decode_error_frame(got.arbitration_id, bytes(got.data)).state is \
+            ControllerState.BUS_OFF
+    finally:
+        gateway.shutdown(); controller.shutdown()
+
+
 def test_robot_node_runs_lockstep_over_socketcan() -> None:
     from tests.test_robot_node import KR15, run_node
     from drivers.robot_description import load_robot_description

@@ -265,6 +265,8 @@ class RobotNode:
             return None
 
     def _handle(self, msg: can.Message, k: int) -> bool:
+        if msg.is_error_frame:  # the controller's report about the bus, not a command
+            return False
         cid = msg.arbitration_id
         if cid == self._cmd_id:
             try:
