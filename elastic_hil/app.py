@@ -52,7 +52,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     if zenoh and gw_cfg.zenoh.enabled:
         from gateway.zenoh_io import GatewayZenoh
         zen = GatewayZenoh(gw_cfg.zenoh, gw_cfg.nominal.name, gw_cfg.nominal.n)
-    gateway = Gateway(gw_cfg, gb, db, mcap, zen.publish if zen else None)
+    gateway = Gateway(gw_cfg, gb, db, mcap, zen.publish if zen else None, lockstep=lockstep)
     if zen is not None:
         zen.attach(gateway, mcap)
     stop = threading.Event()

@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
     p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
     p.add_argument("--log", type=Path, help="record the run to this MCAP file")
-    p.add_argument("--lockstep", action="store_true", help="the robot runs lock-step: wait longer for a cycle's frames")
+    p.add_argument("--lockstep", action="store_true", help="the robot runs lock-step: wait longer for a cycle's frames, answer every cycle "
+                   "(zero torque, enable off, while INACTIVE)")
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         if cfg.zenoh.enabled and not args.no_zenoh:
             from gateway.zenoh_io import GatewayZenoh
             zen = GatewayZenoh(cfg.zenoh, cfg.nominal.name, cfg.nominal.n)
-        gw = Gateway(cfg, bus, db, mcap, zen.publish if zen else None)
+        gw = Gateway(cfg, bus, db, mcap, zen.publish if zen else None, lockstep=args.lockstep)
         if zen:
             zen.attach(gw, mcap)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "

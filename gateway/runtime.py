@@ -87,8 +87,11 @@ class Request:
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time, lockstep: bool = False) -> None:
         self.cfg = config
+        # a lock-step robot advances a cycle on its command: INACTIVE then answers every cycle with
+        # zero torque and enable off, or the robot would wait out its timeout on each one
+        self.lockstep = lockstep
         self.bus = bus
         self.db = db or FrameDatabase()
         self.layout = config.bus.bus_layout
@@ -232,7 +235,8 @@ class Gateway:
         cmd_tau = tau if send else np.zeros(self.n)
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
-        t_command_s = self._send_command(k, cmd_tau, enable=send) if (self.state is State.FAULT or send) else None
+        commands = send or self.state is State.FAULT or self.lockstep
+        t_command_s = self._send_command(k, cmd_tau, enable=send) if commands else None
         robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
         self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau

@@ -239,7 +239,7 @@ def test_sigterm_mid_run_leaves_a_finalized_mcap(tmp_path) -> None:
 def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
     from drivers.frames import RobotMode
 
-    rc, gc = _configs(lockstep_timeout_s=0.1)  # an INACTIVE gateway sends no command: each cycle is waited for
+    rc, gc = _configs()
     seen = {}
 
     def operator(k, robot, gateway, stop) -> None:
@@ -254,11 +254,15 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
         if k == 390:
             seen["after_disarm"] = gateway.state
 
-    run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
+    run = run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
     state, mode, tau = seen["after_estop"]
     assert state is State.FAULT and mode is RobotMode.ESTOP and np.all(tau == 0.0)
     assert seen["after_arm"] == (State.ACTIVE, RobotMode.RUNNING)
     assert seen["after_disarm"] is State.INACTIVE
+    # lock-step: the disarmed gateway still answers every cycle, with zero torque and enable off
+    assert run.robot.stats.lockstep_timeouts == 0 and np.all(run.robot.plant.tau_m_applied == 0.0)
+    cmds = {m["cycle"]: m for m in _read(tmp_path / "e.mcap")["/command"]}
+    assert all(cmds[k]["mode"] == "INACTIVE" and cmds[k]["tau_m"] == [0.0, 0.0, 0.0] for k in range(365, 400))
     kinds = [e["kind"] for e in _read(tmp_path / "e.mcap")["/events"]]
     assert kinds[:2] == ["activated", "fault"] and "estop" in kinds and "disarm" in kinds
 
