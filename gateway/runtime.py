@@ -356,8 +356,14 @@ class Gateway:
                     self._event(k, "setpoint_refused", {"reason": refusal, "requested": r.payload})
                     continue
             elif r.kind == "torque":
-                self._external_tau = np.asarray(r.payload["tau_m"], dtype=float)[: self.n]
-                self._external_age = 0
+                tau, refusal = self._external_request(r.payload)
+                if refusal:  # the last good torque stays; a client that only sends bad ones goes silent
+                    self._event(k, "torque_refused", {"reason": refusal, "requested": r.payload})
+                    continue
+                self._external_tau, self._external_age = tau, 0
+            elif r.kind == "refused":  # a request the Zenoh side could not read
+                self._event(k, "request_refused", r.payload)
+                continue
             elif r.kind == "gains":
                 refusal = self._set_gains(r.payload)
                 if refusal:  # the old gains stay; one event says which condition and numbers
@@ -365,6 +371,14 @@ class Gateway:
                     continue
             self._event(k, r.kind, r.payload)
         self.requests.extendleft(reversed(before_first_cycle))
+
+    def _external_request(self, payload: Any) -> tuple[np.ndarray | None, str]:
+        """An external controller's torque request: (tau_m over the observed joints, '') or (None, why not)."""
+        tau = payload.get("tau_m") if isinstance(payload, dict) else None
+        if not isinstance(tau, list) or len(tau) != self.n or not all(
+                isinstance(t, (int, float)) and not isinstance(t, bool) for t in tau):
+            return None, f"a torque request is {{\"tau_m\": [{self.n} numbers, N m]}}, got {payload!r}"
+        return np.asarray(tau, dtype=float), ""
 
     def _set_gains(self, payload: Any) -> str:
         """Apply a run-time gain change to the active controller; the reason it was refused, or ''."""

@@ -15,7 +15,9 @@ subscribed (requests; applied between cycles, never inside one):
                     full_state {"k_rows": [[k_theta, k_q, k_theta', k_q'], ...]}, albu_schaeffer
                     {"kP", "kD", "kT", "kS"}; checked first ((24), (27), (36), or closed-loop
                     stability on the linearized joints), refused with a `gains_refused` event
-  .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog)
+  .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog;
+                    one not of n numbers is refused with a `torque_refused` event, the last good one stays)
+  anything else under cmd/ (not JSON, an unknown mode or key) becomes one `request_refused` event
 queryable:
   .../status        the gateway's state, configuration summary and statistics
 and the virtual robot's ground truth ``<prefix>/<robot>/truth`` is recorded on /truth.
@@ -59,15 +61,25 @@ class GatewayZenoh:
     def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only enqueue
         if self.gateway is None:
             return
-        kind = str(sample.key_expr).rsplit("/", 1)[-1]
+        key = str(sample.key_expr)
+        kind = key.rsplit("/", 1)[-1]
         try:
             payload = json.loads(sample.payload.to_bytes())
-        except ValueError:
+        except ValueError as exc:  # refused where the cycle logs it: nothing a client sends vanishes unseen
+            self.gateway.request("refused", {"key": key, "reason": f"not JSON: {exc}"})
             return
         if kind == "mode":
-            kind, payload = str(payload.get("mode", "")), {}
-        if kind in ("arm", "disarm", "estop", "setpoint", "gains", "torque"):
-            self.gateway.request(kind, payload)
+            mode = payload.get("mode") if isinstance(payload, dict) else None
+            if mode not in ("arm", "disarm", "estop"):
+                self.gateway.request("refused", {"key": key, "reason": "expected {\"mode\": \"arm\" | \"disarm\" | "
+                                                 f"\"estop\"}}, got {payload!r}"})
+                return
+            kind, payload = mode, {}
+        elif kind not in ("setpoint", "gains", "torque"):
+            self.gateway.request("refused", {"key": key, "reason": "no such request; the keys are cmd/mode, "
+                                             "cmd/setpoint, cmd/gains, cmd/torque"})
+            return
+        self.gateway.request(kind, payload)
 
     def _on_truth(self, sample) -> None:
         if self.mcap is None:

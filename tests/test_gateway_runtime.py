@@ -286,6 +286,28 @@ def test_external_controller_torques_are_forwarded_under_the_limits(tmp_path) ->
     assert run.gateway.state is State.ACTIVE
 
 
+def test_malformed_external_torques_are_refused_and_the_last_good_one_stays(tmp_path) -> None:
+    rc, gc = _configs()
+    gc = replace(gc, controller="external")
+    good = [10.0, -20.0, 5.0]
+    bad = [{"tau_m": [1.0, 2.0]}, {"tau_m": "fast"}, {"tau": good}, {"tau_m": [1.0, True, 2.0]}]
+
+    def external(k, robot, gateway, stop) -> None:
+        if 20 <= k < 120 and k % 5 == 0:
+            gateway.request("torque", {"tau_m": good} if k < 60 else bad[(k // 5) % len(bad)])
+
+    run = run_in_process(rc, gc, 120, tmp_path / "b.mcap", channel=f"rt-{next(_ch)}", robot_hook=external)
+    topics = _read(tmp_path / "b.mcap")
+    refused = [e for e in topics["/events"] if e["kind"] == "torque_refused"]
+    assert len(refused) == 12 and all("3 numbers" in e["payload"]["reason"] for e in refused)
+    cmds = {m["cycle"]: m for m in topics["/command"]}
+    # the last good torque (cycle 55) is held through the refused ones, within the external timeout...
+    assert cmds[70]["tau_m"] == pytest.approx(good) and cmds[70]["mode"] == "ACTIVE"
+    # ...and a client that sends only refused requests for longer is a silent one: FAULT, zero torque
+    assert run.gateway.state is State.FAULT and "external controller silent" in run.gateway.fault_reason
+    assert cmds[119]["tau_m"] == [0.0, 0.0, 0.0]
+
+
 def test_external_controller_that_goes_silent_faults_the_gateway(tmp_path) -> None:
     rc, gc = _configs()
     gc = replace(gc, controller="external")

@@ -113,6 +113,8 @@ OPERATOR = textwrap.dedent("""
             status = json.loads(ok[0].payload.to_bytes())
             break
         time.sleep(0.1)
+    for key, bad in (("mode", "not json"), ("mode", json.dumps({"mode": "stop"})), ("fly", "{}")):
+        s.put(f"elastic-hil/kr15_2/gateway/cmd/{key}", bad)  # each refused, by one event
     s.put("elastic-hil/kr15_2/gateway/cmd/mode", json.dumps({"mode": "estop"}))
     print("sent", flush=True)
     time.sleep(1.0)
@@ -136,7 +138,7 @@ def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
             _wait_for_line(proc, "sent")  # the status was queried and the E-stop is on the way
 
     try:
-        run = run_in_process(rc, gc, 2500, None, channel=f"zenoh-{port}", zenoh=True, robot_hook=pace)
+        run = run_in_process(rc, gc, 2500, tmp_path / "op.mcap", channel=f"zenoh-{port}", zenoh=True, robot_hook=pace)
     finally:
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err[-2000:]
@@ -145,3 +147,9 @@ def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
     assert run.gateway.state is State.FAULT and "E-stop" in run.gateway.fault_reason
     from drivers.frames import RobotMode
     assert run.robot.mode is RobotMode.ESTOP
+    from tests.test_gateway_runtime import _read
+    refused = [e["payload"] for e in _read(tmp_path / "op.mcap")["/events"] if e["kind"] == "request_refused"]
+    reasons = {r["key"].rsplit("/", 1)[-1] + ": " + r["reason"] for r in refused}
+    assert len(refused) == 3 and {r.split(":")[0] for r in reasons} == {"mode", "fly"}
+    assert any("not JSON" in r for r in reasons) and any("'stop'" in r for r in reasons) and \
+        any(r.startswith("fly: no such request") for r in reasons)
