@@ -356,14 +356,18 @@ class FrameDatabase:
     def frame_id(self, frame_type: type) -> int:
         return self.codecs_by_name[frame_type.NAME].frame_id  # type: ignore[attr-defined]
 
-    def received_by(self, node: str, layout: Layout) -> tuple[int, ...]:
-        """The IDs that ``node`` (a DBC node: ROBOT or GATEWAY) reads in ``layout``: the layout's
-        frames that the other node sends."""
-        if not any(node in c.senders for c in self.codecs_by_name.values()):
+    def sent_by(self, node: str) -> frozenset[str]:
+        """The names of the frames that ``node`` (a DBC node: ROBOT or GATEWAY) sends."""
+        names = frozenset(c.name for c in self.codecs_by_name.values() if node in c.senders)
+        if not names:
             raise FrameError(f"unknown bus node {node!r}; the DBC's senders are "
                              f"{sorted({n for c in self.codecs_by_name.values() for n in c.senders})}")
-        return tuple(sorted(self.codecs_by_name[n].frame_id for n in layout.all_frames()
-                            if node not in self.codecs_by_name[n].senders))
+        return names
+
+    def received_by(self, node: str, layout: Layout) -> tuple[int, ...]:
+        """The IDs that ``node`` reads in ``layout``: the layout's frames that the other node sends."""
+        own = self.sent_by(node)
+        return tuple(sorted(self.codecs_by_name[n].frame_id for n in layout.all_frames() if n not in own))
 
     def encode(self, frame: TypedFrame, saturate: bool = True) -> tuple[int, bytes]:
         """Typed frame -> (CAN ID, data). Values beyond a signal's range saturate (or raise)."""

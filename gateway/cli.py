@@ -26,8 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
     p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
     p.add_argument("--log", type=Path, help="record the run to this MCAP file")
-    p.add_argument("--lockstep", action="store_true", help="the robot runs lock-step: wait longer for a cycle's frames, answer every cycle "
-                   "(zero torque, enable off, while INACTIVE)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the robot runs lock-step: wait longer for a cycle's frames, answer every cycle "
+                        "(zero torque, enable off, while INACTIVE)")
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")

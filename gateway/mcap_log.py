@@ -55,11 +55,15 @@ UNITS = {"theta": "rad", "q": "rad", "dtheta": "rad/s", "dq": "rad/s", "ddq": "r
          "tau_m": "N m", "acc": "m/s^2", "q_d": "rad", "latency_us": "us", "compute_us": "us"}
 
 
+def _schema_name(topic: str) -> str:
+    return topic.strip("/").replace("/", "_")  # /can/rx -> can_rx
+
+
 def _schema(topic: str) -> bytes:
     props = {}
     for k, v in SCHEMAS.get(topic, {}).items():  # a topic without a schema gets an open one
         props[k] = dict(v, **({"description": UNITS[k]} if k in UNITS else {}))
-    return json.dumps({"type": "object", "title": topic.strip("/").replace("/", "_"), "properties": props,
+    return json.dumps({"type": "object", "title": _schema_name(topic), "properties": props,
                        "required": list(props)}).encode()
 
 
@@ -222,8 +226,7 @@ def _write_batch(w: Writer, channels: dict[str, int], blob: bytes) -> None:
     for topic, t_ns, obj in orjson.loads(blob):
         cid = channels.get(topic)
         if cid is None:
-            sid = w.register_schema(name=topic.strip("/").replace("/", "_"), encoding="jsonschema",
-                                    data=_schema(topic))
+            sid = w.register_schema(name=_schema_name(topic), encoding="jsonschema", data=_schema(topic))
             cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
 

@@ -34,6 +34,8 @@ STATS_WINDOW = 600_000
 MAX_PENDING_REQUESTS = 1000
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
+MODES = ("arm", "disarm", "estop")  # requests without a payload (cmd/mode on Zenoh)
+PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON object
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -292,18 +294,23 @@ class Gateway:
         self._send_heartbeat(k, rearm=True)
         self._event(k, "activated", {})
 
-    def _fault(self, reason: str) -> None:
+    def _fault(self, reason: str) -> bool:
         """FAULT with its first cause kept as ``fault_reason``; each new cause is one event (a cause
-        that repeats every cycle, like a dead bus, is not)."""
+        that repeats every cycle, like a dead bus, is not). True if the cause was new."""
         if self.state is State.FAULT and reason in self._fault_causes:
-            return
+            return False
         if self.state is not State.FAULT:
             self.stats.faults += 1
             self.fault_reason = reason
             self._fault_causes = []
         self.state = State.FAULT
         self._fault_causes.append(reason)
-        self._event(self.assembler.current.cycle if self.assembler.current else -1, "fault", {"reason": reason})
+        self._event(self._open_cycle(), "fault", {"reason": reason})
+        return True
+
+    def _open_cycle(self) -> int:
+        """The cycle being assembled, for events raised outside a cycle's processing (-1: none)."""
+        return self.assembler.current.cycle if self.assembler.current else -1
 
     def _controller_report(self, msg: can.Message) -> None:
         """A SocketCAN error frame: counted; a change of the controller's state is one event; bus-off
@@ -313,8 +320,8 @@ class Gateway:
         if report.state is None or report.state is self.can_controller:
             return
         self.can_controller = report.state
-        k = self.assembler.current.cycle if self.assembler.current else -1
-        self._event(k, "can_controller", {"state": report.state.value, "classes": list(report.classes)})
+        self._event(self._open_cycle(), "can_controller",
+                    {"state": report.state.value, "classes": list(report.classes)})
         if report.state is ControllerState.BUS_OFF:
             reason = f"CAN controller bus-off on {self.cfg.bus.interface}:{self.cfg.bus.channel}"
             print(f"gateway: {reason}; FAULT (torque again only after a re-arm)", file=sys.stderr, flush=True)
@@ -325,10 +332,9 @@ class Gateway:
         stop), one line on stderr per new cause, the count in the stats."""
         self.stats.bus_errors += 1
         reason = f"bus {direction} failed on {self.cfg.bus.interface}:{self.cfg.bus.channel}: {exc}"
-        if reason not in self._fault_causes or self.state is not State.FAULT:
+        if self._fault(reason):
             print(f"gateway: {reason}; FAULT, retrying the bus (torque again only after a re-arm)",
                   file=sys.stderr, flush=True)
-        self._fault(reason)
 
     def _apply_requests(self, k: int) -> None:
         before_first_cycle: list[Request] = []
@@ -384,7 +390,7 @@ class Gateway:
         """Apply a run-time gain change to the active controller; the reason it was refused, or ''."""
         ctrl = self.core.controller
         if ctrl is None:
-            return f"no controller takes gains (controller {self.cfg.controller!r}, or before the first cycle)"
+            return f"no controller takes gains (controller {self.cfg.controller!r})"  # designed before the first cycle
         if not isinstance(payload, dict):
             return f"gains must be a JSON object of gain name to per-joint values, got {payload!r}"
         try:

@@ -30,6 +30,7 @@ from typing import Any
 
 from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
+from gateway.runtime import MODES, PAYLOAD_REQUESTS
 
 
 def gateway_prefix(settings: ZenohSettings, robot: str) -> str:
@@ -70,14 +71,14 @@ class GatewayZenoh:
             return
         if kind == "mode":
             mode = payload.get("mode") if isinstance(payload, dict) else None
-            if mode not in ("arm", "disarm", "estop"):
-                self.gateway.request("refused", {"key": key, "reason": "expected {\"mode\": \"arm\" | \"disarm\" | "
-                                                 f"\"estop\"}}, got {payload!r}"})
+            if mode not in MODES:
+                modes = " | ".join(f'"{m}"' for m in MODES)
+                self.gateway.request("refused", {"key": key, "reason": f'expected {{"mode": {modes}}}, got {payload!r}'})
                 return
             kind, payload = mode, {}
-        elif kind not in ("setpoint", "gains", "torque"):
-            self.gateway.request("refused", {"key": key, "reason": "no such request; the keys are cmd/mode, "
-                                             "cmd/setpoint, cmd/gains, cmd/torque"})
+        elif kind not in PAYLOAD_REQUESTS:
+            keys = ", ".join(f"cmd/{k}" for k in ("mode",) + PAYLOAD_REQUESTS)
+            self.gateway.request("refused", {"key": key, "reason": f"no such request; the keys are {keys}"})
             return
         self.gateway.request(kind, payload)
 

@@ -112,4 +112,4 @@ class FaultInjector:
 @lru_cache(maxsize=1)
 def robot_frames() -> frozenset[str]:
     """The names of the frames the ROBOT node sends in the contract's DBC."""
-    return frozenset(c.name for c in FrameDatabase().codecs_by_name.values() if "ROBOT" in c.senders)
+    return FrameDatabase().sent_by("ROBOT")

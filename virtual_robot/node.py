@@ -197,14 +197,14 @@ class RobotNode:
         out: list[can.Message] = []
         for frame in self._frames_for(k, r):
             name = frame.NAME  # type: ignore[attr-defined]
+            if self.faults.drops(k, name):
+                continue
             offset = self.faults.counter_offset(k, name)
             if offset:  # encoded with the wrong counter: the CRC is valid, only the counter is off
                 frame = replace(frame, alive=(frame.alive + offset) % ALIVE_MODULO)  # type: ignore[attr-defined]
             msg = self._message(frame)
             if self.faults.corrupts_crc(k, name):
                 msg.data = bytearray([msg.data[0] ^ 0xFF]) + msg.data[1:]
-            if self.faults.drops(k, name):
-                continue
             delay = self.faults.delay_cycles(k, name)
             if delay:
                 self._delayed.append((k + delay, msg))
