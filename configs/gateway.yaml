@@ -2,6 +2,7 @@
 robot: robots/kr15_2.yaml          # the NOMINAL robot the gateway assumes (the virtual robot has its own truth)
 joints_observed: 3                 # the KUKA setup: three extra signals -> joints 1-3 observed
 nominal_scale:                     # nominal = file x scale: how far the gateway's model is off, on purpose
+                                   # (each a number for all joints or a list, one per observed joint; coupling scales S)
   link_mass: 1.05
   stiffness: 0.95
   motor_inertia: 1.0

@@ -40,7 +40,7 @@ class Friction:
     stiction_nm: np.ndarray
     stribeck_velocity_rad_s: np.ndarray
 
-    def scaled(self, factor: float) -> "Friction":
+    def scaled(self, factor: float | np.ndarray) -> "Friction":
         return Friction(*(getattr(self, f) * factor for f in self.__dataclass_fields__))
 
 
@@ -253,13 +253,27 @@ class AccelerometerKinematics:
         return (J[:3] if J.ndim == 2 else J.reshape(6, m.nv)[:3]), W  # a 1-DOF Jacobian comes back flat
 
 
-def scaled_description(desc: RobotDescription, link_mass: float = 1.0, stiffness: float = 1.0,
-                       motor_inertia: float = 1.0, damping: float = 1.0, friction: float = 1.0) -> RobotDescription:
-    """A description with scaled parameters: how a gateway's nominal model may differ from the truth."""
+def scaled_description(desc: RobotDescription, link_mass: float | np.ndarray = 1.0,
+                       stiffness: float | np.ndarray = 1.0, motor_inertia: float | np.ndarray = 1.0,
+                       damping: float | np.ndarray = 1.0, friction: float | np.ndarray = 1.0,
+                       coupling: float | np.ndarray = 1.0) -> RobotDescription:
+    """A description with scaled parameters: how a gateway's nominal model may differ from the truth.
+
+    Each scale is a scalar (all joints) or one factor per joint. ``link_mass`` scales mass and
+    rotational inertia of link i (with any locked links merged into it); ``coupling`` scales column
+    j of S (the rotor of motor j carried by an earlier link), independently of B.
+    """
+    n = desc.n
+    per_joint = {k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy() for k, v in
+                 dict(link_mass=link_mass, stiffness=stiffness, motor_inertia=motor_inertia, damping=damping,
+                      friction=friction, coupling=coupling).items()}
     model = desc.model.copy()
-    if link_mass != 1.0:
-        for i in range(1, len(model.inertias)):
+    mass = per_joint["link_mass"]
+    if np.any(mass != 1.0):
+        for i in range(1, min(len(model.inertias), n + 1)):
             I = model.inertias[i]
-            model.inertias[i] = pin.Inertia(I.mass * link_mass, I.lever, I.inertia * link_mass)
-    return desc.with_changes(model=model, K=desc.K * stiffness, B=desc.B * motor_inertia, D=desc.D * damping,
-                             friction=desc.friction.scaled(friction), S=desc.S * motor_inertia)
+            f = float(mass[i - 1])
+            model.inertias[i] = pin.Inertia(I.mass * f, I.lever, I.inertia * f)
+    return desc.with_changes(model=model, K=desc.K * per_joint["stiffness"], B=desc.B * per_joint["motor_inertia"],
+                             D=desc.D * per_joint["damping"], friction=desc.friction.scaled(per_joint["friction"]),
+                             S=desc.S * per_joint["coupling"][None, :])

@@ -16,7 +16,7 @@ import numpy as np
 
 from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
 from drivers.frames import (
-    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorPosition, RobotStatus, Sync,
+    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorPosition, RobotFault, RobotStatus, Sync,
 )
 
 
@@ -30,6 +30,8 @@ class SampleFlag(enum.IntFlag):
     BAD_FRAME = 32  # CRC, length or unknown ID (rejected)
     CYCLE_JUMP = 64  # SYNC counter skipped cycles
     TIMEOUT = 128  # closed by the timeout, not by completion
+    ROBOT_FAULT = 256  # the robot's last ROBOT_STATUS reported fault bits (RobotFault)
+    ACCEL_SATURATED = 512  # ... among them ACCEL_SATURATED: the accelerometer reading is not to be used
 
 
 MISSING = SampleFlag.MISSING_POSITION | SampleFlag.MISSING_TORQUE | SampleFlag.MISSING_ACCEL
@@ -177,6 +179,13 @@ class CycleAssembler:
             if missing:
                 s.flags |= flag
                 self.errors.missing += 1
+        # the robot latches a fault bit until its next ROBOT_STATUS (every STATUS_PERIOD_CYCLES):
+        # every sample from a status with the bit until one without it is flagged
+        faults = self.robot_status.faults if self.robot_status is not None else RobotFault.NONE
+        if faults:
+            s.flags |= SampleFlag.ROBOT_FAULT
+        if faults & RobotFault.ACCEL_SATURATED:
+            s.flags |= SampleFlag.ACCEL_SATURATED
         self.current = None
         return s
 

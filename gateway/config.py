@@ -17,7 +17,7 @@ from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log"})
-SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction"})
+SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction", "coupling"})
 OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
                         "gain_scheduling"})
@@ -60,13 +60,20 @@ class GatewayConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def nominal_scale(block: Mapping[str, Any], key: str, where: str, n: int) -> float | np.ndarray:
+    """A nominal_scale entry: one factor for all joints, or a list of one per observed joint."""
+    if isinstance(block.get(key), (list, tuple)):
+        return np.asarray(get_vector(block, key, where, n, positive=True))
+    return get_number(block, key, where, positive=True)
+
+
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     check_keys(data, TOP, where, required={"robot"})
     n = data.get("joints_observed")
     desc = load_robot_description((base / str(data["robot"])).resolve(), None if n is None else int(n))
     sc = dict(data.get("nominal_scale") or {})
     check_keys(sc, SCALE, f"{where}: nominal_scale")
-    desc = scaled_description(desc, **{k: get_number(sc, k, f"{where}: nominal_scale", positive=True) for k in sc})
+    desc = scaled_description(desc, **{k: nominal_scale(sc, k, f"{where}: nominal_scale", desc.n) for k in sc})
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+import pinocchio as pin
 
 from drivers.robot_description import RobotDescription, mass_matrix
 from gateway.control import (
@@ -45,6 +46,23 @@ class CycleResult(NamedTuple):
     estimate: ObserverOutput
     x_d: np.ndarray
     q_d: np.ndarray
+    acc_flagged: bool = False  # the accelerometer reading was not used this cycle (see model_link_acceleration)
+
+
+def accelerometer_at_full_scale(acc: np.ndarray, range_mps2: float, lsb_mps2: float) -> bool:
+    """A reading at the sensor's full scale on any axis: clipped (the MEMS saturates at +-range)."""
+    return bool(np.any(np.abs(np.asarray(acc, dtype=float)) >= range_mps2 - 0.5 * lsb_mps2))
+
+
+def model_link_acceleration(model, data, xi: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """q'' from the link row of model (1) at the estimated state, for a cycle without a usable
+    accelerometer: M(q) q'' + n(q, q') = K (theta - q) + D (theta' - q') (S neglected: small).
+    It replaces y2 of (12) as the damped inverse replaces T_A^+ near a singular T_A: a flagged,
+    bounded stand-in, never the clipped reading fed into (11)."""
+    n = len(K)
+    theta, q, dtheta, dq = xi[:n], xi[n:2 * n], xi[2 * n:3 * n], xi[3 * n:]
+    tau_j = K * (theta - q) + D * (dtheta - dq)
+    return np.asarray(pin.aba(model, data, q, dq, tau_j)).copy()
 
 
 FEEDFORWARDS = ("elastic", "rigid", "gravity")
@@ -145,6 +163,8 @@ class EstimationControl:
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
+        self._model_data = nominal.model.createData()
+        self.acc_flagged_cycles = 0
 
     def design(self, q_design: np.ndarray) -> None:
         """Design the controller on the nominal model linearized at q_design. The gateway calls it
@@ -220,14 +240,26 @@ class EstimationControl:
         self._pending = [p for p in self._pending if p[0] < k_switch] + [(k_switch, k0, future)]
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
-             ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None) -> CycleResult:
-        """Cycle k: estimate x_k from theta_k and the accelerometer (or q''), then the command for k."""
+             ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None,
+             acc_faulted: bool = False) -> CycleResult:
+        """Cycle k: estimate x_k from theta_k and the accelerometer (or q''), then the command for k.
+        ``acc_faulted``: the robot reports the accelerometer saturated (ROBOT_STATUS); then, as for
+        a reading at full scale, q'' comes from the model (model_link_acceleration), flagged."""
         if self.k0 is None:
             self.start(k, theta)
         n = self.nominal.n
         # what performed work on theta last cycle: the applied torque minus the friction compensation in it
         u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._tau_f_prev
+        spec = self.nominal.accelerometer
+        flagged = ddq is None and acc is not None and (
+            acc_faulted or accelerometer_at_full_scale(acc, spec.range_mps2, spec.lsb_mps2))
+        if flagged:
+            self.acc_flagged_cycles += 1
+            ddq = model_link_acceleration(self.nominal.model, self._model_data, self.observer.xi, self.nominal.K,
+                                          self.nominal.D)
         est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
+        if flagged:
+            est = est._replace(sigma_min=0.0, singular=True)
         x_d, tau_d = self.reference_at(k)
         q_d = x_d[n:2 * n]
         if self.controller is None:
@@ -238,7 +270,7 @@ class EstimationControl:
         self._tau_f_prev = tau_f
         cmd = tau + tau_f
         self._u_obs_prev = tau  # what performs work on theta, per model (1)
-        return CycleResult(cmd, est, x_d, q_d)
+        return CycleResult(cmd, est, x_d, q_d, flagged)
 
     def _friction(self, xi: np.ndarray) -> np.ndarray:
         if not self.friction_comp:

@@ -224,7 +224,8 @@ class Gateway:
             self.stats.cycles += 1
             return  # nothing to estimate from yet
         res = self.core.step(k, theta, tau_j if tau_j is not None else np.zeros(self.n),
-                             acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev)
+                             acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev,
+                             acc_faulted=bool(s.flags & SampleFlag.ACCEL_SATURATED))
         tau = res.tau_cmd
         if self.cfg.controller == "external":
             tau = self._external_torque()
@@ -462,7 +463,8 @@ class Gateway:
             "measurement": {"cycle": k, "theta": theta, "tau_j": tau_j if tau_j is not None else np.zeros(n),
                             "acc": acc if acc is not None else np.zeros(3), "flags": int(s.flags)},
             "estimate": {"cycle": k, "theta": xi[:n], "q": xi[n:2 * n], "dtheta": xi[2 * n:3 * n], "dq": xi[3 * n:],
-                         "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0},
+                         "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0,
+                         "acc_flagged": res.acc_flagged},
             "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
                         "controller": self.cfg.controller},
             "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,

@@ -44,3 +44,30 @@ def test_a_short_scenario_run_writes_mcap_report_and_figure(tmp_path: Path) -> N
     m = result["metrics"]
     assert m["rms_err_dq"] < 0.05 * m["peak_dq"]  # the short move, over the wire (5e-5 rad theta steps)
     assert "observer_short" in (tmp_path / "report.md").read_text()
+
+
+def test_nominal_scale_per_joint_and_scalar(tmp_path: Path) -> None:
+    """Issue 11.5: K, B, D, friction, link mass and S scale per joint; a scalar means all joints."""
+    import numpy as np
+
+    from drivers.robot_description import load_robot_description
+    from gateway.config import gateway_config_from_mapping
+
+    robots = SCENARIOS.parent / "robots"
+    truth = load_robot_description(robots / "kr15_2.yaml", 3)
+    scale = {"stiffness": [0.9, 1.0, 1.1], "damping": 2.0, "motor_inertia": [1.0, 1.2, 1.0],
+             "friction": [0.5, 1.0, 1.0], "link_mass": [1.0, 1.3, 1.0], "coupling": [1.0, 1.0, 0.5]}
+    cfg = gateway_config_from_mapping({"robot": "kr15_2.yaml", "nominal_scale": scale}, robots, "t")
+    nom = cfg.nominal
+    assert np.allclose(nom.K, truth.K * [0.9, 1.0, 1.1])
+    assert np.allclose(nom.D, truth.D * 2.0)
+    assert np.allclose(nom.B, truth.B * [1.0, 1.2, 1.0])
+    assert np.allclose(nom.friction.coulomb_nm, truth.friction.coulomb_nm * [0.5, 1.0, 1.0])
+    masses = [nom.model.inertias[i].mass / truth.model.inertias[i].mass for i in (1, 2, 3)]
+    assert np.allclose(masses, [1.0, 1.3, 1.0])
+    assert np.isclose(nom.S[1, 2], truth.S[1, 2] * 0.5)  # S no longer follows B: its own scale
+    with pytest.raises(ConfigError, match=r"nominal_scale.stiffness: expected a list of 3 numbers"):
+        gateway_config_from_mapping({"robot": "kr15_2.yaml", "nominal_scale": {"stiffness": [1.0, 1.0]}}, robots, "t")
+    with pytest.raises(ConfigError, match=r"nominal_scale.friction\[1\]: must be > 0"):
+        gateway_config_from_mapping({"robot": "kr15_2.yaml", "nominal_scale": {"friction": [1.0, 0.0, 1.0]}}, robots,
+                                    "t")
