@@ -3,7 +3,7 @@ Zenoh, logging. Validated on load: unknown keys, wrong types, unsafe gains give 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -13,7 +13,7 @@ from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
+from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log"})
@@ -98,10 +98,17 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     mb = dict(data.get("move") or {})
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
-    joint = int(get_number(mb, "joint", mw, 1, minimum=1, maximum=desc.n))
-    move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
-                    get_number(mb, "duration_s", mw, 1.0, positive=True), get_number(mb, "start_s", mw, 0.2, minimum=0),
-                    total_s=get_number(mb, "start_s", mw, 0.2, minimum=0) + get_number(mb, "duration_s", mw, 1.0, positive=True) + 0.05)
+    duration = get_number(mb, "duration_s", mw, 1.0, positive=True)
+    start = get_number(mb, "start_s", mw, 0.2, minimum=0)
+    if isinstance(mb.get("amplitude_deg"), (list, tuple)):
+        if "joint" in mb:
+            raise ConfigError(f"{mw}: a list amplitude_deg moves every joint (one entry each); drop 'joint'")
+        amps = np.deg2rad(get_vector(mb, "amplitude_deg", mw, desc.n))
+        move = replace(move_of(amps, duration, start), total_s=start + duration + 0.05)
+    else:
+        joint = int(get_number(mb, "joint", mw, 1, minimum=1, maximum=desc.n))
+        move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
+                        duration, start, total_s=start + duration + 0.05)
     sb = dict(data.get("safety") or {})
     sw = f"{where}: safety"
     check_keys(sb, SAFETY, sw)
@@ -114,6 +121,10 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         int(get_number(sb, "stale_cycles", sw, 5, minimum=1)), sb.get("auto_arm", True),
         int(get_number(sb, "external_timeout_cycles", sw, 20, minimum=1)),
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
+    kind_ff = ff or ("rigid" if kind == "motor_pd" else "elastic")
+    refused = move_violations(desc, desc.q_initial_rad, move, 1.0 / bus.cycle_hz, is_tracking(kind, kind_ff))
+    if refused:  # planned from the configured initial pose, as the gateway will (it rests there)
+        raise ConfigError(f"{mw}.amplitude_deg: the move is refused: " + "; ".join(refused))
     lb = dict(data.get("log") or {})
     check_keys(lb, LOG, f"{where}: log")
     return GatewayConfig(

@@ -23,8 +23,21 @@ from gateway.control import (
 )
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
 from gateway.trajectory import (
-    ReferenceTable, elastic_inverse_dynamics, gravity_reference, rest_to_rest, rigid_reference,
+    JointLimits, ReferenceTable, elastic_inverse_dynamics, gravity_reference, move_kinematic_violations,
+    reference_violations, rest_to_rest, rigid_reference,
 )
+
+@dataclass
+class _PlannedMove:
+    """A move being planned or waiting for its start cycle."""
+
+    k_switch: int
+    k0: int
+    future: "Future[tuple[ReferenceTable, list[str]]]"
+    move: "MoveSpec"
+    tag: object = None  # what the requester sent (reported back with the decision)
+    decided: bool = False
+
 
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
@@ -32,13 +45,58 @@ PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the req
 
 @dataclass(frozen=True)
 class MoveSpec:
-    """A rest-to-rest move of one joint (1-based), relative to the start pose."""
+    """A rest-to-rest move relative to the start pose: of one joint (1-based) by ``amplitude_rad``,
+    or of several at once by ``amplitudes_rad`` (one per joint; then ``joint`` and ``amplitude_rad``
+    name the joint that moves most, for reports)."""
 
     joint: int = 1
     amplitude_rad: float = np.deg2rad(30.0)
     duration_s: float = 1.0
     start_s: float = 0.2
     total_s: float = 3.0
+    amplitudes_rad: tuple[float, ...] | None = None
+
+    def delta(self, n: int) -> np.ndarray:
+        """The move's change of link position per joint (n joints)."""
+        if self.amplitudes_rad is not None:
+            return np.asarray(self.amplitudes_rad, dtype=float)[:n].copy()
+        out = np.zeros(n)
+        if 1 <= self.joint <= n:
+            out[self.joint - 1] = self.amplitude_rad
+        return out
+
+
+def move_of(amplitudes_rad: np.ndarray, duration_s: float, start_s: float = 0.0) -> MoveSpec:
+    """A multi-joint MoveSpec (total_s: the move and 50 ms of rest after it)."""
+    a = np.asarray(amplitudes_rad, dtype=float)
+    j = int(np.argmax(np.abs(a)))
+    return MoveSpec(j + 1, float(a[j]), duration_s, start_s, start_s + duration_s + 0.05, tuple(a.tolist()))
+
+
+def joint_limits(nominal: RobotDescription) -> JointLimits:
+    return JointLimits(nominal.q_lower_rad, nominal.q_upper_rad, np.asarray(nominal.model.velocityLimit, dtype=float),
+                       nominal.torque_limit_nm)
+
+
+def is_tracking(controller_kind: str, feedforward: str) -> bool:
+    """A tracked reference (its velocity and INVDYN torque matter), or a set point a regulator follows."""
+    return controller_kind in ("full_state", "motor_pd") and feedforward in ("elastic", "rigid")
+
+
+def move_violations(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
+                    tracking: bool = True, planned: ReferenceTable | None = None) -> list[str]:
+    """Every limit a move breaks (empty: feasible). Tracked moves: positions, velocities and the
+    elastic INVDYN torque demand; set points (a regulator's reference): positions and g(q_d).
+    ``planned``: the move's table if already planned with the same feedforward as the check needs."""
+    if not np.any(move.delta(nominal.n)):
+        return []
+    limits = joint_limits(nominal)
+    out = move_kinematic_violations(q_start, move.delta(nominal.n), move.duration_s, limits, velocity=tracking)
+    if out:
+        return out  # no planning for a move already refused
+    table = planned if planned is not None else reference_for_move(
+        nominal, q_start, move, period_s, "elastic" if tracking else "gravity")
+    return reference_violations(table, limits, velocity=tracking)
 
 
 class CycleResult(NamedTuple):
@@ -74,9 +132,7 @@ def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: Mov
     or gravity only (Tomei's PD / a regulator following the set point)."""
     n = nominal.n
     t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
-    q_end = q_start.copy()
-    if 1 <= move.joint <= n:
-        q_end[move.joint - 1] += move.amplitude_rad
+    q_end = q_start + move.delta(n)
     derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
     if feedforward == "rigid":
         return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s)
@@ -157,7 +213,9 @@ class EstimationControl:
         self.controller = None
         self._designed = False
         self._planner: ThreadPoolExecutor | None = None
-        self._pending: list[tuple[int, int, Future[ReferenceTable]]] = []  # (switch cycle, k0, plan), in order
+        self._pending: list[_PlannedMove] = []  # in start order
+        self._busy_until: int | None = None  # the cycle the last accepted move ends in
+        self._decisions: list[tuple[_PlannedMove, str]] = []
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
@@ -187,41 +245,89 @@ class EstimationControl:
         self._schedule(k + int(round(self.move.start_s / self.period_s)), k, q0, self.move)
 
     def plan_move(self, k: int, joint: int, amplitude_rad: float, duration_s: float,
-                  lead_s: float = PLAN_LEAD_S) -> int:
-        """A rest-to-rest move from where the reference will be ``lead_s`` from now; it starts then,
-        and the reference runs on unchanged until then. Returns the cycle the move starts in."""
+                  lead_s: float = PLAN_LEAD_S, amplitudes_rad: np.ndarray | None = None, tag: object = None) -> int:
+        """A rest-to-rest move of ``joint`` by ``amplitude_rad`` (or of every joint by its entry of
+        ``amplitudes_rad``) from where the reference rests; it starts ``lead_s`` from now, and the
+        reference runs on unchanged until then. Returns the cycle the move starts in.
+
+        Checked before it is accepted (ValueError naming joint, figure and limit): the end pose
+        against the position limits and the blend's peak velocity against the velocity limits now;
+        the INVDYN torque demand once planned (off the cycle): a move that asks too much is then
+        refused (``take_decisions``, which also reports it accepted, with ``tag``) and never starts. One move at a time: a move requested while
+        another is planned or running is refused, never queued behind it or silently replacing it."""
         if self.reference is None or self.k0 is None:
             raise ValueError("no reference yet: a move can be planned from the first cycle on")
-        if not 1 <= joint <= self.nominal.n:
-            raise ValueError(f"joint {joint}: expected 1 .. {self.nominal.n}")
-        if not (np.isfinite(amplitude_rad) and np.isfinite(duration_s) and duration_s > 0):
-            raise ValueError(f"a move needs a finite amplitude and a duration > 0 s, got {amplitude_rad} rad, "
+        n = self.nominal.n
+        if amplitudes_rad is None:
+            if not 1 <= joint <= n:
+                raise ValueError(f"joint {joint}: expected 1 .. {n}")
+            delta = np.zeros(n)
+            delta[joint - 1] = amplitude_rad
+        else:
+            delta = np.asarray(amplitudes_rad, dtype=float)
+            if delta.shape != (n,):
+                raise ValueError(f"a multi-joint move has one amplitude per joint ({n}), got {len(delta)}")
+        if not (np.all(np.isfinite(delta)) and np.isfinite(duration_s) and duration_s > 0):
+            raise ValueError(f"a move needs a finite amplitude and a duration > 0 s, got {delta.tolist()} rad, "
                              f"{duration_s} s")
+        if self._busy_until is not None and k < self._busy_until:
+            raise ValueError(f"busy: the move in progress runs until cycle {self._busy_until} (one move at a time; "
+                             f"send this one again after it)")
         k_start = k + int(round(lead_s / self.period_s))
         table, k0 = self._table_for(k_start)
-        q_start = table.at(k_start - k0)[0][self.nominal.n:2 * self.nominal.n].copy()
-        self._schedule(k_start, k_start, q_start, MoveSpec(joint, amplitude_rad, duration_s, 0.0, duration_s + 0.05))
+        q_start = table.at(k_start - k0)[0][n:2 * n].copy()
+        move = move_of(delta, duration_s)
+        refused = move_kinematic_violations(q_start, delta, duration_s, joint_limits(self.nominal),
+                                            velocity=is_tracking(self.kind, self.feedforward))
+        if refused:
+            raise ValueError("; ".join(refused))
+        self._schedule(k_start, k_start, q_start, move, tag)
         return k_start
+
+    def take_decisions(self) -> list[tuple[MoveSpec, object, int, str]]:
+        """Moves decided since the last call, once planned and checked: (move, tag, start cycle,
+        reason refused or ''). A plan done early is decided at once; otherwise at the latest in the
+        cycle it would start (a refused one never starts; the reference rests where it is)."""
+        for entry in list(self._pending):
+            if not entry.decided and entry.future.done():
+                self._decide(entry)
+        out, self._decisions = self._decisions, []
+        return [(e.move, e.tag, e.k_switch, reason) for e, reason in out]
+
+    def _decide(self, entry: _PlannedMove) -> bool:
+        """Record the check's outcome once; drop a refused move. True if accepted."""
+        refused = entry.future.result()[1]
+        if not entry.decided:
+            entry.decided = True
+            self._decisions.append((entry, "; ".join(refused)))
+        if refused:
+            if entry in self._pending:
+                self._pending.remove(entry)
+            self._busy_until = max((p.k_switch + int(round(p.move.duration_s / self.period_s)) for p in self._pending),
+                                   default=None)
+        return not refused
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one
         (waited for if its planning is not done: the values never depend on timing)."""
-        while self._pending and k >= self._pending[0][0]:
-            _, self.k0, future = self._pending.pop(0)
-            self.reference = future.result()
+        while self._pending and k >= self._pending[0].k_switch:
+            entry = self._pending[0]
+            if self._decide(entry):
+                self._pending.pop(0)
+                self.k0, self.reference = entry.k0, entry.future.result()[0]
         return self.reference.at(k - self.k0)
 
     def wait_planned(self) -> None:
         """Block until every planned move is computed (benchmarks; the cycle never needs to)."""
-        for _, _, future in self._pending:
-            future.result()
+        for entry in self._pending:
+            entry.future.result()
 
     def _table_for(self, k: int) -> tuple[ReferenceTable, int]:
         """The table (and its k0) that will serve cycle k, without switching to it."""
         table, k0 = self.reference, self.k0
-        for k_switch, k0_p, future in self._pending:
-            if k >= k_switch:
-                table, k0 = future.result(), k0_p
+        for p in self._pending:
+            if k >= p.k_switch and not p.future.result()[1]:
+                table, k0 = p.future.result()[0], p.k0
         return table, k0
 
     def _hold(self, q: np.ndarray) -> ReferenceTable:
@@ -229,15 +335,22 @@ class EstimationControl:
         still = MoveSpec(self.move.joint, 0.0, 1.0, 1.0, 2.0 * self.period_s)
         return reference_for_move(self.nominal, q, still, self.period_s, self.feedforward)
 
-    def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec) -> None:
-        """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) in the planner thread; it
-        replaces any planned move that would start at or after it."""
-        if move.amplitude_rad == 0.0 or not 1 <= move.joint <= self.nominal.n:
+    def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec, tag: object = None) -> None:
+        """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) and check it against the
+        limits (move_violations) in the planner thread; it starts in cycle k_switch unless refused."""
+        if not np.any(move.delta(self.nominal.n)):
             return
         if self._planner is None:
             self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
-        future = self._planner.submit(reference_for_move, self.nominal, q_start, move, self.period_s, self.feedforward)
-        self._pending = [p for p in self._pending if p[0] < k_switch] + [(k_switch, k0, future)]
+        future = self._planner.submit(self._plan_checked, q_start, move)
+        self._pending.append(_PlannedMove(k_switch, k0, future, move, tag))
+        self._busy_until = k_switch + int(round(move.duration_s / self.period_s))
+
+    def _plan_checked(self, q_start: np.ndarray, move: MoveSpec) -> tuple[ReferenceTable, list[str]]:
+        table = reference_for_move(self.nominal, q_start, move, self.period_s, self.feedforward)
+        tracking = is_tracking(self.kind, self.feedforward)
+        same = self.feedforward == ("elastic" if tracking else "gravity")
+        return table, move_violations(self.nominal, q_start, move, self.period_s, tracking, table if same else None)
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
              ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None,

@@ -361,7 +361,7 @@ class Gateway:
                 refusal = self._new_move(k, r.payload)
                 if refusal:
                     self._event(k, "setpoint_refused", {"reason": refusal, "requested": r.payload})
-                    continue
+                continue  # accepted: its "setpoint" event comes once its plan passed the torque check
             elif r.kind == "torque":
                 tau, refusal = self._external_request(r.payload)
                 if refusal:  # the last good torque stays; a client that only sends bad ones goes silent
@@ -378,6 +378,7 @@ class Gateway:
                     continue
             self._event(k, r.kind, r.payload)
         self.requests.extendleft(reversed(before_first_cycle))
+        self._move_decisions(k)
 
     def _external_request(self, payload: Any) -> tuple[np.ndarray | None, str]:
         """An external controller's torque request: (tau_m over the observed joints, '') or (None, why not)."""
@@ -401,16 +402,38 @@ class Gateway:
         return ""
 
     def _new_move(self, k: int, p: Any) -> str:
-        """A rest-to-rest move from where the reference will be when it starts (PLAN_LEAD_S from
-        now: it is planned off the cycle meanwhile); the reason it was refused, or ''."""
+        """A rest-to-rest move from where the reference rests (planned off the cycle, it starts
+        PLAN_LEAD_S from now), checked against the limits first (EstimationControl.plan_move); the
+        reason it was refused, or ''. {"joint": j, "amplitude_deg": a} moves one joint,
+        {"amplitude_deg": [a1, .., an]} all observed joints at once."""
+        form = f'{{"joint": 1..{self.n}, "amplitude_deg": deg, "duration_s": s}} or {{"amplitude_deg": [{self.n} deg], ' \
+               f'"duration_s": s}}'
         try:
             if not isinstance(p, dict):
-                raise ValueError(f"a setpoint is a JSON object {{joint, amplitude_deg, duration_s}}, got {p!r}")
-            self.core.plan_move(k, int(p.get("joint", 1)), float(np.deg2rad(float(p.get("amplitude_deg", 0.0)))),
-                                float(p.get("duration_s", 1.0)))
+                raise ValueError(f"a setpoint is a JSON object {form}, got {p!r}")
+            a = p.get("amplitude_deg", 0.0)
+            duration = float(p.get("duration_s", 1.0))
+            if isinstance(a, list):
+                if "joint" in p or len(a) != self.n or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                               for x in a):
+                    raise ValueError(f"a multi-joint setpoint is {form}, got {p!r}")
+                self.core.plan_move(k, 0, 0.0, duration, amplitudes_rad=np.deg2rad(np.asarray(a, dtype=float)), tag=p)
+            else:
+                self.core.plan_move(k, int(p.get("joint", 1)), float(np.deg2rad(float(a))), duration, tag=p)
         except (ValueError, TypeError) as e:
             return str(e)
         return ""
+
+    def _move_decisions(self, k: int) -> None:
+        """Moves planned and checked since the last cycle: a `setpoint` event (with its start cycle)
+        for each accepted one, a `setpoint_refused` event for each whose plan broke a limit."""
+        for move, tag, k_start, reason in self.core.take_decisions():
+            requested = tag if tag is not None else {"amplitude_deg": np.rad2deg(move.delta(self.n)).tolist(),
+                                                     "duration_s": move.duration_s, "configured": True}
+            if reason:
+                self._event(k, "setpoint_refused", {"reason": reason, "requested": requested})
+            elif tag is not None:  # the configured move is logged by its config, not as a request
+                self._event(k, "setpoint", dict(tag, start_cycle=k_start))
 
     # ---- bus out -----------------------------------------------------------------------------
     def _send(self, frame) -> float:

@@ -142,3 +142,69 @@ def gravity_reference(model: pin.Model, K: np.ndarray, derivs: list[np.ndarray],
     g = np.array([pin.computeGeneralizedGravity(model, data, q[i]) for i in range(N)])
     z = np.zeros((N, n))
     return ReferenceTable(period_s, np.hstack([q + g / K, q, z, z]), g, g, q)
+
+
+# the blend's largest slope: s'(1/2) = 630 (1/2)^4 (1/2)^4, so |q_d'| <= BLEND_PEAK_SLOPE |dq| / duration
+BLEND_PEAK_SLOPE = 630.0 / 256.0
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """What a planned move must stay within, per joint (link side): URDF position and velocity
+    limits, the drive's torque limit."""
+
+    q_lower_rad: np.ndarray
+    q_upper_rad: np.ndarray
+    dq_max_rad_s: np.ndarray
+    tau_max_nm: np.ndarray
+
+
+def _deg(x: float) -> str:
+    return f"{np.rad2deg(x):+.1f} deg"
+
+
+def move_kinematic_violations(q_start: np.ndarray, dq: np.ndarray, duration_s: float,
+                              limits: JointLimits, velocity: bool = True) -> list[str]:
+    """Position and velocity limits of the rest-to-rest blend from q_start by dq, before any planning.
+    The blend is monotonic (s in [0, 1]), so positions stay between start and end; its peak
+    velocity is BLEND_PEAK_SLOPE |dq| / duration. One message per violated limit: joint, figure, limit."""
+    out = []
+    q_end = np.asarray(q_start, dtype=float) + np.asarray(dq, dtype=float)
+    for i, (qe, lo, hi) in enumerate(zip(q_end, limits.q_lower_rad, limits.q_upper_rad)):
+        if qe > hi:
+            out.append(f"joint {i + 1}: the move ends at {_deg(qe)}, past its upper position limit {_deg(hi)}")
+        elif qe < lo:
+            out.append(f"joint {i + 1}: the move ends at {_deg(qe)}, past its lower position limit {_deg(lo)}")
+    if velocity:
+        peak = BLEND_PEAK_SLOPE * np.abs(np.asarray(dq, dtype=float)) / duration_s
+        for i, (v, vmax) in enumerate(zip(peak, limits.dq_max_rad_s)):
+            if v > vmax:
+                out.append(f"joint {i + 1}: the move's peak link velocity is {v:.3g} rad/s, over its limit "
+                           f"{vmax:.3g} rad/s (a longer duration lowers it)")
+    return out
+
+
+def reference_violations(table: ReferenceTable, limits: JointLimits, velocity: bool = True) -> list[str]:
+    """Limits along a planned reference: link position q_d, link velocity q_d' (tracked references),
+    and the motor torque demand tau_d (INVDYN (see module doc), or g(q_d) for a set point) against
+    the torque limit. One message per violated limit, with the worst figure and the cycle it occurs in."""
+    n = table.q_d.shape[1]
+    out = []
+    for i in range(n):
+        q = table.q_d[:, i]
+        if q.max() > limits.q_upper_rad[i]:
+            out.append(f"joint {i + 1}: link position reaches {_deg(q.max())}, past its upper limit "
+                       f"{_deg(limits.q_upper_rad[i])}")
+        if q.min() < limits.q_lower_rad[i]:
+            out.append(f"joint {i + 1}: link position reaches {_deg(q.min())}, past its lower limit "
+                       f"{_deg(limits.q_lower_rad[i])}")
+        if velocity:
+            v = np.abs(table.x_d[:, 3 * n + i])
+            if v.max() > limits.dq_max_rad_s[i]:
+                out.append(f"joint {i + 1}: link velocity reaches {v.max():.3g} rad/s, over its limit "
+                           f"{limits.dq_max_rad_s[i]:.3g} rad/s")
+        tau = np.abs(table.tau_d[:, i])
+        if tau.max() > limits.tau_max_nm[i]:
+            out.append(f"joint {i + 1}: the motor torque demand reaches {tau.max():.4g} N m, over its limit "
+                       f"{limits.tau_max_nm[i]:.4g} N m")
+    return out

@@ -8,9 +8,14 @@ published every cycle (JSON, SI units, arrays over the observed joints):
   .../events        {cycle, kind, payload}
 subscribed (requests; applied between cycles, never inside one):
   .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
-  .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move,
+  .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}, or all joints at once
+                    {"amplitude_deg": [10, -5, 3], "duration_s": 1.0}   (a new rest-to-rest move,
                     planned off the cycle; it starts 0.1 s after the request (one sent before the
-                    first cycle: in cycle 1); a bad one is refused with a `setpoint_refused` event)
+                    first cycle: in cycle 1). Checked first: end pose and peak velocity against the
+                    limits at once, the INVDYN torque demand once planned; a `setpoint` event (with
+                    start_cycle) says it was accepted, a `setpoint_refused` event names joint, figure
+                    and limit. One move at a time: one sent while another is planned or running is
+                    refused ("busy"), never queued or silently replacing it)
   .../cmd/gains     per-joint gains of the active controller, any subset: motor_pd {"kp", "kd"},
                     full_state {"k_rows": [[k_theta, k_q, k_theta', k_q'], ...]}, albu_schaeffer
                     {"kP", "kD", "kT", "kS"}; checked first ((24), (27), (36), or closed-loop

@@ -1,0 +1,100 @@
+"""Moves checked before they are accepted (issue 11.3): position and velocity limits of the blend,
+the INVDYN torque demand, one move at a time; config moves refused at load, run-time setpoints by a
+`setpoint_refused` event naming joint, figure and limit."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from drivers.config import ConfigError
+from drivers.robot_description import load_robot_description
+from elastic_hil.app import run_in_process
+from gateway.config import gateway_config_from_mapping, load_gateway_config
+from gateway.estimation import PLAN_LEAD_S, move_of, move_violations, reference_for_move
+from gateway.trajectory import BLEND_PEAK_SLOPE, blend
+from virtual_robot.config import load_robot_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+ROBOTS = CONFIGS / "robots"
+
+
+def test_the_blend_peak_slope_is_the_sampled_maximum() -> None:
+    tau = np.linspace(0.0, 1.0, 200001)
+    assert blend(tau, 1).max() == pytest.approx(BLEND_PEAK_SLOPE, rel=1e-9)
+
+
+def test_a_config_move_past_the_position_limit_is_refused_at_load_naming_joint_figure_and_limit() -> None:
+    # the reviewer's case: joint 2 from -90 deg to +60 deg, past its +35 deg limit
+    with pytest.raises(ConfigError) as e:
+        gateway_config_from_mapping({"robot": "kr15_2.yaml", "move": {"joint": 2, "amplitude_deg": 150,
+                                                                      "duration_s": 0.6}}, ROBOTS, "g.yaml")
+    msg = str(e.value)
+    assert msg.startswith("g.yaml: move.amplitude_deg: the move is refused")
+    assert "joint 2: the move ends at +60.0 deg, past its upper position limit +35.0 deg" in msg
+    assert "peak link velocity is 10.7 rad/s, over its limit 2.72 rad/s" in msg
+
+
+def test_a_fast_three_joint_config_move_is_refused_on_velocity() -> None:
+    with pytest.raises(ConfigError, match=r"joint 1: the move's peak link velocity is 4.3 rad/s, over its limit "
+                                          r"2.72 rad/s"):
+        gateway_config_from_mapping({"robot": "kr15_2.yaml", "move": {"amplitude_deg": [20, -15, 10],
+                                                                      "duration_s": 0.2}}, ROBOTS, "g.yaml")
+    with pytest.raises(ConfigError, match="drop 'joint'"):
+        gateway_config_from_mapping({"robot": "kr15_2.yaml", "move": {"joint": 1, "amplitude_deg": [20, -15, 10]}},
+                                    ROBOTS, "g.yaml")
+
+
+def test_the_torque_check_reports_the_invdyn_demand_against_the_limit() -> None:
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml", 3)
+    move = move_of(np.deg2rad([10.0, 0.0, 0.0]), 0.3)
+    table = reference_for_move(desc, desc.q_initial_rad, move, 1e-3, "elastic")
+    demand = float(np.abs(table.tau_d[:, 0]).max())
+    assert move_violations(desc, desc.q_initial_rad, move, 1e-3) == []  # within the 1500 N m of joint 1
+    weak = desc.with_changes(torque_limit_nm=np.array([0.5 * demand, 2000.0, 1200.0]))
+    got = move_violations(weak, desc.q_initial_rad, move, 1e-3)
+    assert got == [f"joint 1: the motor torque demand reaches {demand:.4g} N m, over its limit {0.5 * demand:.4g} N m"]
+
+
+def _events(path: Path) -> list[dict]:
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=["/events"])]
+
+
+def test_a_feasible_three_joint_move_runs_and_bad_setpoints_are_refused_with_the_reason(tmp_path: Path) -> None:
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=1.0))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    amps = np.deg2rad([6.0, -4.0, 5.0])
+    gc = replace(gc, move=replace(move_of(amps, 0.4, 0.1), total_s=0.55))
+    # the torque check needs a limit this small move breaks: joint 1's drive at 50 N m in the nominal model
+    gc = replace(gc, nominal=gc.nominal.with_changes(torque_limit_nm=np.array([50.0, 2000.0, 1200.0])))
+    gc = replace(gc, move=replace(gc.move, amplitudes_rad=(0.0, float(amps[1]), float(amps[2]))))
+
+    def client(k, robot, gateway, stop) -> None:
+        if k == 150:  # while the configured move runs: refused, never queued or replacing it
+            gateway.request("setpoint", {"joint": 3, "amplitude_deg": 2.0, "duration_s": 0.3})
+        if k == 700:  # past joint 2's +35 deg limit
+            gateway.request("setpoint", {"joint": 2, "amplitude_deg": 150.0, "duration_s": 3.0})
+        if k == 710:  # within position and velocity limits, over joint 1's 50 N m: refused once planned
+            gateway.request("setpoint", {"amplitude_deg": [10.0, 0.0, 0.0], "duration_s": 0.3})
+        if k == 900:  # a good one: runs
+            gateway.request("setpoint", {"amplitude_deg": [0.0, 3.0, -3.0], "duration_s": 0.3})
+
+    run = run_in_process(rc, gc, 1500, tmp_path / "m.mcap", channel="limits-1", robot_hook=client)
+    ev = [e for e in _events(tmp_path / "m.mcap") if "setpoint" in e["kind"]]
+    kinds = [(e["kind"], e["cycle"]) for e in ev]
+    assert [k for k, _ in kinds] == ["setpoint_refused", "setpoint_refused", "setpoint_refused", "setpoint"], kinds
+    assert ev[3]["payload"]["start_cycle"] == 900 + round(PLAN_LEAD_S * 1000)
+    busy, limit, torque = (e["payload"]["reason"] for e in ev[:3])
+    assert busy.startswith("busy: the move in progress runs until cycle")
+    assert "joint 2: the move ends at +56.0 deg, past its upper position limit +35.0 deg" in limit  # from -94 deg
+    assert "joint 1: the motor torque demand reaches" in torque and "over its limit 50 N m" in torque
+    assert ev[2]["cycle"] <= 710 + round(PLAN_LEAD_S * 1000)  # refused before it would have started
+    q = run.robot.plant.state.q - rc.description.q_initial_rad
+    assert np.rad2deg(q) == pytest.approx([0.0, -1.0, 2.0], abs=0.15)  # both accepted moves, nothing else
