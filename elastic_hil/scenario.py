@@ -11,7 +11,8 @@ Schema (all keys but ``name`` optional; paths relative to the scenario file):
   controller: str                 gateway controller.kind
   bandwidth_rad_s: float          gateway controller.bandwidth_rad_s
   feedforward: elastic | rigid | gravity
-  trajectory: {joint, amplitude_deg, duration_s, start_s}
+  trajectory: {joint, amplitude_deg, duration_s, start_s}   (amplitude_deg: a number for ``joint``, or a
+                                  list, one per joint: a multi-joint move; checked against the limits)
   noise: bool                     sensor noise on the robot
   seed: int                       the robot's noise seed
   faults: [ ... ]                 robot faults (virtual_robot.faults)
@@ -34,8 +35,13 @@ from virtual_robot.config import RobotConfig, robot_config_from_mapping
 KEYS = frozenset({"name", "title", "kind", "robot_config", "gateway_config", "robot", "gateway", "controller",
                   "bandwidth_rad_s", "feedforward", "trajectory", "noise", "seed", "faults", "run_s", "clock", "bus"})
 SCENARIOS = Path(__file__).resolve().parents[1] / "configs" / "scenarios"
-STANDARD_SET = ("observer_short", "observer_long", "control_long_pd", "control_long_fullstate",
-                "lwr_axis2_pd", "lwr_axis2_statefeedback")
+# each a different run (test_scenarios checks it): the 30 deg observer figure is control_long_fullstate's
+STANDARD_SET = ("observer_short", "control_long_fullstate", "control_long_fullstate_rigid", "control_long_pd_elastic",
+                "control_long_pd", "lwr_axis2_pd", "lwr_axis2_statefeedback")
+# the control comparison: feedback (motor PD, full-state (13)) x feedforward (rigid, elastic INVDYN)
+CONTROL_GRID = {("motor PD", "rigid"): "control_long_pd", ("motor PD", "elastic"): "control_long_pd_elastic",
+                ("full-state (13)", "rigid"): "control_long_fullstate_rigid",
+                ("full-state (13)", "elastic"): "control_long_fullstate"}
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,20 @@ class Scenario:
 
     def gateway_config(self) -> GatewayConfig:
         return gateway_config_from_mapping(self.gateway_mapping, self.gateway_base, f"{self.path} (gateway)")
+
+    def setup(self) -> str:
+        """What the run depends on (both configs, length, clock), without name and title: two
+        scenarios with the same setup are the same run under two names."""
+        import json
+        strip = lambda m: {k: v for k, v in m.items() if k not in ("zenoh", "log")}  # noqa: E731
+        return json.dumps([strip(self.robot_mapping), strip(self.gateway_mapping), str(self.robot_base),
+                           str(self.gateway_base), self.run_s, self.lockstep], sort_keys=True, default=str)
+
+    def is_step(self) -> bool:
+        """A set-point step: the reference is faster than the closed loop (duration x bandwidth < 1),
+        so the response is a step response, not the tracking of a move."""
+        g = self.gateway_config()
+        return g.move.duration_s * g.bandwidth_rad_s < 1.0
 
     def with_bus(self, **bus: Any) -> "Scenario":
         from dataclasses import replace

@@ -42,8 +42,23 @@ def test_a_short_scenario_run_writes_mcap_report_and_figure(tmp_path: Path) -> N
     for f in ("run.mcap", "report.md", "metrics.json", "observer_short.png"):
         assert (tmp_path / f).stat().st_size > 0
     m = result["metrics"]
-    assert m["rms_err_dq"] < 0.05 * m["peak_dq"]  # the short move, over the wire (5e-5 rad theta steps)
-    assert "observer_short" in (tmp_path / "report.md").read_text()
+    e = m["estimation"]["observer_12"]
+    assert len(e["rms_err_dq"]) == 3  # every observed joint
+    assert e["rms_err_dq"][0] < 0.05 * m["peak_dq"][0]  # the short move, over the wire (5e-5 rad theta steps)
+    text = (tmp_path / "report.md").read_text()
+    assert "observer_short" in text and "K -5 %, link mass +5 %, friction -20 %" in text  # the mismatch is stated
+    assert "from cycle 0" in text
+
+
+def test_no_standard_scenario_is_another_under_a_second_name() -> None:
+    setups = {}
+    for name in STANDARD_SET:
+        sc = load_scenario(name)
+        assert sc.setup() not in setups, f"{name} is the same run as {setups.get(sc.setup())}"
+        setups[sc.setup()] = name
+    # the reviewer's pair: observer_long was control_long_fullstate under another name
+    assert "observer_long" not in STANDARD_SET
+    assert load_scenario("lwr_axis2_pd").is_step() and not load_scenario("control_long_pd").is_step()
 
 
 def test_nominal_scale_per_joint_and_scalar(tmp_path: Path) -> None:

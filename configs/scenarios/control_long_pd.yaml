@@ -1,5 +1,5 @@
 name: control_long_pd
-title: Motor-only PD at the same slowest closed-loop bandwidth on the 30 deg move (De Luca et al. Fig. 6)
+title: Motor-only PD with the rigid-model feedforward at the same slowest closed-loop bandwidth on the 30 deg move (an industrial controller)
 kind: control
 controller: motor_pd
 bandwidth_rad_s: 30
