@@ -237,6 +237,8 @@ def plot_comparison(runs: dict[str, RunData], joint: int, title: str, path: Path
     axes[0].set_ylabel("link position [deg]")
     axes[1].set_ylabel("tracking error q - q_d [mrad]")
     axes[2].set_ylabel(f"link q, {VIBRATION_BAND_HZ[0]:g}-{VIBRATION_BAND_HZ[1]:g} Hz band [mrad]")
+    axes[2].text(0.01, 0.03, "zero-phase band-pass: a step's own content shows while it moves; the residual "
+                 "vibration is measured from the settling time on", transform=axes[2].transAxes, fontsize=7)
     axes[3].set_ylabel("motor torque command [N m]")
     axes[3].set_xlabel("time [s]")
     for ax in axes:

@@ -98,3 +98,52 @@ def test_a_feasible_three_joint_move_runs_and_bad_setpoints_are_refused_with_the
     assert ev[2]["cycle"] <= 710 + round(PLAN_LEAD_S * 1000)  # refused before it would have started
     q = run.robot.plant.state.q - rc.description.q_initial_rad
     assert np.rad2deg(q) == pytest.approx([0.0, -1.0, 2.0], abs=0.15)  # both accepted moves, nothing else
+
+
+def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tmp_path: Path) -> None:
+    """A real Zenoh session on loopback (multicast scouting off) puts an infeasible setpoint on
+    cmd/setpoint and receives the gateway's `setpoint_refused` event, reason included."""
+    import socket
+    import threading
+    import time
+
+    from drivers.zenoh_session import ZenohSettings, open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=1.0))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    gc = replace(gc, zenoh=ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)), move=replace(gc.move, amplitude_rad=0.0))
+    client = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
+    got: list[dict] = []
+    seen = threading.Event()
+
+    def on_event(sample) -> None:
+        e = json.loads(sample.payload.to_bytes())
+        if e["kind"].startswith("setpoint"):
+            got.append(e)
+            seen.set()
+
+    sub = client.declare_subscriber("elastic-hil/kr15_2/gateway/events", on_event)
+    bad = {"joint": 2, "amplitude_deg": 150.0, "duration_s": 3.0}
+
+    def send_before_the_first_cycle(k, robot, gateway, stop) -> None:
+        if k == 0:  # a put before the sessions are connected is lost: repeat until the gateway holds it
+            deadline = time.monotonic() + 30.0
+            while not gateway.requests and time.monotonic() < deadline:
+                client.put("elastic-hil/kr15_2/gateway/cmd/setpoint", json.dumps(bad))
+                time.sleep(0.2)
+
+    try:
+        run_in_process(rc, gc, 300, tmp_path / "z.mcap", channel="limits-zenoh", zenoh=True,
+                       robot_hook=send_before_the_first_cycle)
+        assert seen.wait(10.0)
+    finally:
+        sub.undeclare()
+        client.close()
+    refused = [e for e in got if e["kind"] == "setpoint_refused"]
+    assert refused and all(e["kind"] == "setpoint_refused" for e in got)
+    assert "joint 2: the move ends at +60.0 deg, past its upper position limit +35.0 deg" in refused[0]["payload"]["reason"]
+    assert refused[0]["payload"]["requested"] == bad
