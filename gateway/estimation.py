@@ -108,8 +108,9 @@ class CycleResult(NamedTuple):
 
 
 def accelerometer_at_full_scale(acc: np.ndarray, range_mps2: float, lsb_mps2: float) -> bool:
-    """A reading at the sensor's full scale on any axis: clipped (the MEMS saturates at +-range)."""
-    return bool(np.any(np.abs(np.asarray(acc, dtype=float)) >= range_mps2 - 0.5 * lsb_mps2))
+    """A reading at the sensor's full scale on any axis: clipped (the MEMS saturates at +-range).
+    (Plain floats: a numpy reduction costs ten times more, in every cycle.)"""
+    return max(map(abs, np.asarray(acc, dtype=float).tolist())) >= range_mps2 - 0.5 * lsb_mps2
 
 
 def model_link_acceleration(model, data, xi: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:

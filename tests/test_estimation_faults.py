@@ -3,10 +3,9 @@ and observer (12) takes q'' from the link row of model (1) instead of the clippe
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
-
-import json
 
 import numpy as np
 from mcap.reader import make_reader
