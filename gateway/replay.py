@@ -90,7 +90,9 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
     requests: dict[int, list[dict]] = {}
     for e in events:
         if e["kind"] in ("arm", "disarm", "estop", "setpoint", "gains", "torque"):
-            requests.setdefault(int(e["cycle"]), []).append(e)
+            # a setpoint is logged once planned and checked, some cycles after its request
+            k = e["payload"].get("request_cycle", e["cycle"]) if e["kind"] == "setpoint" else e["cycle"]
+            requests.setdefault(int(k), []).append(e)
     clock = {"t": frames[0][0] if frames else 0.0}
     estimates = result.replayed
 

@@ -417,23 +417,28 @@ class Gateway:
                 if "joint" in p or len(a) != self.n or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                                for x in a):
                     raise ValueError(f"a multi-joint setpoint is {form}, got {p!r}")
-                self.core.plan_move(k, 0, 0.0, duration, amplitudes_rad=np.deg2rad(np.asarray(a, dtype=float)), tag=p)
+                self.core.plan_move(k, 0, 0.0, duration, amplitudes_rad=np.deg2rad(np.asarray(a, dtype=float)),
+                                    tag=(k, p))
             else:
-                self.core.plan_move(k, int(p.get("joint", 1)), float(np.deg2rad(float(a))), duration, tag=p)
+                self.core.plan_move(k, int(p.get("joint", 1)), float(np.deg2rad(float(a))), duration, tag=(k, p))
         except (ValueError, TypeError) as e:
             return str(e)
         return ""
 
     def _move_decisions(self, k: int) -> None:
-        """Moves planned and checked since the last cycle: a `setpoint` event (with its start cycle)
-        for each accepted one, a `setpoint_refused` event for each whose plan broke a limit."""
+        """Moves planned and checked since the last cycle: a `setpoint` event for each accepted one
+        (with the cycle it was requested in, which replay re-applies it in, and its start cycle), a
+        `setpoint_refused` event for each whose plan broke a limit."""
         for move, tag, k_start, reason in self.core.take_decisions():
-            requested = tag if tag is not None else {"amplitude_deg": np.rad2deg(move.delta(self.n)).tolist(),
-                                                     "duration_s": move.duration_s, "configured": True}
+            if tag is None:  # the configured move: logged by its config, an event only if refused
+                k_req, requested = -1, {"amplitude_deg": np.rad2deg(move.delta(self.n)).tolist(),
+                                        "duration_s": move.duration_s, "configured": True}
+            else:
+                k_req, requested = tag
             if reason:
-                self._event(k, "setpoint_refused", {"reason": reason, "requested": requested})
-            elif tag is not None:  # the configured move is logged by its config, not as a request
-                self._event(k, "setpoint", dict(tag, start_cycle=k_start))
+                self._event(k, "setpoint_refused", {"reason": reason, "requested": requested, "request_cycle": k_req})
+            elif tag is not None:
+                self._event(k, "setpoint", dict(requested, request_cycle=k_req, start_cycle=k_start))
 
     # ---- bus out -----------------------------------------------------------------------------
     def _send(self, frame) -> float:

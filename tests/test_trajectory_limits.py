@@ -96,8 +96,15 @@ def test_a_feasible_three_joint_move_runs_and_bad_setpoints_are_refused_with_the
     assert "joint 2: the move ends at +56.0 deg, past its upper position limit +35.0 deg" in limit  # from -94 deg
     assert "joint 1: the motor torque demand reaches" in torque and "over its limit 50 N m" in torque
     assert ev[2]["cycle"] <= 710 + round(PLAN_LEAD_S * 1000)  # refused before it would have started
+    assert ev[3]["payload"]["request_cycle"] == 900 and ev[2]["payload"]["request_cycle"] == 710
     q = run.robot.plant.state.q - rc.description.q_initial_rad
     assert np.rad2deg(q) == pytest.approx([0.0, -1.0, 2.0], abs=0.15)  # both accepted moves, nothing else
+    # replay applies each request in the cycle it was made, not when its check was logged: bit for bit
+    from gateway.replay import replay
+    res = replay(tmp_path / "m.mcap", gc)
+    recorded = {r["cycle"]: r for r in res.recorded}
+    assert len(res.replayed) >= 1400
+    assert all(json.dumps(r, sort_keys=True) == json.dumps(recorded[r["cycle"]], sort_keys=True) for r in res.replayed)
 
 
 def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tmp_path: Path) -> None:
