@@ -90,6 +90,7 @@ class RobotDescription:
     torque_noise_nm: np.ndarray
     torque_offset_nm: np.ndarray
     gravity_mps2: np.ndarray
+    urdf_path: Path | None = None  # the URDF the links came from (shown by Foxglove, attached to MCAPs)
 
     def with_changes(self, **kw: Any) -> "RobotDescription":
         from dataclasses import replace
@@ -185,7 +186,7 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
         encoder_counts_per_rev=counts, torque_limit_nm=tau_max, friction=fr, q_initial_rad=q0,
         q_lower_rad=lower, q_upper_rad=upper, accelerometer=acc, accel_frame_id=accel_frame_id,
         torque_noise_nm=_vec6(tb, "noise_nm", tw, nfull, n, nonnegative=True),
-        torque_offset_nm=_vec6(tb, "offset_nm", tw, nfull, n), gravity_mps2=g,
+        torque_offset_nm=_vec6(tb, "offset_nm", tw, nfull, n), gravity_mps2=g, urdf_path=urdf,
     )
 
 

@@ -8,8 +8,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from drivers.bus import open_bus
-from drivers.frames import FrameDatabase
+from drivers.frames import DEFAULT_DBC, FrameDatabase
 from gateway.config import GatewayConfig
+from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
 from gateway.mcap_log import McapLog
 from gateway.runtime import Gateway, gateway_metadata
 from virtual_robot.config import RobotConfig
@@ -26,8 +27,10 @@ class InProcessRun:
 
 def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None,
                    lockstep: bool = True, channel: str | None = None, truth_to_mcap: bool = True,
-                   progress=None, zenoh: bool = False, should_stop=None, robot_hook=None) -> InProcessRun:
-    """Run ``cycles`` robot cycles; returns both nodes (their stats) after closing the log."""
+                   progress=None, zenoh: bool = False, should_stop=None, robot_hook=None,
+                   foxglove: FoxgloveSettings | None = None) -> InProcessRun:
+    """Run ``cycles`` robot cycles; returns both nodes (their stats) after closing the log.
+    With an MCAP the Foxglove topics are recorded too; ``foxglove.live`` also serves them."""
     db = FrameDatabase()
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
     bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
@@ -36,25 +39,33 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
     if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
         gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))
-    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg)) if mcap_path else None
+    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg),
+                   attachments=run_files(gw_cfg.path, gw_cfg.nominal, DEFAULT_DBC)) if mcap_path else None
+    fox = None
+    if mcap is not None or (foxglove is not None and foxglove.live):
+        fox = FoxgloveBridge(gw_cfg.nominal, gw_cfg.bus.cycle_hz, foxglove or FoxgloveSettings(), mcap)
     truth_sink = None
-    if mcap is not None and truth_to_mcap:
+    if (mcap is not None or fox is not None) and truth_to_mcap:
         n = gw_cfg.nominal.n
 
         def truth_sink(t) -> None:  # the in-process stand-in for the robot's Zenoh truth stream
             import time
-            mcap.log("/truth", time.time_ns(), {"cycle": t.cycle, "theta": t.theta[:n], "q": t.q[:n],
-                                                "dtheta": t.dtheta[:n], "dq": t.dq[:n], "ddq": t.ddq[:n],
-                                                "tau_j": t.tau_j[:n]})
+            rec = {"cycle": t.cycle, "theta": t.theta[:n], "q": t.q[:n], "dtheta": t.dtheta[:n], "dq": t.dq[:n],
+                   "ddq": t.ddq[:n], "tau_j": t.tau_j[:n]}
+            if mcap is not None:
+                mcap.log("/truth", time.time_ns(), rec)
+            if fox is not None:
+                fox.truth(rec)
     robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
                       truth_sink)
     zen = None
     if zenoh and gw_cfg.zenoh.enabled:
         from gateway.zenoh_io import GatewayZenoh
         zen = GatewayZenoh(gw_cfg.zenoh, gw_cfg.nominal.name, gw_cfg.nominal.n)
-    gateway = Gateway(gw_cfg, gb, db, mcap, zen.publish if zen else None, lockstep=lockstep)
+    gateway = Gateway(gw_cfg, gb, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
+                      lockstep=lockstep)
     if zen is not None:
-        zen.attach(gateway, mcap)
+        zen.attach(gateway, mcap, fox.truth if fox else None)
     stop = threading.Event()
     t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)
     t.start()
@@ -72,6 +83,8 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
         t.join(5)
         if zen is not None:
             zen.close()
+        if fox is not None:
+            fox.close()  # before the log: its last records go into the file
         if mcap is not None:
             mcap.close()
         rb.shutdown()

@@ -97,7 +97,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.seconds is not None:
         from dataclasses import replace
         sc = replace(sc, run_s=args.seconds)
-    result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"])
+    from gateway.cli import foxglove_settings
+    result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"],
+                          foxglove=foxglove_settings(args))
     print(json.dumps(result["metrics"], indent=2))
     print(f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
     return 0
@@ -149,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--seconds", type=float, default=None, help="override the scenario's run length")
     rn.add_argument("-i", "--interface", help="run robot and gateway as two processes on this python-can interface")
     rn.add_argument("-c", "--channel", help="python-can channel for -i")
+    from gateway.cli import add_foxglove_arguments
+    add_foxglove_arguments(rn)
     rn.set_defaults(func=cmd_run)
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))

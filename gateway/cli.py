@@ -12,9 +12,10 @@ from typing import Sequence
 from drivers.bus import checked_bus_load, open_bus
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
-from drivers.frames import FrameDatabase
+from drivers.frames import DEFAULT_DBC, FrameDatabase
 from gateway.config import load_gateway_config
 from gateway.control import UnsafeGainError
+from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
 from gateway.mcap_log import McapLog
 from gateway.runtime import Gateway, gateway_metadata
 
@@ -32,6 +33,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
+    add_foxglove_arguments(p)
+
+
+def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--foxglove", action="store_true",
+                   help="serve the live topics to Foxglove (WebSocket, ws://127.0.0.1:8765 by default)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", help="address to serve Foxglove on (default loopback)")
+    p.add_argument("--foxglove-port", type=int, default=8765)
+
+
+def foxglove_settings(args: argparse.Namespace) -> FoxgloveSettings:
+    return FoxgloveSettings(live=bool(getattr(args, "foxglove", False)),
+                            host=getattr(args, "foxglove_host", "127.0.0.1"),
+                            port=getattr(args, "foxglove_port", 8765))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,8 +59,10 @@ def run(args: argparse.Namespace) -> int:
     checked_bus_load(cfg.bus, db)
     bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
     log_path = args.log or cfg.mcap_path
-    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg)) if log_path else None
-    zen = None
+    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
+                   attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
+    fox_settings = foxglove_settings(args)
+    zen = fox = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -53,9 +70,14 @@ def run(args: argparse.Namespace) -> int:
         if cfg.zenoh.enabled and not args.no_zenoh:
             from gateway.zenoh_io import GatewayZenoh
             zen = GatewayZenoh(cfg.zenoh, cfg.nominal.name, cfg.nominal.n)
-        gw = Gateway(cfg, bus, db, mcap, zen.publish if zen else None, lockstep=args.lockstep)
+        if mcap is not None or fox_settings.live:
+            fox = FoxgloveBridge(cfg.nominal, cfg.bus.cycle_hz, fox_settings, mcap)
+            if fox.port is not None:
+                print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
+        gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
+                     lockstep=args.lockstep)
         if zen:
-            zen.attach(gw, mcap)
+            zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
         gw.run(lambda: stop["flag"], args.cycles, args.idle_timeout)
@@ -66,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if zen is not None:
             zen.close()
+        if fox is not None:
+            fox.close()
         if mcap is not None:
             mcap.close()
         bus.shutdown()

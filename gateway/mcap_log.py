@@ -10,6 +10,8 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
   /truth             {cycle, theta, q, dtheta, dq, ddq, tau_j}  (the virtual robot's, via Zenoh)
   /events            {cycle, kind, payload}                   arm/disarm/E-stop/setpoints/gains as applied,
                                                              faults, CAN controller state changes
+  /tf, /accelerometer, /log, /robot_description             Foxglove's schemas (gateway.foxglove_io)
+Attachments: the files the run was configured with (configs, DBC, URDF), when given.
 Written by a separate process (``McapLog``): chunks flushed every ``flush_s`` (default 0.5 s);
 SIGINT/SIGTERM of the gateway finalize the file, and so does a hard kill of the gateway (the writer
 sees its pipe close), which loses only the records not yet handed over (about 2 ms).
@@ -33,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 
 from drivers.jsonenc import dumps
 from drivers.sink_worker import SinkWorker
+from gateway.foxglove_schemas import schema_for
 
 _NUM = {"type": "number"}
 _ARR = {"type": "array", "items": _NUM}
@@ -85,7 +88,8 @@ class McapLog:
     """
 
     def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000,
-                 metadata: dict[str, dict[str, str]] | None = None, poll_s: float = 0.002) -> None:
+                 metadata: dict[str, dict[str, str]] | None = None, poll_s: float = 0.002,
+                 attachments: list[Path] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         open(self.path, "wb").close()  # a path that cannot be written fails here, not in the writer
@@ -99,7 +103,9 @@ class McapLog:
         meta = {name: {k: str(v) for k, v in values.items()} for name, values in (metadata or {}).items()}
         self._batch: list[tuple[str, int, Any]] = []
         self._closed = False
-        self._write_pipe(json.dumps(meta).encode())
+        files = [{"name": Path(f).name, "media_type": _media_type(Path(f)), "data": Path(f).read_text()}
+                 for f in (attachments or [])]
+        self._write_pipe(json.dumps({"metadata": meta, "attachments": files}).encode())
         self._worker = SinkWorker(self._pack, "mcap-serializer", queue_size, poll_s, on_idle=self._send_batch)
 
     @property
@@ -193,12 +199,17 @@ def write_mcap_from_stdin(path: str, flush_s: float) -> None:
     open_ = True
     while open_ and not frames:
         open_ = read_more(1.0)
-    metadata = json.loads(frames.pop(0)) if frames else {}
+    head = json.loads(frames.pop(0)) if frames else {}
+    metadata, attachments = head.get("metadata", {}), head.get("attachments", [])
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         w.start(profile="", library="elastic-hil")
         for name, values in metadata.items():
             w.add_metadata(name, values)
+        now_ns = time.time_ns()
+        for a in attachments:
+            w.add_attachment(create_time=now_ns, log_time=now_ns, name=a["name"], media_type=a["media_type"],
+                             data=a["data"].encode())
         channels: dict[str, int] = {}
         last_flush = time.monotonic()
         try:
@@ -226,9 +237,16 @@ def _write_batch(w: Writer, channels: dict[str, int], blob: bytes) -> None:
     for topic, t_ns, obj in orjson.loads(blob):
         cid = channels.get(topic)
         if cid is None:
-            sid = w.register_schema(name=_schema_name(topic), encoding="jsonschema", data=_schema(topic))
+            name, schema = schema_for(topic) or (_schema_name(topic), _schema(topic))
+            sid = w.register_schema(name=name, encoding="jsonschema", data=schema)
             cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
+
+
+def _media_type(path: Path) -> str:
+    return {".yaml": "application/yaml", ".yml": "application/yaml", ".urdf": "application/xml",
+            ".xml": "application/xml", ".json": "application/json", ".json5": "application/json5"}.get(
+        path.suffix.lower(), "text/plain")
 
 
 def frame_record(msg) -> dict[str, Any]:

@@ -45,6 +45,7 @@ class GatewayZenoh:
         self.publisher = NonBlockingPublisher(self.session, settings.queue_size)
         self.gateway = None
         self.mcap = None
+        self.on_truth = None  # another sink of the truth records (the Foxglove bridge)
         self.joints = joints
         self._decls: list[Any] = []
         s = self.session
@@ -52,9 +53,10 @@ class GatewayZenoh:
         self._decls.append(s.declare_subscriber(f"{settings.prefix}/{robot}/truth", self._on_truth))
         self._decls.append(s.declare_queryable(f"{self.prefix}/status", self._on_status))
 
-    def attach(self, gateway, mcap=None) -> None:
+    def attach(self, gateway, mcap=None, on_truth=None) -> None:
         self.gateway = gateway
         self.mcap = mcap
+        self.on_truth = on_truth
 
     def publish(self, name: str, rec: dict[str, Any]) -> None:
         self.publisher.put(f"{self.prefix}/{name}", rec)
@@ -83,7 +85,7 @@ class GatewayZenoh:
         self.gateway.request(kind, payload)
 
     def _on_truth(self, sample) -> None:
-        if self.mcap is None:
+        if self.mcap is None and self.on_truth is None:
             return
         try:
             t = json.loads(sample.payload.to_bytes())
@@ -92,7 +94,10 @@ class GatewayZenoh:
         n = self.joints
         rec = {"cycle": t["cycle"], **{k: t[k][:n] for k in ("theta", "q", "dtheta", "dq", "ddq", "tau_j")}}
         import time
-        self.mcap.log("/truth", time.time_ns(), rec)
+        if self.mcap is not None:
+            self.mcap.log("/truth", time.time_ns(), rec)
+        if self.on_truth is not None:
+            self.on_truth(rec)
 
     def _on_status(self, query) -> None:
         if self.gateway is None:

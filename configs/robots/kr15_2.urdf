@@ -3,11 +3,24 @@
      (kuka_kr16_support/urdf/kr16_2_macro.xacro), the public stand-in for the KR15/2.
      Masses: ESTIMATES (about 94, 47, 35, 23.5 kg for links 1-4, seen without source; wrist and
      flange reduced to 8 and 3 kg since link 4 carries the wrist motors). Inertias: ESTIMATES from
-     solid shapes named per link. Joint efforts are link-side motor torque limits (ESTIMATES). -->
+     solid shapes named per link. Joint efforts are link-side motor torque limits (ESTIMATES).
+     Visual geometry: the solid shapes the inertias were estimated from (for Foxglove's 3D panel;
+     Pinocchio's dynamics read only the inertials). -->
 <robot name="kr15_2">
-  <link name="base_link"/>
+  <link name="base_link">
+    <visual>
+      <origin xyz="0 0 0.3375" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.3" length="0.675"/></geometry>
+      <material name="grey"><color rgba="0.3 0.3 0.3 1"/></material>
+    </visual>
+  </link>
   <!-- link_1: rotating column, box 0.50x0.45x0.40 m (estimate) -->
   <link name="link_1">
+    <visual>
+      <origin xyz="0.1 0.0 -0.15" rpy="0 0 0"/>
+      <geometry><box size="0.50 0.45 0.40"/></geometry>
+      <material name="kuka_orange"><color rgba="0.9 0.45 0.1 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.1 0.0 -0.15" rpy="0 0 0"/>
       <mass value="94.0"/>
@@ -16,6 +29,11 @@
   </link>
   <!-- link_2: upper arm, cylinder r 0.11 m, length 0.68 m (estimate) -->
   <link name="link_2">
+    <visual>
+      <origin xyz="0.34 0.0 0.0" rpy="0 1.5707963 0"/>
+      <geometry><cylinder radius="0.11" length="0.68"/></geometry>
+      <material name="kuka_orange"><color rgba="0.9 0.45 0.1 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.34 0.0 0.0" rpy="0 0 0"/>
       <mass value="47.0"/>
@@ -24,6 +42,11 @@
   </link>
   <!-- link_3: elbow housing, box 0.30x0.25x0.25 m (estimate) -->
   <link name="link_3">
+    <visual>
+      <origin xyz="0.08 0.0 0.03" rpy="0 0 0"/>
+      <geometry><box size="0.30 0.25 0.25"/></geometry>
+      <material name="kuka_orange"><color rgba="0.9 0.45 0.1 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.08 0.0 0.03" rpy="0 0 0"/>
       <mass value="35.0"/>
@@ -32,6 +55,11 @@
   </link>
   <!-- link_4: forearm with the three wrist motors, cylinder r 0.08 m, length 0.60 m (estimate) -->
   <link name="link_4">
+    <visual>
+      <origin xyz="0.3 0.0 0.0" rpy="0 1.5707963 0"/>
+      <geometry><cylinder radius="0.08" length="0.60"/></geometry>
+      <material name="kuka_orange"><color rgba="0.9 0.45 0.1 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.3 0.0 0.0" rpy="0 0 0"/>
       <mass value="23.5"/>
@@ -40,6 +68,11 @@
   </link>
   <!-- link_5: wrist, box 0.15x0.12x0.12 m (estimate) -->
   <link name="link_5">
+    <visual>
+      <origin xyz="0.0 0.0 0.0" rpy="0 0 0"/>
+      <geometry><box size="0.15 0.12 0.12"/></geometry>
+      <material name="kuka_orange"><color rgba="0.9 0.45 0.1 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.0 0.0 0.0" rpy="0 0 0"/>
       <mass value="8.0"/>
@@ -48,6 +81,11 @@
   </link>
   <!-- link_6: flange with tool mass, cylinder r 0.05 m (estimate) -->
   <link name="link_6">
+    <visual>
+      <origin xyz="0.079 0.0 0.0" rpy="0 1.5707963 0"/>
+      <geometry><cylinder radius="0.05" length="0.158"/></geometry>
+      <material name="black"><color rgba="0.2 0.2 0.2 1"/></material>
+    </visual>
     <inertial>
       <origin xyz="0.1 0.0 0.0" rpy="0 0 0"/>
       <mass value="3.0"/>
