@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from drivers.bus import open_bus
+from drivers.can_log import CanLogSink, TappedBus
 from drivers.frames import DEFAULT_DBC, FrameDatabase
 from gateway.config import GatewayConfig
 from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
@@ -28,14 +29,18 @@ class InProcessRun:
 def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None,
                    lockstep: bool = True, channel: str | None = None, truth_to_mcap: bool = True,
                    progress=None, zenoh: bool = False, should_stop=None, robot_hook=None,
-                   foxglove: FoxgloveSettings | None = None) -> InProcessRun:
+                   foxglove: FoxgloveSettings | None = None, can_log: Path | None = None) -> InProcessRun:
     """Run ``cycles`` robot cycles; returns both nodes (their stats) after closing the log.
-    With an MCAP the Foxglove topics are recorded too; ``foxglove.live`` also serves them."""
+    With an MCAP the Foxglove topics are recorded too; ``foxglove.live`` also serves them.
+    ``can_log``: every frame on the bus (as the gateway sees it) to a candump/ASC/BLF file too."""
     db = FrameDatabase()
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
     bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
     rb = open_bus(bus_r, db.received_by("ROBOT", bus_r.bus_layout))
     gb = open_bus(bus_g, db.received_by("GATEWAY", bus_g.bus_layout))
+    can_sink = CanLogSink(can_log) if can_log is not None else None
+    if can_sink is not None:
+        gb = TappedBus(gb, can_sink)
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
     if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
         gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))
@@ -89,4 +94,6 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
             mcap.close()
         rb.shutdown()
         gb.shutdown()
+        if can_sink is not None:
+            can_sink.close()
     return InProcessRun(robot, gateway, mcap)

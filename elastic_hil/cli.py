@@ -97,9 +97,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.seconds is not None:
         from dataclasses import replace
         sc = replace(sc, run_s=args.seconds)
+    from drivers.can_log import check_can_log_path
     from gateway.cli import foxglove_settings
+    if args.can_log is not None and check_can_log_path(args.can_log):
+        raise ValueError(check_can_log_path(args.can_log))
     result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"],
-                          foxglove=foxglove_settings(args))
+                          foxglove=foxglove_settings(args), can_log=args.can_log)
     print(json.dumps(result["metrics"], indent=2))
     print(f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
     return 0
@@ -151,8 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--seconds", type=float, default=None, help="override the scenario's run length")
     rn.add_argument("-i", "--interface", help="run robot and gateway as two processes on this python-can interface")
     rn.add_argument("-c", "--channel", help="python-can channel for -i")
+    from drivers.can_log import add_can_log_arguments
     from gateway.cli import add_foxglove_arguments
     add_foxglove_arguments(rn)
+    add_can_log_arguments(rn)
     rn.set_defaults(func=cmd_run)
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))

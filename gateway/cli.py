@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Sequence
 
 from drivers.bus import checked_bus_load, open_bus
+from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
 from drivers.frames import DEFAULT_DBC, FrameDatabase
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
     add_foxglove_arguments(p)
+    add_can_log_arguments(p)
 
 
 def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,7 +59,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
+    can_log = open_can_log(args)
     bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+    if can_log is not None:
+        bus = TappedBus(bus, can_log)
     log_path = args.log or cfg.mcap_path
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
                    attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
@@ -93,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
         if mcap is not None:
             mcap.close()
         bus.shutdown()
+        if can_log is not None:
+            can_log.close()
     return 0
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Sequence
 
 from drivers.bus import checked_bus_load, open_bus
+from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase
@@ -29,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep", action="store_true", help="advance a cycle when its command arrives")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
+    add_can_log_arguments(p)
 
 
 def faults_key(prefix: str, robot: str) -> str:
@@ -63,7 +65,10 @@ def run(args: argparse.Namespace) -> int:
         node_cfg = replace(node_cfg, lockstep=True)
     db = FrameDatabase()
     checked_bus_load(bus_settings, db)
+    can_log = open_can_log(args)
     bus = open_bus(bus_settings, db.received_by("ROBOT", bus_settings.bus_layout))
+    if can_log is not None:
+        bus = TappedBus(bus, can_log)
     session = publisher = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
@@ -96,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
         if session is not None:
             session.close()
         bus.shutdown()
+        if can_log is not None:
+            can_log.close()
     return 0
 
 
