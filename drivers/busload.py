@@ -86,8 +86,10 @@ def bus_load(db: FrameDatabase, layout: Layout, cycle_hz: float, nominal_bitrate
              data_bitrate: int | None = None) -> BusLoadReport:
     """Load of one layout's frames in both directions at ``cycle_hz``.
 
-    The busiest cycle holds every per-cycle frame plus the periodic frames that share a phase;
-    the mean spreads each periodic frame over its period.
+    The busiest cycle holds every per-cycle frame, the periodic frames that share a phase, and an
+    event frame (re-arm / E-stop heartbeat) wherever the schedule lets one go (Layout.event_slot):
+    every frame either side can send in a cycle. The mean spreads each periodic frame over its
+    period (events are rare and left out of it).
     """
     if cycle_hz <= 0 or nominal_bitrate <= 0:
         raise BusBudgetError(f"cycle rate {cycle_hz} Hz and bitrate {nominal_bitrate} bit/s must be positive")
@@ -102,18 +104,26 @@ def bus_load(db: FrameDatabase, layout: Layout, cycle_hz: float, nominal_bitrate
     lcm = 1
     for _, period, _ in periods:
         lcm = lcm * period // _gcd(lcm, period)
-    per_cycle = []
+    per_cycle, worst_cycles = [], []
+    event_bits = {}
+    for name in layout.event_frames:
+        c = db.codec(name)
+        fd = c.is_fd and layout.fd
+        event_bits[name] = frame_time_worst_s(c.length, fd, nominal_bitrate, data_bitrate, c.is_extended) * nominal_bitrate
     for k in range(lcm):
         bits = sum(r.worst_bits_nominal_equiv for r, (_, p, ph) in zip(rows, periods) if k % p == ph % p)
         count = sum(1 for _, p, ph in periods if k % p == ph % p)
         per_cycle.append((bits, count))
+        # an event frame that may go in k, unless its periodic instance is already there (it replaces it)
+        extra = [event_bits[f] for f in layout.event_frames if layout.event_slot(k, f) and f not in layout.due(k)]
+        worst_cycles.append((bits + max(extra, default=0.0), count + (1 if extra else 0)))
     cycle_bits = nominal_bitrate / cycle_hz
-    worst_bits = max(b for b, _ in per_cycle)
+    worst_bits = max(b for b, _ in worst_cycles)
     mean_bits = sum(b for b, _ in per_cycle) / lcm
     return BusLoadReport(
         layout=layout.name, cycle_hz=cycle_hz, nominal_bitrate=nominal_bitrate,
         data_bitrate=data_bitrate if layout.fd else None, frames=tuple(rows),
-        frames_per_cycle_worst=max(c for _, c in per_cycle),
+        frames_per_cycle_worst=max(c for _, c in worst_cycles),
         frames_per_cycle_mean=sum(c for _, c in per_cycle) / lcm,
         worst_cycle_bits=worst_bits, mean_cycle_bits=mean_bits,
         worst_load=worst_bits / cycle_bits, mean_load=mean_bits / cycle_bits,

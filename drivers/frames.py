@@ -313,16 +313,30 @@ class Layout:
     gateway_cycle_frames: tuple[str, ...]
     # (frame, period in cycles, phase): sent on cycles k with k % period == phase
     periodic_frames: tuple[tuple[str, int, int], ...]
+    # frames also sent on an event (the heartbeat that re-arms or E-stops the robot): at most one
+    # per cycle, only in a cycle no other periodic frame is due in (see event_slot)
+    event_frames: tuple[str, ...] = ()
 
     def all_frames(self) -> tuple[str, ...]:
         return self.robot_cycle_frames + self.gateway_cycle_frames + tuple(f for f, _, _ in self.periodic_frames)
 
+    def due(self, k: int) -> tuple[str, ...]:
+        """The periodic frames scheduled in cycle k."""
+        return tuple(f for f, period, phase in self.periodic_frames if k % period == phase)
+
+    def event_slot(self, k: int, frame: str) -> bool:
+        """May the event frame ``frame`` be sent in cycle k? Only where no other periodic frame is
+        due (in its own periodic slot it replaces the periodic instance): so an event never makes a
+        cycle busier than the busiest periodic one (bus-load model: drivers.busload)."""
+        return all(f == frame for f in self.due(k))
+
 
 STATUS_PERIOD_CYCLES = 10
 _PERIODIC = (("ROBOT_STATUS", STATUS_PERIOD_CYCLES, 0), ("GW_HEARTBEAT", STATUS_PERIOD_CYCLES, 5))
+_EVENT = ("GW_HEARTBEAT",)
 CLASSICAL = Layout("classical", 3, False, ("ROBOT_SYNC", "ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL"),
-                   ("GW_TORQUE_CMD",), _PERIODIC)
-FD = Layout("fd", 6, True, ("ROBOT_SYNC", "ROBOT_FD_SENSORS"), ("GW_FD_TORQUE_CMD",), _PERIODIC)
+                   ("GW_TORQUE_CMD",), _PERIODIC, _EVENT)
+FD = Layout("fd", 6, True, ("ROBOT_SYNC", "ROBOT_FD_SENSORS"), ("GW_FD_TORQUE_CMD",), _PERIODIC, _EVENT)
 LAYOUTS: dict[str, Layout] = {CLASSICAL.name: CLASSICAL, FD.name: FD}
 
 

@@ -127,6 +127,8 @@ class Gateway:
         self._external_age = 0
         self._rearm_pending = config.safety.auto_arm
         self._estop = False
+        # event heartbeats (re-arm, E-stop) wait for a cycle the schedule has room in (Layout.event_slot)
+        self._heartbeat_rearm = self._heartbeat_estop = False
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
 
@@ -242,8 +244,10 @@ class Gateway:
         robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
         self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
-        if k % 10 == HEARTBEAT_PHASE:
-            self._send_heartbeat(k)
+        events_due = self._heartbeat_rearm or self._heartbeat_estop
+        if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
+            self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
+            self._heartbeat_rearm = self._heartbeat_estop = False
         compute = (time.perf_counter() - t_start) * 1e6
         # from the SYNC's arrival to the command's hand-off. Only a cycle that sends a command has a
         # deadline: INACTIVE cycles show their processing time
@@ -291,7 +295,7 @@ class Gateway:
         self._fault_causes = []
         self._stale = 0
         self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
-        self._send_heartbeat(k, rearm=True)
+        self._heartbeat_rearm = True  # sent this cycle, or the next one with room on the bus
         self._event(k, "activated", {})
 
     def _fault(self, reason: str) -> bool:
@@ -355,7 +359,7 @@ class Gateway:
                 self._estop = True
                 self._rearm_pending = False
                 self._fault("E-stop requested")
-                self._send_heartbeat(k, estop=True)
+                self._heartbeat_estop = True  # this cycle's command already has enable off
             elif r.kind == "setpoint":
                 refusal = self._new_move(k, r.payload)
                 if refusal:
