@@ -151,3 +151,18 @@ def raise_receive_buffer(sock: socket.socket, n_bytes: int) -> int:
         except OSError:  # PermissionError without CAP_NET_ADMIN: the capped SO_RCVBUF is next
             continue
     return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2
+
+
+IN_PROCESS_INTERFACES = frozenset({"virtual"})  # python-can buses that never leave their process
+
+
+def cross_process_refusal(settings: BusSettings) -> str:
+    """Why a node started as its own process must not open this bus ('' if it may): python-can's
+    ``virtual`` interface only connects buses inside one process, so a robot and a gateway started
+    as two programs on it never meet (the gateway used to end after "0 cycles" without a hint)."""
+    if settings.interface in IN_PROCESS_INTERFACES:
+        return (f"interface {settings.interface!r} connects buses inside one process only, so this "
+                f"process would never meet the other side; buses that cross processes: socketcan (a CAN adapter "
+                f"or vcan0: -i socketcan -c vcan0), the adapters python-can supports (pcan, kvaser, slcan, ...), "
+                f"or udp_multicast inside a private network namespace; for one process use `elastic-hil run`")
+    return ""

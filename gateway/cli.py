@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
-from drivers.bus import checked_bus_load, open_bus
+from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
 from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
+    p.add_argument("--listen-only", action="store_true",
+                   help="never transmit (a bus another master drives, a log played back with can.player): "
+                        "estimates, logs and publishes only; arm and torque requests are refused")
     add_foxglove_arguments(p)
     add_can_log_arguments(p)
 
@@ -54,9 +57,14 @@ def foxglove_settings(args: argparse.Namespace) -> FoxgloveSettings:
 def run(args: argparse.Namespace) -> int:
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(interface=args.interface, channel=args.channel))
+    if args.lockstep and args.listen_only:
+        raise ValueError("--lockstep and --listen-only exclude each other: a lock-step robot waits for our commands")
     if args.lockstep:
         # wait for a cycle's frames like a lock-step robot waits for its command (its lockstep_timeout_s / 2)
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
+    refusal = cross_process_refusal(cfg.bus)
+    if refusal:
+        raise BusConfigError(refusal)
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     can_log = open_can_log(args)
@@ -80,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             if fox.port is not None:
                 print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
         gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
-                     lockstep=args.lockstep)
+                     lockstep=args.lockstep, listen_only=args.listen_only)
         if zen:
             zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "

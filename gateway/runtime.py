@@ -89,8 +89,10 @@ class Request:
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
-                 clock: Callable[[], float] = time.time, lockstep: bool = False) -> None:
+                 clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False) -> None:
         self.cfg = config
+        # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
+        self.listen_only = listen_only
         # a lock-step robot advances a cycle on its command: INACTIVE then answers every cycle with
         # zero torque and enable off, or the robot would wait out its timeout on each one
         self.lockstep = lockstep
@@ -125,7 +127,7 @@ class Gateway:
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
-        self._rearm_pending = config.safety.auto_arm
+        self._rearm_pending = config.safety.auto_arm and not listen_only
         self._estop = False
         # event heartbeats (re-arm, E-stop) wait for a cycle the schedule has room in (Layout.event_slot)
         self._heartbeat_rearm = self._heartbeat_estop = False
@@ -344,6 +346,9 @@ class Gateway:
         before_first_cycle: list[Request] = []
         while self.requests:
             r = self.requests.popleft()
+            if self.listen_only and r.kind in ("arm", "torque"):
+                self._event(k, "request_refused", {"kind": r.kind, "reason": "listen-only: this gateway never transmits"})
+                continue
             if r.kind == "setpoint" and self.core.k0 is None:
                 # a move starts from the reference the first cycle sets up: one sent while the
                 # gateway waited for the robot is applied in the cycle after, not refused
@@ -418,6 +423,8 @@ class Gateway:
     # ---- bus out -----------------------------------------------------------------------------
     def _send(self, frame) -> float:
         """Encode and send ``frame``; returns the clock when it was handed to the bus."""
+        if self.listen_only:
+            return self.clock()
         cid, data = self.db.encode(frame)
         codec = self.db.codecs_by_id[cid]
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from drivers.bus import checked_bus_load, open_bus
+from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
 from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
@@ -63,6 +63,9 @@ def run(args: argparse.Namespace) -> int:
     if args.lockstep:
         from dataclasses import replace
         node_cfg = replace(node_cfg, lockstep=True)
+    refusal = cross_process_refusal(bus_settings)
+    if refusal:
+        raise BusConfigError(refusal)
     db = FrameDatabase()
     checked_bus_load(bus_settings, db)
     can_log = open_can_log(args)
