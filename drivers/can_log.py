@@ -93,14 +93,6 @@ class TappedBus:
                 yield msg
 
 
-def add_can_log_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--can-log", type=Path, metavar="FILE",
-                   help="also write every frame this node receives and sends as a CAN log (.log candump, "
-                        ".asc, .blf, ... by extension; python-can's writers)")
-    p.add_argument("--can-log-max-mb", type=float, default=0.0,
-                   help="rotate the CAN log at this size (python-can's SizedRotatingLogger); 0: one file")
-
-
 def open_can_log(args: argparse.Namespace) -> CanLogSink | None:
     """The ``--can-log`` sink of a CLI (checked first: a bad path is one line, exit 2, no bus opened)."""
     path = getattr(args, "can_log", None)

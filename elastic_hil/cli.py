@@ -3,41 +3,74 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
-from drivers.busload import bus_load, format_report
-from drivers.config import ConfigError, load_yaml
-from drivers.bus import bus_settings_from_mapping, checked_bus_load
-from drivers.errors import BusConfigError, FrameError
-from drivers.frames import CLASSICAL, FD, FrameDatabase
+from drivers.cli_args import add_can_log_arguments, add_json_argument
+
+# Every heavy import (numpy, Pinocchio, python-can, zenoh) happens inside the command that needs it:
+# `elastic-hil --help` and `--version` answer without them.
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_CONFIG = CONFIGS / "default.yaml"
 
 
 def _bus_block(config: Path) -> dict:
+    from drivers.config import load_yaml
+
     data = load_yaml(config)
     return data.get("bus", {})
 
 
+def _say(args: argparse.Namespace, text: str) -> None:
+    """Prose: stdout normally, stderr under --json (stdout then carries JSON only)."""
+    print(text, file=sys.stderr if getattr(args, "json", False) else sys.stdout, flush=True)
+
+
+def _emit_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, default=str), flush=True)
+
+
 def cmd_bus_load(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from drivers.bus import bus_settings_from_mapping, checked_bus_load
+    from drivers.busload import bus_load, format_report
+    from drivers.frames import CLASSICAL, FD, FrameDatabase
+
     db = FrameDatabase()
     settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
     settings = settings.with_overrides(cycle_hz=args.rate, bitrate=args.bitrate, data_bitrate=args.data_bitrate)
     # The configured layout is checked against its budget (refused when over); both are printed.
     checked_bus_load(settings, db)
+    reports = []
     for layout in (CLASSICAL, FD):
         rep = bus_load(db, layout, settings.cycle_hz, settings.bitrate, settings.data_bitrate if layout.fd else None)
         active = " (configured)" if layout.name == settings.layout else ""
-        print(format_report(rep).replace(f"layout {layout.name}:", f"layout {layout.name}{active}:", 1))
-        print()
+        reports.append(dict(asdict(rep), configured=bool(active)))
+        if not args.json:
+            print(format_report(rep).replace(f"layout {layout.name}:", f"layout {layout.name}{active}:", 1))
+            print()
+    if args.json:
+        _emit_json(reports)
     return 0
 
 
 def cmd_frames(args: argparse.Namespace) -> int:
+    from drivers.frames import FrameDatabase
+
     db = FrameDatabase()
+    if args.json:
+        _emit_json([{"id": c.frame_id, "name": c.name, "fd": c.is_fd, "length": c.length,
+                     "cycle_time_ms": c.cycle_time_ms, "senders": sorted(c.senders),
+                     "signals": [{"name": s.name, "start_bit": s.start_bit, "length_bits": s.length_bits,
+                                  "signed": s.signed, "scale": s.scale, "minimum": s.minimum, "maximum": s.maximum,
+                                  "unit": db.db.get_message_by_name(c.name).get_signal_by_name(s.name).unit or ""}
+                                 for s in c.signals]}
+                    for c in sorted(db.codecs_by_id.values(), key=lambda c: c.frame_id)])
+        return 0
     print(f"CAN database {db.dbc_path}")
     print("byte 0 of every frame: CRC-8 SAE J1850 over ID + data[1:]; bits 8-11: alive counter = cycle mod 16")
     for codec in sorted(db.codecs_by_id.values(), key=lambda c: c.frame_id):
@@ -67,6 +100,12 @@ def cmd_robot_modes(args: argparse.Namespace) -> int:
     desc = load_robot_description(args.robot, args.joints)
     at_home = elastic_frequencies(desc, desc.q_initial_rad)
     lo, hi, pose = workspace_mode_range(desc, samples=args.samples)
+    if args.json:
+        _emit_json({"robot": desc.name, "joints": desc.n, "initial_q_rad": desc.q_initial_rad.tolist(),
+                    "modes_at_initial_rad_s": [float(w) for w in at_home], "samples": args.samples,
+                    "lowest_mode_min_rad_s": float(lo), "lowest_mode_max_rad_s": float(hi),
+                    "q_at_minimum_rad": pose.tolist()})
+        return 0
     print(f"robot {desc.name}, {desc.n} elastic joints (linearized De Luca (2), gravity stiffness included)")
     print(f"  elastic modes at the initial pose {desc.q_initial_rad.round(3).tolist()}: "
           + ", ".join(f"{w:.1f}" for w in at_home) + " rad/s")
@@ -84,7 +123,6 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c."""
-    import json
     import signal
 
     from elastic_hil.runs import run_scenario
@@ -103,8 +141,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ValueError(check_can_log_path(args.can_log))
     result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"],
                           foxglove=foxglove_settings(args), can_log=args.can_log)
-    print(json.dumps(result["metrics"], indent=2))
-    print(f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
+    if args.json:
+        _emit_json(result["metrics"])
+    else:
+        for key, value in result["metrics"].items():
+            print(f"  {key}: {value}")
+    _say(args, f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
     return 0
 
 
@@ -122,21 +164,28 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     res = replay(args.log, load_gateway_config(args.config))
     same = res.identical()
-    print(f"replay {args.log}: {len(res.replayed)} estimates replayed, {len(res.recorded)} recorded, "
-          f"{same} identical bit for bit")
+    if args.json:
+        _emit_json({"log": str(args.log), "replayed": len(res.replayed), "recorded": len(res.recorded),
+                    "identical": same})
+    else:
+        print(f"replay {args.log}: {len(res.replayed)} estimates replayed, {len(res.recorded)} recorded, "
+              f"{same} identical bit for bit")
     return 0 if (not res.recorded or same == len(res.recorded)) else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="elastic-hil", description=__doc__)
+    p.add_argument("--version", action=_VersionAction, nargs=0, help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
     bl = sub.add_parser("bus-load", help="worst-case bus load of the classical and FD layouts")
     bl.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     bl.add_argument("--rate", type=float, help="cycle rate in Hz (default: the config's cycle_hz)")
     bl.add_argument("--bitrate", type=int, help="nominal bitrate in bit/s")
     bl.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate in bit/s")
+    add_json_argument(bl)
     bl.set_defaults(func=cmd_bus_load)
     fr = sub.add_parser("frames", help="the frame catalogue of the CAN database")
+    add_json_argument(fr)
     fr.set_defaults(func=cmd_frames)
     from virtual_robot.cli import add_arguments as robot_args
 
@@ -154,10 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--seconds", type=float, default=None, help="override the scenario's run length")
     rn.add_argument("-i", "--interface", help="run robot and gateway as two processes on this python-can interface")
     rn.add_argument("-c", "--channel", help="python-can channel for -i")
-    from drivers.can_log import add_can_log_arguments
     from gateway.cli import add_foxglove_arguments
     add_foxglove_arguments(rn)
     add_can_log_arguments(rn)
+    add_json_argument(rn)
     rn.set_defaults(func=cmd_run)
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))
@@ -165,21 +214,46 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
     rp.add_argument("log", type=Path)
     rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
+    add_json_argument(rp)
     rp.set_defaults(func=cmd_replay)
     rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")
     rm.add_argument("--robot", type=Path, default=CONFIGS / "robots" / "kr15_2.yaml")
     rm.add_argument("--joints", type=int, default=None, help="joints simulated (default: the file's)")
     rm.add_argument("--samples", type=int, default=400)
+    add_json_argument(rm)
     rm.set_defaults(func=cmd_robot_modes)
     return p
+
+
+class _VersionAction(argparse.Action):
+    """--version that looks the version up only when asked (importlib.metadata is not free)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"elastic-hil {_version()}")
+        parser.exit()
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("elastic-hil")
+    except PackageNotFoundError:
+        return "(not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, BusConfigError, FrameError, ValueError) as exc:
-        print(f"elastic-hil {args.command}: error: {exc}", file=sys.stderr)
+    except Exception as exc:  # a user's mistake is one line and exit 2; anything else is our bug
+        from drivers.config import ConfigError
+        from drivers.errors import BusConfigError, FrameError
+
+        if not isinstance(exc, (ConfigError, BusConfigError, FrameError, ValueError, OSError)):
+            raise
+        what = f"{exc.filename}: {exc.strerror}" if isinstance(exc, OSError) and exc.filename else str(exc)
+        print(f"elastic-hil {args.command}: error: {what}", file=sys.stderr)
         return 2
 
 

@@ -5,28 +5,20 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from dataclasses import replace
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
-from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
-from drivers.config import ConfigError
-from drivers.errors import BusConfigError
-from drivers.frames import DEFAULT_DBC, FrameDatabase
-from gateway.config import load_gateway_config
-from gateway.control import UnsafeGainError
-from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
-from gateway.mcap_log import McapLog
-from gateway.runtime import Gateway, gateway_metadata
+from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
+
+if TYPE_CHECKING:
+    from gateway.foxglove_io import FoxgloveSettings
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
-    p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
+    add_bus_arguments(p)
     p.add_argument("--log", type=Path, help="record the run to this MCAP file")
     p.add_argument("--lockstep", action="store_true",
                    help="the robot runs lock-step: wait longer for a cycle's frames, answer every cycle "
@@ -48,15 +40,29 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove-port", type=int, default=8765)
 
 
-def foxglove_settings(args: argparse.Namespace) -> FoxgloveSettings:
+def foxglove_settings(args: argparse.Namespace) -> "FoxgloveSettings":
+    from gateway.foxglove_io import FoxgloveSettings
+
     return FoxgloveSettings(live=bool(getattr(args, "foxglove", False)),
                             host=getattr(args, "foxglove_host", "127.0.0.1"),
                             port=getattr(args, "foxglove_port", 8765))
 
 
 def run(args: argparse.Namespace) -> int:
+    # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
+    from dataclasses import replace
+
+    from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
+    from drivers.can_log import TappedBus, open_can_log
+    from drivers.errors import BusConfigError
+    from drivers.frames import DEFAULT_DBC, FrameDatabase
+    from gateway.config import load_gateway_config
+    from gateway.foxglove_io import FoxgloveBridge, fan_out, run_files
+    from gateway.mcap_log import McapLog
+    from gateway.runtime import Gateway, gateway_metadata
+
     cfg = load_gateway_config(args.config)
-    cfg = replace(cfg, bus=cfg.bus.with_overrides(interface=args.interface, channel=args.channel))
+    cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))
     if args.lockstep and args.listen_only:
         raise ValueError("--lockstep and --listen-only exclude each other: a lock-step robot waits for our commands")
     if args.lockstep:
@@ -115,8 +121,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="elastic-hil gateway", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
+    from drivers.config import ConfigError
+    from drivers.errors import BusConfigError
+    from gateway.control import UnsafeGainError
+
     try:
         return run(args)
-    except (ConfigError, BusConfigError, UnsafeGainError, ValueError) as exc:
+    except (ConfigError, BusConfigError, UnsafeGainError, ValueError, OSError) as exc:
         print(f"elastic-hil gateway: error: {exc}", file=sys.stderr)
         return 2

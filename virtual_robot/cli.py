@@ -9,24 +9,14 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
-from drivers.can_log import TappedBus, add_can_log_arguments, open_can_log
-from drivers.config import ConfigError
-from drivers.errors import BusConfigError
-from drivers.frames import FrameDatabase
-from drivers.zenoh_session import NonBlockingPublisher, open_session
-from virtual_robot.config import load_robot_config
-from virtual_robot.faults import FaultInjector
-from virtual_robot.node import RobotNode
-from virtual_robot.truth import TruthPublisher
+from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot.yaml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
-    p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
+    add_bus_arguments(p)
     p.add_argument("--lockstep", action="store_true", help="advance a cycle when its command arrives")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
@@ -39,7 +29,7 @@ def faults_key(prefix: str, robot: str) -> str:
     return f"{prefix}/{robot}/faults"
 
 
-def _inject(sample, injector: FaultInjector, node: RobotNode) -> None:
+def _inject(sample, injector, node) -> None:
     import json
 
     from virtual_robot.faults import fault_from_mapping
@@ -57,8 +47,19 @@ def _inject(sample, injector: FaultInjector, node: RobotNode) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
+    from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
+    from drivers.can_log import TappedBus, open_can_log
+    from drivers.errors import BusConfigError
+    from drivers.frames import FrameDatabase
+    from drivers.zenoh_session import NonBlockingPublisher, open_session
+    from virtual_robot.config import load_robot_config
+    from virtual_robot.faults import FaultInjector
+    from virtual_robot.node import RobotNode
+    from virtual_robot.truth import TruthPublisher
+
     cfg = load_robot_config(args.config)
-    bus_settings = cfg.bus.with_overrides(interface=args.interface, channel=args.channel)
+    bus_settings = cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options))
     node_cfg = cfg.node
     if args.lockstep:
         from dataclasses import replace
@@ -113,8 +114,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="elastic-hil robot", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
+    from drivers.config import ConfigError
+    from drivers.errors import BusConfigError
+
     try:
         return run(args)
-    except (ConfigError, BusConfigError, ValueError) as exc:
+    except (ConfigError, BusConfigError, ValueError, OSError) as exc:
         print(f"elastic-hil robot: error: {exc}", file=sys.stderr)
         return 2

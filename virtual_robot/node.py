@@ -32,6 +32,7 @@ from virtual_robot.sensors import Readings, SensorModel, Truth
 
 COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
 FIRST_COMMAND_TIMEOUT_S = 300.0  # a lock-step robot waits this long for its gateway to come up
+STOP_POLL_S = 0.05  # a waiting robot looks at its stop request this often (Ctrl-C within 0.5 s)
 
 
 @dataclass(frozen=True)
@@ -98,17 +99,21 @@ class RobotNode:
         self._next_deadline: float | None = None
         self.last_truth: Truth | None = None
         self._started = False
+        self._should_stop: Callable[[], bool] | None = None
 
     # ---- one cycle -------------------------------------------------------------------------
     def wait_for_gateway(self, timeout_s: float = FIRST_COMMAND_TIMEOUT_S) -> bool:
         """Lock-step start handshake: send nothing until the gateway's first heartbeat is seen, so
         cycle 0 is never lost to a gateway that is still starting (two runs with one seed agree)."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            msg = self._recv(min(0.1, max(deadline - time.monotonic(), 0.0)))
+        while time.monotonic() < deadline and not self._stop_requested():
+            msg = self._recv(min(STOP_POLL_S, max(deadline - time.monotonic(), 0.0)))
             if msg is not None and msg.arbitration_id == self._hb_id:
                 return True
         return False
+
+    def _stop_requested(self) -> bool:
+        return self._should_stop is not None and self._should_stop()
 
     def step(self) -> None:
         """Send cycle k's frames, take the command for k, step the plant to k + 1."""
@@ -133,6 +138,9 @@ class RobotNode:
             self._wait_real_time()
 
     def run(self, cycles: int, should_stop: Callable[[], bool] | None = None) -> None:
+        """Run ``cycles`` cycles, or until ``should_stop()``: checked between cycles and, at least every
+        STOP_POLL_S, while a lock-step cycle waits (Ctrl-C never waits out a 300 s start-up window)."""
+        self._should_stop = should_stop
         for _ in range(cycles):
             if should_stop is not None and should_stop():
                 break
@@ -243,10 +251,10 @@ class RobotNode:
                 self._next_deadline = time.monotonic()
             deadline = self._next_deadline + COMMAND_WINDOW / self.config.cycle_hz
         while True:
-            msg = self._recv(max(deadline - time.monotonic(), 0.0))
+            msg = self._recv(min(max(deadline - time.monotonic(), 0.0), STOP_POLL_S))
             if msg is None:
-                if time.monotonic() < deadline:
-                    continue  # a failed receive, not the end of the window
+                if time.monotonic() < deadline and not self._stop_requested():
+                    continue  # a failed receive or a poll for Ctrl-C, not the end of the window
                 break
             if self._handle(msg, k):
                 return True
