@@ -124,10 +124,13 @@ def open_bus(settings: BusSettings, receive_ids: Iterable[int] | None = None) ->
     kw = python_can_kwargs(settings)
     try:
         bus = can.Bus(**kw)
-    except (can.CanError, OSError, ImportError, ValueError, TypeError, NotImplementedError) as exc:
+    except (can.CanError, OSError, ImportError, ValueError, TypeError, NotImplementedError, NameError,
+            AttributeError) as exc:
+        # python-can's interfaces fail in many ways when a driver or library is missing (kvaser: NameError)
         raise BusConfigError(
             f"cannot open CAN bus interface={kw.get('interface', '<from env/can.conf>')!r} "
-            f"channel={kw.get('channel', '<from env/can.conf>')!r}: {exc}"
+            f"channel={kw.get('channel', '<from env/can.conf>')!r}: {type(exc).__name__}: {exc}"
+            f"{missing_piece(kw.get('interface'), exc)}"
         ) from None
     if receive_ids is not None and not settings.receive_all:
         bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(receive_ids))])
@@ -166,3 +169,37 @@ def cross_process_refusal(settings: BusSettings) -> str:
                 f"or vcan0: -i socketcan -c vcan0), the adapters python-can supports (pcan, kvaser, slcan, ...), "
                 f"or udp_multicast inside a private network namespace; for one process use `elastic-hil run`")
     return ""
+
+
+def close_bus(bus: can.BusABC) -> str:
+    """Shut a bus down without raising: a vanished adapter (an unplugged USB-serial port) fails its
+    own shutdown, and that must not cost the caller its own clean-up. The error text, or ''."""
+    try:
+        bus.shutdown()
+    except Exception as exc:  # python-can raises CanOperationError, serial ports OSError/SerialException
+        return f"{type(exc).__name__}: {exc}"
+    return ""
+
+
+# what an interface needs beyond python-can itself: the extra to install, or the vendor's library
+INTERFACE_NEEDS = {
+    "slcan": "pip install 'elastic-hil[slcan]' (pyserial)",
+    "serial": "pip install 'elastic-hil[slcan]' (pyserial)",
+    "seeedstudio": "pip install 'elastic-hil[slcan]' (pyserial)",
+    "gs_usb": "pip install 'elastic-hil[gs_usb]' (gs_usb, pyusb, libusb)",
+    "pcan": "PEAK's PCAN-Basic library (libpcanbasic) and pip install 'elastic-hil[pcan]'",
+    "kvaser": "Kvaser's CANlib (libcanlib.so, from Kvaser's Linux driver package)",
+    "vector": "Vector's XL Driver Library (Windows only)",
+    "ixxat": "IXXAT's VCI driver",
+    "neovi": "pip install 'elastic-hil[neovi]' (python-ics)",
+    "socketcan": "a Linux kernel with CAN (modprobe can_raw; vcan for a virtual one)",
+    "udp_multicast": "pip install msgpack; only inside a private network namespace (see README)",
+}
+
+
+def missing_piece(interface: str | None, exc: Exception) -> str:
+    """A hint naming what is missing, for the errors that mean a driver or library is absent."""
+    hint = INTERFACE_NEEDS.get(str(interface))
+    absent = isinstance(exc, (ImportError, NameError, AttributeError, NotImplementedError, OSError)) or \
+        "not installed" in str(exc) or "library" in str(exc).lower()
+    return f"; it needs {hint}" if hint and absent else ""

@@ -58,6 +58,82 @@ def cmd_bus_load(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bus_check(args: argparse.Namespace) -> int:
+    """Open the configured bus, listen (never transmit) and say what works: python-can's interfaces
+    and whether their drivers import, the bus itself, and which of the contract's frames arrive."""
+    import importlib
+    import io
+    import contextlib
+    import time
+
+    import can
+    import can.interfaces
+
+    from drivers.bus import bus_settings_from_mapping, close_bus, open_bus
+    from drivers.cli_args import bus_overrides
+    from drivers.frames import FrameDatabase
+
+    settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
+    settings = settings.with_overrides(**bus_overrides(args, settings.options))
+    modules = {}
+    for name, (module, _cls) in sorted(can.interfaces.BACKENDS.items()):
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            try:  # a driver library that is missing shows here, not as a traceback later
+                importlib.import_module(module)
+                modules[name] = "ok"
+            except Exception as exc:
+                modules[name] = f"{type(exc).__name__}: {exc}"
+    report = {"python_can": can.__version__, "interface": settings.interface, "channel": settings.channel,
+              "bitrate": settings.bitrate, "fd": settings.fd, "interfaces": modules}
+    db = FrameDatabase()
+    try:
+        bus = open_bus(settings, None)
+    except Exception as exc:
+        report.update(opened=False, error=str(exc))
+        _finish_bus_check(args, report)
+        return 2
+    names = {c.frame_id: c.name for c in db.codecs_by_id.values()}
+    seen: dict[str, int] = {}
+    errors = 0
+    t_end = time.monotonic() + args.seconds
+    try:
+        while time.monotonic() < t_end:
+            m = bus.recv(min(0.1, max(t_end - time.monotonic(), 0.0)))
+            if m is None:
+                continue
+            if m.is_error_frame:
+                errors += 1
+                continue
+            key = names.get(m.arbitration_id, f"0x{m.arbitration_id:X} (not in the contract)")
+            seen[key] = seen.get(key, 0) + 1
+    finally:
+        closing = close_bus(bus)
+    report.update(opened=True, listened_s=args.seconds, frames=seen, error_frames=errors,
+                  close_error=closing or None)
+    _finish_bus_check(args, report)
+    return 0
+
+
+def _finish_bus_check(args: argparse.Namespace, report: dict) -> None:
+    if args.json:
+        _emit_json(report)
+        return
+    print(f"python-can {report['python_can']}; interface modules that load here (a vendor library can still be "
+          "missing: opening the bus tells): "
+          + ", ".join(n for n, v in report["interfaces"].items() if v == "ok"))
+    bus = f"{report['interface']}:{report['channel']} at {report['bitrate']} bit/s{' FD' if report['fd'] else ''}"
+    if not report["opened"]:
+        print(f"bus {bus}: cannot open: {report['error']}")
+        return
+    print(f"bus {bus}: opened; listened {report['listened_s']:g} s (nothing sent)")
+    for name, count in sorted(report["frames"].items()):
+        print(f"  {name}: {count} frames")
+    if not report["frames"]:
+        print("  no frames: is the other side running, the bitrate right, the bus terminated?")
+    if report["error_frames"]:
+        print(f"  {report['error_frames']} error frames from the controller")
+
+
 def cmd_frames(args: argparse.Namespace) -> int:
     from drivers.frames import FrameDatabase
 
@@ -184,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate in bit/s")
     add_json_argument(bl)
     bl.set_defaults(func=cmd_bus_load)
+    bc = sub.add_parser("bus-check", help="open the configured bus, listen (never transmit), say what works")
+    bc.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
+    from drivers.cli_args import add_bus_arguments
+    add_bus_arguments(bc)
+    bc.add_argument("--seconds", type=float, default=1.0, help="how long to listen")
+    add_json_argument(bc)
+    bc.set_defaults(func=cmd_bus_check)
     fr = sub.add_parser("frames", help="the frame catalogue of the CAN database")
     add_json_argument(fr)
     fr.set_defaults(func=cmd_frames)

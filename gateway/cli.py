@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
     from dataclasses import replace
 
-    from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
+    from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
     from drivers.frames import DEFAULT_DBC, FrameDatabase
@@ -74,9 +74,13 @@ def run(args: argparse.Namespace) -> int:
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     can_log = open_can_log(args)
-    bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
-    if can_log is not None:
-        bus = TappedBus(bus, can_log)
+
+    def open_gateway_bus():  # also how a bus object that died is replaced (the gateway reopens it)
+        b = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+        return TappedBus(b, can_log) if can_log is not None else b
+
+    bus = open_gateway_bus()
+    gw = None
     log_path = args.log or cfg.mcap_path
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
                    attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
@@ -94,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
             if fox.port is not None:
                 print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
         gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
-                     lockstep=args.lockstep, listen_only=args.listen_only)
+                     lockstep=args.lockstep, listen_only=args.listen_only, reopen_bus=open_gateway_bus)
         if zen:
             zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
@@ -111,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
             fox.close()
         if mcap is not None:
             mcap.close()
-        bus.shutdown()
+        error = close_bus(gw.bus if gw is not None else bus)  # the gateway may have reopened it
+        if error:
+            print(f"gateway: closing the bus on {cfg.bus.interface}:{cfg.bus.channel}: {error}", file=sys.stderr)
         if can_log is not None:
             can_log.close()
     return 0

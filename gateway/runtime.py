@@ -34,6 +34,7 @@ STATS_WINDOW = 600_000
 MAX_PENDING_REQUESTS = 1000
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
+REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it
 MODES = ("arm", "disarm", "estop")  # requests without a payload (cmd/mode on Zenoh)
 PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON object
 
@@ -89,10 +90,17 @@ class Request:
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
-                 clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False) -> None:
+                 clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False,
+                 reopen_bus: Callable[[], can.BusABC] | None = None) -> None:
         self.cfg = config
         # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
         self.listen_only = listen_only
+        # a bus object that died (a USB adapter unplugged) is closed and opened anew by this, with backoff;
+        # without it the same object is retried (SocketCAN comes back by itself when its link does)
+        self._reopen_bus = reopen_bus
+        self._bus_closed = False
+        self._reopen_tries = 0
+        self._reopen_at_s = 0.0
         # a lock-step robot advances a cycle on its command: INACTIVE then answers every cycle with
         # zero torque and enable off, or the robot would wait out its timeout on each one
         self.lockstep = lockstep
@@ -167,7 +175,10 @@ class Gateway:
                 msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
             except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
                 self._bus_error("receive", exc)
-                time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
+                if self._reopen_bus is not None:
+                    self._reopen()
+                else:
+                    time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
                 msg = None
             if msg is not None and msg.is_error_frame:  # the controller's report, not a frame of the contract
                 self._controller_report(msg)
@@ -341,6 +352,33 @@ class Gateway:
         if self._fault(reason):
             print(f"gateway: {reason}; FAULT, retrying the bus (torque again only after a re-arm)",
                   file=sys.stderr, flush=True)
+
+    def _reopen(self) -> None:
+        """Close the dead bus object (once; its own errors ignored) and try to open a new one, waiting
+        REOPEN_BACKOFF_S between attempts. The FAULT stays: torque again only after a re-arm."""
+        from drivers.bus import close_bus
+
+        where = f"{self.cfg.bus.interface}:{self.cfg.bus.channel}"
+        if not self._bus_closed:
+            close_bus(self.bus)
+            self._bus_closed = True
+        wait = self._reopen_at_s - time.monotonic()
+        if wait > 0:
+            time.sleep(min(wait, BUS_RETRY_S))
+            return
+        try:
+            bus = self._reopen_bus()
+        except Exception as exc:  # not there yet (unplugged, driver gone): try again later
+            delay = REOPEN_BACKOFF_S[min(self._reopen_tries, len(REOPEN_BACKOFF_S) - 1)]
+            if self._reopen_tries == 0:
+                print(f"gateway: cannot reopen the bus on {where} yet ({exc}); retrying every "
+                      f"{REOPEN_BACKOFF_S[0]}..{REOPEN_BACKOFF_S[-1]} s", file=sys.stderr, flush=True)
+            self._reopen_tries += 1
+            self._reopen_at_s = time.monotonic() + delay
+            return
+        self.bus, self._bus_closed, self._reopen_tries = bus, False, 0
+        print(f"gateway: bus on {where} reopened; FAULT until re-armed", file=sys.stderr, flush=True)
+        self._event(self._open_cycle(), "bus_reopened", {"bus": where})
 
     def _apply_requests(self, k: int) -> None:
         before_first_cycle: list[Request] = []

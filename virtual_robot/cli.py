@@ -48,7 +48,7 @@ def _inject(sample, injector, node) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
-    from drivers.bus import checked_bus_load, cross_process_refusal, open_bus
+    from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
     from drivers.frames import FrameDatabase
@@ -104,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
             publisher.close()
         if session is not None:
             session.close()
-        bus.shutdown()
+        error = close_bus(bus)
+        if error:
+            print(f"robot: closing the bus on {bus_settings.interface}:{bus_settings.channel}: {error}", file=sys.stderr)
         if can_log is not None:
             can_log.close()
     return 0
