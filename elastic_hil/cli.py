@@ -235,18 +235,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from gateway.config import load_gateway_config
+    """Replay an MCAP or CAN log; exit 0 when every recorded estimate and command is reproduced (bit
+    for bit, or within --tolerance), 1 when not."""
     from gateway.replay import replay
 
-    res = replay(args.log, load_gateway_config(args.config))
-    same = res.identical()
+    config = None
+    if args.scenario is not None:
+        from elastic_hil.scenario import load_scenario
+        config = load_scenario(args.scenario).gateway_config()
+    elif args.config is not None:
+        from gateway.config import load_gateway_config
+        config = load_gateway_config(args.config)
+    res = replay(args.log, config, args.sample_timeout, args.out)
+    diff = res.largest_difference()
+    ok = (not res.recorded) or res.within(args.tolerance)
+    report = {"log": str(args.log), "configuration": res.config_source, "sample_timeout_s": res.sample_timeout_s,
+              "cycles_replayed": len(res.replayed), "estimates_recorded": len(res.recorded),
+              "identical_bit_for_bit": res.identical(), "largest_difference": diff, "tolerance": args.tolerance,
+              "reproduced": ok, "out": str(args.out) if args.out else None}
     if args.json:
-        _emit_json({"log": str(args.log), "replayed": len(res.replayed), "recorded": len(res.recorded),
-                    "identical": same})
+        _emit_json(report)
     else:
-        print(f"replay {args.log}: {len(res.replayed)} estimates replayed, {len(res.recorded)} recorded, "
-              f"{same} identical bit for bit")
-    return 0 if (not res.recorded or same == len(res.recorded)) else 1
+        diffs = ", ".join(f"{t} {'-' if d is None else f'{d:.3g}'}" for t, d in diff.items())
+        print(f"replay {args.log} ({res.config_source}, sample timeout {res.sample_timeout_s:g} s): "
+              f"{len(res.replayed)} cycles replayed, {len(res.recorded)} estimates recorded, {res.identical()} "
+              f"identical bit for bit; largest difference per topic: {diffs}"
+              + ("" if not res.recorded else ("; reproduced" if ok else "; NOT reproduced")
+                 + (f" within {args.tolerance:g}" if args.tolerance else " bit for bit")))
+    return 0 if ok else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -295,8 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--out", type=Path, default=Path("out/demo"))
     dm.set_defaults(func=cmd_demo)
     rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
-    rp.add_argument("log", type=Path)
-    rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
+    rp.add_argument("log", type=Path, help="an MCAP of a run, or a CAN log (.log candump -L, .asc, .blf, .csv)")
+    how = rp.add_mutually_exclusive_group()
+    how.add_argument("--config", type=Path, help="a gateway config (default: the one the MCAP embeds)")
+    how.add_argument("--scenario", help="a scenario file or standard name whose gateway config to use")
+    rp.add_argument("--sample-timeout", type=float, help="seconds a cycle's frames are awaited (default: the "
+                    "recorded run's; a CAN log's cycle ends when complete or at the next SYNC)")
+    rp.add_argument("--out", type=Path, help="write the replayed run to this MCAP")
+    rp.add_argument("--tolerance", type=float, default=0.0,
+                    help="largest difference accepted (default 0: bit for bit; for a log from another machine)")
     add_json_argument(rp)
     rp.set_defaults(func=cmd_replay)
     rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")

@@ -3,6 +3,7 @@ Zenoh, logging. Validated on load: unknown keys, wrong types, unsafe gains give 
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -58,6 +59,9 @@ class GatewayConfig:
     flush_s: float = 0.5
     gain_scheduling: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
+    # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)
+    resolved: dict[str, Any] = field(default_factory=dict)
 
 
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
@@ -115,7 +119,14 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        bool(cb.get("gain_scheduling", False)))
+        bool(cb.get("gain_scheduling", False)), resolved=resolved_mapping(data, base))
+
+
+def resolved_mapping(data: Mapping[str, Any], base: Path) -> dict[str, Any]:
+    """``data`` as plain JSON-able values with the robot description's path absolute."""
+    out = copy.deepcopy(dict(data))
+    out["robot"] = str((base / str(data["robot"])).resolve())
+    return out
 
 
 def load_gateway_config(path: str | Path) -> GatewayConfig:

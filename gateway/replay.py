@@ -1,13 +1,21 @@
 """Offline replay: re-run assembler, observer and controller on recorded frames.
 
-Sources: an MCAP written by the gateway (its /can/rx frames and /events), or a candump / ASC / BLF
-log read through python-can's ``LogReader``. The gateway sees the recorded receive times as its
+Sources: an MCAP written by the gateway (its /can/rx frames and /events), or a candump / ASC / BLF /
+CSV log read through python-can's ``LogReader``. The gateway sees the recorded receive times as its
 clock, so a replay of an MCAP under the same config reproduces the recorded /estimate bit for bit.
+
+Which configuration: an MCAP embeds the one it ran with (metadata ``gateway.resolved_config``, and the
+robot description and URDF as attachments), and replay uses it unless given another. A CAN log
+records none: it needs one (``--config`` / ``--scenario``), and since it records no sample timeout
+either, a cycle ends when it is complete or when the next SYNC arrives (LOG_SAMPLE_TIMEOUT_S), so any
+complete cycle closes as it did live whatever the recording host's timing was; ``sample_timeout_s``
+sets the live deadline instead (a frame later than it is then late, as it was live).
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
@@ -16,8 +24,11 @@ import can
 
 from drivers.frames import FrameDatabase
 from drivers.jsonenc import dumps
-from gateway.config import GatewayConfig
+from gateway.config import GatewayConfig, gateway_config_from_mapping
 from gateway.runtime import Gateway
+
+LOG_SAMPLE_TIMEOUT_S = 60.0  # a CAN log's cycle ends when complete or at the next SYNC, not at a deadline
+COMPARED = ("estimate", "command")  # the topics a replay recomputes and checks
 
 
 class _DiscardBus(can.BusABC):
@@ -35,13 +46,58 @@ class _DiscardBus(can.BusABC):
 
 @dataclass
 class ReplayResult:
-    replayed: list[dict[str, Any]] = field(default_factory=list)
+    replayed: list[dict[str, Any]] = field(default_factory=list)  # /estimate
     recorded: list[dict[str, Any]] = field(default_factory=list)
+    replayed_commands: list[dict[str, Any]] = field(default_factory=list)
+    recorded_commands: list[dict[str, Any]] = field(default_factory=list)
+    config_source: str = ""  # where the configuration came from (the MCAP, a file)
+    sample_timeout_s: float = 0.0
 
     def identical(self) -> int:
         """How many recorded /estimate messages the replay reproduced exactly (same JSON)."""
         rec = {r["cycle"]: json.dumps(r, sort_keys=True) for r in self.recorded}
         return sum(1 for r in self.replayed if rec.get(r["cycle"]) == json.dumps(r, sort_keys=True))
+
+    def largest_difference(self) -> dict[str, float | None]:
+        """Per topic, the largest absolute difference of any number between recorded and replayed
+        messages of the same cycle (None: nothing recorded to compare; inf: a cycle or field missing)."""
+        pairs = {"estimate": (self.recorded, self.replayed), "command": (self.recorded_commands, self.replayed_commands)}
+        return {topic: _largest_difference(rec, rep) for topic, (rec, rep) in pairs.items()}
+
+    def within(self, tolerance: float) -> bool:
+        """Every recorded estimate and command reproduced within ``tolerance`` (0: bit for bit)."""
+        if tolerance == 0.0:
+            same = self.identical() == len(self.recorded)
+            return same and self.largest_difference()["command"] in (None, 0.0)
+        return all(d is None or d <= tolerance for d in self.largest_difference().values())
+
+
+def _numbers(obj: Any) -> list[float]:
+    if isinstance(obj, bool) or obj is None:
+        return []
+    if isinstance(obj, (int, float)):
+        return [float(obj)]
+    if isinstance(obj, list):
+        return [x for v in obj for x in _numbers(v)]
+    if isinstance(obj, dict):
+        return [x for k in sorted(obj) for x in _numbers(obj[k])]
+    return []
+
+
+def _largest_difference(recorded: list[dict[str, Any]], replayed: list[dict[str, Any]]) -> float | None:
+    if not recorded:
+        return None
+    got = {r["cycle"]: r for r in replayed}
+    worst = 0.0
+    for r in recorded:
+        other = got.get(r["cycle"])
+        if other is None:
+            return float("inf")
+        a, b = _numbers(r), _numbers(other)
+        if len(a) != len(b):
+            return float("inf")
+        worst = max([worst] + [abs(x - y) for x, y in zip(a, b)])
+    return worst
 
 
 def mcap_metadata(path: Path, name: str) -> dict[str, str]:
@@ -54,12 +110,13 @@ def mcap_metadata(path: Path, name: str) -> dict[str, str]:
     return {}
 
 
-def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict]]:
+def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict], list[dict]]:
     from mcap.reader import make_reader
 
-    frames, events, estimates = [], [], []
+    frames, events, estimates, commands = [], [], [], []
     with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=["/can/rx", "/events", "/estimate"]):
+        for _schema, channel, message in make_reader(f).iter_messages(
+                topics=["/can/rx", "/events", "/estimate", "/command"]):
             obj = json.loads(message.data)
             if channel.topic == "/can/rx":
                 data = bytes.fromhex(obj["data"])
@@ -67,9 +124,35 @@ def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict
                                                                    is_extended_id=obj["extended"], is_fd=obj["fd"])))
             elif channel.topic == "/events":
                 events.append(obj)
+            elif channel.topic == "/command":
+                commands.append(obj)
             else:
                 estimates.append(obj)
-    return frames, events, estimates
+    return frames, events, estimates, commands
+
+
+def embedded_config(path: Path, workdir: Path) -> GatewayConfig | None:
+    """The configuration an MCAP recorded (None if it recorded none): the resolved gateway mapping,
+    with the robot description and its URDF taken from the file's attachments when it carries them
+    (so the replay does not depend on files that may have changed since)."""
+    from mcap.reader import make_reader
+
+    text = mcap_metadata(path, "gateway").get("resolved_config")
+    if not text:
+        return None
+    mapping = json.loads(text)
+    with open(path, "rb") as f:
+        attachments = {a.name: a.data for a in make_reader(f).iter_attachments()}
+    robot = Path(mapping["robot"])
+    if robot.name in attachments:
+        import yaml
+
+        urdf = str((yaml.safe_load(attachments[robot.name]) or {}).get("urdf", ""))
+        if urdf and urdf == Path(urdf).name and urdf in attachments:  # both files, side by side as recorded
+            (workdir / robot.name).write_bytes(attachments[robot.name])
+            (workdir / urdf).write_bytes(attachments[urdf])
+            mapping["robot"] = str(workdir / robot.name)
+    return gateway_config_from_mapping(mapping, workdir, f"{path} (embedded configuration)")
 
 
 def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
@@ -77,29 +160,59 @@ def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
         yield msg.timestamp, msg
 
 
-def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
+def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout_s: float | None = None,
+           out: Path | None = None) -> ReplayResult:
+    """Replay ``path`` (MCAP or CAN log) through the gateway; ``config`` overrides an MCAP's embedded
+    one (a log needs it); ``out`` writes the replayed run as an MCAP."""
     path = Path(path)
     result = ReplayResult()
-    if path.suffix == ".mcap":
-        frames, events, result.recorded = _mcap_frames(path)
-        meta = mcap_metadata(path, "gateway")
-        if "sample_timeout_s" in meta:  # the live run's timeout closes the same cycles the same way
-            config = replace(config, safety=replace(config.safety, sample_timeout_s=float(meta["sample_timeout_s"])))
-    else:
-        frames, events = list(_log_frames(path)), []
+    with tempfile.TemporaryDirectory(prefix="elastic-hil-replay-") as tmp:
+        if path.suffix == ".mcap":
+            frames, events, result.recorded, result.recorded_commands = _mcap_frames(path)
+            if config is None:
+                config = embedded_config(path, Path(tmp))
+                if config is None:
+                    raise ValueError(f"{path} records no configuration (an older file): give --config or --scenario")
+                result.config_source = "embedded in the MCAP"
+            else:
+                result.config_source = str(config.path)
+            meta = mcap_metadata(path, "gateway")
+            if sample_timeout_s is None and "sample_timeout_s" in meta:  # the live run's: same cycles closed
+                sample_timeout_s = float(meta["sample_timeout_s"])
+        else:
+            if config is None:
+                raise ValueError(f"{path}: a CAN log records no configuration: give --config or --scenario")
+            result.config_source = str(config.path)
+            frames, events = list(_log_frames(path)), []
+            if sample_timeout_s is None:
+                sample_timeout_s = LOG_SAMPLE_TIMEOUT_S
+        if sample_timeout_s is not None:
+            config = replace(config, safety=replace(config.safety, sample_timeout_s=sample_timeout_s))
+        result.sample_timeout_s = config.safety.sample_timeout_s
+        _run(config, frames, events, result, out)
+    return result
+
+
+def _run(config: GatewayConfig, frames: list[tuple[float, can.Message]], events: list[dict], result: ReplayResult,
+         out: Path | None) -> None:
     requests: dict[int, list[dict]] = {}
     for e in events:
         if e["kind"] in ("arm", "disarm", "estop", "setpoint", "gains", "torque"):
             requests.setdefault(int(e["cycle"]), []).append(e)
     clock = {"t": frames[0][0] if frames else 0.0}
-    estimates = result.replayed
+    kept = {"estimate": result.replayed, "command": result.replayed_commands}
 
     def publish(name: str, rec: dict[str, Any]) -> None:
-        if name == "estimate":
-            estimates.append(json.loads(dumps(rec)))  # as the MCAP sink writes it
+        if name in kept:
+            kept[name].append(json.loads(dumps(rec)))  # as the MCAP sink writes it
 
+    mcap = None
+    if out is not None:
+        from gateway.mcap_log import McapLog
+        from gateway.runtime import gateway_metadata
+        mcap = McapLog(out, metadata=gateway_metadata(config))
     bus = _DiscardBus()
-    gw = Gateway(config, bus, FrameDatabase(), None, publish, clock=lambda: clock["t"])
+    gw = Gateway(config, bus, FrameDatabase(), mcap, publish, clock=lambda: clock["t"])
     original = gw.process
 
     def process_with_requests(sample) -> None:
@@ -115,4 +228,5 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
     for s in gw.assembler.poll(float("inf")):
         gw.process(s)
     bus.shutdown()
-    return result
+    if mcap is not None:
+        mcap.close()

@@ -40,10 +40,14 @@ PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
-    """What an MCAP records about the gateway that produced it (replay reads sample_timeout_s)."""
+    """What an MCAP records about the gateway that produced it: replay reads sample_timeout_s (the
+    live value, after any lock-step override) and resolved_config (the configuration, as JSON)."""
+    import json
+
     return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
-                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s)}}
+                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s),
+                        "resolved_config": json.dumps(cfg.resolved, sort_keys=True, default=str)}}
 
 
 class State(enum.Enum):
