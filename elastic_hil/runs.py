@@ -16,11 +16,19 @@ from elastic_hil.scenario import STANDARD_SET, Scenario, load_scenario
 
 
 def _progress(label: str):
+    """A tqdm bar on stderr, updated by the run's cycle callback (off on a non-terminal: CI logs)."""
+    from tqdm import tqdm
+
+    bars: list[Any] = []
+
     def show(k: int, total: int) -> None:
-        if k % max(total // 40, 1) == 0 or k == total:
-            bar = "#" * (30 * k // total)
-            print(f"\r{label:<26} [{bar:<30}] {k}/{total} cycles", end="" if k < total else "\n", flush=True,
-                  file=sys.stderr)
+        if not bars:
+            bars.append(tqdm(total=total, desc=f"{label:<26}", unit="cycle", file=sys.stderr, mininterval=0.5,
+                             disable=None, leave=True))
+        bar = bars[0]
+        bar.update(k - bar.n)
+        if k >= total:
+            bar.close()
     return show
 
 
