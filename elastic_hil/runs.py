@@ -20,11 +20,19 @@ from elastic_hil.scenario import CONTROL_GRID, STANDARD_SET, Scenario, load_scen
 
 
 def _progress(label: str):
+    """A tqdm bar on stderr, updated by the run's cycle callback (off on a non-terminal: CI logs)."""
+    from tqdm import tqdm
+
+    bars: list[Any] = []
+
     def show(k: int, total: int) -> None:
-        if k % max(total // 40, 1) == 0 or k == total:
-            bar = "#" * (30 * k // total)
-            print(f"\r{label:<26} [{bar:<30}] {k}/{total} cycles", end="" if k < total else "\n", flush=True,
-                  file=sys.stderr)
+        if not bars:
+            bars.append(tqdm(total=total, desc=f"{label:<26}", unit="cycle", file=sys.stderr, mininterval=0.5,
+                             disable=None, leave=True))
+        bar = bars[0]
+        bar.update(k - bar.n)
+        if k >= total:
+            bar.close()
     return show
 
 
@@ -47,19 +55,21 @@ def _feedforward(gc) -> str:
 
 
 def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel: str | None = None,
-                 stop=None) -> dict[str, Any]:
-    """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figures. Returns the result."""
+                 stop=None, foxglove=None, can_log: Path | None = None) -> dict[str, Any]:
+    """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figures. Returns the result.
+    ``foxglove`` (gateway.foxglove_io.FoxgloveSettings) with ``live`` serves the run to Foxglove too;
+    ``can_log`` writes the bus as a candump/ASC/BLF file as well."""
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "run.mcap"
     gc = sc.gateway_config()
     rc = sc.robot_config()
     cycles = int(round(sc.run_s * gc.bus.cycle_hz))
     if interface is not None:
-        stats = _run_two_processes(sc.with_bus(interface=interface, channel=channel), out, cycles)
+        stats = _run_two_processes(sc.with_bus(interface=interface, channel=channel), out, cycles, foxglove, can_log)
     else:
         from elastic_hil.app import run_in_process
         r = run_in_process(rc, gc, cycles, mcap, lockstep=sc.lockstep, progress=_progress(sc.name),
-                           should_stop=stop)
+                           should_stop=stop, foxglove=foxglove, can_log=can_log)
         stats = {"robot": r.robot.stats.__dict__, "gateway": r.gateway.stats.summary(), "state": r.gateway.state.value,
                  "fault": r.gateway.fault_reason, "frame_errors": r.gateway.assembler.errors.__dict__}
     run = load_run(mcap, gc.bus.cycle_hz)
@@ -78,7 +88,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     return result
 
 
-def _run_two_processes(sc: Scenario, out: Path, cycles: int) -> dict[str, Any]:
+def _run_two_processes(sc: Scenario, out: Path, cycles: int, foxglove=None,
+                       can_log: Path | None = None) -> dict[str, Any]:
     """Robot and gateway as two processes on a real bus (lock-step); truth over Zenoh on loopback."""
     port = _free_port()
     robot = _absolute(sc.robot_mapping, sc.robot_base)
@@ -91,7 +102,10 @@ def _run_two_processes(sc: Scenario, out: Path, cycles: int) -> dict[str, Any]:
     (out / "gateway.yaml").write_text(yaml.safe_dump(gateway))
     py = sys.executable
     gw = subprocess.Popen([py, "-m", "gateway", "--config", str(out / "gateway.yaml"), "--lockstep", "--log",
-                           str(out / "run.mcap"), "--cycles", str(cycles), "--idle-timeout", "60"],
+                           str(out / "run.mcap"), "--cycles", str(cycles), "--idle-timeout", "60"]
+                          + (["--foxglove", "--foxglove-host", foxglove.host, "--foxglove-port", str(foxglove.port)]
+                             if foxglove is not None and foxglove.live else [])
+                          + (["--can-log", str(can_log)] if can_log is not None else []),
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rb = subprocess.run([py, "-m", "virtual_robot", "--config", str(out / "robot.yaml"), "--lockstep", "--cycles",
                          str(cycles)], capture_output=True, text=True, timeout=3600)

@@ -5,26 +5,20 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from dataclasses import replace
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
-from drivers.bus import checked_bus_load, open_bus
-from drivers.config import ConfigError
-from drivers.errors import BusConfigError
-from drivers.frames import FrameDatabase
-from gateway.config import load_gateway_config
-from gateway.control import UnsafeGainError
-from gateway.mcap_log import McapLog
-from gateway.runtime import Gateway, gateway_metadata
+from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
+
+if TYPE_CHECKING:
+    from gateway.foxglove_io import FoxgloveSettings
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    p.add_argument("-i", "--interface", help="python-can interface (overrides the config)")
-    p.add_argument("-c", "--channel", help="python-can channel (overrides the config)")
+    add_bus_arguments(p)
     p.add_argument("--log", type=Path, help="record the run to this MCAP file")
     p.add_argument("--lockstep", action="store_true",
                    help="the robot runs lock-step: wait longer for a cycle's frames, answer every cycle "
@@ -32,20 +26,66 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
+    p.add_argument("--listen-only", action="store_true",
+                   help="never transmit (a bus another master drives, a log played back with can.player): "
+                        "estimates, logs and publishes only; arm and torque requests are refused")
+    add_foxglove_arguments(p)
+    add_can_log_arguments(p)
+
+
+def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--foxglove", action="store_true",
+                   help="serve the live topics to Foxglove (WebSocket, ws://127.0.0.1:8765 by default)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", help="address to serve Foxglove on (default loopback)")
+    p.add_argument("--foxglove-port", type=int, default=8765)
+
+
+def foxglove_settings(args: argparse.Namespace) -> "FoxgloveSettings":
+    from gateway.foxglove_io import FoxgloveSettings
+
+    return FoxgloveSettings(live=bool(getattr(args, "foxglove", False)),
+                            host=getattr(args, "foxglove_host", "127.0.0.1"),
+                            port=getattr(args, "foxglove_port", 8765))
 
 
 def run(args: argparse.Namespace) -> int:
+    # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
+    from dataclasses import replace
+
+    from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
+    from drivers.can_log import TappedBus, open_can_log
+    from drivers.errors import BusConfigError
+    from drivers.frames import DEFAULT_DBC, FrameDatabase
+    from gateway.config import load_gateway_config
+    from gateway.foxglove_io import FoxgloveBridge, fan_out, run_files
+    from gateway.mcap_log import McapLog
+    from gateway.runtime import Gateway, gateway_metadata
+
     cfg = load_gateway_config(args.config)
-    cfg = replace(cfg, bus=cfg.bus.with_overrides(interface=args.interface, channel=args.channel))
+    cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))
+    if args.lockstep and args.listen_only:
+        raise ValueError("--lockstep and --listen-only exclude each other: a lock-step robot waits for our commands")
     if args.lockstep:
         # wait for a cycle's frames like a lock-step robot waits for its command (its lockstep_timeout_s / 2)
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
+    refusal = cross_process_refusal(cfg.bus)
+    if refusal:
+        raise BusConfigError(refusal)
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
-    bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+    can_log = open_can_log(args)
+
+    def open_gateway_bus():  # also how a bus object that died is replaced (the gateway reopens it)
+        b = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+        return TappedBus(b, can_log) if can_log is not None else b
+
+    bus = open_gateway_bus()
+    gw = None
     log_path = args.log or cfg.mcap_path
-    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg)) if log_path else None
-    zen = None
+    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
+                   attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
+    fox_settings = foxglove_settings(args)
+    zen = fox = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -53,9 +93,14 @@ def run(args: argparse.Namespace) -> int:
         if cfg.zenoh.enabled and not args.no_zenoh:
             from gateway.zenoh_io import GatewayZenoh
             zen = GatewayZenoh(cfg.zenoh, cfg.nominal.name, cfg.nominal.n)
-        gw = Gateway(cfg, bus, db, mcap, zen.publish if zen else None, lockstep=args.lockstep)
+        if mcap is not None or fox_settings.live:
+            fox = FoxgloveBridge(cfg.nominal, cfg.bus.cycle_hz, fox_settings, mcap)
+            if fox.port is not None:
+                print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
+        gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
+                     lockstep=args.lockstep, listen_only=args.listen_only, reopen_bus=open_gateway_bus)
         if zen:
-            zen.attach(gw, mcap)
+            zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
         gw.run(lambda: stop["flag"], args.cycles, args.idle_timeout)
@@ -66,9 +111,15 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if zen is not None:
             zen.close()
+        if fox is not None:
+            fox.close()
         if mcap is not None:
             mcap.close()
-        bus.shutdown()
+        error = close_bus(gw.bus if gw is not None else bus)  # the gateway may have reopened it
+        if error:
+            print(f"gateway: closing the bus on {cfg.bus.interface}:{cfg.bus.channel}: {error}", file=sys.stderr)
+        if can_log is not None:
+            can_log.close()
     return 0
 
 
@@ -76,8 +127,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="elastic-hil gateway", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
+    from drivers.config import ConfigError
+    from drivers.errors import BusConfigError
+    from gateway.control import UnsafeGainError
+
     try:
         return run(args)
-    except (ConfigError, BusConfigError, UnsafeGainError, ValueError) as exc:
+    except (ConfigError, BusConfigError, UnsafeGainError, ValueError, OSError) as exc:
         print(f"elastic-hil gateway: error: {exc}", file=sys.stderr)
         return 2

@@ -34,15 +34,20 @@ STATS_WINDOW = 600_000
 MAX_PENDING_REQUESTS = 1000
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
+REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it
 MODES = ("arm", "disarm", "estop")  # requests without a payload (cmd/mode on Zenoh)
 PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON object
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
-    """What an MCAP records about the gateway that produced it (replay reads sample_timeout_s)."""
+    """What an MCAP records about the gateway that produced it: replay reads sample_timeout_s (the
+    live value, after any lock-step override) and resolved_config (the configuration, as JSON)."""
+    import json
+
     return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
-                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s)}}
+                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s),
+                        "resolved_config": json.dumps(cfg.resolved, sort_keys=True, default=str)}}
 
 
 class State(enum.Enum):
@@ -89,8 +94,17 @@ class Request:
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
-                 clock: Callable[[], float] = time.time, lockstep: bool = False) -> None:
+                 clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False,
+                 reopen_bus: Callable[[], can.BusABC] | None = None) -> None:
         self.cfg = config
+        # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
+        self.listen_only = listen_only
+        # a bus object that died (a USB adapter unplugged) is closed and opened anew by this, with backoff;
+        # without it the same object is retried (SocketCAN comes back by itself when its link does)
+        self._reopen_bus = reopen_bus
+        self._bus_closed = False
+        self._reopen_tries = 0
+        self._reopen_at_s = 0.0
         # a lock-step robot advances a cycle on its command: INACTIVE then answers every cycle with
         # zero torque and enable off, or the robot would wait out its timeout on each one
         self.lockstep = lockstep
@@ -125,8 +139,10 @@ class Gateway:
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
-        self._rearm_pending = config.safety.auto_arm
+        self._rearm_pending = config.safety.auto_arm and not listen_only
         self._estop = False
+        # event heartbeats (re-arm, E-stop) wait for a cycle the schedule has room in (Layout.event_slot)
+        self._heartbeat_rearm = self._heartbeat_estop = False
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
 
@@ -163,7 +179,10 @@ class Gateway:
                 msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
             except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
                 self._bus_error("receive", exc)
-                time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
+                if self._reopen_bus is not None:
+                    self._reopen()
+                else:
+                    time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
                 msg = None
             if msg is not None and msg.is_error_frame:  # the controller's report, not a frame of the contract
                 self._controller_report(msg)
@@ -243,8 +262,10 @@ class Gateway:
         robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
         self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
-        if k % 10 == HEARTBEAT_PHASE:
-            self._send_heartbeat(k)
+        events_due = self._heartbeat_rearm or self._heartbeat_estop
+        if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
+            self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
+            self._heartbeat_rearm = self._heartbeat_estop = False
         compute = (time.perf_counter() - t_start) * 1e6
         # from the SYNC's arrival to the command's hand-off. Only a cycle that sends a command has a
         # deadline: INACTIVE cycles show their processing time
@@ -292,7 +313,7 @@ class Gateway:
         self._fault_causes = []
         self._stale = 0
         self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
-        self._send_heartbeat(k, rearm=True)
+        self._heartbeat_rearm = True  # sent this cycle, or the next one with room on the bus
         self._event(k, "activated", {})
 
     def _fault(self, reason: str) -> bool:
@@ -337,10 +358,40 @@ class Gateway:
             print(f"gateway: {reason}; FAULT, retrying the bus (torque again only after a re-arm)",
                   file=sys.stderr, flush=True)
 
+    def _reopen(self) -> None:
+        """Close the dead bus object (once; its own errors ignored) and try to open a new one, waiting
+        REOPEN_BACKOFF_S between attempts. The FAULT stays: torque again only after a re-arm."""
+        from drivers.bus import close_bus
+
+        where = f"{self.cfg.bus.interface}:{self.cfg.bus.channel}"
+        if not self._bus_closed:
+            close_bus(self.bus)
+            self._bus_closed = True
+        wait = self._reopen_at_s - time.monotonic()
+        if wait > 0:
+            time.sleep(min(wait, BUS_RETRY_S))
+            return
+        try:
+            bus = self._reopen_bus()
+        except Exception as exc:  # not there yet (unplugged, driver gone): try again later
+            delay = REOPEN_BACKOFF_S[min(self._reopen_tries, len(REOPEN_BACKOFF_S) - 1)]
+            if self._reopen_tries == 0:
+                print(f"gateway: cannot reopen the bus on {where} yet ({exc}); retrying every "
+                      f"{REOPEN_BACKOFF_S[0]}..{REOPEN_BACKOFF_S[-1]} s", file=sys.stderr, flush=True)
+            self._reopen_tries += 1
+            self._reopen_at_s = time.monotonic() + delay
+            return
+        self.bus, self._bus_closed, self._reopen_tries = bus, False, 0
+        print(f"gateway: bus on {where} reopened; FAULT until re-armed", file=sys.stderr, flush=True)
+        self._event(self._open_cycle(), "bus_reopened", {"bus": where})
+
     def _apply_requests(self, k: int) -> None:
         before_first_cycle: list[Request] = []
         while self.requests:
             r = self.requests.popleft()
+            if self.listen_only and r.kind in ("arm", "torque"):
+                self._event(k, "request_refused", {"kind": r.kind, "reason": "listen-only: this gateway never transmits"})
+                continue
             if r.kind == "setpoint" and self.core.k0 is None:
                 # a move starts from the reference the first cycle sets up: one sent while the
                 # gateway waited for the robot is applied in the cycle after, not refused
@@ -356,7 +407,7 @@ class Gateway:
                 self._estop = True
                 self._rearm_pending = False
                 self._fault("E-stop requested")
-                self._send_heartbeat(k, estop=True)
+                self._heartbeat_estop = True  # this cycle's command already has enable off
             elif r.kind == "setpoint":
                 refusal = self._new_move(k, r.payload)
                 if refusal:
@@ -443,6 +494,8 @@ class Gateway:
     # ---- bus out -----------------------------------------------------------------------------
     def _send(self, frame) -> float:
         """Encode and send ``frame``; returns the clock when it was handed to the bus."""
+        if self.listen_only:
+            return self.clock()
         cid, data = self.db.encode(frame)
         codec = self.db.codecs_by_id[cid]
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
