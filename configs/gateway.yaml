@@ -38,6 +38,11 @@ zenoh:
   mode: peer
   listen: []
   connect: ["tcp/127.0.0.1:7447"]  # the robot's endpoint (a router in multi-machine set-ups)
+  # access_control, auth, tls: Zenoh's own sections (ACL, user/password, TLS/mTLS), passed to Zenoh;
+  # configs/zenoh-secure.yaml is a block where only named operators may put on .../gateway/cmd/**
+authority:                         # one controlling client at a time: cmd/mode {"mode": "arm", "client": "<id>"}
+  lease_s: 1.0                     # the holder loses control after this long without a request (cmd/heartbeat)
+  required: false                  # true: nobody commands without holding control (false: anonymous while none does)
 log:
   mcap: null                       # or a path; --log on the command line overrides (written by a separate process)
   flush_s: 0.5                     # chunks flushed this often; the file is finalized even after a hard kill

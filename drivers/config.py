@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -41,17 +42,31 @@ def check_keys(block: Mapping[str, Any], allowed: set[str] | frozenset[str], whe
         raise ConfigError(f"{where}: missing key(s) {missing}")
 
 
+def _finite(v: Any, name: str) -> float:
+    """A real, finite number (NaN and infinity compare false with every limit: they would disable it)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{name}: expected a number, got {v!r}")
+    try:
+        f = float(v)
+    except OverflowError:  # an int past float range
+        raise ConfigError(f"{name}: expected a finite number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ConfigError(f"{name}: expected a finite number, got {v!r}")
+    return f
+
+
 def get_number(block: Mapping[str, Any], key: str, where: str, default: float | None = None, *,
-               minimum: float | None = None, maximum: float | None = None, positive: bool = False) -> float:
-    """A real number from a block, range-checked, with the field named in any error."""
+               minimum: float | None = None, maximum: float | None = None, positive: bool = False,
+               integer: bool = False) -> float:
+    """A real, finite number from a block, range-checked (and whole, with ``integer``), with the field
+    named in any error."""
     if key not in block:
         if default is None:
             raise ConfigError(f"{where}.{key}: missing")
         return default
-    v = block[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
-    v = float(v)
+    v = _finite(block[key], f"{where}.{key}")
+    if integer and not v.is_integer():
+        raise ConfigError(f"{where}.{key}: expected a whole number, got {v:g}")
     if positive and not v > 0:
         raise ConfigError(f"{where}.{key}: must be > 0, got {v:g}")
     if minimum is not None and v < minimum:
@@ -73,11 +88,32 @@ def get_vector(block: Mapping[str, Any], key: str, where: str, length: int, defa
         raise ConfigError(f"{where}.{key}: expected a list of {length} numbers, got {v!r}")
     out = []
     for i, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise ConfigError(f"{where}.{key}[{i}]: expected a number, got {x!r}")
+        x = _finite(x, f"{where}.{key}[{i}]")
         if positive and not x > 0:
             raise ConfigError(f"{where}.{key}[{i}]: must be > 0, got {x}")
         if nonnegative and x < 0:
             raise ConfigError(f"{where}.{key}[{i}]: must be >= 0, got {x}")
         out.append(float(x))
     return out
+
+
+def get_int(block: Mapping[str, Any], key: str, where: str, default: int | None = None, *,
+            minimum: float | None = None, maximum: float | None = None) -> int:
+    """A whole number (1.5 cycles is a typo, not 1), range-checked, the field named in any error."""
+    return int(get_number(block, key, where, None if default is None else float(default), minimum=minimum,
+                          maximum=maximum, integer=True))
+
+
+def get_bool(block: Mapping[str, Any], key: str, where: str, default: bool) -> bool:
+    """A YAML boolean: ``"no"``, ``0`` or ``"false"`` are refused, not read as truthy or falsy."""
+    v = block.get(key, default)
+    if not isinstance(v, bool):
+        raise ConfigError(f"{where}.{key}: expected true or false, got {v!r}")
+    return v
+
+
+def get_str(block: Mapping[str, Any], key: str, where: str, default: str) -> str:
+    v = block.get(key, default)
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{where}.{key}: expected a non-empty string, got {v!r}")
+    return v

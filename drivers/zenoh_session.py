@@ -3,19 +3,29 @@
 Every session: peer mode, multicast scouting off, gossip off, explicit ``tcp/127.0.0.1:<port>``
 endpoints (or whatever the config names). A multi-machine set-up uses a router
 (``configs/zenoh-router.json5``) and ``connect`` endpoints pointing at it.
+
+Who may command is Zenoh's own business, configured in the same block and passed to Zenoh as they
+are (its schema, checked by Zenoh when the config is loaded): ``access_control`` (Zenoh's ACL:
+rules, subjects, policies), ``auth`` (``transport/auth``: ``usrpwd`` user/password, a
+``dictionary_file`` on the listening side) and ``tls`` (``transport/link/tls``: certificates, mTLS)
+for ``tls/`` endpoints. Nothing here is home-made crypto.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys
+from drivers.config import ConfigError, check_keys, get_bool, get_int, get_str
 from drivers.jsonenc import dumps
 from drivers.sink_worker import SinkWorker
 
-ZENOH_KEYS = frozenset({"enabled", "prefix", "mode", "listen", "connect", "queue_size"})
+ZENOH_KEYS = frozenset({"enabled", "prefix", "mode", "listen", "connect", "queue_size", "access_control", "auth",
+                        "tls"})
+# the project's key -> where Zenoh's own config has it (the value goes in unchanged)
+ZENOH_PASSTHROUGH = {"access_control": "access_control", "auth": "transport/auth", "tls": "transport/link/tls"}
 
 
 @dataclass(frozen=True)
@@ -26,6 +36,10 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     queue_size: int = 4096
+    # Zenoh's own config sections, as Zenoh documents them (None: Zenoh's default, i.e. off)
+    access_control: dict[str, Any] | None = field(default=None, compare=False)
+    auth: dict[str, Any] | None = field(default=None, compare=False, repr=False)  # holds a password
+    tls: dict[str, Any] | None = field(default=None, compare=False)
 
 
 def zenoh_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "zenoh") -> ZenohSettings:
@@ -41,11 +55,28 @@ def zenoh_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "z
         if not isinstance(v, list) or not all(isinstance(e, str) for e in v):
             raise ConfigError(f"{where}.{key}: expected a list of endpoints like 'tcp/127.0.0.1:7447'")
         eps[key] = tuple(v)
-    return ZenohSettings(bool(block.get("enabled", d.enabled)), str(block.get("prefix", d.prefix)), mode,
-                         eps["listen"], eps["connect"], int(block.get("queue_size", d.queue_size)))
+    sections = {}
+    for key in ZENOH_PASSTHROUGH:
+        v = block.get(key)
+        if v is not None and not isinstance(v, dict):
+            raise ConfigError(f"{where}.{key}: expected a mapping in Zenoh's own schema, got {v!r}")
+        sections[key] = v
+    settings = ZenohSettings(get_bool(block, "enabled", where, d.enabled), get_str(block, "prefix", where, d.prefix),
+                             mode, eps["listen"], eps["connect"],
+                             get_int(block, "queue_size", where, d.queue_size, minimum=1, maximum=1 << 24),
+                             **sections)
+    if settings.enabled and any(sections.values()):
+        zenoh_config(settings, where)  # Zenoh checks its sections now, not when the session opens
+    return settings
 
 
-def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
+def _zenoh_reason(exc: Exception) -> str:
+    """Zenoh's own message out of its error (``Json5Err(Message { msg: "...", ...})``), or the error."""
+    m = re.search(r'msg: "((?:[^"\\]|\\.)*)"', str(exc))
+    return m.group(1).replace('\\"', '"') if m else str(exc)
+
+
+def zenoh_config(settings: ZenohSettings, where: str = "zenoh"):  # -> zenoh.Config
     import zenoh
 
     c = zenoh.Config()
@@ -58,6 +89,14 @@ def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
         pass
     c.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    for key, path in ZENOH_PASSTHROUGH.items():
+        section = getattr(settings, key)
+        if section is None:
+            continue
+        try:
+            c.insert_json5(path, json.dumps(section))
+        except Exception as exc:  # zenoh.ZError: an unknown field or a wrong value in Zenoh's schema
+            raise ConfigError(f"{where}.{key}: {_zenoh_reason(exc)}") from None
     return c
 
 

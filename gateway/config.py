@@ -10,13 +10,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
+from drivers.config import ConfigError, check_keys, get_bool, get_int, get_number, get_vector, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
-                 "zenoh", "log"})
+                 "zenoh", "log", "authority"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction"})
 OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
@@ -25,6 +25,7 @@ MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
 SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_cycles", "auto_arm",
                     "external_timeout_cycles", "sample_timeout_s"})
 LOG = frozenset({"mcap", "flush_s"})
+AUTHORITY = frozenset({"lease_s", "required"})
 KINDS = CONTROLLERS + ("external",)
 
 
@@ -36,6 +37,15 @@ class SafetySettings:
     auto_arm: bool = True
     external_timeout_cycles: int = 20
     sample_timeout_s: float = 0.0005
+
+
+@dataclass(frozen=True)
+class AuthoritySettings:
+    """One controlling client at a time (gateway.authority): its lease, and whether a client must hold
+    control to command at all."""
+
+    lease_s: float = 1.0
+    required: bool = False
 
 
 @dataclass(frozen=True)
@@ -57,13 +67,14 @@ class GatewayConfig:
     mcap_path: Path | None = None
     flush_s: float = 0.5
     gain_scheduling: bool = False
+    authority: AuthoritySettings = AuthoritySettings()
     extra: dict[str, Any] = field(default_factory=dict)
 
 
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     check_keys(data, TOP, where, required={"robot"})
-    n = data.get("joints_observed")
-    desc = load_robot_description((base / str(data["robot"])).resolve(), None if n is None else int(n))
+    n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
+    desc = load_robot_description((base / str(data["robot"])).resolve(), n)
     sc = dict(data.get("nominal_scale") or {})
     check_keys(sc, SCALE, f"{where}: nominal_scale")
     desc = scaled_description(desc, **{k: get_number(sc, k, f"{where}: nominal_scale", positive=True) for k in sc})
@@ -91,7 +102,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     mb = dict(data.get("move") or {})
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
-    joint = int(get_number(mb, "joint", mw, 1, minimum=1, maximum=desc.n))
+    joint = get_int(mb, "joint", mw, 1, minimum=1, maximum=desc.n)
     move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
                     get_number(mb, "duration_s", mw, 1.0, positive=True), get_number(mb, "start_s", mw, 0.2, minimum=0),
                     total_s=get_number(mb, "start_s", mw, 0.2, minimum=0) + get_number(mb, "duration_s", mw, 1.0, positive=True) + 0.05)
@@ -100,22 +111,27 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     check_keys(sb, SAFETY, sw)
     limit = np.asarray(get_vector(sb, "torque_limit_nm", sw, desc.n, positive=True)) if "torque_limit_nm" in sb \
         else desc.torque_limit_nm.copy()
-    if "auto_arm" in sb and not isinstance(sb["auto_arm"], bool):
-        raise ConfigError(f"{sw}.auto_arm: expected true or false")
     safety = SafetySettings(
         limit, get_number(sb, "torque_rate_limit_nm_per_cycle", sw, 200.0, positive=True),
-        int(get_number(sb, "stale_cycles", sw, 5, minimum=1)), sb.get("auto_arm", True),
-        int(get_number(sb, "external_timeout_cycles", sw, 20, minimum=1)),
+        get_int(sb, "stale_cycles", sw, 5, minimum=1), get_bool(sb, "auto_arm", sw, True),
+        get_int(sb, "external_timeout_cycles", sw, 20, minimum=1),
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
+    ab = dict(data.get("authority") or {})
+    aw = f"{where}: authority"
+    check_keys(ab, AUTHORITY, aw)
+    authority = AuthoritySettings(get_number(ab, "lease_s", aw, 1.0, positive=True, maximum=3600),
+                                  get_bool(ab, "required", aw, False))
     lb = dict(data.get("log") or {})
     check_keys(lb, LOG, f"{where}: log")
+    if lb.get("mcap") is not None and not isinstance(lb["mcap"], str):
+        raise ConfigError(f"{where}: log.mcap: expected a file path or null, got {lb['mcap']!r}")
     return GatewayConfig(
         Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
-        get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
+        get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, get_bool(cb, "friction_compensation", cw, True),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        bool(cb.get("gain_scheduling", False)))
+        get_bool(cb, "gain_scheduling", cw, False), authority)
 
 
 def load_gateway_config(path: str | Path) -> GatewayConfig:

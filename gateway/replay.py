@@ -100,6 +100,7 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
 
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), None, publish, clock=lambda: clock["t"])
+    gw.authority = None  # the recorded requests are the ones the live run's authority let through
     original = gw.process
 
     def process_with_requests(sample) -> None:

@@ -24,6 +24,7 @@ from drivers.frames import (
     ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode, TorqueCommand,
 )
 from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
+from gateway.authority import ControlAuthority
 from gateway.config import GatewayConfig
 from gateway.control import UnsafeGainError
 from gateway.estimation import EstimationControl
@@ -34,8 +35,8 @@ STATS_WINDOW = 600_000
 MAX_PENDING_REQUESTS = 1000
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
-MODES = ("arm", "disarm", "estop")  # requests without a payload (cmd/mode on Zenoh)
-PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON object
+MODES = ("arm", "disarm", "estop", "release")  # requests without a payload (cmd/mode on Zenoh)
+PAYLOAD_REQUESTS = ("setpoint", "gains", "torque", "heartbeat")  # requests that carry a JSON object
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -129,6 +130,9 @@ class Gateway:
         self._estop = False
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
+        # one controlling client at a time (None: a replay, whose requests were decided live)
+        self.authority: ControlAuthority | None = ControlAuthority(
+            max(1, round(config.authority.lease_s * config.bus.cycle_hz)), config.authority.required)
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
@@ -141,7 +145,8 @@ class Gateway:
         return {"state": self.state.value, "fault_reason": self.fault_reason, "fault_causes": list(self._fault_causes),
                 "controller": self.cfg.controller, "can_controller": self.can_controller.value,
                 "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
-                "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(), **self.stats.summary()}
+                "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(),
+                "control": self.authority.status(self._open_cycle()) if self.authority else None, **self.stats.summary()}
 
     def _gains(self) -> dict[str, Any]:
         ctrl = self.core.controller
@@ -338,6 +343,8 @@ class Gateway:
 
     def _apply_requests(self, k: int) -> None:
         before_first_cycle: list[Request] = []
+        for kind, payload in self.authority.expire(k) if self.authority else ():
+            self._event(k, kind, payload)
         while self.requests:
             r = self.requests.popleft()
             if r.kind == "setpoint" and self.core.k0 is None:
@@ -345,6 +352,13 @@ class Gateway:
                 # gateway waited for the robot is applied in the cycle after, not refused
                 before_first_cycle.append(r)
                 continue
+            if self.authority is not None:  # who holds control decides; the payload goes on without its id
+                verdict = self.authority.decide(r.kind, r.payload, k)
+                for kind, payload in verdict.events:
+                    self._event(k, kind, payload)
+                if verdict.payload is None:
+                    continue
+                r = Request(r.kind, verdict.payload)
             if r.kind == "arm":
                 self._rearm_pending = True
                 self._estop = False

@@ -7,7 +7,9 @@ published every cycle (JSON, SI units, arrays over the observed joints):
   .../diagnostics   {cycle, latency_us, compute_us, overruns, frame_errors, state}
   .../events        {cycle, kind, payload}
 subscribed (requests; applied between cycles, never inside one):
-  .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
+  .../cmd/mode      {"mode": "arm" | "disarm" | "estop" | "release", "client": "<id>"}   (arm with a
+                    client id takes control: one controlling client at a time, see gateway.authority)
+  .../cmd/heartbeat {"client": "<id>"}   (renews the holder's lease; any of its requests does too)
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move,
                     planned off the cycle; it starts 0.1 s after the request (one sent before the
                     first cycle: in cycle 1); a bad one is refused with a `setpoint_refused` event)
@@ -75,7 +77,7 @@ class GatewayZenoh:
                 modes = " | ".join(f'"{m}"' for m in MODES)
                 self.gateway.request("refused", {"key": key, "reason": f'expected {{"mode": {modes}}}, got {payload!r}'})
                 return
-            kind, payload = mode, {}
+            kind, payload = mode, ({"client": payload["client"]} if "client" in payload else {})
         elif kind not in PAYLOAD_REQUESTS:
             keys = ", ".join(f"cmd/{k}" for k in ("mode",) + PAYLOAD_REQUESTS)
             self.gateway.request("refused", {"key": key, "reason": f"no such request; the keys are {keys}"})

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from drivers.config import ConfigError, check_keys, get_int, get_number, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from virtual_robot.faults import Fault, fault_from_mapping
@@ -36,11 +36,11 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
             raise ConfigError(f"{where}.{key}: expected true or false, got {block[key]!r}")
     return NodeConfig(
         cycle_hz=cycle_hz,
-        watchdog_cycles=int(get_number(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1)),
+        watchdog_cycles=get_int(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1),
         lockstep=block.get("lockstep", d.lockstep),
         lockstep_timeout_s=get_number(block, "lockstep_timeout_s", where, d.lockstep_timeout_s, positive=True),
-        substeps=int(get_number(block, "substeps", where, d.substeps, minimum=1, maximum=64)),
-        seed=int(get_number(block, "seed", where, d.seed, minimum=0)),
+        substeps=get_int(block, "substeps", where, d.substeps, minimum=1, maximum=64),
+        seed=get_int(block, "seed", where, d.seed, minimum=0),
         noise=block.get("noise", d.noise), friction=block.get("friction", d.friction),
     )
 
@@ -48,8 +48,8 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
 def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> RobotConfig:
     check_keys(data, TOP_KEYS, where, required={"robot"})
     robot_path = (base / str(data["robot"])).resolve()
-    n = data.get("joints_simulated")
-    desc = load_robot_description(robot_path, None if n is None else int(n))
+    n = None if data.get("joints_simulated") is None else get_int(data, "joints_simulated", where, minimum=1)
+    desc = load_robot_description(robot_path, n)
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: robot simulates {desc.n} joints but bus layout {bus.layout!r} carries "
