@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
+from drivers.config import ConfigError, check_keys, get_int, get_number, get_vector, load_yaml
 
 TOP_KEYS = frozenset({"name", "urdf", "gravity_mps2", "joints_simulated", "initial_q_rad",
                       "joints", "friction", "coupling", "accelerometer", "torque_sensor"})
@@ -114,7 +114,7 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError on a bad URDF
         raise ConfigError(f"{w}: urdf {urdf.name}: Pinocchio cannot load it: {exc}") from None
     nfull = full.nq
-    n = int(joints_simulated if joints_simulated is not None else data.get("joints_simulated", nfull))
+    n = int(joints_simulated) if joints_simulated is not None else get_int(data, "joints_simulated", w, nfull)
     if not 1 <= n <= nfull:
         raise ConfigError(f"{w}: joints_simulated must be 1..{nfull}, got {n}")
     # joints beyond the simulated ones are locked at their initial positions
@@ -146,7 +146,7 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     for i, entry in enumerate(data.get("coupling", []) or []):
         cw = f"{w}: coupling[{i}]"
         check_keys(entry, {"row", "col", "value_kgm2"}, cw, required={"row", "col", "value_kgm2"})
-        r, c = int(entry["row"]), int(entry["col"])
+        r, c = get_int(entry, "row", cw), get_int(entry, "col", cw)
         if not 1 <= r < c <= nfull:
             raise ConfigError(f"{cw}: S is strictly upper triangular (De Luca (2)): need 1 <= row < col <= {nfull}")
         if c <= n:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from drivers.config import ConfigError, check_keys, get_int, get_number, load_yaml
 from gateway.config import GatewayConfig, gateway_config_from_mapping
 from virtual_robot.config import RobotConfig, robot_config_from_mapping
 
@@ -107,7 +107,7 @@ def load_scenario(path: str | Path) -> Scenario:
             raise ConfigError(f"{w}.noise: expected true or false")
         node["noise"] = data["noise"]
     if "seed" in data:
-        node["seed"] = int(data["seed"])
+        node["seed"] = get_int(data, "seed", w, minimum=0)
     if "faults" in data:
         robot["faults"] = list(data["faults"] or [])
     for block in (robot, gateway):

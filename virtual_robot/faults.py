@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_number
+from drivers.config import ConfigError, check_keys, get_int, get_number, get_vector
 from drivers.frames import ALIVE_MODULO, FrameDatabase
 
 FAULT_KINDS = {
@@ -69,8 +69,20 @@ def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
             raise ConfigError(f"{where}.offset: expected a whole number of cycles that is not a multiple of "
                               f"{ALIVE_MODULO} (that would leave the alive counter unchanged), got {offset:g}")
         params["offset"] = int(offset)
-    start, end = int(m.get("start", 0)), m.get("end")
-    return Fault(kind, start, None if end is None else int(end), params)
+    for key in ("every", "cycles", "joint"):  # whole counts (NaN would disable the fault's arithmetic)
+        if key in params:
+            params[key] = get_int(params, key, where, minimum=1)
+    if "counts" in params:
+        params["counts"] = get_int(params, "counts", where)
+    if "range_mps2" in params:
+        params["range_mps2"] = get_number(params, "range_mps2", where, positive=True)
+    if isinstance(params.get("value"), list):
+        params["value"] = get_vector(params, "value", where, len(params["value"]))
+    elif "value" in params:
+        params["value"] = get_number(params, "value", where)
+    start = get_int(m, "start", where, 0, minimum=0)
+    end = None if m.get("end") is None else get_int(m, "end", where, minimum=0)
+    return Fault(kind, start, end, params)
 
 
 class FaultInjector:
