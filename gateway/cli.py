@@ -15,7 +15,7 @@ from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase
 from gateway.config import load_gateway_config
 from gateway.control import UnsafeGainError
-from gateway.mcap_log import McapLog
+from gateway.mcap_log import McapLog, check_log_path
 from gateway.runtime import Gateway, gateway_metadata
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml"
@@ -40,10 +40,12 @@ def run(args: argparse.Namespace) -> int:
     if args.lockstep:
         # wait for a cycle's frames like a lock-step robot waits for its command (its lockstep_timeout_s / 2)
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
+    log_path = args.log or cfg.mcap_path
+    if log_path:  # a log that cannot be written is refused now, before the bus is opened
+        check_log_path(log_path, "--log" if args.log else f"{args.config}: log.mcap")
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
-    log_path = args.log or cfg.mcap_path
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg)) if log_path else None
     zen = None
     stop = {"flag": False}

@@ -13,12 +13,21 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
 Written by a separate process (``McapLog``): chunks flushed every ``flush_s`` (default 0.5 s);
 SIGINT/SIGTERM of the gateway finalize the file, and so does a hard kill of the gateway (the writer
 sees its pipe close), which loses only the records not yet handed over (about 2 ms).
+
+A disk that fails (full, a file-size limit, an I/O error): the writer cuts the file back to the end
+of its last complete chunk, says so in one stderr line and exits; the gateway keeps running (its
+``McapLog.failure`` says why, and the cycle logs one ``log_failed`` event on Zenoh). The file is a
+readable MCAP up to that chunk, without a summary (``read_mcap`` reads it and says it ends early).
+A record that cannot be serialized is dropped alone (counted), never with the records beside it.
+Chunk, data-section and summary CRCs are written; ``read_mcap`` checks them and names a bad chunk.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zlib
+from dataclasses import dataclass, field
 import select
 import signal
 import struct
@@ -69,6 +78,33 @@ def _schema(topic: str) -> bytes:
 
 WRITER_NICENESS = 10
 _FRAME = struct.Struct("<I")  # on the pipe: batch length, then the batch; length 0 ends the file
+WRITER_DISK_FAILED = 3  # the writer's exit status when the file could not be written
+
+
+def check_log_path(path: str | Path, where: str = "--log") -> Path:
+    """A path an MCAP can be written to, checked before anything is opened: an existing folder, not a
+    directory itself, writable (a file that does not exist yet is not left behind)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{where} {p}: is a directory; give a file name, e.g. {p / 'run.mcap'}")
+    if not p.parent.is_dir():
+        raise ValueError(f"{where} {p}: the folder {p.parent} does not exist")
+    if p.exists() and not p.is_file():
+        raise ValueError(f"{where} {p}: not a regular file")
+    try:
+        if os.statvfs(p.parent).f_blocks == 0:  # /proc, /sys: files there are the kernel's, not storage
+            raise ValueError(f"{where} {p}: {p.parent} is on a file system that stores no files (like /proc)")
+    except OSError:
+        pass
+    existed = p.exists()
+    try:
+        fd = os.open(p, os.O_WRONLY | os.O_CREAT, 0o644)  # no O_TRUNC: a check destroys nothing
+        os.close(fd)
+    except OSError as exc:
+        raise ValueError(f"{where} {p}: cannot be written: {exc.strerror or exc}") from None
+    if not existed:
+        p.unlink(missing_ok=True)
+    return p
 
 
 class McapLog:
@@ -95,7 +131,10 @@ class McapLog:
         root = str(Path(__file__).resolve().parents[1])  # the writer imports this package, installed or not
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._proc = subprocess.Popen([sys.executable, "-m", "gateway.mcap_log", str(self.path), repr(flush_s)],
-                                      stdin=subprocess.PIPE, env=env, start_new_session=True)
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, start_new_session=True)
+        self.failure: str | None = None  # why the file stopped being written (the writer's own words)
+        self.serialize_errors = 0  # records dropped alone because they could not be serialized
+        self._failure_taken = False
         meta = {name: {k: str(v) for k, v in values.items()} for name, values in (metadata or {}).items()}
         self._batch: list[tuple[str, int, Any]] = []
         self._closed = False
@@ -114,26 +153,56 @@ class McapLog:
         self._worker.put((topic, t_ns, obj))
 
     def _pack(self, item: tuple[str, int, Any]) -> None:
+        """One record serialized on its own: one that cannot be loses itself, not its batch."""
+        if self.failure is not None:
+            return  # the file is closed for good (see failure)
         topic, t_ns, obj = item
         if not isinstance(obj, dict):
             obj = frame_record(obj)  # a raw CAN frame: formatted here, off the cycle thread
-        self._batch.append((topic, t_ns, obj))
+        try:
+            blob = dumps([topic, t_ns, obj])
+        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
+            self.serialize_errors += 1
+            raise ValueError(f"{topic} record at {t_ns} not serializable, dropped: {exc}") from None
+        self._batch.append(blob)
         self.count[topic] = self.count.get(topic, 0) + 1
 
     def _send_batch(self) -> None:
-        """All records drained since the last batch as one JSON array: one serializer call here
-        (the writer process splits it into messages)."""
-        if self._batch:
+        """All records drained since the last batch as one JSON array (the writer process splits it
+        into messages)."""
+        if self._batch and self.failure is None:
             batch, self._batch = self._batch, []
-            self._write_pipe(dumps(batch))
+            self._write_pipe(b"[" + b",".join(batch) + b"]")
+        elif self.failure is not None:
+            self._batch.clear()  # the file is closed for good: nothing to hand over
+        self._check_writer()
+
+    def take_failure(self) -> str | None:
+        """The disk failure, the first time it is asked for after it happened (the cycle logs it once)."""
+        if self.failure is None or self._failure_taken:
+            return None
+        self._failure_taken = True
+        return self.failure
+
+    def _check_writer(self) -> None:
+        """A writer that exited before the end: the disk failed (its reason on its stdout)."""
+        if self.failure is None and self._proc.poll() is not None and not self._closed:
+            reason = (self._proc.stdout.read() or b"").decode(errors="replace").strip()
+            self.failure = reason or f"the MCAP writer exited with {self._proc.returncode}"
 
     def _write_pipe(self, blob: bytes | bytearray) -> None:
         """One framed batch to the writer (from the serializer thread: a slow disk never reaches the cycle)."""
         if self._proc.poll() is not None:
+            self._check_writer()
             raise OSError(f"the MCAP writer exited with {self._proc.returncode}; records are lost")
-        self._proc.stdin.write(_FRAME.pack(len(blob)))
-        self._proc.stdin.write(blob)
-        self._proc.stdin.flush()
+        try:
+            self._proc.stdin.write(_FRAME.pack(len(blob)))
+            self._proc.stdin.write(blob)
+            self._proc.stdin.flush()
+        except BrokenPipeError:  # it exited between the check and the write
+            self._proc.wait()
+            self._check_writer()
+            raise
 
     def close(self, timeout_s: float = 60.0) -> None:
         """Hand over what is pending; the writer finalizes the file (idempotent)."""
@@ -152,12 +221,14 @@ class McapLog:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
-        if self._proc.returncode != 0:
+        if self._proc.returncode != 0 and self.failure is None:
             self._worker.errors += 1
             self._worker.last_error = f"MCAP writer exited with {self._proc.returncode}"
+        if self.failure is not None:
+            return  # the writer said why, once, when it happened
         if self.errors or self.dropped:  # one clear line: the log is not complete
-            print(f"mcap: {self.path}: {self.dropped} records dropped (hand-off full), {self.errors} batches "
-                  f"not written (last error: {self._worker.last_error or 'none'})", file=sys.stderr, flush=True)
+            print(f"mcap: {self.path}: {self.dropped} records dropped (hand-off full), {self.errors} records or "
+                  f"batches not written (last error: {self._worker.last_error or 'none'})", file=sys.stderr, flush=True)
 
 
 def write_mcap_from_stdin(path: str, flush_s: float) -> None:
@@ -165,6 +236,7 @@ def write_mcap_from_stdin(path: str, flush_s: float) -> None:
     chunks flushed every ``flush_s``; then the summary and index."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past a file-size limit: an EFBIG error, handled, not a kill
     try:
         os.nice(WRITER_NICENESS)  # where CPUs are few, the control cycle goes first; the log catches up
     except OSError:
@@ -194,41 +266,222 @@ def write_mcap_from_stdin(path: str, flush_s: float) -> None:
     while open_ and not frames:
         open_ = read_more(1.0)
     metadata = json.loads(frames.pop(0)) if frames else {}
-    with open(path, "wb") as f:
-        w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
+    f = open(path, "wb")
+    good_end = 0  # where the last record known to be on disk ends: the file is cut back to it on failure
+    lost = {"records": 0, "last": ""}
+    try:
+        w = Writer(f, chunk_size=512 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         w.start(profile="", library="elastic-hil")
         for name, values in metadata.items():
             w.add_metadata(name, values)
+        f.flush()
+        good_end = f.tell()
         channels: dict[str, int] = {}
         last_flush = time.monotonic()
-        try:
-            while True:
-                while frames:
-                    blob = frames.pop(0)
-                    if not blob:
-                        open_ = False
-                        break
-                    try:
-                        _write_batch(w, channels, blob)
-                    except Exception as exc:  # one bad batch must not cost the rest of the file
-                        print(f"mcap writer: a batch was lost: {exc!r}", file=sys.stderr, flush=True)
-                if not open_:
+        while True:
+            while frames:
+                blob = frames.pop(0)
+                if not blob:
+                    open_ = False
                     break
-                open_ = read_more(flush_s)
-                if time.monotonic() - last_flush >= flush_s:
-                    w.flush()
-                    last_flush = time.monotonic()
-        finally:
-            w.finish()
+                _write_batch(w, channels, blob, lost)
+                if f.tell() != good_end:  # a chunk went out with this batch: on disk now, or the error shows
+                    f.flush()
+                    good_end = f.tell()
+            if not open_:
+                break
+            open_ = read_more(flush_s)
+            if time.monotonic() - last_flush >= flush_s:
+                w.flush()
+                f.flush()  # to the OS now: a full disk shows within flush_s, not at the end
+                good_end = f.tell()
+                last_flush = time.monotonic()
+        w.finish()
+        f.close()
+    except OSError as exc:  # ENOSPC, EFBIG (a file-size limit), EIO: keep what is complete, say so once
+        _disk_failed(path, f, good_end, exc)
+    if lost["records"]:
+        print(f"mcap writer: {path}: {lost['records']} records could not be written and were dropped alone "
+              f"(last: {lost['last']})", file=sys.stderr, flush=True)
 
 
-def _write_batch(w: Writer, channels: dict[str, int], blob: bytes) -> None:
-    for topic, t_ns, obj in orjson.loads(blob):
-        cid = channels.get(topic)
-        if cid is None:
-            sid = w.register_schema(name=_schema_name(topic), encoding="jsonschema", data=_schema(topic))
-            cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
+def _disk_failed(path: str, f, good_end: int, exc: OSError) -> None:
+    """Cut the file back to its last complete record (truncating needs no space), tell the user on
+    stderr and the gateway on stdout, and exit: the gateway runs on without its log."""
+    try:
+        os.ftruncate(f.fileno(), good_end)
+        cut = f"cut back to {good_end} bytes, readable up to there"
+    except OSError as exc2:
+        cut = f"could not be cut back to {good_end} bytes ({exc2.strerror})"
+    reason = f"writing {path} failed: {exc.strerror or exc} (errno {exc.errno}); recording stopped, the file {cut}"
+    print(f"mcap writer: {reason}; the gateway runs on without its log", file=sys.stderr, flush=True)
+    sys.stdout.write(reason)
+    sys.stdout.flush()
+    os._exit(WRITER_DISK_FAILED)  # not sys.exit: closing the file would try to flush what did not fit
+
+
+def _write_batch(w: Writer, channels: dict[str, int], blob: bytes, lost: dict[str, Any]) -> None:
+    """One batch, message by message: a record that cannot be written costs only itself (an I/O
+    error is the disk's, not the record's: it goes up)."""
+    try:
+        records = orjson.loads(blob)
+    except orjson.JSONDecodeError as exc:
+        lost["records"] += 1
+        lost["last"] = f"a batch that is not JSON: {exc}"
+        return
+    for rec in records:
+        try:
+            topic, t_ns, obj = rec
+            cid = channels.get(topic)
+            if cid is None:
+                sid = w.register_schema(name=_schema_name(topic), encoding="jsonschema", data=_schema(topic))
+                cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
+        except OSError:
+            raise
+        except Exception as exc:
+            lost["records"] += 1
+            lost["last"] = repr(exc)
+
+
+class McapFileError(ValueError):
+    """An MCAP that cannot be read in full: the message says where and why (one line)."""
+
+
+@dataclass
+class McapContents:
+    """What ``read_mcap`` found: messages in file order, the metadata records, and whether the file
+    was finalized (a file cut short by a full disk or a kill has no summary)."""
+
+    messages: list[tuple[str, int, bytes]] = field(default_factory=list)  # (topic, log_time ns, data)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    chunks: int = 0
+    finalized: bool = False
+
+
+def read_mcap(path: str | Path, topics: set[str] | None = None, allow_truncated: bool = False) -> McapContents:
+    """Read an MCAP from start to end, checking every CRC it carries: each chunk's (naming the bad
+    chunk), the data section's and the summary's, and each chunk's message index against the chunk.
+    A file that ends early raises (naming the byte and what was read) unless ``allow_truncated``."""
+    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+    from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Metadata
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    path = Path(path)
+    out = McapContents()
+    channels: dict[int, str] = {}
+    chunk_at = 0  # file offset where the current chunk ends
+    record_end = 0  # where the last complete record ends
+    expected_index: dict[int, list[tuple[int, int]]] = {}  # the last chunk's messages, per channel
+    got_index: dict[int, list[tuple[int, int]]] = {}
+
+    def where() -> str:
+        return f"chunk {out.chunks} (ending at byte {chunk_at})" if out.chunks else "the file's start"
+
+    def check_index() -> None:
+        if expected_index and {c: sorted(v) for c, v in got_index.items()} != \
+                {c: sorted(v) for c, v in expected_index.items()}:
+            raise McapFileError(f"{path}: {where()}: its message index does not match the chunk's messages")
+        expected_index.clear()
+        got_index.clear()
+
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            reader = StreamReader(f, validate_crcs=True, emit_chunks=True, record_size_limit=1 << 30)
+            for record in reader.records:
+                record_end = reader._stream.count
+                if not isinstance(record, MessageIndex):
+                    check_index()
+                if isinstance(record, Chunk):
+                    out.chunks += 1
+                    chunk_at = reader._stream.count
+                    try:
+                        inner = _chunk_records(record)
+                    except CRCValidationError as exc:
+                        raise McapFileError(f"{path}: chunk {out.chunks} (ending at byte {chunk_at}, log times "
+                                            f"{record.message_start_time}..{record.message_end_time} ns) is "
+                                            f"corrupt: {exc}") from None
+                    except Exception as exc:  # a corrupt length or compressed stream
+                        raise McapFileError(f"{path}: chunk {out.chunks} (ending at byte {chunk_at}) is corrupt: "
+                                            f"{type(exc).__name__}: {exc}") from None
+                    for offset, r in inner:
+                        if isinstance(r, Channel):
+                            channels[r.id] = r.topic
+                        elif isinstance(r, Message):
+                            expected_index.setdefault(r.channel_id, []).append((r.log_time, offset))
+                            if r.channel_id not in channels:
+                                raise McapFileError(f"{path}: chunk {out.chunks}: a message on unknown channel "
+                                                    f"{r.channel_id}")
+                            if topics is None or channels[r.channel_id] in topics:
+                                out.messages.append((channels[r.channel_id], r.log_time, r.data))
+                elif isinstance(record, MessageIndex):
+                    got_index[record.channel_id] = list(record.records)
+                elif isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Metadata):
+                    out.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, DataEnd):
+                    check_index()
+                elif isinstance(record, Footer):
+                    _check_summary_crc(path, record, size)
+                    out.finalized = True
+    except McapFileError:
+        raise
+    except EndOfFile:
+        if allow_truncated:
+            return out
+        how = "after" if record_end == size else f"inside a record at byte {record_end} of {size}, after"
+        raise McapFileError(f"{path}: ends {how} {where()} without its summary: not finalized (a full disk or a "
+                            f"killed writer); {len(out.messages)} messages before it") from None
+    except CRCValidationError as exc:
+        raise McapFileError(f"{path}: the data section's CRC does not match (a corrupt byte outside the chunks' "
+                            f"own CRCs, after {where()}): {exc}") from None
+    except InvalidMagic:
+        raise McapFileError(f"{path}: not an MCAP file (bad magic bytes)") from None
+    except (McapError, ValueError, UnicodeDecodeError, struct.error, OverflowError, MemoryError) as exc:
+        raise McapFileError(f"{path}: corrupt record after {where()}: {type(exc).__name__}: {exc}") from None
+    except OSError as exc:
+        raise McapFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return out
+
+
+def _chunk_records(chunk) -> list[tuple[int, Any]]:
+    """The records of a chunk with their offsets in its uncompressed data (what a message index
+    lists); the chunk's CRC checked first."""
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import get_chunk_data_stream
+
+    stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+    out: list[tuple[int, Any]] = []
+    while stream.count < length:
+        at = stream.count
+        opcode = stream.read1()
+        n = stream.read8()
+        if opcode == Opcode.CHANNEL:
+            out.append((at, Channel.read(stream)))
+        elif opcode == Opcode.MESSAGE:
+            out.append((at, Message.read(stream, n)))
+        elif opcode == Opcode.SCHEMA:
+            out.append((at, Schema.read(stream)))
+        else:
+            stream.read(n)
+    return out
+
+
+def _check_summary_crc(path: Path, footer, size: int) -> None:
+    """The footer's CRC over the summary section (chunk indexes, statistics): a flip there would
+    mislead a seeking reader (Foxglove) though a streaming one never looks at it."""
+    if footer.summary_crc == 0 or footer.summary_start == 0:
+        return
+    end = size - 8 - 4  # the bytes before the footer's own CRC field and the closing magic
+    with open(path, "rb") as f:
+        f.seek(footer.summary_start)
+        data = f.read(end - footer.summary_start)
+    if zlib.crc32(data) != footer.summary_crc:
+        raise McapFileError(f"{path}: the summary section's CRC does not match (bytes {footer.summary_start}.."
+                            f"{end}: chunk index or statistics corrupt)")
 
 
 def frame_record(msg) -> dict[str, Any]:

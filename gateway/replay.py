@@ -3,6 +3,8 @@
 Sources: an MCAP written by the gateway (its /can/rx frames and /events), or a candump / ASC / BLF
 log read through python-can's ``LogReader``. The gateway sees the recorded receive times as its
 clock, so a replay of an MCAP under the same config reproduces the recorded /estimate bit for bit.
+An MCAP is read with every CRC checked (``gateway.mcap_log.read_mcap``): a corrupt chunk or a file
+cut short is one ``McapFileError`` naming where, before anything is replayed.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import can
 from drivers.frames import FrameDatabase
 from drivers.jsonenc import dumps
 from gateway.config import GatewayConfig
+from gateway.mcap_log import McapFileError, read_mcap
 from gateway.runtime import Gateway
 
 
@@ -45,44 +48,44 @@ class ReplayResult:
 
 
 def mcap_metadata(path: Path, name: str) -> dict[str, str]:
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        for m in make_reader(f).iter_metadata():
-            if m.name == name:
-                return dict(m.metadata)
-    return {}
+    return read_mcap(path, topics=set()).metadata.get(name, {})
 
 
-def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict]]:
-    from mcap.reader import make_reader
-
+def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict], dict]:
+    """Frames, events, estimates and metadata of a gateway MCAP, every CRC checked first: a corrupt
+    or truncated file is one ``McapFileError`` naming the chunk or byte, never a replay of bad data."""
+    contents = read_mcap(path, topics={"/can/rx", "/events", "/estimate"})
     frames, events, estimates = [], [], []
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=["/can/rx", "/events", "/estimate"]):
-            obj = json.loads(message.data)
-            if channel.topic == "/can/rx":
-                data = bytes.fromhex(obj["data"])
-                frames.append((message.log_time / 1e9, can.Message(arbitration_id=obj["id"], data=data,
-                                                                   is_extended_id=obj["extended"], is_fd=obj["fd"])))
-            elif channel.topic == "/events":
+    for topic, log_time, data in contents.messages:
+        try:
+            obj = json.loads(data)
+            if topic == "/can/rx":
+                frames.append((log_time / 1e9, can.Message(arbitration_id=obj["id"], data=bytes.fromhex(obj["data"]),
+                                                           is_extended_id=obj["extended"], is_fd=obj["fd"])))
+            elif topic == "/events":
                 events.append(obj)
             else:
                 estimates.append(obj)
-    return frames, events, estimates
+        except (ValueError, KeyError, TypeError) as exc:  # CRCs match but the content is not the gateway's
+            raise McapFileError(f"{path}: a {topic} message at {log_time} ns is not what the gateway writes: "
+                                f"{type(exc).__name__}: {exc}") from None
+    return frames, events, estimates, contents.metadata
 
 
 def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
-    for msg in can.LogReader(str(path)):
-        yield msg.timestamp, msg
+    try:
+        for msg in can.LogReader(str(path)):
+            yield msg.timestamp, msg
+    except (ValueError, OSError, EOFError, KeyError, IndexError) as exc:  # python-can's readers raise these
+        raise McapFileError(f"{path}: cannot read as a CAN log: {type(exc).__name__}: {exc}") from None
 
 
 def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
     path = Path(path)
     result = ReplayResult()
     if path.suffix == ".mcap":
-        frames, events, result.recorded = _mcap_frames(path)
-        meta = mcap_metadata(path, "gateway")
+        frames, events, result.recorded, metadata = _mcap_frames(path)
+        meta = metadata.get("gateway", {})
         if "sample_timeout_s" in meta:  # the live run's timeout closes the same cycles the same way
             config = replace(config, safety=replace(config.safety, sample_timeout_s=float(meta["sample_timeout_s"])))
     else:

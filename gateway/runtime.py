@@ -217,6 +217,8 @@ class Gateway:
         k = s.cycle
         t_start = time.perf_counter()
         self._apply_requests(k)
+        if self.mcap is not None and (why := self.mcap.take_failure()):  # the disk failed: said once, run on
+            self._event(k, "log_failed", {"path": str(self.mcap.path), "reason": why})
         theta, tau_j, acc = self._with_hold(s)
         if s.flags & MISSING:
             self.stats.incomplete_samples += 1
