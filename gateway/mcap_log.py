@@ -135,6 +135,7 @@ class McapLog:
         self.failure: str | None = None  # why the file stopped being written (the writer's own words)
         self.serialize_errors = 0  # records dropped alone because they could not be serialized
         self._failure_taken = False
+        self.lost_records = 0  # handed over after the writer stopped
         meta = {name: {k: str(v) for k, v in values.items()} for name, values in (metadata or {}).items()}
         self._batch: list[tuple[str, int, Any]] = []
         self._closed = False
@@ -147,7 +148,8 @@ class McapLog:
 
     @property
     def errors(self) -> int:
-        return self._worker.errors
+        """Batches and records that did not reach the file (those after a disk failure included)."""
+        return self._worker.errors + self.lost_records
 
     def log(self, topic: str, t_ns: int, obj: Any) -> None:
         self._worker.put((topic, t_ns, obj))
@@ -155,7 +157,8 @@ class McapLog:
     def _pack(self, item: tuple[str, int, Any]) -> None:
         """One record serialized on its own: one that cannot be loses itself, not its batch."""
         if self.failure is not None:
-            return  # the file is closed for good (see failure)
+            self.lost_records += 1  # the file is closed for good (see failure)
+            return
         topic, t_ns, obj = item
         if not isinstance(obj, dict):
             obj = frame_record(obj)  # a raw CAN frame: formatted here, off the cycle thread
@@ -188,7 +191,10 @@ class McapLog:
         """A writer that exited before the end: the disk failed (its reason on its stdout)."""
         if self.failure is None and self._proc.poll() is not None and not self._closed:
             reason = (self._proc.stdout.read() or b"").decode(errors="replace").strip()
-            self.failure = reason or f"the MCAP writer exited with {self._proc.returncode}"
+            if not reason:  # killed (OOM, a signal): it could not say so itself
+                reason = f"the MCAP writer exited with {self._proc.returncode}; records from now on are not written"
+                print(f"mcap: {self.path}: {reason}", file=sys.stderr, flush=True)
+            self.failure = reason
 
     def _write_pipe(self, blob: bytes | bytearray) -> None:
         """One framed batch to the writer (from the serializer thread: a slow disk never reaches the cycle)."""
