@@ -209,3 +209,77 @@ def test_only_an_authenticated_operator_can_arm_or_command_torque(tmp_path) -> N
     assert [e["payload"]["client"] for e in events if e["kind"] == "control_taken"] == ["operator"]
     assert run.gateway.state is State.ACTIVE and states[299] == "ACTIVE"
     assert applied[299][0] == pytest.approx(40.0) and min(t[0] for t in applied.values()) >= 0.0
+
+
+def _openssl_certificates(d: Path) -> None:
+    """A CA and three certificates signed by it (CN gateway, operator, viewer), made here with the
+    openssl command line; valid for localhost and 127.0.0.1."""
+    import subprocess
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=elastic-hil test CA")
+    for name in ("gateway", "operator", "viewer"):
+        (d / f"{name}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+                                       "extendedKeyUsage=serverAuth,clientAuth\n")
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+
+
+@pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="needs the openssl command line")
+def test_over_mutual_tls_only_the_operator_certificate_reaches_the_gateway(tmp_path) -> None:
+    """The shipped ACL with its subject named by certificate (cert_common_names) on a tls/ link with
+    enable_mtls: a client without a certificate is not let in, the viewer's requests never reach the
+    gateway's request queue, the operator's do."""
+    from drivers.bus import open_bus
+    from drivers.frames import FrameDatabase
+    from gateway.runtime import Gateway
+    from gateway.zenoh_io import GatewayZenoh
+
+    _openssl_certificates(tmp_path)
+    port = _free_port()
+    block = _secure_block(tmp_path, port)
+    block.pop("auth")
+    block["tls"] = {"root_ca_certificate": str(tmp_path / "ca.pem"), "enable_mtls": True,
+                    "listen_certificate": str(tmp_path / "gateway.pem"),
+                    "listen_private_key": str(tmp_path / "gateway.key")}
+    block["access_control"]["subjects"][0] = {"id": "operators", "cert_common_names": ["operator"]}
+    block["listen"] = [f"tls/127.0.0.1:{port}"]
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    gc = replace(gc, zenoh=zenoh_settings_from_mapping(block), bus=replace(gc.bus, channel=f"auth-{next(_ch)}"))
+    bus = open_bus(gc.bus, FrameDatabase().received_by("GATEWAY", gc.bus.bus_layout))
+    zen = GatewayZenoh(gc.zenoh, gc.nominal.name, gc.nominal.n)
+    gw = Gateway(gc, bus)
+    zen.attach(gw)
+    sessions, peers = [], {}
+    try:
+        for who in ("nocert", "viewer", "operator"):
+            tls = {"root_ca_certificate": str(tmp_path / "ca.pem")}
+            if who != "nocert":
+                tls.update(connect_certificate=str(tmp_path / f"{who}.pem"),
+                           connect_private_key=str(tmp_path / f"{who}.key"), enable_mtls=True)
+            s = open_session(zenoh_settings_from_mapping({"connect": [f"tls/127.0.0.1:{port}"], "tls": tls}))
+            sessions.append(s)
+            deadline = time.monotonic() + 5
+            while who != "nocert" and time.monotonic() < deadline and not list(s.info.peers_zid()):
+                time.sleep(0.05)
+            peers[who] = len(list(s.info.peers_zid()))
+            s.put(f"{zen.prefix}/cmd/mode", json.dumps({"mode": "arm", "client": who}))
+            s.put(f"{zen.prefix}/cmd/torque", json.dumps({"tau_m": [1.0, 0.0, 0.0], "client": who}))
+            if who != "operator":
+                time.sleep(0.3)  # time for a request that got through to show up before the operator's
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and len(gw.requests) < 2:
+            time.sleep(0.01)
+        got = [(r.kind, r.payload.get("client")) for r in gw.requests]
+    finally:
+        for s in sessions:
+            s.close()
+        zen.close()
+        bus.shutdown()
+    assert peers == {"nocert": 0, "viewer": 1, "operator": 1}
+    assert got == [("arm", "operator"), ("torque", "operator")]
