@@ -155,30 +155,41 @@ class McapLog:
         self._worker.put((topic, t_ns, obj))
 
     def _pack(self, item: tuple[str, int, Any]) -> None:
-        """One record serialized on its own: one that cannot be loses itself, not its batch."""
         if self.failure is not None:
             self.lost_records += 1  # the file is closed for good (see failure)
             return
         topic, t_ns, obj = item
         if not isinstance(obj, dict):
             obj = frame_record(obj)  # a raw CAN frame: formatted here, off the cycle thread
-        try:
-            blob = dumps([topic, t_ns, obj])
-        except (TypeError, ValueError) as exc:  # orjson.JSONEncodeError is a TypeError
-            self.serialize_errors += 1
-            raise ValueError(f"{topic} record at {t_ns} not serializable, dropped: {exc}") from None
-        self._batch.append(blob)
+        self._batch.append((topic, t_ns, obj))
         self.count[topic] = self.count.get(topic, 0) + 1
 
     def _send_batch(self) -> None:
         """All records drained since the last batch as one JSON array (the writer process splits it
-        into messages)."""
+        into messages): one serializer call; only a batch that fails is redone record by record, so
+        a record that cannot be serialized loses only itself."""
         if self._batch and self.failure is None:
             batch, self._batch = self._batch, []
-            self._write_pipe(b"[" + b",".join(batch) + b"]")
+            try:
+                blob = dumps(batch)
+            except (TypeError, ValueError):  # orjson.JSONEncodeError is a TypeError
+                blob = b"[" + b",".join(self._each_serialized(batch)) + b"]"
+            self._write_pipe(blob)
         elif self.failure is not None:
             self._batch.clear()  # the file is closed for good: nothing to hand over
         self._check_writer()
+
+    def _each_serialized(self, batch: list[tuple[str, int, Any]]) -> list[bytes]:
+        out = []
+        for topic, t_ns, obj in batch:
+            try:
+                out.append(dumps([topic, t_ns, obj]))
+            except (TypeError, ValueError) as exc:
+                self.serialize_errors += 1
+                self.count[topic] -= 1
+                self._worker.errors += 1
+                self._worker.last_error = f"a {topic} record at {t_ns} ns not serializable, dropped alone: {exc}"
+        return out
 
     def take_failure(self) -> str | None:
         """The disk failure, the first time it is asked for after it happened (the cycle logs it once)."""

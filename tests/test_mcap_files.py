@@ -74,7 +74,7 @@ def test_a_record_that_cannot_be_serialized_loses_only_itself(tmp_path) -> None:
     log.log("/events", 3, {"cycle": 3, "kind": "c", "payload": {}})
     log.close()
     kinds = [json.loads(d)["kind"] for _, _, d in read_mcap(path).messages]
-    assert kinds == ["a", "c"] and log.serialize_errors == 1
+    assert kinds == ["a", "c"] and log.serialize_errors == 1 and log.count["/events"] == 2
 
 
 @pytest.mark.parametrize("bad", ["missing/run.mcap", "/proc/run.mcap", ".", "/dev/null"])
