@@ -143,10 +143,11 @@ def test_shipped_secure_zenoh_block_is_valid_and_zenoh_checks_its_sections(tmp_p
 
 
 def test_router_config_listens_on_loopback_only() -> None:
-    text = (CONFIGS / "zenoh-router.json5").read_text()
-    assert "0.0.0.0" not in text.split("listen", 1)[1].split("\n", 1)[0] and "tcp/127.0.0.1:7447" in text
     import zenoh
-    zenoh.Config.from_file(str(CONFIGS / "zenoh-router.json5"))  # Zenoh reads it
+
+    c = zenoh.Config.from_file(str(CONFIGS / "zenoh-router.json5"))  # as zenohd reads it
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
 
 
 def test_only_an_authenticated_operator_can_arm_or_command_torque(tmp_path) -> None:
@@ -283,3 +284,68 @@ def test_over_mutual_tls_only_the_operator_certificate_reaches_the_gateway(tmp_p
         bus.shutdown()
     assert peers == {"nocert": 0, "viewer": 1, "operator": 1}
     assert got == [("arm", "operator"), ("torque", "operator")]
+
+
+def test_the_routers_secure_block_lets_only_the_operator_command_through_it(tmp_path) -> None:
+    """configs/zenoh-router.json5 with its secure block uncommented, run as a router in this process:
+    the gateway and the clients connect to it with user/password; the viewer reads the streams and
+    queries the status, only the operator's request reaches the gateway, a stranger is not let in."""
+    import re
+
+    import zenoh
+
+    port = _free_port()
+    lines, inside = [], False
+    for line in (CONFIGS / "zenoh-router.json5").read_text().splitlines():
+        if "--- secure:" in line:
+            inside = "from here" in line
+            continue
+        lines.append(re.sub(r"^(\s*)// ", r"\1", line) if inside else line)
+    users = tmp_path / "users.txt"
+    users.write_text("gateway:gw-secret\noperator:op-secret\nviewer:viewer-secret\n")
+    text = "\n".join(lines).replace("/etc/elastic-hil/zenoh-users.txt", str(users)) \
+        .replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    (tmp_path / "router.json5").write_text(text)
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json5")))
+    opened = [router]
+
+    def client(user: str, password: str, mode: str = "client"):
+        s = open_session(zenoh_settings_from_mapping({"mode": mode, "connect": [f"tcp/127.0.0.1:{port}"],
+                                                      "auth": {"usrpwd": {"user": user, "password": password}}}))
+        opened.append(s)
+        return s
+
+    try:
+        key = "elastic-hil/kr15_2/gateway"
+        gw = client("gateway", "gw-secret", "peer")
+        got: list[str] = []
+        gw.declare_subscriber(f"{key}/cmd/**", lambda s: got.append(s.payload.to_bytes().decode()))
+        gw.declare_queryable(f"{key}/status", lambda q: q.reply(f"{key}/status", "up"))
+        with pytest.raises(ConfigError, match="cannot open a session"):
+            client("stranger", "guess")
+        seen = {}
+        for who, password in (("viewer", "viewer-secret"), ("operator", "op-secret")):
+            s = client(who, password)
+            streamed: list[bytes] = []
+            s.declare_subscriber(f"{key}/estimate", lambda x: streamed.append(x.payload.to_bytes()))
+            status = []
+            for _ in range(50):  # until the router has the queryable's declaration
+                status = [r.ok.payload.to_bytes() for r in s.get(f"{key}/status", timeout=2.0) if r.ok]
+                if status:
+                    break
+                time.sleep(0.1)
+            s.put(f"{key}/cmd/mode", json.dumps({"mode": "arm", "client": who}))
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not streamed:
+                gw.put(f"{key}/estimate", b"{}")
+                time.sleep(0.1)
+            seen[who] = (status, bool(streamed))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not got:
+            time.sleep(0.05)
+        time.sleep(0.3)
+    finally:
+        for s in reversed(opened):
+            s.close()
+    assert seen == {"viewer": ([b"up"], True), "operator": ([b"up"], True)}
+    assert [json.loads(g)["client"] for g in got] == ["operator"]
