@@ -23,7 +23,7 @@ from typing import Any, Iterable, Mapping
 import can
 
 from drivers.busload import BusLoadReport, bus_load, check_bus_budget
-from drivers.config import ConfigError, check_keys, get_number
+from drivers.config import ConfigError, as_block, check_keys, get_number
 from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase, Layout, layout_by_name
 
@@ -56,7 +56,7 @@ class BusSettings:
 
 def bus_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "bus") -> BusSettings:
     """Validate a ``bus`` config block (unknown keys, types, the FD/layout pairing)."""
-    block = dict(block or {})
+    block = as_block(block, where)
     check_keys(block, BUS_KEYS, where)
     d = BusSettings()
     for key in ("interface", "channel"):

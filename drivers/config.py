@@ -117,3 +117,33 @@ def get_str(block: Mapping[str, Any], key: str, where: str, default: str) -> str
     if not isinstance(v, str) or not v:
         raise ConfigError(f"{where}.{key}: expected a non-empty string, got {v!r}")
     return v
+
+
+def get_block(block: Mapping[str, Any], key: str, where: str) -> dict[str, Any]:
+    """A nested mapping (absent or null: empty); anything else is refused naming the key."""
+    v = block.get(key)
+    if v is None:
+        return {}
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{where}.{key}: expected a mapping of keys, got {v!r}")
+    return dict(v)
+
+
+def as_block(block: Any, where: str) -> dict[str, Any]:
+    """``block`` itself as a mapping (None: empty), refused naming ``where`` otherwise."""
+    if block is None:
+        return {}
+    if not isinstance(block, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of keys, got {block!r}")
+    return dict(block)
+
+
+def get_path(block: Mapping[str, Any], key: str, where: str, base: Path) -> Path:
+    """A file named relative to the config's folder, which must exist."""
+    v = block.get(key)
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{where}.{key}: expected a file path, got {v!r}")
+    p = (base / v).resolve()
+    if not p.is_file():
+        raise ConfigError(f"{where}.{key}: no such file {p}")
+    return p

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from drivers.config import ConfigError, check_keys, get_int, get_number, get_vector, load_yaml
+from drivers.config import ConfigError, check_keys, get_int, get_number, get_str, get_vector, load_yaml
 
 TOP_KEYS = frozenset({"name", "urdf", "gravity_mps2", "joints_simulated", "initial_q_rad",
                       "joints", "friction", "coupling", "accelerometer", "torque_sensor"})
@@ -143,7 +143,10 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
         raise ConfigError(f"{fw}: stiction_nm must be >= coulomb_nm per joint")
 
     S = np.zeros((n, n))
-    for i, entry in enumerate(data.get("coupling", []) or []):
+    coupling = data.get("coupling") or []
+    if not isinstance(coupling, list):
+        raise ConfigError(f"{w}.coupling: expected a list of {{row, col, value_kgm2}}, got {coupling!r}")
+    for i, entry in enumerate(coupling):
         cw = f"{w}: coupling[{i}]"
         check_keys(entry, {"row", "col", "value_kgm2"}, cw, required={"row", "col", "value_kgm2"})
         r, c = get_int(entry, "row", cw), get_int(entry, "col", cw)
@@ -180,7 +183,7 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     if np.any(q0 < lower) or np.any(q0 > upper):
         raise ConfigError(f"{w}: initial_q_rad outside the URDF joint limits")
     return RobotDescription(
-        name=str(data["name"]), source=path, model=model, n=n,
+        name=get_str(data, "name", w, ""), source=path, model=model, n=n,
         joint_names=tuple(model.names[1:]), B=B, K=K, D=D, S=S, gear_ratio=gear,
         encoder_counts_per_rev=counts, torque_limit_nm=tau_max, friction=fr, q_initial_rad=q0,
         q_lower_rad=lower, q_upper_rad=upper, accelerometer=acc, accel_frame_id=accel_frame_id,

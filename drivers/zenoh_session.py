@@ -18,7 +18,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_bool, get_int, get_str
+from drivers.config import ConfigError, as_block, check_keys, get_bool, get_int, get_str
 from drivers.jsonenc import dumps
 from drivers.sink_worker import SinkWorker
 
@@ -43,7 +43,7 @@ class ZenohSettings:
 
 
 def zenoh_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "zenoh") -> ZenohSettings:
-    block = dict(block or {})
+    block = as_block(block, where)
     check_keys(block, ZENOH_KEYS, where)
     d = ZenohSettings()
     mode = block.get("mode", d.mode)

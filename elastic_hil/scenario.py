@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_int, get_number, load_yaml
+from drivers.config import ConfigError, check_keys, get_block, get_int, get_number, get_path, get_str, load_yaml
 from gateway.config import GatewayConfig, gateway_config_from_mapping
 from virtual_robot.config import RobotConfig, robot_config_from_mapping
 
@@ -88,10 +88,12 @@ def load_scenario(path: str | Path) -> Scenario:
     clock = data.get("clock", "lockstep")
     if clock not in ("lockstep", "realtime"):
         raise ConfigError(f"{w}.clock: expected 'lockstep' or 'realtime', got {clock!r}")
-    rpath = (p.parent / str(data.get("robot_config", "../robot.yaml"))).resolve()
-    gpath = (p.parent / str(data.get("gateway_config", "../gateway.yaml"))).resolve()
-    robot = deep_merge(load_yaml(rpath), data.get("robot") or {})
-    gateway = deep_merge(load_yaml(gpath), data.get("gateway") or {})
+    rpath = get_path({"robot_config": "../robot.yaml", **data}, "robot_config", w, p.parent)
+    gpath = get_path({"gateway_config": "../gateway.yaml", **data}, "gateway_config", w, p.parent)
+    robot = deep_merge(load_yaml(rpath), get_block(data, "robot", w))
+    gateway = deep_merge(load_yaml(gpath), get_block(data, "gateway", w))
+    if not isinstance(gateway.get("controller", {}), dict):
+        raise ConfigError(f"{w}: gateway.controller: expected a mapping of keys, got {gateway['controller']!r}")
     robot["zenoh"] = dict(robot.get("zenoh") or {}, enabled=False)  # in-process runs keep truth in the MCAP
     gateway["zenoh"] = dict(gateway.get("zenoh") or {}, enabled=False)
     ctrl = gateway.setdefault("controller", {})
@@ -111,8 +113,9 @@ def load_scenario(path: str | Path) -> Scenario:
     if "faults" in data:
         robot["faults"] = list(data["faults"] or [])
     for block in (robot, gateway):
-        block.setdefault("bus", {}).update(data.get("bus") or {})
-    sc = Scenario(str(data["name"]), str(data.get("title", data["name"])), kind, p, robot, gateway, rpath.parent,
+        block.setdefault("bus", {}).update(get_block(data, "bus", w))
+    name = get_str(data, "name", w, "")
+    sc = Scenario(name, get_str(data, "title", w, name), kind, p, robot, gateway, rpath.parent,
                   gpath.parent, get_number(data, "run_s", w, 2.0, positive=True, maximum=600), clock == "lockstep")
     sc.robot_config()  # validate both now: one clear message naming the field
     sc.gateway_config()

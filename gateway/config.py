@@ -10,7 +10,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.config import ConfigError, check_keys, get_bool, get_int, get_number, get_vector, load_yaml
+from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
+                            get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
@@ -74,16 +75,16 @@ class GatewayConfig:
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     check_keys(data, TOP, where, required={"robot"})
     n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
-    desc = load_robot_description((base / str(data["robot"])).resolve(), n)
-    sc = dict(data.get("nominal_scale") or {})
+    desc = load_robot_description(get_path(data, "robot", where, base), n)
+    sc = get_block(data, "nominal_scale", where)
     check_keys(sc, SCALE, f"{where}: nominal_scale")
     desc = scaled_description(desc, **{k: get_number(sc, k, f"{where}: nominal_scale", positive=True) for k in sc})
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
-    ob = dict(data.get("observer") or {})
+    ob = get_block(data, "observer", where)
     check_keys(ob, OBSERVER, f"{where}: observer")
-    cb = dict(data.get("controller") or {})
+    cb = get_block(data, "controller", where)
     cw = f"{where}: controller"
     check_keys(cb, CONTROLLER, cw)
     kind = cb.get("kind", "full_state")
@@ -99,14 +100,14 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     if gains is not None:
         check_keys(gains, {"kP", "kD", "kT", "kS"}, f"{cw}.gains", required={"kP", "kD", "kT", "kS"})
         gains = {k: get_vector(gains, k, f"{cw}.gains", desc.n) for k in gains}
-    mb = dict(data.get("move") or {})
+    mb = get_block(data, "move", where)
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
     joint = get_int(mb, "joint", mw, 1, minimum=1, maximum=desc.n)
     move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
                     get_number(mb, "duration_s", mw, 1.0, positive=True), get_number(mb, "start_s", mw, 0.2, minimum=0),
                     total_s=get_number(mb, "start_s", mw, 0.2, minimum=0) + get_number(mb, "duration_s", mw, 1.0, positive=True) + 0.05)
-    sb = dict(data.get("safety") or {})
+    sb = get_block(data, "safety", where)
     sw = f"{where}: safety"
     check_keys(sb, SAFETY, sw)
     limit = np.asarray(get_vector(sb, "torque_limit_nm", sw, desc.n, positive=True)) if "torque_limit_nm" in sb \
@@ -116,12 +117,12 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_int(sb, "stale_cycles", sw, 5, minimum=1), get_bool(sb, "auto_arm", sw, True),
         get_int(sb, "external_timeout_cycles", sw, 20, minimum=1),
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
-    ab = dict(data.get("authority") or {})
+    ab = get_block(data, "authority", where)
     aw = f"{where}: authority"
     check_keys(ab, AUTHORITY, aw)
     authority = AuthoritySettings(get_number(ab, "lease_s", aw, 1.0, positive=True, maximum=3600),
                                   get_bool(ab, "required", aw, False))
-    lb = dict(data.get("log") or {})
+    lb = get_block(data, "log", where)
     check_keys(lb, LOG, f"{where}: log")
     if lb.get("mcap") is not None and not isinstance(lb["mcap"], str):
         raise ConfigError(f"{where}: log.mcap: expected a file path or null, got {lb['mcap']!r}")

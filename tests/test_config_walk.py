@@ -1,6 +1,7 @@
 """Every number and every boolean of the shipped configs, probed with what a typo or a hostile file
-puts there: NaN, infinity, a string, a boolean for a number; "no", 1 for a boolean. Each must be one
-ConfigError naming the key (NaN compares false with every limit, so a NaN limit is no limit)."""
+puts there: NaN, infinity, a string, a boolean for a number; "no", 1 for a boolean; and every
+mapping, list and string with a value of another kind. Each must be one ConfigError naming the key
+(NaN compares false with every limit, so a NaN limit is no limit)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from virtual_robot.config import robot_config_from_mapping
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PASSED_THROUGH = {"options"}  # python-can's own keyword arguments: its business, not ours
+SCALAR_OR_LIST = {"value"}  # a fault's bias: per joint, or one number for all
 BAD_NUMBERS = (math.nan, math.inf, -math.inf, 10 ** 400, "12", True)
 BAD_BOOLS = ("no", "false", 1, None)
 
@@ -45,9 +47,26 @@ def _with(data: dict, path: tuple, value: Any) -> dict:
     return out
 
 
+def _nodes(obj: Any, path: tuple = ()) -> Iterator[tuple[tuple, Any]]:
+    """Every mapping, list and string below ``obj`` (numbers and booleans are _leaves' business)."""
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for k, v in items:
+        if k in PASSED_THROUGH:
+            continue
+        if isinstance(v, (dict, list, str)):
+            yield path + (k,), v
+        yield from _nodes(v, path + (k,))
+
+
 def _probes(data: dict) -> Iterator[tuple[tuple, Any]]:
     for path, v in _leaves(data):
         for bad in BAD_BOOLS if isinstance(v, bool) else BAD_NUMBERS:
+            yield path, bad
+    for path, v in _nodes(data):  # a value of the wrong kind where a block, a list or a name belongs
+        others = {dict: (5, [1], "x"), list: (5, "x", {"a": 1})}.get(type(v), (5, [1], {"a": 1}))
+        if path[-1] in SCALAR_OR_LIST:
+            others = tuple(o for o in others if not isinstance(o, (int, float)))
+        for bad in others:
             yield path, bad
 
 
@@ -107,7 +126,8 @@ def test_every_robot_description_number_is_checked(tmp_path, name) -> None:
     assert n > 100 and not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in SCENARIOS.glob("*.yaml")))
+# one scenario per robot: the others have the same keys (each probe loads both robots' models)
+@pytest.mark.parametrize("name", ["observer_short", "lwr_axis2_statefeedback"])
 def test_every_scenario_number_and_boolean_is_checked(tmp_path, name) -> None:
     data = yaml.safe_load((SCENARIOS / f"{name}.yaml").read_text())
     for key, default in (("robot_config", "../robot.yaml"), ("gateway_config", "../gateway.yaml")):

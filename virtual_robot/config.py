@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.config import ConfigError, check_keys, get_int, get_number, load_yaml
+from drivers.config import ConfigError, as_block, check_keys, get_int, get_number, get_path, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from virtual_robot.faults import Fault, fault_from_mapping
@@ -28,7 +28,7 @@ class RobotConfig:
 
 
 def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, where: str) -> NodeConfig:
-    block = dict(block or {})
+    block = as_block(block, where)
     check_keys(block, NODE_KEYS, where)
     d = NodeConfig()
     for key in ("lockstep", "noise", "friction"):
@@ -47,7 +47,7 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
 
 def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> RobotConfig:
     check_keys(data, TOP_KEYS, where, required={"robot"})
-    robot_path = (base / str(data["robot"])).resolve()
+    robot_path = get_path(data, "robot", where, base)
     n = None if data.get("joints_simulated") is None else get_int(data, "joints_simulated", where, minimum=1)
     desc = load_robot_description(robot_path, n)
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
@@ -56,7 +56,10 @@ def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -
                           f"{bus.bus_layout.joints}; use layout: fd (with fd: true) for six joints")
     node = node_config_from_mapping(data.get("node"), bus.cycle_hz, f"{where}: node")
     zen = zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh")
-    faults = tuple(fault_from_mapping(f, f"{where}: faults[{i}]") for i, f in enumerate(data.get("faults") or []))
+    faults_list = data.get("faults") or []
+    if not isinstance(faults_list, list):
+        raise ConfigError(f"{where}.faults: expected a list of faults, got {faults_list!r}")
+    faults = tuple(fault_from_mapping(f, f"{where}: faults[{i}]") for i, f in enumerate(faults_list))
     return RobotConfig(Path(where), desc, bus, node, zen, faults)
 
 

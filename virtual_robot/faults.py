@@ -54,13 +54,14 @@ def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
     if not isinstance(m, Mapping) or "kind" not in m:
         raise ConfigError(f"{where}: a fault needs a 'kind', one of {sorted(FAULT_KINDS)}")
     kind = m["kind"]
-    if kind not in FAULT_KINDS:
+    if not isinstance(kind, str) or kind not in FAULT_KINDS:
         raise ConfigError(f"{where}.kind: unknown fault {kind!r}; expected one of {sorted(FAULT_KINDS)}")
     check_keys(m, {"kind", "start", "end"} | FAULT_KINDS[kind], where)
     params = {k: v for k, v in m.items() if k not in ("kind", "start", "end")}
-    if kind in ("stuck_sensor", "bias_sensor") and params.get("sensor") not in SENSORS:
+    if kind in ("stuck_sensor", "bias_sensor") and (not isinstance(params.get("sensor"), str)
+                                                    or params["sensor"] not in SENSORS):
         raise ConfigError(f"{where}.sensor: expected one of {sorted(SENSORS)}, got {params.get('sensor')!r}")
-    if kind in FRAME_FAULTS and params.get("frame") not in robot_frames():
+    if kind in FRAME_FAULTS and (not isinstance(params.get("frame"), str) or params["frame"] not in robot_frames()):
         raise ConfigError(f"{where}.frame: expected a frame the robot sends, one of {sorted(robot_frames())}, "
                           f"got {params.get('frame')!r}")
     if kind == "bad_counter":
