@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.frames import DEFAULT_DBC, FrameDatabase
     from gateway.config import load_gateway_config
     from gateway.foxglove_io import FoxgloveBridge, fan_out, run_files
-    from gateway.mcap_log import McapLog
+    from gateway.mcap_log import McapLog, check_log_path
     from gateway.runtime import Gateway, gateway_metadata
 
     cfg = load_gateway_config(args.config)
@@ -71,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
     refusal = cross_process_refusal(cfg.bus)
     if refusal:
         raise BusConfigError(refusal)
+    log_path = args.log or cfg.mcap_path
+    if log_path:  # a log that cannot be written is refused now, before the bus is opened
+        check_log_path(log_path, "--log" if args.log else f"{args.config}: log.mcap")
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
     can_log = open_can_log(args)
@@ -81,7 +84,6 @@ def run(args: argparse.Namespace) -> int:
 
     bus = open_gateway_bus()
     gw = None
-    log_path = args.log or cfg.mcap_path
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
                    attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
     fox_settings = foxglove_settings(args)

@@ -11,13 +11,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
+from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
+                            get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
-                 "zenoh", "log"})
+                 "zenoh", "log", "authority"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction", "coupling"})
 OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
@@ -26,6 +27,7 @@ MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
 SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_cycles", "auto_arm",
                     "external_timeout_cycles", "sample_timeout_s"})
 LOG = frozenset({"mcap", "flush_s"})
+AUTHORITY = frozenset({"lease_s", "required"})
 KINDS = CONTROLLERS + ("external",)
 
 
@@ -37,6 +39,15 @@ class SafetySettings:
     auto_arm: bool = True
     external_timeout_cycles: int = 20
     sample_timeout_s: float = 0.0005
+
+
+@dataclass(frozen=True)
+class AuthoritySettings:
+    """One controlling client at a time (gateway.authority): its lease, and whether a client must hold
+    control to command at all."""
+
+    lease_s: float = 1.0
+    required: bool = False
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,7 @@ class GatewayConfig:
     mcap_path: Path | None = None
     flush_s: float = 0.5
     gain_scheduling: bool = False
+    authority: AuthoritySettings = AuthoritySettings()
     extra: dict[str, Any] = field(default_factory=dict)
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)
@@ -73,17 +85,17 @@ def nominal_scale(block: Mapping[str, Any], key: str, where: str, n: int) -> flo
 
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     check_keys(data, TOP, where, required={"robot"})
-    n = data.get("joints_observed")
-    desc = load_robot_description((base / str(data["robot"])).resolve(), None if n is None else int(n))
-    sc = dict(data.get("nominal_scale") or {})
+    n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
+    desc = load_robot_description(get_path(data, "robot", where, base), n)
+    sc = get_block(data, "nominal_scale", where)
     check_keys(sc, SCALE, f"{where}: nominal_scale")
     desc = scaled_description(desc, **{k: nominal_scale(sc, k, f"{where}: nominal_scale", desc.n) for k in sc})
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
-    ob = dict(data.get("observer") or {})
+    ob = get_block(data, "observer", where)
     check_keys(ob, OBSERVER, f"{where}: observer")
-    cb = dict(data.get("controller") or {})
+    cb = get_block(data, "controller", where)
     cw = f"{where}: controller"
     check_keys(cb, CONTROLLER, cw)
     kind = cb.get("kind", "full_state")
@@ -99,7 +111,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     if gains is not None:
         check_keys(gains, {"kP", "kD", "kT", "kS"}, f"{cw}.gains", required={"kP", "kD", "kT", "kS"})
         gains = {k: get_vector(gains, k, f"{cw}.gains", desc.n) for k in gains}
-    mb = dict(data.get("move") or {})
+    mb = get_block(data, "move", where)
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
     duration = get_number(mb, "duration_s", mw, 1.0, positive=True)
@@ -110,34 +122,39 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         amps = np.deg2rad(get_vector(mb, "amplitude_deg", mw, desc.n))
         move = replace(move_of(amps, duration, start), total_s=start + duration + 0.05)
     else:
-        joint = int(get_number(mb, "joint", mw, 1, minimum=1, maximum=desc.n))
+        joint = get_int(mb, "joint", mw, 1, minimum=1, maximum=desc.n)
         move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
                         duration, start, total_s=start + duration + 0.05)
-    sb = dict(data.get("safety") or {})
+    sb = get_block(data, "safety", where)
     sw = f"{where}: safety"
     check_keys(sb, SAFETY, sw)
     limit = np.asarray(get_vector(sb, "torque_limit_nm", sw, desc.n, positive=True)) if "torque_limit_nm" in sb \
         else desc.torque_limit_nm.copy()
-    if "auto_arm" in sb and not isinstance(sb["auto_arm"], bool):
-        raise ConfigError(f"{sw}.auto_arm: expected true or false")
     safety = SafetySettings(
         limit, get_number(sb, "torque_rate_limit_nm_per_cycle", sw, 200.0, positive=True),
-        int(get_number(sb, "stale_cycles", sw, 5, minimum=1)), sb.get("auto_arm", True),
-        int(get_number(sb, "external_timeout_cycles", sw, 20, minimum=1)),
+        get_int(sb, "stale_cycles", sw, 5, minimum=1), get_bool(sb, "auto_arm", sw, True),
+        get_int(sb, "external_timeout_cycles", sw, 20, minimum=1),
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
     kind_ff = ff or ("rigid" if kind == "motor_pd" else "elastic")
     refused = move_violations(desc, desc.q_initial_rad, move, 1.0 / bus.cycle_hz, is_tracking(kind, kind_ff))
     if refused:  # planned from the configured initial pose, as the gateway will (it rests there)
         raise ConfigError(f"{mw}.amplitude_deg: the move is refused: " + "; ".join(refused))
-    lb = dict(data.get("log") or {})
+    ab = get_block(data, "authority", where)
+    aw = f"{where}: authority"
+    check_keys(ab, AUTHORITY, aw)
+    authority = AuthoritySettings(get_number(ab, "lease_s", aw, 1.0, positive=True, maximum=3600),
+                                  get_bool(ab, "required", aw, False))
+    lb = get_block(data, "log", where)
     check_keys(lb, LOG, f"{where}: log")
+    if lb.get("mcap") is not None and not isinstance(lb["mcap"], str):
+        raise ConfigError(f"{where}: log.mcap: expected a file path or null, got {lb['mcap']!r}")
     return GatewayConfig(
         Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
-        get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
+        get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, get_bool(cb, "friction_compensation", cw, True),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        bool(cb.get("gain_scheduling", False)), resolved=resolved_mapping(data, base))
+        get_bool(cb, "gain_scheduling", cw, False), authority, resolved=resolved_mapping(data, base))
 
 
 def resolved_mapping(data: Mapping[str, Any], base: Path) -> dict[str, Any]:

@@ -10,6 +10,9 @@ records none: it needs one (``--config`` / ``--scenario``), and since it records
 either, a cycle ends when it is complete or when the next SYNC arrives (LOG_SAMPLE_TIMEOUT_S), so any
 complete cycle closes as it did live whatever the recording host's timing was; ``sample_timeout_s``
 sets the live deadline instead (a frame later than it is then late, as it was live).
+
+An MCAP is read with every CRC checked (``gateway.mcap_log.read_mcap``): a corrupt chunk or a file
+cut short is one ``McapFileError`` naming where, before anything is replayed.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import can
 from drivers.frames import FrameDatabase
 from drivers.jsonenc import dumps
 from gateway.config import GatewayConfig, gateway_config_from_mapping
+from gateway.mcap_log import McapFileError, read_mcap
 from gateway.runtime import Gateway
 
 LOG_SAMPLE_TIMEOUT_S = 60.0  # a CAN log's cycle ends when complete or at the next SYNC, not at a deadline
@@ -101,43 +105,36 @@ def _largest_difference(recorded: list[dict[str, Any]], replayed: list[dict[str,
 
 
 def mcap_metadata(path: Path, name: str) -> dict[str, str]:
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        for m in make_reader(f).iter_metadata():
-            if m.name == name:
-                return dict(m.metadata)
-    return {}
+    return read_mcap(path, topics=set()).metadata.get(name, {})
 
 
-def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict], list[dict]]:
-    from mcap.reader import make_reader
-
+def _mcap_frames(path: Path) -> tuple[list[tuple[float, can.Message]], list[dict], list[dict], list[dict], dict]:
+    """Frames, events, estimates, commands and metadata of a gateway MCAP, every CRC checked first: a
+    corrupt or truncated file is one ``McapFileError`` naming the chunk or byte, never a replay of bad data."""
+    contents = read_mcap(path, topics={"/can/rx", "/events", "/estimate", "/command"})
     frames, events, estimates, commands = [], [], [], []
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(
-                topics=["/can/rx", "/events", "/estimate", "/command"]):
-            obj = json.loads(message.data)
-            if channel.topic == "/can/rx":
-                data = bytes.fromhex(obj["data"])
-                frames.append((message.log_time / 1e9, can.Message(arbitration_id=obj["id"], data=data,
-                                                                   is_extended_id=obj["extended"], is_fd=obj["fd"])))
-            elif channel.topic == "/events":
-                events.append(obj)
-            elif channel.topic == "/command":
-                commands.append(obj)
+    kept = {"/events": events, "/estimate": estimates, "/command": commands}
+    for topic, log_time, data in contents.messages:
+        try:
+            obj = json.loads(data)
+            if topic == "/can/rx":
+                frames.append((log_time / 1e9, can.Message(arbitration_id=obj["id"], data=bytes.fromhex(obj["data"]),
+                                                           is_extended_id=obj["extended"], is_fd=obj["fd"])))
             else:
-                estimates.append(obj)
-    return frames, events, estimates, commands
+                kept[topic].append(obj)
+        except (ValueError, KeyError, TypeError) as exc:  # CRCs match but the content is not the gateway's
+            raise McapFileError(f"{path}: a {topic} message at {log_time} ns is not what the gateway writes: "
+                                f"{type(exc).__name__}: {exc}") from None
+    return frames, events, estimates, commands, contents.metadata
 
 
-def embedded_config(path: Path, workdir: Path) -> GatewayConfig | None:
+def embedded_config(path: Path, metadata: dict, workdir: Path) -> GatewayConfig | None:
     """The configuration an MCAP recorded (None if it recorded none): the resolved gateway mapping,
     with the robot description and its URDF taken from the file's attachments when it carries them
     (so the replay does not depend on files that may have changed since)."""
     from mcap.reader import make_reader
 
-    text = mcap_metadata(path, "gateway").get("resolved_config")
+    text = metadata.get("gateway", {}).get("resolved_config")
     if not text:
         return None
     mapping = json.loads(text)
@@ -156,8 +153,11 @@ def embedded_config(path: Path, workdir: Path) -> GatewayConfig | None:
 
 
 def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
-    for msg in can.LogReader(str(path)):
-        yield msg.timestamp, msg
+    try:
+        for msg in can.LogReader(str(path)):
+            yield msg.timestamp, msg
+    except (ValueError, OSError, EOFError, KeyError, IndexError) as exc:  # python-can's readers raise these
+        raise McapFileError(f"{path}: cannot read as a CAN log: {type(exc).__name__}: {exc}") from None
 
 
 def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout_s: float | None = None,
@@ -168,15 +168,15 @@ def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout
     result = ReplayResult()
     with tempfile.TemporaryDirectory(prefix="elastic-hil-replay-") as tmp:
         if path.suffix == ".mcap":
-            frames, events, result.recorded, result.recorded_commands = _mcap_frames(path)
+            frames, events, result.recorded, result.recorded_commands, metadata = _mcap_frames(path)
             if config is None:
-                config = embedded_config(path, Path(tmp))
+                config = embedded_config(path, metadata, Path(tmp))
                 if config is None:
                     raise ValueError(f"{path} records no configuration (an older file): give --config or --scenario")
                 result.config_source = "embedded in the MCAP"
             else:
                 result.config_source = str(config.path)
-            meta = mcap_metadata(path, "gateway")
+            meta = metadata.get("gateway", {})
             if sample_timeout_s is None and "sample_timeout_s" in meta:  # the live run's: same cycles closed
                 sample_timeout_s = float(meta["sample_timeout_s"])
         else:
@@ -215,6 +215,7 @@ def _run(config: GatewayConfig, frames: list[tuple[float, can.Message]], events:
         mcap = McapLog(out, metadata=gateway_metadata(config))
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), mcap, publish, clock=lambda: clock["t"])
+    gw.authority = None  # the recorded requests are the ones the live run's authority let through
     original = gw.process
 
     def process_with_requests(sample) -> None:
