@@ -11,6 +11,10 @@ What a node receives: only the contract's frames meant for it (``receive_ids``),
 SocketCAN (python-can filters in software elsewhere), unless ``receive_all``. On SocketCAN the socket's
 receive buffer is raised to ``rx_buffer_bytes``: the kernel's default (about 320 frames, python-can
 #657) is 50 ms of this contract's traffic, and a host that holds the reader up longer would lose frames.
+
+python-can's ``udp_multicast`` (a bus between processes on a host without CAN) is opened only in a
+network namespace whose interfaces are exactly ``lo``: anywhere else its datagrams to 239.x.x.x leave the
+machine (the host's route for them is eth0). ``elastic-hil run --realtime`` makes such a namespace itself.
 """
 
 from __future__ import annotations
@@ -112,16 +116,54 @@ def python_can_kwargs(settings: BusSettings) -> dict[str, Any]:
         kw["fd"] = True
     if settings.interface == "virtual":
         kw.setdefault("receive_own_messages", False)
+    if settings.interface == UDP_MULTICAST:
+        kw["fd"] = settings.fd  # its default is FD on: a classical node refuses FD frames as on a real bus
     kw.update(settings.options)
     return kw
+
+
+UDP_MULTICAST = "udp_multicast"
+UDP_MULTICAST_GROUP = "239.74.163.2"  # python-can's IPv4 default; the private namespace routes 239/8 to lo
+
+
+def udp_multicast_refusal(interfaces: Iterable[str]) -> str | None:
+    """Why ``udp_multicast`` must not open in a namespace with these interfaces, or None where it may:
+    only a namespace with nothing but ``lo`` keeps its multicast datagrams on this machine."""
+    names = sorted(set(interfaces))
+    if names == ["lo"]:
+        return None
+    others = ", ".join(n for n in names if n != "lo") or "no lo"
+    return (f"refusing python-can's udp_multicast: this network namespace has {others} besides lo, and its "
+            f"multicast datagrams would leave the machine; run it in a private namespace (elastic-hil run "
+            f"--realtime makes one; or unshare -n) or use a CAN bus (socketcan, vcan)")
+
+
+def namespace_interfaces() -> list[str]:
+    """The interfaces this process's network namespace really has (``/sys/class/net`` shows the host's
+    inside a namespace made by ``unshare -n``: sysfs is not remounted)."""
+    return [name for _, name in socket.if_nameindex()]
+
+
+def resolved_interface(kw: Mapping[str, Any]) -> str | None:
+    """The interface python-can will open for these keyword arguments (they, then CAN_INTERFACE and
+    can.conf): the guard must see what an environment variable chose too."""
+    try:
+        return can.util.load_config(config=dict(kw)).get("interface")
+    except (can.CanInterfaceNotImplementedError, ValueError, OSError):
+        return kw.get("interface")
 
 
 def open_bus(settings: BusSettings, receive_ids: Iterable[int] | None = None) -> can.BusABC:
     """Open the configured bus; any failure becomes one ``BusConfigError`` naming interface and channel.
 
     ``receive_ids``: the 11-bit IDs this node reads (``FrameDatabase.received_by``); the bus delivers
-    only those unless ``settings.receive_all``. None: everything."""
+    only those unless ``settings.receive_all``. None: everything. ``udp_multicast`` is refused outside a
+    namespace that has only ``lo`` (``udp_multicast_refusal``)."""
     kw = python_can_kwargs(settings)
+    if resolved_interface(kw) == UDP_MULTICAST:
+        refusal = udp_multicast_refusal(namespace_interfaces())
+        if refusal:
+            raise BusConfigError(refusal)
     try:
         bus = can.Bus(**kw)
     except (can.CanError, OSError, ImportError, ValueError, TypeError, NotImplementedError) as exc:
@@ -132,6 +174,8 @@ def open_bus(settings: BusSettings, receive_ids: Iterable[int] | None = None) ->
     if receive_ids is not None and not settings.receive_all:
         bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(receive_ids))])
     sock = getattr(bus, "socket", None)
+    if sock is None:  # udp_multicast keeps its socket one level down: the same short default buffer
+        sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if isinstance(sock, socket.socket):
         got = raise_receive_buffer(sock, settings.rx_buffer_bytes)
         if got < settings.rx_buffer_bytes:

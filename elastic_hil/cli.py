@@ -83,9 +83,11 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c."""
+    """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c (lock-step), or
+    two real-time processes (--realtime: on -i/-c, else udp_multicast in a private network namespace)."""
     import json
     import signal
+    import subprocess
 
     from elastic_hil.runs import run_scenario
     from elastic_hil.scenario import load_scenario
@@ -93,11 +95,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    if args.realtime and args.interface is None:  # udp_multicast: only inside a private network namespace
+        from elastic_hil import realtime
+        if not realtime.in_private_namespace():
+            problem = realtime.namespace_problem()
+            if problem:
+                raise ConfigError(realtime.refusal_without_namespace(problem))
+            argv = ["run", "--realtime", "--scenario", str(args.scenario), "--out", str(args.out)]
+            argv += ["--seconds", repr(args.seconds)] if args.seconds is not None else []
+            return subprocess.run(realtime.namespace_command([sys.executable, "-m", "elastic_hil", *argv])).returncode
     sc = load_scenario(args.scenario)
     if args.seconds is not None:
         from dataclasses import replace
         sc = replace(sc, run_s=args.seconds)
-    result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"])
+    result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"],
+                          realtime=args.realtime)
     print(json.dumps(result["metrics"], indent=2))
     print(f"wrote {args.out / 'run.mcap'}, {args.out / 'report.md'}")
     return 0
@@ -149,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--seconds", type=float, default=None, help="override the scenario's run length")
     rn.add_argument("-i", "--interface", help="run robot and gateway as two processes on this python-can interface")
     rn.add_argument("-c", "--channel", help="python-can channel for -i")
+    rn.add_argument("--realtime", action="store_true",
+                    help="robot and gateway as two processes in real time (1 kHz wall clock), each on its own core "
+                         "with SCHED_FIFO, locked memory and the GC frozen; bus: -i/-c, else udp_multicast in a "
+                         "private network namespace this run makes (needs root)")
     rn.set_defaults(func=cmd_run)
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))

@@ -37,13 +37,16 @@ def _absolute(mapping: dict[str, Any], base: Path) -> dict[str, Any]:
 
 
 def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel: str | None = None,
-                 stop=None) -> dict[str, Any]:
+                 stop=None, realtime: bool = False) -> dict[str, Any]:
     """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figure. Returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "run.mcap"
     gc = sc.gateway_config()
     cycles = int(round(sc.run_s * gc.bus.cycle_hz))
-    if interface is not None:
+    if realtime:  # two processes against the wall clock (elastic_hil.realtime)
+        from elastic_hil.realtime import run_realtime_processes
+        stats = run_realtime_processes(sc, out, cycles, interface, channel)
+    elif interface is not None:
         stats = _run_two_processes(sc.with_bus(interface=interface, channel=channel), out, cycles)
     else:
         from elastic_hil.app import run_in_process

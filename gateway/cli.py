@@ -13,6 +13,7 @@ from drivers.bus import checked_bus_load, open_bus
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase
+from drivers import realtime
 from gateway.config import load_gateway_config
 from gateway.control import UnsafeGainError
 from gateway.mcap_log import McapLog
@@ -32,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, help="stop after this many robot cycles")
     p.add_argument("--idle-timeout", type=float, default=None, help="stop when no frame arrives for this many seconds")
     p.add_argument("--no-zenoh", action="store_true")
+    realtime.add_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,7 +60,12 @@ def run(args: argparse.Namespace) -> int:
             zen.attach(gw, mcap)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
+        hygiene = None if args.lockstep else realtime.from_arguments("gateway", args)
+        if hygiene is not None:
+            hygiene.apply()  # after start-up (imports, gain design), right before the first cycle
         gw.run(lambda: stop["flag"], args.cycles, args.idle_timeout)
+        if hygiene is not None:
+            hygiene.exit_line()
         s = gw.stats.summary()
         print(f"gateway: {s['cycles']} cycles, state {gw.state.value} {gw.fault_reason}; latency p50 "
               f"{s['latency_us_p50']:.0f} us p99 {s['latency_us_p99']:.0f} us; overruns {s['overruns']}; "

@@ -13,6 +13,7 @@ from drivers.bus import checked_bus_load, open_bus
 from drivers.config import ConfigError
 from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase
+from drivers import realtime
 from drivers.zenoh_session import NonBlockingPublisher, open_session
 from virtual_robot.config import load_robot_config
 from virtual_robot.faults import FaultInjector
@@ -29,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep", action="store_true", help="advance a cycle when its command arrives")
     p.add_argument("--cycles", type=int, default=None, help="stop after this many cycles (default: until SIGINT)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
+    p.add_argument("--wait-for-gateway", type=float, default=None, metavar="S",
+                   help="real time: start cycle 0 only on the gateway's first heartbeat (wait up to S seconds)")
+    realtime.add_arguments(p)
 
 
 def faults_key(prefix: str, robot: str) -> str:
@@ -82,9 +86,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"robot {cfg.description.name}: {cfg.description.n} elastic joints on {bus_settings.interface}:"
               f"{bus_settings.channel} ({bus_settings.layout}), {'lock-step' if node_cfg.lockstep else 'real time'} "
               f"at {node_cfg.cycle_hz:g} Hz", flush=True)
+        hygiene = None if node_cfg.lockstep else realtime.from_arguments("robot", args)
+        if hygiene is not None:
+            hygiene.apply()
+        if args.wait_for_gateway is not None and not node_cfg.lockstep and not node.wait_for_gateway(args.wait_for_gateway):
+            raise BusConfigError(f"no gateway heartbeat on {bus_settings.interface}:{bus_settings.channel} "
+                                 f"within {args.wait_for_gateway:g} s")
         t0 = time.monotonic()
         limit = args.cycles if args.cycles is not None else 1 << 62
         node.run(limit, lambda: stop["flag"])
+        if hygiene is not None:
+            hygiene.exit_line()
         st = node.stats
         print(f"robot: {st.cycles} cycles in {time.monotonic() - t0:.1f} s; commands fresh {st.commands_fresh}, "
               f"missed {st.commands_missed}, bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
