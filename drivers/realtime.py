@@ -1,7 +1,7 @@
 """Real-time hygiene of one cycle process (the robot's, the gateway's): applied where the process is
 permitted, one line each on stderr saying what was applied and what was not, and why.
 
-- CPU affinity: the cycle thread on its own core, robot and gateway on different ones. Both sides pick
+- CPU affinity: the process (all its threads) on its own core, robot and gateway on different ones. Both sides pick
   from the same allowed set by role (``pick_cpu``), so two processes started apart never share a core
   where there are two.
 - SCHED_FIFO for the cycle thread, with SCHED_RESET_ON_FORK: threads and processes started later
@@ -46,6 +46,21 @@ def pick_cpu(role: str, allowed: set[int] | frozenset[int]) -> int:
     return cores[-2] if role == "robot" else cores[-1]
 
 
+def pin_process(cpu: int) -> int:
+    """Every thread of this process on ``cpu`` (threads started later inherit it); returns how many.
+
+    All of them, not only the cycle's: a helper thread (Zenoh's callback, the MCAP feeder) that holds
+    the GIL on the other side's core is preempted there by that side's SCHED_FIFO cycle, and this cycle
+    would wait for the GIL that long. On this core it runs exactly when the cycle waits for it."""
+    tasks = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    for tid in tasks:
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except ProcessLookupError:  # a thread that ended meanwhile
+            continue
+    return len(tasks)
+
+
 @dataclass
 class Hygiene:
     """What to apply: ``cpu`` None picks by role, -1 leaves affinity alone; ``fifo_priority`` 0 stays
@@ -74,11 +89,11 @@ class Hygiene:
         allowed = os.sched_getaffinity(0)
         cpu = pick_cpu(self.role, allowed) if self.cpu is None else self.cpu
         try:
-            os.sched_setaffinity(0, {cpu})
+            threads = pin_process(cpu)
         except OSError as exc:
             return f"cpu affinity: core {cpu} not applied: {exc} (allowed {sorted(allowed)})"
         shared = " (the only core: robot and gateway share it)" if len(allowed) == 1 else ""
-        return f"cpu affinity: core {cpu} of {sorted(allowed)}{shared}"
+        return f"cpu affinity: core {cpu} of {sorted(allowed)} for all {threads} threads{shared}"
 
     def _fifo(self) -> str:
         if self.fifo_priority <= 0:

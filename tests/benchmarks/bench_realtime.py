@@ -1,0 +1,347 @@
+"""Real time, two processes (not a test; prints a table): `python tests/benchmarks/bench_realtime.py [--seconds S]`.
+
+Every run is two processes on one bus, each with its real-time hygiene (drivers/realtime.py: its own
+core, SCHED_FIFO, memory locked, GC frozen). The bus is python-can's udp_multicast in a private network
+namespace this script makes (it starts itself again under `unshare --net`; needs root), or the CAN
+bus named by -i/-c (vcan0 on a Linux box with vcan).
+
+- floor: a stand-in robot sends each cycle's frames (SYNC, the sensor frames, STATUS every 10th) at
+  1 kHz; a bare python-can loop in the second process receives them and, on the cycle's last sensor
+  frame, answers with one pre-encoded command frame (no decoding, no processing).
+- gateway: the same stand-in robot, the real gateway process (`python -m gateway`) in the second one;
+  without sinks, then with the MCAP log and Zenoh on.
+- 6 joints, FD layout: the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
+  gateway; its overruns against the FD floor's misses (stand-in robot and echo on the FD layout).
+
+The stand-in robot times each cycle the same way for the echo and the gateway: from the SYNC's send to
+the command's kernel receive timestamp. A deadline miss is a command that arrives after the next SYNC
+was sent (or never). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from drivers import realtime  # noqa: E402
+from drivers.bus import bus_settings_from_mapping, open_bus  # noqa: E402
+from drivers.frames import ALIVE_MODULO, FdTorqueCommand, FrameDatabase, Heartbeat, GatewayState, TorqueCommand  # noqa: E402
+from elastic_hil import realtime as namespaces  # noqa: E402
+
+CONFIGS = ROOT / "configs"
+HELLO_TIMEOUT_S = 300.0  # the gateway imports Pinocchio and Zenoh and designs its gains first
+
+
+def cpu_times() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7] if len(fields) > 7 else 0), sum(fields)
+
+
+def steal_since(before: tuple[int, int] | None) -> float:
+    after = cpu_times()
+    if before is None or after is None or after[1] == before[1]:
+        return float("nan")
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
+
+
+def configs(tmp: Path, bus: dict[str, Any], joints: int, zenoh_port: int | None) -> tuple[Path, Path]:
+    """Robot and gateway configs for one run: the shipped ones on ``bus``, ``joints`` joints (6: FD)."""
+    robot = yaml.safe_load((CONFIGS / "robot.yaml").read_text())
+    gateway = yaml.safe_load((CONFIGS / "gateway.yaml").read_text())
+    fd = {"fd": True, "layout": "fd"} if joints > 3 else {}
+    for cfg in (robot, gateway):
+        cfg["robot"] = str((CONFIGS / cfg["robot"]).resolve())
+        cfg["bus"] = {**cfg["bus"], **bus, **fd}
+    robot["joints_simulated"] = joints
+    gateway["joints_observed"] = joints
+    if joints > 3:
+        robot["node"]["substeps"] = 8  # the wrist modes reach 650 rad/s (configs/robot.yaml)
+    robot["zenoh"] = {"enabled": False}
+    gateway["zenoh"] = ({"enabled": False} if zenoh_port is None else
+                        {"enabled": True, "prefix": "elastic-hil", "listen": [f"tcp/127.0.0.1:{zenoh_port}"],
+                         "connect": []})
+    paths = tmp / f"robot{joints}.yaml", tmp / f"gateway{joints}-{zenoh_port}.yaml"
+    paths[0].write_text(yaml.safe_dump(robot))
+    paths[1].write_text(yaml.safe_dump(gateway))
+    return paths
+
+
+# ---- the two roles of this script's own processes ---------------------------------------------------
+def robot_frames(robot_cfg: Path, cycles: int) -> list[list[can.Message]]:
+    """The virtual robot's own frames for ``cycles`` cycles of its plant at rest (fresh noise each
+    cycle), made before the clock starts: the stand-in robot only sends."""
+    from virtual_robot.config import load_robot_config
+    from virtual_robot.faults import FaultInjector
+    from virtual_robot.node import RobotNode
+
+    rc = load_robot_config(robot_cfg)
+    bus = can.Bus(interface="virtual", channel="bench-frames")
+    node = RobotNode(rc.description, bus, FrameDatabase(), rc.bus.bus_layout, rc.node, FaultInjector([]), None)
+    out = [node.cycle_messages(k, node.sample(k)[1]) for k in range(cycles)]
+    bus.shutdown()
+    return out
+
+
+def role_sender(a: argparse.Namespace) -> None:
+    """Stand-in robot: each cycle's frames at 1 kHz; times the command of each cycle."""
+    db = FrameDatabase()
+    settings = bus_settings_from_mapping(yaml.safe_load(Path(a.robot_config).read_text())["bus"])
+    cycles = int(a.seconds * 1000)
+    frames = robot_frames(Path(a.robot_config), cycles)
+    cmd_id = db.frame_id(FdTorqueCommand if settings.bus_layout.fd else TorqueCommand)
+    hb_id = db.frame_id(Heartbeat)
+    bus = open_bus(settings, [cmd_id, hb_id])
+    hygiene = realtime.Hygiene("robot")
+    hygiene.apply()
+    deadline = time.monotonic() + HELLO_TIMEOUT_S
+    while time.monotonic() < deadline:  # the responder's "here I am"
+        m = bus.recv(0.1)
+        if m is not None and m.arbitration_id == hb_id:
+            break
+    else:
+        raise SystemExit("sender: no heartbeat from the responder")
+    t_sync = np.full(cycles, np.nan)
+    t_cmd = np.full(cycles, np.nan)
+    late_sender = 0
+    next_t = time.perf_counter()
+    for k, msgs in enumerate(frames):
+        t_sync[k] = time.time()
+        for m in msgs:
+            bus.send(m)
+        next_t += 1e-3
+        while True:
+            left = next_t - time.perf_counter()
+            m = bus.recv(max(left, 0.0))
+            if m is not None and m.arbitration_id == cmd_id:
+                alive = m.data[1] & 0x0F  # the command's counter: the cycle it answers (k, or k - j late)
+                j = (k - alive) % ALIVE_MODULO
+                if k - j >= 0 and np.isnan(t_cmd[k - j]):
+                    t_cmd[k - j] = m.timestamp
+            if m is None or left <= 0:
+                if time.perf_counter() >= next_t:
+                    break
+        if time.perf_counter() - next_t > 1e-3:
+            late_sender += 1  # the stand-in itself fell a cycle behind: start again from now
+            next_t = time.perf_counter()
+    t_end = time.monotonic() + 0.05
+    while time.monotonic() < t_end:  # the last cycle's answer
+        m = bus.recv(0.01)
+        if m is not None and m.arbitration_id == cmd_id and np.isnan(t_cmd[-1]):
+            t_cmd[-1] = m.timestamp
+    bus.shutdown()
+    Path(a.result).write_text(json.dumps({"t_sync": t_sync.tolist(), "t_cmd": t_cmd.tolist(),
+                                          "late_sender": late_sender}))
+
+
+def role_echo(a: argparse.Namespace) -> None:
+    """The floor: answer each cycle's last sensor frame with one pre-encoded command frame."""
+    db = FrameDatabase()
+    settings = bus_settings_from_mapping(yaml.safe_load(Path(a.gateway_config).read_text())["bus"])
+    layout = settings.bus_layout
+    bus = open_bus(settings, db.received_by("GATEWAY", layout))
+    cmd_type = FdTorqueCommand if layout.fd else TorqueCommand
+    answers = []
+    for alive in range(ALIVE_MODULO):
+        cid, data = db.encode(cmd_type(alive, (0.0,) * layout.joints, False))
+        answers.append(can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=layout.fd,
+                                   bitrate_switch=layout.fd))
+    sync_id = db.codecs_by_name["ROBOT_SYNC"].frame_id
+    last_sensor = db.codecs_by_name["ROBOT_FD_SENSORS" if layout.fd else "ROBOT_ACCEL"].frame_id
+    hid, hdata = db.encode(Heartbeat(0, GatewayState.INACTIVE, False, False))
+    hello = can.Message(arbitration_id=hid, data=hdata, is_extended_id=False)
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    hygiene = realtime.Hygiene("gateway")
+    hygiene.apply()
+    alive = None
+    t_hello = 0.0
+    seen = False
+    while not stop["flag"]:
+        m = bus.recv(0.1)
+        if m is None:
+            if not seen and time.monotonic() - t_hello > 0.5:
+                bus.send(hello)
+                t_hello = time.monotonic()
+            continue
+        seen = True
+        if m.arbitration_id == sync_id:
+            alive = m.data[1] & 0x0F
+        elif m.arbitration_id == last_sensor and alive is not None:
+            bus.send(answers[alive])
+            alive = None
+    bus.shutdown()
+
+
+# ---- the runs ----------------------------------------------------------------------------------------
+def figures(result: Path) -> dict[str, float]:
+    r = json.loads(result.read_text())
+    t_sync, t_cmd = np.asarray(r["t_sync"]), np.asarray(r["t_cmd"])
+    lat = (t_cmd - t_sync) * 1e6
+    nxt = np.append(t_sync[1:], t_sync[-1] + 1e-3)
+    miss = np.isnan(t_cmd) | (t_cmd > nxt)
+    got = lat[~np.isnan(lat)]
+    p = np.percentile(got, [50, 99]) if len(got) else [np.nan, np.nan]
+    return {"cycles": len(t_sync), "p50": float(p[0]), "p99": float(p[1]), "max": float(got.max()) if len(got) else np.nan,
+            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(t_cmd).sum()),
+            "late_sender": int(r["late_sender"])}
+
+
+def _stop(p: subprocess.Popen, timeout: float = 30.0) -> str:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        out, _ = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate()
+    return out or ""
+
+
+def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, seconds: float) -> dict[str, Any]:
+    """The stand-in robot against ``responder`` (a command line) for ``seconds``."""
+    me = [sys.executable, str(Path(__file__).resolve())]
+    result = tmp / f"{name}.json"
+    resp = subprocess.Popen(responder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    steal0 = None
+    try:
+        sender = subprocess.Popen(me + ["--role", "sender", "--robot-config", str(robot_cfg), "--seconds", str(seconds),
+                                        "--result", str(result)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True)
+        steal0 = cpu_times()  # from here: start-up of the sender (frames made) is inside, a few % of the run
+        s_out, _ = sender.communicate(timeout=HELLO_TIMEOUT_S + 3 * seconds + 120)
+    finally:
+        r_out = _stop(resp)
+    steal = steal_since(steal0)
+    if sender.returncode != 0:
+        raise RuntimeError(f"{name}: sender failed:\n{s_out}\n{r_out}")
+    return {"name": name, **figures(result), "steal": steal, "responder_log": r_out, "sender_log": s_out}
+
+
+def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: float) -> dict[str, Any]:
+    """The real robot process against the real gateway process."""
+    gw = subprocess.Popen([sys.executable, "-m", "gateway", "--config", str(gateway_cfg), "--idle-timeout",
+                           str(HELLO_TIMEOUT_S)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          cwd=ROOT)
+    try:
+        steal0 = cpu_times()
+        rb = subprocess.run([sys.executable, "-m", "virtual_robot", "--config", str(robot_cfg), "--cycles",
+                             str(int(seconds * 1000)), "--wait-for-gateway", str(HELLO_TIMEOUT_S)],
+                            capture_output=True, text=True, cwd=ROOT, timeout=HELLO_TIMEOUT_S + 10 * seconds + 120)
+        steal = steal_since(steal0)
+    finally:
+        g_out = _stop(gw)
+    m = re.search(r"robot: (\d+) cycles in ([\d.]+) s; commands fresh (\d+), missed (\d+).*overruns (\d+)", rb.stdout)
+    if rb.returncode != 0 or m is None:
+        raise RuntimeError(f"robot failed:\n{rb.stdout}{rb.stderr}\n{g_out}")
+    cycles, wall, fresh, missed, overruns = int(m[1]), float(m[2]), int(m[3]), int(m[4]), int(m[5])
+    return {"cycles": cycles, "wall_s": wall, "fresh": fresh, "missed": missed, "overruns": overruns, "steal": steal,
+            "robot_log": rb.stdout + rb.stderr, "gateway_log": g_out}
+
+
+def gateway_line(log: str) -> str:
+    lines = [ln for ln in log.splitlines() if re.match(r"gateway: \d+ cycles", ln)]
+    return lines[-1] if lines else "(no summary line)"
+
+
+def row(r: dict[str, Any]) -> str:
+    return (f"| {r['name']} | {r['p50']:.0f} | {r['p99']:.0f} | {r['max']:.0f} | {r['misses']} of {r['cycles']} "
+            f"({r['miss_pct']:.2f} %) | {r['lost']} | {r['late_sender']} | {r['steal']:.1f} % |")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each run (default 60)")
+    p.add_argument("-i", "--interface", help="a CAN bus instead of udp_multicast in a private namespace")
+    p.add_argument("-c", "--channel")
+    p.add_argument("--role", choices=("sender", "echo"), help=argparse.SUPPRESS)
+    p.add_argument("--robot-config", help=argparse.SUPPRESS)
+    p.add_argument("--gateway-config", help=argparse.SUPPRESS)
+    p.add_argument("--result", help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.role == "sender":
+        return role_sender(a)
+    if a.role == "echo":
+        return role_echo(a)
+    if a.interface is None and not namespaces.in_private_namespace():
+        problem = namespaces.namespace_problem()
+        if problem:
+            raise SystemExit(namespaces.refusal_without_namespace(problem))
+        cmd = namespaces.namespace_command([sys.executable, str(Path(__file__).resolve()), *sys.argv[1:]])
+        raise SystemExit(subprocess.run(cmd).returncode)
+    bus = namespaces.bus_block(a.interface, a.channel)
+    me = [sys.executable, str(Path(__file__).resolve())]
+    print(f"real time, two processes, {a.seconds:g} s per run, bus {bus['interface']}:{bus['channel']}, "
+          f"{os.cpu_count()} CPUs; engine: the one each side's config selects (Python where no native core is built)")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        rows = []
+        r3, g3 = configs(tmp, bus, 3, None)
+        rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
+                             r3, a.seconds))
+        gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh",
+                                                 "--idle-timeout", str(HELLO_TIMEOUT_S)], r3, a.seconds)
+        rows.append(gw)
+        _, gz = configs(tmp, bus, 3, _free_port())
+        gwz = run_pair(tmp, "gateway, MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
+                                                         str(tmp / "bench.mcap"), "--idle-timeout", str(HELLO_TIMEOUT_S)],
+                       r3, a.seconds)
+        rows.append(gwz)
+        r6, g6 = configs(tmp, bus, 6, None)
+        fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config", str(g6)],
+                            r6, a.seconds)
+        rows.append(fd_floor)
+        rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
+    print()
+    print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
+          "command after the next SYNC or never")
+    print("| run | p50 | p99 | max | deadline misses | never answered | stand-in late | CPU steal |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(row(r))
+    floor = rows[0]
+    for g in (gw, gwz):
+        bound_p99 = 1.2 * floor["p99"] + 50
+        print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x floor p99 + 50 us = {bound_p99:.0f} us "
+              f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal floor "
+              f"+ 0.1 pp = {floor['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= floor['miss_pct'] + 0.1 else 'not met'})")
+        print(f"  its own figures: {gateway_line(g['responder_log'])}")
+    print(f"6 joints, FD layout, robot process + gateway process, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} s: "
+          f"robot overruns {rg6['overruns']} ({100 * rg6['overruns'] / max(rg6['cycles'], 1):.2f} %), commands "
+          f"missed {rg6['missed']}; FD floor misses {fd_floor['misses']} ({fd_floor['miss_pct']:.2f} %); goal overruns "
+          f"<= floor misses: {'met' if rg6['overruns'] <= fd_floor['misses'] else 'not met'}; CPU steal {rg6['steal']:.1f} %")
+    print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
+    hyg = [ln for ln in (gw["responder_log"] + gw["sender_log"]).splitlines() if " realtime: " in ln]
+    print("hygiene, as each process reported it:")
+    for ln in hyg:
+        print(f"  {ln}")
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+if __name__ == "__main__":
+    main()

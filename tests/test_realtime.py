@@ -1,0 +1,205 @@
+"""Two processes in real time: the udp_multicast guard, the real-time hygiene, and a short real-time run
+of robot and gateway as two processes in a private network namespace (checked for completeness, not
+for timing: this host is shared and stalls)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from drivers.bus import (
+    UDP_MULTICAST, UDP_MULTICAST_GROUP, BusSettings, namespace_interfaces, open_bus, udp_multicast_refusal,
+)
+from drivers.errors import BusConfigError
+from drivers.realtime import pick_cpu
+from elastic_hil import realtime as namespaces
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def _namespace_or_skip() -> None:
+    problem = namespaces.namespace_problem()
+    if problem:
+        pytest.skip(f"no private network namespace here: {problem}")
+
+
+def _in_namespace(setup: str, code: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``code`` (Python) in a fresh network namespace after the shell ``setup``."""
+    return subprocess.run(["unshare", "--net", "--", "sh", "-c", f'{setup} && exec "$@"', "sh", PY, "-c", code],
+                          capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+# ---- the guard ------------------------------------------------------------------------------------
+def test_udp_multicast_is_refused_on_a_namespace_with_eth0_and_allowed_on_lo_alone():
+    why = udp_multicast_refusal(["lo", "eth0"])
+    assert why is not None and "eth0" in why and "leave the machine" in why
+    assert "docker0" in udp_multicast_refusal(["eth0", "docker0", "lo"])
+    assert udp_multicast_refusal([]) is not None  # a namespace without even lo: nothing known is safe
+    assert udp_multicast_refusal(["lo"]) is None
+
+
+def test_open_bus_refuses_udp_multicast_here_before_opening_a_socket(monkeypatch):
+    if udp_multicast_refusal(namespace_interfaces()) is None:
+        pytest.skip("this test runs in a namespace with only lo: nothing to refuse")
+    with pytest.raises(BusConfigError, match="refusing python-can's udp_multicast"):
+        open_bus(BusSettings(interface=UDP_MULTICAST, channel=UDP_MULTICAST_GROUP))
+    # chosen by python-can's environment variable, not the config: refused all the same
+    monkeypatch.setenv("CAN_INTERFACE", UDP_MULTICAST)
+    with pytest.raises(BusConfigError, match="udp_multicast"):
+        open_bus(BusSettings(interface=None, channel=UDP_MULTICAST_GROUP))
+
+
+OPEN_UDP = ("from drivers.bus import *\n"
+            "try:\n"
+            "    b = open_bus(BusSettings(interface='udp_multicast', channel=UDP_MULTICAST_GROUP)); print('opened')\n"
+            "    b.shutdown()\n"
+            "except BusConfigError as e:\n"
+            "    print('refused:', e)\n")
+
+
+def test_the_guard_for_real_refuses_in_a_namespace_with_an_eth0_and_opens_with_lo_only():
+    _namespace_or_skip()
+    base = namespaces.NAMESPACE_SETUP
+    veth = _in_namespace(f"{base} && ip link add eth0 type veth peer name eth1", OPEN_UDP)
+    if "veth" in veth.stderr or "Unknown device type" in veth.stderr:
+        pytest.skip(f"no veth in this kernel: {veth.stderr.strip()}")
+    assert "refused:" in veth.stdout and "eth0" in veth.stdout, veth.stdout + veth.stderr
+    lo_only = _in_namespace(base, OPEN_UDP)
+    assert lo_only.stdout.strip() == "opened", lo_only.stdout + lo_only.stderr
+
+
+def test_a_frame_crosses_two_processes_on_udp_multicast_in_the_namespace():
+    _namespace_or_skip()
+    code = ("import subprocess, sys, can\n"
+            "from drivers.bus import *\n"
+            "rx = open_bus(BusSettings(interface='udp_multicast', channel=UDP_MULTICAST_GROUP), [0x90])\n"
+            "send = ('import can; from drivers.bus import *; b = open_bus(BusSettings(interface=\"udp_multicast\", '\n"
+            "        'channel=UDP_MULTICAST_GROUP)); b.send(can.Message(arbitration_id=0x91, data=b\"no\", '\n"
+            "        'is_extended_id=False)); b.send(can.Message(arbitration_id=0x90, data=b\"hi\", is_extended_id=False)); '\n"
+            "        'b.shutdown()')\n"
+            "subprocess.run([sys.executable, '-c', send], check=True)\n"
+            "m = rx.recv(10)\n"
+            "print(hex(m.arbitration_id), bytes(m.data), rx.recv(0.2))\n"
+            "rx.shutdown()\n")
+    r = _in_namespace(namespaces.NAMESPACE_SETUP, code)
+    assert r.stdout.strip() == "0x90 b'hi' None", r.stdout + r.stderr  # the filter kept 0x91 out
+
+
+# ---- hygiene --------------------------------------------------------------------------------------
+def test_robot_and_gateway_pick_different_cores_where_there_are_two():
+    for allowed in ({0, 1}, {0, 1, 2, 3}, {2, 5, 7}):
+        assert pick_cpu("robot", allowed) != pick_cpu("gateway", allowed)
+        assert {pick_cpu("robot", allowed), pick_cpu("gateway", allowed)} <= allowed
+    assert pick_cpu("robot", {3}) == pick_cpu("gateway", {3}) == 3
+    with pytest.raises(ValueError, match="role"):
+        pick_cpu("planner", {0, 1})
+
+
+HYGIENE_PROBE = """
+import gc, json, os, threading
+from drivers.realtime import Hygiene
+h = Hygiene("gateway", fifo_priority=10)
+lines = h.apply()
+later = {}
+def probe():
+    later["policy"] = os.sched_getscheduler(0)
+    later["cpus"] = sorted(os.sched_getaffinity(0))
+t = threading.Thread(target=probe); t.start(); t.join()
+locked = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck")]
+print(json.dumps({"lines": lines, "policy": os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0),
+                  "fifo": os.SCHED_FIFO, "cpus": sorted(os.sched_getaffinity(0)), "later": later,
+                  "gc_enabled": gc.isenabled(), "frozen": gc.get_freeze_count(), "locked_kb": locked[0] if locked else 0}))
+"""
+
+
+def _probe(prefix: list[str]) -> dict:
+    r = subprocess.run(prefix + [PY, "-c", HYGIENE_PROBE], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    # one line each, printed on stderr too
+    assert len(out["lines"]) == 4 and all(f"gateway realtime: {ln}" in r.stderr for ln in out["lines"])
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="affinity, SCHED_FIFO and mlockall are Linux's")
+def test_hygiene_applied_where_permitted_and_later_threads_stay_ordinary():
+    out = _probe([])
+    assert len(out["cpus"]) == 1 and out["later"]["cpus"] == out["cpus"]  # threads started later inherit the core
+    assert not out["gc_enabled"] and out["frozen"] > 1000  # everything of start-up frozen, no collection in a cycle
+    if out["lines"][1].startswith("SCHED_FIFO priority 10 ("):
+        assert out["policy"] == out["fifo"]
+        assert out["later"]["policy"] == 0  # SCHED_RESET_ON_FORK: a helper thread cannot hold the core
+    else:
+        assert "not applied" in out["lines"][1] and out["policy"] != out["fifo"]
+    if out["lines"][2].startswith("memory locked"):
+        assert out["locked_kb"] > 0
+    else:
+        assert "not applied" in out["lines"][2] and out["locked_kb"] == 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="affinity, SCHED_FIFO and mlockall are Linux's")
+def test_hygiene_that_is_not_permitted_is_reported_not_applied():
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # root: take the two capabilities away, as for an ordinary user
+        if shutil.which("setpriv") is None:
+            pytest.skip("root without setpriv: cannot make a process that lacks CAP_SYS_NICE")
+        prefix = ["setpriv", "--bounding-set", "-sys_nice,-ipc_lock"]
+    import resource
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    if os.geteuid() != 0 and soft != 0:
+        pytest.skip("this user may use SCHED_FIFO (rtprio limit)")
+    out = _probe(prefix)
+    assert "SCHED_FIFO priority 10 not applied" in out["lines"][1] and out["policy"] != out["fifo"]
+    if resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] < 64 << 20:  # a Python process with numpy is larger
+        assert "memory lock not applied" in out["lines"][2] and out["locked_kb"] == 0
+    assert "garbage collector" in out["lines"][3] and not out["gc_enabled"]  # needs no permission
+
+
+# ---- run --realtime ---------------------------------------------------------------------------------
+def _cycles(mcap: Path) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    with open(mcap, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(topics=["/measurement", "/estimate", "/command", "/truth"]):
+            out.setdefault(ch.topic, []).append(json.loads(msg.data)["cycle"])
+    return out
+
+
+def test_run_realtime_two_processes_in_their_own_namespace_record_every_cycle(tmp_path):
+    _namespace_or_skip()
+    seconds = 2.0
+    r = subprocess.run([PY, "-m", "elastic_hil", "run", "--realtime", "--scenario", "observer_short", "--seconds",
+                        str(seconds), "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    log = (tmp_path / "processes.log").read_text() if (tmp_path / "processes.log").exists() else ""
+    assert r.returncode == 0, r.stdout + r.stderr + log
+    n = int(seconds * 1000)
+    cyc = _cycles(tmp_path / "run.mcap")
+    for topic in ("/measurement", "/estimate", "/command"):  # every cycle of the robot, once each
+        assert sorted(cyc[topic]) == list(range(n)), f"{topic}: {len(cyc[topic])} records"
+    assert cyc.get("/truth"), "no ground truth over Zenoh"
+    # the same outputs as a lock-step run, the real-time processes' own account in the log
+    result = json.loads((tmp_path / "metrics.json").read_text())
+    assert result["run"]["clock"] == "realtime" and result["run"]["bus"]["interface"] == UDP_MULTICAST
+    assert (tmp_path / "report.md").exists() and (tmp_path / "observer_short.png").exists()
+    for role in ("robot", "gateway"):
+        assert f"{role} realtime: cpu affinity" in log and f"{role} realtime: garbage collector" in log
+    assert f"robot: {n} cycles" in log and f"gateway: {n} cycles" in log
+
+
+def test_run_realtime_says_what_to_do_where_it_cannot_make_a_namespace(tmp_path):
+    if namespaces.in_private_namespace():
+        pytest.skip("already in a namespace with only lo: no namespace needed")
+    env = dict(os.environ, PATH=str(tmp_path))  # neither unshare nor ip
+    r = subprocess.run([PY, "-m", "elastic_hil", "run", "--realtime", "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    assert r.returncode == 2
+    assert "unshare and ip not found" in r.stderr and "-i socketcan -c vcan0" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "run.mcap").exists()
