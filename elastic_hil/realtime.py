@@ -120,6 +120,9 @@ def run_realtime_processes(sc, out: Path, cycles: int, interface: str | None = N
     if rb.returncode != 0 or gw.returncode != 0:
         raise RuntimeError(f"real-time run failed (robot exit {rb.returncode}, gateway exit {gw.returncode}); see "
                            f"{out / 'processes.log'}")
-    return {"clock": "realtime", "bus": bus_block(interface, channel),
-            "robot_log": [ln for ln in rb_text.splitlines() if ln.startswith("robot")][-6:],
-            "gateway_log": [ln for ln in gw_text.splitlines() if ln.startswith("gateway")][-6:]}
+    robot_log = [ln for ln in rb_text.splitlines() if ln.startswith("robot")][-6:]
+    gateway_log = [ln for ln in gw_text.splitlines() if ln.startswith("gateway")][-6:]
+    for line in robot_log[-1:] + gateway_log[-1:]:  # each side's account of its deadlines
+        print(line, file=sys.stderr, flush=True)
+    return {"clock": "realtime", "bus": bus_block(interface, channel), "robot_log": robot_log,
+            "gateway_log": gateway_log}

@@ -239,9 +239,9 @@ def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, second
 
 def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: float) -> dict[str, Any]:
     """The real robot process against the real gateway process."""
-    gw = subprocess.Popen([sys.executable, "-m", "gateway", "--config", str(gateway_cfg), "--idle-timeout",
-                           str(HELLO_TIMEOUT_S)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          cwd=ROOT)
+    gw = subprocess.Popen([sys.executable, "-m", "gateway", "--config", str(gateway_cfg), "--cycles",
+                           str(int(seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     try:
         steal0 = cpu_times()
         rb = subprocess.run([sys.executable, "-m", "virtual_robot", "--config", str(robot_cfg), "--cycles",
@@ -298,12 +298,13 @@ def main() -> None:
         r3, g3 = configs(tmp, bus, 3, None)
         rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
                              r3, a.seconds))
-        gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh",
-                                                 "--idle-timeout", str(HELLO_TIMEOUT_S)], r3, a.seconds)
+        n = ["--cycles", str(int(a.seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)]  # ends on its own
+        gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
+                      r3, a.seconds)
         rows.append(gw)
         _, gz = configs(tmp, bus, 3, _free_port())
         gwz = run_pair(tmp, "gateway, MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
-                                                         str(tmp / "bench.mcap"), "--idle-timeout", str(HELLO_TIMEOUT_S)],
+                                                         str(tmp / "bench.mcap"), *n],
                        r3, a.seconds)
         rows.append(gwz)
         r6, g6 = configs(tmp, bus, 6, None)
