@@ -25,7 +25,8 @@ from drivers.bus import UDP_MULTICAST, UDP_MULTICAST_GROUP, namespace_interfaces
 NAMESPACE_SETUP = ("ip link set lo up && ip link set lo multicast on && "
                    "ip route add 239.0.0.0/8 dev lo")
 START_TIMEOUT_S = 300.0  # both sides import numpy, Pinocchio, Zenoh and design gains before cycle 0
-FINISH_GRACE_S = 30.0  # after the robot's last cycle the gateway ends its own; then it is stopped
+FINISH_GRACE_S = 30.0
+UDP_RX_BUFFER_BYTES = 32 << 20  # a datagram books about 1 KiB of buffer: about 4 s of this contract's frames  # after the robot's last cycle the gateway ends its own; then it is stopped
 
 
 def in_private_namespace() -> bool:
@@ -72,8 +73,8 @@ def _absolute(mapping: dict[str, Any], base: Path) -> dict[str, Any]:
 
 def bus_block(interface: str | None, channel: str | None) -> dict[str, Any]:
     """The bus both sides open: the named one, else udp_multicast on its group (private namespace)."""
-    if interface is None:
-        return {"interface": UDP_MULTICAST, "channel": UDP_MULTICAST_GROUP}
+    if interface is None:  # a receive buffer for seconds of datagrams: a stalled side catches up, loses none
+        return {"interface": UDP_MULTICAST, "channel": UDP_MULTICAST_GROUP, "rx_buffer_bytes": UDP_RX_BUFFER_BYTES}
     return {"interface": interface, "channel": channel}
 
 

@@ -10,6 +10,8 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
   frame, answers with one pre-encoded command frame (no decoding, no processing).
 - gateway: the same stand-in robot, the real gateway process (`python -m gateway`) in the second one;
   without sinks, then with the MCAP log and Zenoh on.
+- with --without-hygiene: the floor and the gateway (MCAP + Zenoh on) again, neither process with
+  its hygiene (what a plain `python -m gateway` gets without it).
 - 6 joints, FD layout: the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
   gateway; its overruns against the FD floor's misses (stand-in robot and echo on the FD layout).
 
@@ -111,8 +113,8 @@ def role_sender(a: argparse.Namespace) -> None:
     cmd_id = db.frame_id(FdTorqueCommand if settings.bus_layout.fd else TorqueCommand)
     hb_id = db.frame_id(Heartbeat)
     bus = open_bus(settings, [cmd_id, hb_id])
-    hygiene = realtime.Hygiene("robot")
-    hygiene.apply()
+    if not a.no_rt_hygiene:
+        realtime.Hygiene("robot").apply()
     deadline = time.monotonic() + HELLO_TIMEOUT_S
     while time.monotonic() < deadline:  # the responder's "here I am"
         m = bus.recv(0.1)
@@ -171,8 +173,8 @@ def role_echo(a: argparse.Namespace) -> None:
     hello = can.Message(arbitration_id=hid, data=hdata, is_extended_id=False)
     stop = {"flag": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
-    hygiene = realtime.Hygiene("gateway")
-    hygiene.apply()
+    if not a.no_rt_hygiene:
+        realtime.Hygiene("gateway").apply()
     alive = None
     t_hello = 0.0
     seen = False
@@ -217,9 +219,11 @@ def _stop(p: subprocess.Popen, timeout: float = 30.0) -> str:
     return out or ""
 
 
-def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, seconds: float) -> dict[str, Any]:
+def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, seconds: float,
+             hygiene: bool = True) -> dict[str, Any]:
     """The stand-in robot against ``responder`` (a command line) for ``seconds``."""
-    me = [sys.executable, str(Path(__file__).resolve())]
+    me = [sys.executable, str(Path(__file__).resolve())] + ([] if hygiene else ["--no-rt-hygiene"])
+    responder = responder + ([] if hygiene else ["--no-rt-hygiene"])
     result = tmp / f"{name}.json"
     resp = subprocess.Popen(responder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     steal0 = None
@@ -277,6 +281,9 @@ def main() -> None:
     p.add_argument("--robot-config", help=argparse.SUPPRESS)
     p.add_argument("--gateway-config", help=argparse.SUPPRESS)
     p.add_argument("--result", help=argparse.SUPPRESS)
+    p.add_argument("--no-rt-hygiene", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--without-hygiene", action="store_true",
+                   help="also the floor and the gateway (MCAP + Zenoh on) with no real-time hygiene in either process")
     a = p.parse_args()
     if a.role == "sender":
         return role_sender(a)
@@ -307,6 +314,12 @@ def main() -> None:
                                                          str(tmp / "bench.mcap"), *n],
                        r3, a.seconds)
         rows.append(gwz)
+        if a.without_hygiene:
+            rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
+                                 a.seconds, hygiene=False))
+            rows.append(run_pair(tmp, "gateway, MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
+                                 "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
+                                 hygiene=False))
         r6, g6 = configs(tmp, bus, 6, None)
         fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config", str(g6)],
                             r6, a.seconds)
