@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 import yaml
 
+from drivers.errors import BusConfigError
 from drivers.bus import UDP_MULTICAST, UDP_MULTICAST_GROUP, namespace_interfaces, udp_multicast_refusal
 
 # what a fresh namespace from `unshare -n` lacks: lo is down, has no multicast flag and no route for 239/8
@@ -82,6 +83,8 @@ def run_realtime_processes(sc, out: Path, cycles: int, interface: str | None = N
                            channel: str | None = None) -> dict[str, Any]:
     """Robot and gateway as two real-time processes for ``cycles`` cycles; the gateway writes
     ``out/run.mcap`` (truth over Zenoh on loopback). Returns both sides' summary lines."""
+    if (interface or UDP_MULTICAST) == UDP_MULTICAST and not in_private_namespace():  # -i udp_multicast here
+        raise BusConfigError(udp_multicast_refusal(namespace_interfaces()) or "")
     sc = sc.with_bus(**bus_block(interface, channel))
     port = _free_port()
     robot = _absolute(sc.robot_mapping, sc.robot_base)

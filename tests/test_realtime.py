@@ -203,3 +203,14 @@ def test_run_realtime_says_what_to_do_where_it_cannot_make_a_namespace(tmp_path)
     assert "unshare and ip not found" in r.stderr and "-i socketcan -c vcan0" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "run.mcap").exists()
+
+
+def test_run_realtime_on_udp_multicast_named_outside_a_private_namespace_is_refused(tmp_path):
+    if namespaces.in_private_namespace():
+        pytest.skip("already in a namespace with only lo: nothing to refuse")
+    r = subprocess.run([PY, "-m", "elastic_hil", "run", "--realtime", "-i", UDP_MULTICAST, "-c", UDP_MULTICAST_GROUP,
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2
+    assert "refusing python-can's udp_multicast" in r.stderr and "besides lo" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "robot.yaml").exists()
