@@ -327,7 +327,8 @@ def main() -> None:
         rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
     print()
     print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
-          "command after the next SYNC or never")
+          "command after the next SYNC or never; an answer 16 or more cycles late cannot be told from a later "
+          "cycle's by its 4-bit counter: it counts as never answered, so max stops near 16 ms")
     print("| run | p50 | p99 | max | deadline misses | never answered | stand-in late | CPU steal |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
