@@ -125,6 +125,7 @@ def role_sender(a: argparse.Namespace) -> None:
     t_sync = np.full(cycles, np.nan)
     t_cmd = np.full(cycles, np.nan)
     late_sender = 0
+    last = -1  # the last cycle answered
     next_t = time.perf_counter()
     for k, msgs in enumerate(frames):
         t_sync[k] = time.time()
@@ -135,10 +136,12 @@ def role_sender(a: argparse.Namespace) -> None:
             left = next_t - time.perf_counter()
             m = bus.recv(max(left, 0.0))
             if m is not None and m.arbitration_id == cmd_id:
-                alive = m.data[1] & 0x0F  # the command's counter: the cycle it answers (k, or k - j late)
-                j = (k - alive) % ALIVE_MODULO
-                if k - j >= 0 and np.isnan(t_cmd[k - j]):
-                    t_cmd[k - j] = m.timestamp
+                # the responder answers cycles in order: this answer is for the first cycle after the last
+                # one answered whose counter matches (right however late, unless 16 answers in a row are lost)
+                c = last + 1 + ((m.data[1] & 0x0F) - (last + 1)) % ALIVE_MODULO
+                if c <= k:
+                    t_cmd[c] = m.timestamp
+                    last = c
             if m is None or left <= 0:
                 if time.perf_counter() >= next_t:
                     break
@@ -148,8 +151,9 @@ def role_sender(a: argparse.Namespace) -> None:
     t_end = time.monotonic() + 0.05
     while time.monotonic() < t_end:  # the last cycle's answer
         m = bus.recv(0.01)
-        if m is not None and m.arbitration_id == cmd_id and np.isnan(t_cmd[-1]):
+        if m is not None and m.arbitration_id == cmd_id and last == cycles - 2 and (m.data[1] & 0x0F) == (cycles - 1) % ALIVE_MODULO:
             t_cmd[-1] = m.timestamp
+            last = cycles - 1
     bus.shutdown()
     Path(a.result).write_text(json.dumps({"t_sync": t_sync.tolist(), "t_cmd": t_cmd.tolist(),
                                           "late_sender": late_sender}))
@@ -327,8 +331,7 @@ def main() -> None:
         rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
     print()
     print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
-          "command after the next SYNC or never; an answer 16 or more cycles late cannot be told from a later "
-          "cycle's by its 4-bit counter: it counts as never answered, so max stops near 16 ms")
+          "command after the next SYNC or never (answers are matched to cycles in order by their 4-bit counter)")
     print("| run | p50 | p99 | max | deadline misses | never answered | stand-in late | CPU steal |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
