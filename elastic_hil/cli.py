@@ -198,8 +198,10 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c."""
+    """One scenario: in-process on python-can's virtual bus, or two processes on -i/-c (lock-step), or
+    two real-time processes (--realtime: on -i/-c, else udp_multicast in a private network namespace)."""
     import signal
+    import subprocess
 
     from elastic_hil.runs import run_scenario
     from elastic_hil.scenario import load_scenario
@@ -207,6 +209,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
+    if args.realtime and args.interface is None:  # udp_multicast: only inside a private network namespace
+        from drivers.config import ConfigError
+        from elastic_hil import realtime
+        if not realtime.in_private_namespace():
+            problem = realtime.namespace_problem()
+            if problem:
+                raise ConfigError(realtime.refusal_without_namespace(problem))
+            argv = ["run", "--realtime", "--scenario", str(args.scenario), "--out", str(args.out)]
+            argv += ["--seconds", repr(args.seconds)] if args.seconds is not None else []
+            argv += ["--can-log", str(args.can_log)] if args.can_log is not None else []
+            argv += (["--foxglove", "--foxglove-host", args.foxglove_host, "--foxglove-port", str(args.foxglove_port)]
+                     if args.foxglove else [])
+            argv += ["--json"] if args.json else []
+            return subprocess.run(realtime.namespace_command([sys.executable, "-m", "elastic_hil", *argv])).returncode
     sc = load_scenario(args.scenario)
     if args.seconds is not None:
         from dataclasses import replace
@@ -216,7 +232,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.can_log is not None and check_can_log_path(args.can_log):
         raise ValueError(check_can_log_path(args.can_log))
     result = run_scenario(sc, args.out, args.interface, args.channel, stop=lambda: stop["flag"],
-                          foxglove=foxglove_settings(args), can_log=args.can_log)
+                          foxglove=foxglove_settings(args), can_log=args.can_log, realtime=args.realtime)
     if args.json:
         _emit_json(result["metrics"])
     else:
@@ -306,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_foxglove_arguments(rn)
     add_can_log_arguments(rn)
     add_json_argument(rn)
+    rn.add_argument("--realtime", action="store_true",
+                    help="robot and gateway as two processes in real time (1 kHz wall clock), each on its own core "
+                         "with SCHED_FIFO, locked memory and the GC frozen; bus: -i/-c, else udp_multicast in a "
+                         "private network namespace this run makes (needs root)")
     rn.set_defaults(func=cmd_run)
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))

@@ -55,16 +55,19 @@ def _feedforward(gc) -> str:
 
 
 def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel: str | None = None,
-                 stop=None, foxglove=None, can_log: Path | None = None) -> dict[str, Any]:
+                 stop=None, foxglove=None, can_log: Path | None = None, realtime: bool = False) -> dict[str, Any]:
     """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figures. Returns the result.
     ``foxglove`` (gateway.foxglove_io.FoxgloveSettings) with ``live`` serves the run to Foxglove too;
-    ``can_log`` writes the bus as a candump/ASC/BLF file as well."""
+    ``can_log`` writes the bus as a candump/ASC/BLF file as well; ``realtime``: two real-time processes."""
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "run.mcap"
     gc = sc.gateway_config()
     rc = sc.robot_config()
     cycles = int(round(sc.run_s * gc.bus.cycle_hz))
-    if interface is not None:
+    if realtime:  # two processes against the wall clock (elastic_hil.realtime)
+        from elastic_hil.realtime import run_realtime_processes
+        stats = run_realtime_processes(sc, out, cycles, interface, channel, _gateway_args(foxglove, can_log))
+    elif interface is not None:
         stats = _run_two_processes(sc.with_bus(interface=interface, channel=channel), out, cycles, foxglove, can_log)
     else:
         from elastic_hil.app import run_in_process
@@ -88,6 +91,13 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     return result
 
 
+def _gateway_args(foxglove=None, can_log: Path | None = None) -> list[str]:
+    """The gateway process's flags for a live Foxglove server and a CAN log."""
+    return ((["--foxglove", "--foxglove-host", foxglove.host, "--foxglove-port", str(foxglove.port)]
+             if foxglove is not None and foxglove.live else [])
+            + (["--can-log", str(can_log)] if can_log is not None else []))
+
+
 def _run_two_processes(sc: Scenario, out: Path, cycles: int, foxglove=None,
                        can_log: Path | None = None) -> dict[str, Any]:
     """Robot and gateway as two processes on a real bus (lock-step); truth over Zenoh on loopback."""
@@ -103,9 +113,7 @@ def _run_two_processes(sc: Scenario, out: Path, cycles: int, foxglove=None,
     py = sys.executable
     gw = subprocess.Popen([py, "-m", "gateway", "--config", str(out / "gateway.yaml"), "--lockstep", "--log",
                            str(out / "run.mcap"), "--cycles", str(cycles), "--idle-timeout", "60"]
-                          + (["--foxglove", "--foxglove-host", foxglove.host, "--foxglove-port", str(foxglove.port)]
-                             if foxglove is not None and foxglove.live else [])
-                          + (["--can-log", str(can_log)] if can_log is not None else []),
+                          + _gateway_args(foxglove, can_log),
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rb = subprocess.run([py, "-m", "virtual_robot", "--config", str(out / "robot.yaml"), "--lockstep", "--cycles",
                          str(cycles)], capture_output=True, text=True, timeout=3600)

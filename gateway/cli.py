@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
+from drivers import realtime
 from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
 
 if TYPE_CHECKING:
@@ -31,6 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "estimates, logs and publishes only; arm and torque requests are refused")
     add_foxglove_arguments(p)
     add_can_log_arguments(p)
+    realtime.add_arguments(p)
 
 
 def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
@@ -105,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
             zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
+        hygiene = None if args.lockstep else realtime.from_arguments("gateway", args)
+        if hygiene is not None:
+            hygiene.apply()  # after start-up (imports, gain design), right before the first cycle
         gw.run(lambda: stop["flag"], args.cycles, args.idle_timeout)
+        if hygiene is not None:
+            hygiene.exit_line()
         s = gw.stats.summary()
         print(f"gateway: {s['cycles']} cycles, state {gw.state.value} {gw.fault_reason}; latency p50 "
               f"{s['latency_us_p50']:.0f} us p99 {s['latency_us_p99']:.0f} us; overruns {s['overruns']}; "
