@@ -62,11 +62,16 @@ class GatewayState(enum.IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class Sync:
-    """ROBOT_SYNC: start of robot cycle ``cycle`` (mod 65536)."""
+    """ROBOT_SYNC: start of robot cycle ``cycle`` (mod 65536), and what the robot did in cycle k-1:
+    ``prev_applied`` (it applied its held torque command, not zero) and ``prev_fresh`` (the command
+    for k-1 arrived in time and became the held one). The gateway's observer needs the torque that
+    was really applied, from cycle 0 on; these two bits let it know it without guessing."""
 
     NAME: ClassVar[str] = "ROBOT_SYNC"
     alive: int
     cycle: int
+    prev_applied: bool = False
+    prev_fresh: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,7 +166,7 @@ def _n(prefix: str, count: int) -> tuple[str, ...]:
 # field -> signal name (scalar) or signal names (tuple field); the converter maps a decoded
 # number to the field's type and raises ValueError for values outside an enum.
 _FIELD_SIGNALS: dict[type, dict[str, str | tuple[str, ...]]] = {
-    Sync: {"cycle": "CycleCounter"},
+    Sync: {"cycle": "CycleCounter", "prev_applied": "PrevApplied", "prev_fresh": "PrevFresh"},
     MotorPosition: {"theta_rad": _n("Theta", 3)},
     JointTorque: {"tau_j_nm": _n("TauJ", 3)},
     Accel: {"acc_mps2": _ACC},
@@ -174,6 +179,8 @@ _FIELD_SIGNALS: dict[type, dict[str, str | tuple[str, ...]]] = {
 _CONVERTERS: dict[str, Callable[[float], Any]] = {
     "cycle": int,
     "enable": bool,
+    "prev_applied": bool,
+    "prev_fresh": bool,
     "rearm": bool,
     "estop": bool,
     "mode": lambda v: RobotMode(int(v)),
@@ -368,6 +375,11 @@ class FrameDatabase:
         """The IDs that ``node`` reads in ``layout``: the layout's frames that the other node sends."""
         own = self.sent_by(node)
         return tuple(sorted(self.codecs_by_name[n].frame_id for n in layout.all_frames() if n not in own))
+
+    def watched_by(self, node: str, layout: Layout) -> tuple[int, ...]:
+        """``received_by`` plus the node's own IDs: a frame with one of those that the node did not
+        send is a second master on the bus, and only a node that hears them can tell."""
+        return tuple(sorted(self.codecs_by_name[n].frame_id for n in layout.all_frames()))
 
     def encode(self, frame: TypedFrame, saturate: bool = True) -> tuple[int, bytes]:
         """Typed frame -> (CAN ID, data). Values beyond a signal's range saturate (or raise)."""

@@ -32,7 +32,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
     bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
     rb = open_bus(bus_r, db.received_by("ROBOT", bus_r.bus_layout))
-    gb = open_bus(bus_g, db.received_by("GATEWAY", bus_g.bus_layout))
+    gb = open_bus(bus_g, db.watched_by("GATEWAY", bus_g.bus_layout))
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
     if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
         gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))

@@ -32,6 +32,7 @@ class SampleFlag(enum.IntFlag):
     TIMEOUT = 128  # closed by the timeout, not by completion
 
 
+RESYNC_RUN = 20  # rejected SYNCs counting up by 1 among themselves: the robot restarted, follow it
 MISSING = SampleFlag.MISSING_POSITION | SampleFlag.MISSING_TORQUE | SampleFlag.MISSING_ACCEL
 
 
@@ -44,6 +45,10 @@ class Sample:
     acc: np.ndarray | None = None
     flags: SampleFlag = SampleFlag.OK
     t_complete_s: float = 0.0
+    # the robot's report in this cycle's SYNC about cycle k-1: it applied its held command (not
+    # zero), and that held command is the one for k-1 (it arrived in time)
+    prev_applied: bool = False
+    prev_fresh: bool = False
 
 
 @dataclass
@@ -54,8 +59,11 @@ class FrameErrorCounts:
     late: int = 0
     repeated: int = 0
     missing: int = 0
-    cycle_jumps: int = 0
+    cycle_jumps: int = 0  # SYNC counter advanced by more than 1, within the allowed gap (accepted)
     invalid: int = 0
+    bad_flags: int = 0  # extended, FD or remote flag not as the DBC says
+    sync_rejected: int = 0  # SYNC repeated, gone back (a restart) or jumped past the allowed gap
+    foreign: int = 0  # a frame with one of the gateway's own IDs that the gateway did not send
 
     def total(self) -> int:
         return sum(vars(self).values())
@@ -67,6 +75,7 @@ class CycleAssembler:
     layout: Layout
     joints: int
     timeout_s: float = 0.0005
+    max_sync_gap: int = 1  # a SYNC counter may advance by 1..max_sync_gap (above 1: flagged CYCLE_JUMP)
     errors: FrameErrorCounts = field(default_factory=FrameErrorCounts)
     robot_status: RobotStatus | None = None
 
@@ -81,12 +90,21 @@ class CycleAssembler:
         self._got: set[int] = set()
         self._last_cycle16: int | None = None
         self._cycle = -1
+        self.sync_rejects_in_row = 0  # consecutive rejected SYNCs: the runtime faults when it persists
+        self.last_sync_rejection = ""
+        self._rejected_run: tuple[int, int] | None = None  # (last rejected counter, consistent run length)
 
     def feed(self, msg: can.Message, t_s: float) -> list[Sample]:
         """One received frame; returns the samples it closed (0, 1 or 2)."""
         cid = msg.arbitration_id
         if cid in self._own_ids:
-            return []  # our own frames (a bus that echoes them)
+            return []  # our own IDs: the runtime tells its own echoes from a second master's frames
+        codec = self.db.codecs_by_id.get(cid)
+        if codec is not None and (msg.is_remote_frame or bool(msg.is_extended_id) != codec.is_extended
+                                  or bool(msg.is_fd) != codec.is_fd):
+            self.errors.bad_flags += 1  # e.g. an extended 0x080 is not our SYNC
+            self._flag(SampleFlag.BAD_FRAME)
+            return []
         try:
             frame = self.db.decode(cid, bytes(msg.data))
         except CrcError:
@@ -106,9 +124,12 @@ class CycleAssembler:
             return []
         out: list[Sample] = []
         if cid == self._sync_id:
+            step = self._sync_step(frame)  # type: ignore[arg-type]
+            if step is None:
+                return out  # rejected: the open cycle stays open (a duplicate is not a new cycle)
             if self.current is not None:
                 out.append(self._close(t_s))
-            self._open(frame, t_s)  # type: ignore[arg-type]
+            self._open(frame, step, t_s)  # type: ignore[arg-type]
             return out
         if cid == self._status_id:
             self.robot_status = frame  # type: ignore[assignment]
@@ -137,22 +158,45 @@ class CycleAssembler:
             return [s]
         return []
 
-    def _open(self, sync: Sync, t_s: float) -> None:
+    def _sync_step(self, sync: Sync) -> int | None:
+        """How far this SYNC advances the cycle (1..max_sync_gap), or None: rejected and counted (a
+        repeat, a counter gone back, a jump past the gap). A run of rejected SYNCs that count up by 1
+        among themselves for ``RESYNC_RUN`` cycles is a robot that restarted: it is followed (the
+        runtime has faulted by then), the unwrapped cycle still only goes forward."""
+        c16 = sync.cycle
+        if self._last_cycle16 is None:
+            return 0
+        step = (c16 - self._last_cycle16) % 65536
+        if 1 <= step <= self.max_sync_gap:
+            self.sync_rejects_in_row = 0
+            self._rejected_run = None
+            return step
+        self.errors.sync_rejected += 1
+        self.sync_rejects_in_row += 1
+        what = "repeated" if step == 0 else f"went from {self._last_cycle16} to {c16}"
+        self.last_sync_rejection = f"SYNC counter {what} (allowed: +1..+{self.max_sync_gap})"
+        self._flag(SampleFlag.REPEATED_FRAME if step == 0 else SampleFlag.CYCLE_JUMP)
+        run = self._rejected_run
+        n = run[1] + 1 if run is not None and (c16 - run[0]) % 65536 == 1 else 1
+        self._rejected_run = (c16, n)
+        if n >= RESYNC_RUN:
+            self._rejected_run = None
+            self.sync_rejects_in_row = 0
+            return (c16 - self._cycle) % 65536 or 65536  # forward to the next cycle with this counter
+        return None
+
+    def _open(self, sync: Sync, step: int, t_s: float) -> None:
         c16 = sync.cycle
         flags = SampleFlag.OK
         if self._last_cycle16 is None:
             self._cycle = c16
         else:
-            step = (c16 - self._last_cycle16) % 65536
-            if step == 0:
-                self.errors.repeated += 1
-                flags |= SampleFlag.REPEATED_FRAME
-            elif step != 1:
+            if step > 1:
                 self.errors.cycle_jumps += 1
                 flags |= SampleFlag.CYCLE_JUMP
             self._cycle += step
         self._last_cycle16 = c16
-        self.current = Sample(self._cycle, t_s, flags=flags)
+        self.current = Sample(self._cycle, t_s, flags=flags, prev_applied=sync.prev_applied, prev_fresh=sync.prev_fresh)
         self._got = set()
 
     def _store(self, s: Sample, frame: object) -> None:

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
     db = FrameDatabase()
     checked_bus_load(cfg.bus, db)
-    bus = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+    bus = open_bus(cfg.bus, db.watched_by("GATEWAY", cfg.bus.bus_layout))
     log_path = args.log or cfg.mcap_path
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg)) if log_path else None
     zen = None

@@ -101,7 +101,10 @@ class Gateway:
         self.mcap = mcap
         self.publish = publish
         self.clock = clock
-        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s)
+        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s,
+                                        config.safety.max_sync_gap)
+        self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
+        self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=16)  # to tell our echoes from a second master
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
@@ -121,6 +124,10 @@ class Gateway:
         self._last_tau = np.zeros(self.n)
         self._torque_limit = np.broadcast_to(config.safety.torque_limit_nm, (self.n,)).tolist()
         self._applied_prev = np.zeros(self.n)
+        # the torque the robot holds (its last command that arrived in time) and our last command sent
+        self._robot_held = np.zeros(self.n)
+        self._sent_tau = np.zeros(self.n)
+        self._sent_cycle = -2
         self._stale = 0
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
@@ -177,7 +184,13 @@ class Gateway:
             if msg is not None:
                 self._last_rx_s = now
                 self._log_frame("/can/rx", msg)
+                if msg.arbitration_id in self._own_ids and (msg.arbitration_id, bytes(msg.data)) not in self._recent_tx:
+                    self.assembler.errors.foreign += 1
+                    self._second_master("frames with the gateway's own IDs that it did not send")
                 samples += self.assembler.feed(msg, now)
+                if self.assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
+                    self._fault(f"{self.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
+                                f"{self.assembler.last_sync_rejection}")
             for s in samples:
                 try:
                     self.process(s)
@@ -220,6 +233,7 @@ class Gateway:
                 self._fault(f"sensors stale for {self._stale} cycles ({SampleFlag(s.flags & MISSING)!r})")
         else:
             self._stale = 0
+        self._account_applied(s)
         if theta is None:
             self.stats.cycles += 1
             return  # nothing to estimate from yet
@@ -230,17 +244,15 @@ class Gateway:
             tau = self._external_torque()
         if not np.all(np.isfinite(tau)):
             self._fault("controller produced a non-finite torque")
-        tau = self._limit(tau)
         if self._rearm_pending and not self._estop:
-            self._activate(k)
+            self._activate(k)  # before the limits: the first command after an arm is ramped too
+        tau = self._limit(tau)
         send = self.state is State.ACTIVE
         cmd_tau = tau if send else np.zeros(self.n)
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
         t_command_s = self._send_command(k, cmd_tau, enable=send) if commands else None
-        robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
-        self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
         if k % 10 == HEARTBEAT_PHASE:
             self._send_heartbeat(k)
@@ -255,6 +267,18 @@ class Gateway:
         self.stats.compute_us.append(compute)
         self.stats.cycles += 1
         self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)
+
+    def _account_applied(self, s: Sample) -> None:
+        """The torque the robot applied in cycle k-1, from its report in cycle k's SYNC: the command
+        for k-1 if it arrived in time (else the older one it holds), or zero. The observer's momentum
+        balance (De Luca et al. (12)) integrates this torque, so a wrong guess biases it from cycle 0."""
+        if s.prev_fresh:
+            if self._sent_cycle == s.cycle - 1:
+                self._robot_held = self._sent_tau
+            else:  # the robot took a command for k-1 that we did not send: a second master on the bus
+                self.assembler.errors.foreign += 1
+                self._second_master("the robot took commands for cycles the gateway did not command")
+        self._applied_prev = self._robot_held if s.prev_applied else np.zeros(self.n)
 
     def _with_hold(self, s: Sample):
         """Missing values are replaced by the last valid ones (flagged in the sample, counted as stale)."""
@@ -272,8 +296,8 @@ class Gateway:
         """The torque limit, then (while ACTIVE) the rate limit against the last command sent."""
         rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
         out = [min(max(t, -lim), lim) for t, lim in zip(tau.tolist(), self._torque_limit)]
-        if self.state is State.ACTIVE:
-            out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
+        # always: the last command is zero after INACTIVE or FAULT, so an (re)arm ramps from zero
+        out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
         return np.array(out)
 
     def _external_torque(self) -> np.ndarray:
@@ -311,6 +335,14 @@ class Gateway:
     def _open_cycle(self) -> int:
         """The cycle being assembled, for events raised outside a cycle's processing (-1: none)."""
         return self.assembler.current.cycle if self.assembler.current else -1
+
+    def _second_master(self, detail: str) -> None:
+        """Someone else commands the robot: FAULT, and an E-stop heartbeat, which stops the robot's
+        torque whatever commands it takes (ours are zero, the other's may not be). One line per new cause."""
+        reason = f"a second master on the bus: {detail}"
+        if self._fault(reason):
+            print(f"gateway: {reason}; FAULT, E-stop sent to the robot", file=sys.stderr, flush=True)
+        self._send(Heartbeat(0, GatewayState.FAULT, False, True))
 
     def _controller_report(self, msg: can.Message) -> None:
         """A SocketCAN error frame: counted; a change of the controller's state is one event; bus-off
@@ -419,6 +451,7 @@ class Gateway:
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
                           bitrate_switch=codec.is_fd)
         t_s = self.clock()
+        self._recent_tx.append((cid, data))
         try:
             self.bus.send(msg)
         except can.CanError as exc:
@@ -430,6 +463,7 @@ class Gateway:
     def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> float:
         full = tuple(tau.tolist()) + self._unobserved_zeros  # joints beyond the observed ones get 0
         t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
+        self._sent_tau, self._sent_cycle = tau, k
         self.stats.commands_sent += 1
         return t_s
 

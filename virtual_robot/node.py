@@ -98,6 +98,9 @@ class RobotNode:
         self._next_deadline: float | None = None
         self.last_truth: Truth | None = None
         self._started = False
+        # what cycle k-1 did, reported in cycle k's SYNC: the gateway's observer needs the applied torque
+        self._prev_applied = False
+        self._prev_fresh = False
 
     # ---- one cycle -------------------------------------------------------------------------
     def wait_for_gateway(self, timeout_s: float = FIRST_COMMAND_TIMEOUT_S) -> bool:
@@ -123,8 +126,9 @@ class RobotNode:
         self._send_cycle_frames(k, readings)
         got_fresh = self._receive_commands(k)
         self._update_watchdog(got_fresh)
-        tau = self._tau_cmd if (self.watchdog is WatchdogState.ARMED and self._enable and not self.estop) \
-            else np.zeros(self.desc.n)
+        applies = self.watchdog is WatchdogState.ARMED and self._enable and not self.estop
+        tau = self._tau_cmd if applies else np.zeros(self.desc.n)
+        self._prev_applied, self._prev_fresh = applies, got_fresh
         self.mode = self._mode()
         self.plant.step_cycle(tau)
         self.cycle += 1
@@ -171,7 +175,7 @@ class RobotNode:
 
     def _frames_for(self, k: int, r: Readings) -> list[object]:
         a = k % ALIVE_MODULO
-        frames: list[object] = [Sync(a, k % 65536)]
+        frames: list[object] = [Sync(a, k % 65536, self._prev_applied, self._prev_fresh)]
         acc = tuple(float(x) for x in r.acc)
         if self.layout.fd:
             frames.append(FdSensors(a, self._pad(r.theta), self._pad(r.tau_j), acc))  # type: ignore[arg-type]
