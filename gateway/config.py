@@ -23,7 +23,7 @@ CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_co
                         "gain_scheduling"})
 MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
 SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_cycles", "auto_arm",
-                    "external_timeout_cycles", "sample_timeout_s", "max_sync_gap"})
+                    "external_timeout_cycles", "sample_timeout_s", "max_sync_gap", "max_gain_ratio"})
 LOG = frozenset({"mcap", "flush_s"})
 KINDS = CONTROLLERS + ("external",)
 
@@ -37,6 +37,7 @@ class SafetySettings:
     external_timeout_cycles: int = 20
     sample_timeout_s: float = 0.0005
     max_sync_gap: int = 1  # SYNC counter steps 2..max_sync_gap are lost cycles (flagged); beyond: rejected
+    max_gain_ratio: float = 10.0  # run-time gains: at most this times the designed ones (per joint)
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         int(get_number(sb, "stale_cycles", sw, 5, minimum=1)), sb.get("auto_arm", True),
         int(get_number(sb, "external_timeout_cycles", sw, 20, minimum=1)),
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True),
-        int(get_number(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100)))
+        int(get_number(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100)),
+        get_number(sb, "max_gain_ratio", sw, 10.0, minimum=1.0, maximum=1e6))
     lb = dict(data.get("log") or {})
     check_keys(lb, LOG, f"{where}: log")
     return GatewayConfig(

@@ -26,16 +26,18 @@ from drivers.frames import (
 from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
 from gateway.config import GatewayConfig
 from gateway.control import UnsafeGainError
-from gateway.estimation import EstimationControl
+from gateway.estimation import EstimationControl, mass_matrix
 from gateway.mcap_log import McapLog
+from gateway.requests import MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
+from gateway.sampled_loop import sampled_gain_refusal, state_rows
 
 HEARTBEAT_PHASE = 5
 STATS_WINDOW = 600_000
-MAX_PENDING_REQUESTS = 1000
+MAX_PENDING_REQUESTS = 1000  # ordinary requests; past it the newest are refused (counted, one event a cycle)
+MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; past it E-stop and disarm still latch
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
-MODES = ("arm", "disarm", "estop")  # requests without a payload (cmd/mode on Zenoh)
-PAYLOAD_REQUESTS = ("setpoint", "gains", "torque")  # requests that carry a JSON object
+__all__ = ["Gateway", "State", "Request", "MODES", "PAYLOAD_REQUESTS"]  # the request kinds live in gateway.requests
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -76,14 +78,6 @@ class Stats:
                 "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
                 "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
                 "compute_us_p99": float(np.percentile(comp, 99))}
-
-
-@dataclass(frozen=True)
-class Request:
-    """A request from outside the cycle (Zenoh), applied between cycles and logged on /events."""
-
-    kind: str  # arm | disarm | estop | setpoint | gains | torque
-    payload: dict[str, Any]
 
 
 class Gateway:
@@ -133,15 +127,46 @@ class Gateway:
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
         self._rearm_pending = config.safety.auto_arm
-        self._estop = False
+        self._estop = False  # latched: only a reset request clears it
+        # set from a client's thread when the queue is past even its safety room: applied first
+        self._estop_overflow = False
+        self._disarm_overflow = False
+        self._refused_full = 0  # ordinary requests refused by a full queue since the last cycle
+        ctrl = self.core.controller
+        self._design_rows = state_rows(ctrl) if ctrl is not None else None
+        self._design_m = np.diag(mass_matrix(config.nominal.model, config.nominal.model.createData(),
+                                             config.nominal.q_initial_rad))
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
-        if len(self.requests) >= MAX_PENDING_REQUESTS:
-            return False  # a flooding client is refused, never queued without bound
-        self.requests.append(Request(kind, payload or {}))
+        """Queue one request (any thread); True if it was queued. Validated here (gateway.requests):
+        a bad one is queued as a refusal, logged by the cycle. A full queue refuses the newest
+        ordinary requests (counted, one event) and keeps E-stop, disarm and reset."""
+        if kind == "refused":  # the Zenoh side could not read it: its reason is the payload
+            req = Request("refused", dict(payload or {}))
+        else:
+            req, why = validate(kind, payload, self.n)
+            if req is None:
+                req = Request("refused", {"kind": kind if isinstance(kind, str) else quote(kind), "reason": why,
+                                          "requested": quote(payload)})
+        pending = len(self.requests)
+        if req.kind in SAFETY_KINDS:
+            if pending < MAX_PENDING_REQUESTS + MAX_PENDING_SAFETY:
+                self.requests.append(req)
+                return True
+            if req.kind == "estop":  # never dropped: a flag the next cycle reads first
+                self._estop_overflow = True
+            elif req.kind == "disarm":
+                self._disarm_overflow = True
+            else:
+                self._refused_full += 1
+            return req.kind != "reset"
+        if pending >= MAX_PENDING_REQUESTS:
+            self._refused_full += 1  # a flooding client is refused, never queued without bound
+            return False
+        self.requests.append(req)
         return True
 
     def status(self) -> dict[str, Any]:
@@ -229,8 +254,8 @@ class Gateway:
         if s.flags & MISSING:
             self.stats.incomplete_samples += 1
             self._stale += 1
-            if self._stale >= self.cfg.safety.stale_cycles and self.state is not State.FAULT:
-                self._fault(f"sensors stale for {self._stale} cycles ({SampleFlag(s.flags & MISSING)!r})")
+            if self._stale >= self.cfg.safety.stale_cycles:  # in FAULT too: an arm meanwhile does not win
+                self._fault(f"sensors stale for {self.cfg.safety.stale_cycles} cycles ({SampleFlag(s.flags & MISSING)!r})")
         else:
             self._stale = 0
         self._account_applied(s)
@@ -314,13 +339,15 @@ class Gateway:
         self.fault_reason = ""
         self._fault_causes = []
         self._stale = 0
-        self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
+        # no reset of _last_tau: it is the last command sent (zero after INACTIVE or FAULT), so the
+        # rate limit ramps from where the robot really is
         self._send_heartbeat(k, rearm=True)
         self._event(k, "activated", {})
 
     def _fault(self, reason: str) -> bool:
         """FAULT with its first cause kept as ``fault_reason``; each new cause is one event (a cause
         that repeats every cycle, like a dead bus, is not). True if the cause was new."""
+        self._rearm_pending = False  # a FAULT raised while an arm is pending is not overwritten by it
         if self.state is State.FAULT and reason in self._fault_causes:
             return False
         if self.state is not State.FAULT:
@@ -369,46 +396,82 @@ class Gateway:
                   file=sys.stderr, flush=True)
 
     def _apply_requests(self, k: int) -> None:
+        if self._estop_overflow:
+            self._estop_overflow = False
+            self._do_estop(k)
+        if self._disarm_overflow:
+            self._disarm_overflow = False
+            self._do_disarm(k)
+        if self._refused_full:
+            n_refused, self._refused_full = self._refused_full, 0
+            self._event(k, "request_refused", {"reason": f"request queue full: {n_refused} newest ordinary "
+                                                         f"requests refused (E-stop, disarm, reset are kept)"})
         before_first_cycle: list[Request] = []
         while self.requests:
             r = self.requests.popleft()
+            if r.kind == "refused":  # a request that failed validation: torque_refused, ..., request_refused
+                what = r.payload.get("kind")
+                self._event(k, f"{what}_refused" if what in PAYLOAD_REQUESTS else "request_refused", r.payload)
+                continue
+            if self.state is State.FAULT and r.kind in PAYLOAD_REQUESTS:
+                self._event(k, "request_refused", {"kind": r.kind, "reason": f"in FAULT ({self.fault_reason}): "
+                                                   f"only reset and arm are taken", "requested": quote(r.payload)})
+                continue
             if r.kind == "setpoint" and self.core.k0 is None:
                 # a move starts from the reference the first cycle sets up: one sent while the
                 # gateway waited for the robot is applied in the cycle after, not refused
                 before_first_cycle.append(r)
                 continue
             if r.kind == "arm":
-                self._rearm_pending = True
-                self._estop = False
+                if self._estop:
+                    self._event(k, "arm_refused", {"reason": "E-stop latched: send a reset request first"})
+                    continue
+                if self.state is not State.ACTIVE:
+                    self._rearm_pending = True
             elif r.kind == "disarm":
-                self.state = State.INACTIVE
-                self._rearm_pending = False
+                self._do_disarm(k)
+                continue
             elif r.kind == "estop":
-                self._estop = True
-                self._rearm_pending = False
-                self._fault("E-stop requested")
-                self._send_heartbeat(k, estop=True)
+                self._do_estop(k)
+                continue
+            elif r.kind == "reset":
+                if self._estop:
+                    print("gateway: E-stop reset by request (torque again only after an arm)", file=sys.stderr,
+                          flush=True)
+                self._estop = False
             elif r.kind == "setpoint":
                 refusal = self._new_move(k, r.payload)
                 if refusal:
-                    self._event(k, "setpoint_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "setpoint_refused", {"reason": refusal, "requested": quote(r.payload)})
                     continue
             elif r.kind == "torque":
                 tau, refusal = self._external_request(r.payload)
                 if refusal:  # the last good torque stays; a client that only sends bad ones goes silent
-                    self._event(k, "torque_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "torque_refused", {"reason": refusal, "requested": quote(r.payload)})
                     continue
                 self._external_tau, self._external_age = tau, 0
-            elif r.kind == "refused":  # a request the Zenoh side could not read
-                self._event(k, "request_refused", r.payload)
-                continue
             elif r.kind == "gains":
                 refusal = self._set_gains(r.payload)
                 if refusal:  # the old gains stay; one event says which condition and numbers
-                    self._event(k, "gains_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "gains_refused", {"reason": refusal, "requested": quote(r.payload)})
                     continue
             self._event(k, r.kind, r.payload)
         self.requests.extendleft(reversed(before_first_cycle))
+
+    def _do_estop(self, k: int) -> None:
+        """E-stop: latched (only a reset request clears it), FAULT, the robot told at once."""
+        self._estop = True
+        self._rearm_pending = False
+        self._fault("E-stop requested")
+        self._send_heartbeat(k, estop=True)
+        self._event(k, "estop", {})
+
+    def _do_disarm(self, k: int) -> None:
+        """No torque; from ACTIVE to INACTIVE. A FAULT stays a FAULT (only an arm leaves it)."""
+        self._rearm_pending = False
+        if self.state is State.ACTIVE:
+            self.state = State.INACTIVE
+        self._event(k, "disarm", {})
 
     def _external_request(self, payload: Any) -> tuple[np.ndarray | None, str]:
         """An external controller's torque request: (tau_m over the observed joints, '') or (None, why not)."""
@@ -425,11 +488,23 @@ class Gateway:
             return f"no controller takes gains (controller {self.cfg.controller!r})"  # designed before the first cycle
         if not isinstance(payload, dict):
             return f"gains must be a JSON object of gain name to per-joint values, got {payload!r}"
+        old = ctrl.gains
+        schedule = getattr(ctrl, "schedule", None)
         try:
             ctrl.set_gains(payload)
         except (UnsafeGainError, ValueError, TypeError) as e:
             return str(e)
-        return ""
+        rows = state_rows(ctrl)
+        if rows is None or self._design_rows is None:
+            return ""
+        nom = self.cfg.nominal
+        refusal = sampled_gain_refusal(rows, self._design_rows, nom.B, nom.K, nom.D, self._design_m,
+                                       1.0 / self.cfg.bus.cycle_hz, self.cfg.safety.max_gain_ratio)
+        if refusal:  # continuous-time stable, but not at the loop rate (or past the bound): the old ones back
+            ctrl.set_gains(old)
+            if schedule is not None:
+                ctrl.schedule = schedule
+        return refusal
 
     def _new_move(self, k: int, p: Any) -> str:
         """A rest-to-rest move from where the reference will be when it starts (PLAN_LEAD_S from

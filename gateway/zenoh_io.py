@@ -7,7 +7,8 @@ published every cycle (JSON, SI units, arrays over the observed joints):
   .../diagnostics   {cycle, latency_us, compute_us, overruns, frame_errors, state}
   .../events        {cycle, kind, payload}
 subscribed (requests; applied between cycles, never inside one):
-  .../cmd/mode      {"mode": "arm" | "disarm" | "estop"}
+  .../cmd/mode      {"mode": "arm" | "disarm" | "estop" | "reset"}   (E-stop latches: only reset clears
+                    it, then arm; E-stop, disarm and reset are never dropped by a full queue)
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}   (a new rest-to-rest move,
                     planned off the cycle; it starts 0.1 s after the request (one sent before the
                     first cycle: in cycle 1); a bad one is refused with a `setpoint_refused` event)
@@ -17,7 +18,8 @@ subscribed (requests; applied between cycles, never inside one):
                     stability on the linearized joints), refused with a `gains_refused` event
   .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog;
                     one not of n numbers is refused with a `torque_refused` event, the last good one stays)
-  anything else under cmd/ (not JSON, an unknown mode or key) becomes one `request_refused` event
+  anything else under cmd/ (not JSON, over 4 KiB or 4 levels deep, a non-finite number, a wrong type,
+  an unknown mode or key) becomes one `request_refused` event; in FAULT setpoint, gains, torque too
 queryable:
   .../status        the gateway's state, configuration summary and statistics
 and the virtual robot's ground truth ``<prefix>/<robot>/truth`` is recorded on /truth.
@@ -30,7 +32,7 @@ from typing import Any
 
 from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
-from gateway.runtime import MODES, PAYLOAD_REQUESTS
+from gateway.requests import from_key, parse_payload
 
 
 def gateway_prefix(settings: ZenohSettings, robot: str) -> str:
@@ -59,28 +61,19 @@ class GatewayZenoh:
     def publish(self, name: str, rec: dict[str, Any]) -> None:
         self.publisher.put(f"{self.prefix}/{name}", rec)
 
-    def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only enqueue
+    def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only validate and enqueue
         if self.gateway is None:
             return
         key = str(sample.key_expr)
         kind = key.rsplit("/", 1)[-1]
-        try:
-            payload = json.loads(sample.payload.to_bytes())
-        except ValueError as exc:  # refused where the cycle logs it: nothing a client sends vanishes unseen
-            self.gateway.request("refused", {"key": key, "reason": f"not JSON: {exc}"})
+        # size and nesting depth bounded before parsing; NaN, Infinity, 1e309 refused (gateway.requests)
+        payload, why = parse_payload(sample.payload.to_bytes())
+        if not why:
+            req, why = from_key(kind, payload, self.joints)
+        if why:  # refused where the cycle logs it: nothing a client sends vanishes unseen
+            self.gateway.request("refused", {"key": key, "reason": why})
             return
-        if kind == "mode":
-            mode = payload.get("mode") if isinstance(payload, dict) else None
-            if mode not in MODES:
-                modes = " | ".join(f'"{m}"' for m in MODES)
-                self.gateway.request("refused", {"key": key, "reason": f'expected {{"mode": {modes}}}, got {payload!r}'})
-                return
-            kind, payload = mode, {}
-        elif kind not in PAYLOAD_REQUESTS:
-            keys = ", ".join(f"cmd/{k}" for k in ("mode",) + PAYLOAD_REQUESTS)
-            self.gateway.request("refused", {"key": key, "reason": f"no such request; the keys are {keys}"})
-            return
-        self.gateway.request(kind, payload)
+        self.gateway.request(req.kind, req.payload)
 
     def _on_truth(self, sample) -> None:
         if self.mcap is None:

@@ -247,6 +247,10 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
             gateway.request("estop")
         if k == 330:
             seen["after_estop"] = (gateway.state, robot.mode, robot.plant.tau_m_applied.copy())
+            gateway.request("arm")  # refused: the E-stop latches
+        if k == 340:
+            seen["after_arm_alone"] = gateway.state
+            gateway.request("reset")
             gateway.request("arm")
         if k == 360:
             seen["after_arm"] = (gateway.state, robot.mode)
@@ -257,6 +261,7 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
     run = run_in_process(rc, gc, 400, tmp_path / "e.mcap", channel=f"rt-{next(_ch)}", robot_hook=operator)
     state, mode, tau = seen["after_estop"]
     assert state is State.FAULT and mode is RobotMode.ESTOP and np.all(tau == 0.0)
+    assert seen["after_arm_alone"] is State.FAULT
     assert seen["after_arm"] == (State.ACTIVE, RobotMode.RUNNING)
     assert seen["after_disarm"] is State.INACTIVE
     # lock-step: the disarmed gateway still answers every cycle, with zero torque and enable off
@@ -265,6 +270,7 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
     assert all(cmds[k]["mode"] == "INACTIVE" and cmds[k]["tau_m"] == [0.0, 0.0, 0.0] for k in range(365, 400))
     kinds = [e["kind"] for e in _read(tmp_path / "e.mcap")["/events"]]
     assert kinds[:2] == ["activated", "fault"] and "estop" in kinds and "disarm" in kinds
+    assert "arm_refused" in kinds and "reset" in kinds
 
 
 def test_external_controller_torques_are_forwarded_under_the_limits(tmp_path) -> None:

@@ -33,9 +33,12 @@ def _topics(path: Path) -> dict[str, list[dict]]:
 
 
 def _max_command_step(commands: list[dict]) -> float:
-    """The largest change of any joint's command from one cycle to the next, from zero before cycle 0."""
-    tau = np.array([[0.0] * len(commands[0]["tau_m"])] + [c["tau_m"] for c in sorted(commands, key=lambda c: c["cycle"])])
-    return float(np.abs(np.diff(tau, axis=0)).max())
+    """The largest change of any joint's command into an ACTIVE cycle, from the command before it
+    (zero before cycle 0). A stop (FAULT, E-stop, disarm) goes to zero at once, by design."""
+    cmds = sorted(commands, key=lambda c: c["cycle"])
+    tau = np.array([[0.0] * len(cmds[0]["tau_m"])] + [c["tau_m"] for c in cmds])
+    active = np.array([c["mode"] == "ACTIVE" for c in cmds])
+    return float(np.abs(np.diff(tau, axis=0))[active].max())
 
 
 @pytest.mark.parametrize("name", STANDARD_SET)
