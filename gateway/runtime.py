@@ -10,6 +10,7 @@ Sinks (Zenoh, MCAP) take data through bounded queues: nothing they do can block 
 from __future__ import annotations
 
 import enum
+import math
 import sys
 import time
 from collections import deque
@@ -32,7 +33,7 @@ from gateway.requests import MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quo
 from gateway.sampled_loop import sampled_gain_refusal, state_rows
 
 HEARTBEAT_PHASE = 5
-STATS_WINDOW = 600_000
+RECENT_WINDOW = 10_000  # raw latencies kept (benchmarks slice them); percentiles come from the histograms
 MAX_PENDING_REQUESTS = 1000  # ordinary requests; past it the newest are refused (counted, one event a cycle)
 MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; past it E-stop and disarm still latch
 GIL_SWITCH_INTERVAL_S = 2e-4
@@ -56,6 +57,39 @@ class State(enum.Enum):
 _WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState.ACTIVE, State.FAULT: GatewayState.FAULT}
 
 
+class LogHistogram:
+    """Counts in geometric bins (1 % wide, 0.1 us .. 100 s): percentiles of a run of any length within
+    1 % in a fixed 17 kB, where a window of raw samples grew to 46 MB over 600 s."""
+
+    LO, RATIO, BINS = 0.1, 1.01, 2084
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)  # the last bin: everything below LO
+        self.n = 0
+        self.max = 0.0
+        self._log_ratio = math.log(self.RATIO)
+
+    def add(self, v: float) -> None:
+        if v > self.LO:
+            i = min(int(math.log(v / self.LO) / self._log_ratio), self.BINS - 1)
+        else:
+            i = self.BINS
+        self.counts[i] += 1
+        self.n += 1
+        if v > self.max:
+            self.max = v
+
+    def percentile(self, p: float) -> float:
+        """The upper edge of the bin holding the p-th percentile (0 when empty)."""
+        if self.n == 0:
+            return 0.0
+        order = np.concatenate(([self.BINS], np.arange(self.BINS)))  # below LO first
+        cum = np.cumsum(self.counts[order])
+        j = int(np.searchsorted(cum, p / 100.0 * self.n, side="left"))
+        b = order[min(j, self.BINS)]
+        return 0.0 if b == self.BINS else min(self.LO * self.RATIO ** (b + 1), self.max)
+
+
 @dataclass
 class Stats:
     cycles: int = 0
@@ -65,19 +99,27 @@ class Stats:
     incomplete_samples: int = 0
     bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
     error_frames: int = 0  # the CAN controller's error reports (SocketCAN error frames)
-    # the last 10 minutes at 1 kHz: percentiles of a long run without memory that grows for ever
-    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
-    compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    # the whole run as histograms (fixed memory), the last RECENT_WINDOW raw values beside them
+    latency_hist: LogHistogram = field(default_factory=LogHistogram)
+    compute_hist: LogHistogram = field(default_factory=LogHistogram)
+    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_WINDOW))
+    compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_WINDOW))
+
+    def add(self, latency_us: float | None, compute_us: float) -> None:
+        if latency_us is not None:
+            self.latency_hist.add(latency_us)
+            self.latency_us.append(latency_us)
+        self.compute_hist.add(compute_us)
+        self.compute_us.append(compute_us)
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
-        comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
+        lat, comp = self.latency_hist, self.compute_hist
         return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
                 "faults": self.faults, "incomplete_samples": self.incomplete_samples, "bus_errors": self.bus_errors,
                 "error_frames": self.error_frames,
-                "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
-                "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
-                "compute_us_p99": float(np.percentile(comp, 99))}
+                "latency_us_p50": lat.percentile(50), "latency_us_p99": lat.percentile(99),
+                "latency_us_max": lat.max, "compute_us_p50": comp.percentile(50),
+                "compute_us_p99": comp.percentile(99)}
 
 
 class Gateway:
@@ -288,8 +330,7 @@ class Gateway:
         if t_command_s is not None:
             if latency > 1e6 / self.cfg.bus.cycle_hz:
                 self.stats.overruns += 1
-            self.stats.latency_us.append(latency)
-        self.stats.compute_us.append(compute)
+        self.stats.add(latency if t_command_s is not None else None, compute)
         self.stats.cycles += 1
         self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)
 

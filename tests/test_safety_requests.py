@@ -144,3 +144,16 @@ def test_gains_x1000_are_refused_by_the_sampled_loop_and_the_bound(tmp_path, rat
     assert gc.controller == "full_state" and np.array_equal(seen["after"], seen["design"])
     refused = [e for e in _events(tmp_path / "g.mcap") if e["kind"] == "gains_refused"]
     assert len(refused) == 1 and phrase in refused[0]["payload"]["reason"]
+
+
+def test_the_latency_histogram_has_fixed_memory_and_percentiles_within_one_percent() -> None:
+    from gateway.runtime import LogHistogram
+    rng = np.random.default_rng(3)
+    v = rng.lognormal(np.log(80.0), 0.6, 200_000)
+    h = LogHistogram()
+    before = h.counts.nbytes
+    for x in v.tolist():
+        h.add(x)
+    assert h.counts.nbytes == before and h.n == len(v) and h.max == v.max()
+    for p in (50, 99, 99.9):
+        assert h.percentile(p) == pytest.approx(float(np.percentile(v, p)), rel=0.011)
