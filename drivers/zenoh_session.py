@@ -61,11 +61,15 @@ def zenoh_config(settings: ZenohSettings):  # -> zenoh.Config
     return c
 
 
-def open_session(settings: ZenohSettings):
+def open_session(settings: ZenohSettings, max_message_bytes: int | None = None):
+    """``max_message_bytes``: the largest message this session accepts (Zenoh's rx max_message_size)."""
     import zenoh
 
     try:
-        return zenoh.open(zenoh_config(settings))
+        config = zenoh_config(settings)
+        if max_message_bytes is not None:
+            config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_bytes)))
+        return zenoh.open(config)
     except Exception as exc:  # zenoh raises its own ZError
         raise ConfigError(f"zenoh: cannot open a session (listen={list(settings.listen)}, "
                           f"connect={list(settings.connect)}): {exc}") from None

@@ -92,6 +92,7 @@ class CycleAssembler:
         self._cycle = -1
         self.sync_rejects_in_row = 0  # consecutive rejected SYNCs: the runtime faults when it persists
         self.last_sync_rejection = ""
+        self.last_rejected_alive: int | None = None  # the runtime answers it with the safe command in FAULT
         self._rejected_run: tuple[int, int] | None = None  # (last rejected counter, consistent run length)
 
     def feed(self, msg: can.Message, t_s: float) -> list[Sample]:
@@ -173,6 +174,7 @@ class CycleAssembler:
             return step
         self.errors.sync_rejected += 1
         self.sync_rejects_in_row += 1
+        self.last_rejected_alive = sync.alive
         what = "repeated" if step == 0 else f"went from {self._last_cycle16} to {c16}"
         self.last_sync_rejection = f"SYNC counter {what} (allowed: +1..+{self.max_sync_gap})"
         self._flag(SampleFlag.REPEATED_FRAME if step == 0 else SampleFlag.CYCLE_JUMP)

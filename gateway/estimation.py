@@ -140,6 +140,8 @@ class EstimationControl:
         self._designed = False
         self._planner: ThreadPoolExecutor | None = None
         self._pending: list[tuple[int, int, Future[ReferenceTable]]] = []  # (switch cycle, k0, plan), in order
+        self.plan_wait_s: float | None = None  # how long a cycle may wait for a late plan (None: for ever, offline)
+        self.plans_deferred = 0  # cycles a move started late because its plan was not done
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
@@ -184,11 +186,21 @@ class EstimationControl:
         return k_start
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one
-        (waited for if its planning is not done: the values never depend on timing)."""
+        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one.
+        A plan not done by its start cycle is waited for at most ``plan_wait_s`` (0 in real time: the
+        cycle never waits for a plan); then the present reference holds and the move starts whole
+        in a later cycle (issue 14: a 300 s move held one cycle for 2.4 s)."""
         while self._pending and k >= self._pending[0][0]:
-            _, self.k0, future = self._pending.pop(0)
-            self.reference = future.result()
+            k_switch, k0, future = self._pending[0]
+            if not future.done():
+                try:
+                    future.result(timeout=self.plan_wait_s)
+                except TimeoutError:
+                    self._pending[0] = (k + 1, k0 + (k + 1 - k_switch), future)
+                    self.plans_deferred += 1
+                    break
+            self._pending.pop(0)
+            self.k0, self.reference = k0, future.result()
         return self.reference.at(k - self.k0)
 
     def wait_planned(self) -> None:

@@ -100,6 +100,7 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
 
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), None, publish, clock=lambda: clock["t"])
+    gw.core.plan_wait_s = None  # offline: wait for every plan, as the recorded run's start cycles need
     original = gw.process
 
     def process_with_requests(sample) -> None:

@@ -99,6 +99,7 @@ class Stats:
     incomplete_samples: int = 0
     bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
     error_frames: int = 0  # the CAN controller's error reports (SocketCAN error frames)
+    requests_refused: int = 0  # every *_refused event (bad, in FAULT, E-stop latched, queue full)
     # the whole run as histograms (fixed memory), the last RECENT_WINDOW raw values beside them
     latency_hist: LogHistogram = field(default_factory=LogHistogram)
     compute_hist: LogHistogram = field(default_factory=LogHistogram)
@@ -116,7 +117,7 @@ class Stats:
         lat, comp = self.latency_hist, self.compute_hist
         return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
                 "faults": self.faults, "incomplete_samples": self.incomplete_samples, "bus_errors": self.bus_errors,
-                "error_frames": self.error_frames,
+                "error_frames": self.error_frames, "requests_refused": self.requests_refused,
                 "latency_us_p50": lat.percentile(50), "latency_us_p99": lat.percentile(99),
                 "latency_us_max": lat.max, "compute_us_p50": comp.percentile(50),
                 "compute_us_p99": comp.percentile(99)}
@@ -147,6 +148,11 @@ class Gateway:
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
                                       config.gain_scheduling)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
+        # the cycle never waits for a move's plan in real time; lock-step waits a bounded while, so two
+        # runs agree unless planning is very late (then the move starts later, with an event)
+        self.core.plan_wait_s = config.safety.sample_timeout_s / 2 if lockstep else 0.0
+        self._plans_deferred = 0
+        self._move_late = False
         self.state = State.INACTIVE
         self.fault_reason = ""
         self._fault_causes: list[str] = []  # of the present FAULT, first (fault_reason) first
@@ -258,6 +264,11 @@ class Gateway:
                 if self.assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
                     self._fault(f"{self.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
                                 f"{self.assembler.last_sync_rejection}")
+                alive = self.assembler.last_rejected_alive
+                if alive is not None:
+                    self.assembler.last_rejected_alive = None
+                    if self.state is State.FAULT:  # no cycle is served, but the robot gets the safe command
+                        self._send(self._cmd_type(alive, (0.0,) * self.layout.joints, False))
             for s in samples:
                 try:
                     self.process(s)
@@ -307,6 +318,11 @@ class Gateway:
         res = self.core.step(k, theta, tau_j if tau_j is not None else np.zeros(self.n),
                              acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev)
         tau = res.tau_cmd
+        late = self.core.plans_deferred != self._plans_deferred
+        if late and not self._move_late:  # one event when a move starts being late, not one a cycle
+            self._event(k, "move_late", {"reason": "the move's plan was not done by its start cycle: the "
+                                                   "reference holds and the move starts whole, later"})
+        self._move_late, self._plans_deferred = late, self.core.plans_deferred
         if self.cfg.controller == "external":
             tau = self._external_torque()
         if not np.all(np.isfinite(tau)):
@@ -597,6 +613,8 @@ class Gateway:
             self.mcap.log(topic, t_ns, msg)  # formatted by the log's thread (frame_record)
 
     def _event(self, k: int, kind: str, payload: dict[str, Any]) -> None:
+        if kind.endswith("_refused"):
+            self.stats.requests_refused += 1
         if self.mcap is not None:
             self.mcap.log("/events", self._t_ns(), {"cycle": k, "kind": kind, "payload": payload})
         if self.publish is not None:

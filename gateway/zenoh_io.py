@@ -32,7 +32,9 @@ from typing import Any
 
 from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
-from gateway.requests import from_key, parse_payload
+from gateway.requests import MAX_PAYLOAD_BYTES, from_key, parse_payload
+
+MAX_MESSAGE_BYTES = 16 * MAX_PAYLOAD_BYTES  # 64 KiB: the truth record of 6 joints is ~1 kB, a request <= 4 KiB
 
 
 def gateway_prefix(settings: ZenohSettings, robot: str) -> str:
@@ -43,7 +45,9 @@ class GatewayZenoh:
     def __init__(self, settings: ZenohSettings, robot: str, joints: int) -> None:
         self.settings = settings
         self.prefix = gateway_prefix(settings, robot)
-        self.session = open_session(settings)
+        # what the keys need: requests of <= MAX_PAYLOAD_BYTES and the robot's truth records (~1 kB);
+        # a 20 MB payload is refused by Zenoh itself, before it is ever held in this process
+        self.session = open_session(settings, MAX_MESSAGE_BYTES)
         self.publisher = NonBlockingPublisher(self.session, settings.queue_size)
         self.gateway = None
         self.mcap = None

@@ -157,3 +157,24 @@ def test_the_latency_histogram_has_fixed_memory_and_percentiles_within_one_perce
     assert h.counts.nbytes == before and h.n == len(v) and h.max == v.max()
     for p in (50, 99, 99.9):
         assert h.percentile(p) == pytest.approx(float(np.percentile(v, p)), rel=0.011)
+
+
+def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
+    """A 300 s move took 2.4 s to plan and held that cycle; now the reference holds, the move
+    starts whole once planned (its k0 shifted by the cycles it was late)."""
+    from drivers.bus import open_bus
+    from gateway.runtime import Gateway
+
+    _, gc = _configs()
+    with open_bus(replace(gc.bus, channel=f"sr-{next(_ch)}")) as bus:
+        gw = Gateway(gc, bus)  # real time: plan_wait_s 0
+        core = gw.core
+        core.start(0, gc.nominal.q_initial_rad.copy())
+        x_hold, _ = core.reference_at(1)
+        k_start = core.plan_move(1, 1, np.deg2rad(10.0), 300.0)
+        future = core._pending[-1][2]
+        x, _ = core.reference_at(k_start)
+        assert not future.done() and core.plans_deferred == 1 and np.array_equal(x, core.reference.at(k_start - core.k0)[0])
+        core.wait_planned()
+        x_late, _ = core.reference_at(k_start + 5)
+        assert core.k0 == k_start + 1 and np.allclose(x_late, future.result().at(4)[0])

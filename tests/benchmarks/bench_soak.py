@@ -8,6 +8,8 @@ extrapolation to one hour (goal: <= 20 MB over 1 h after the first minute).
 from __future__ import annotations
 
 import argparse
+import collections
+import gc
 import socket
 import sys
 import tempfile
@@ -32,6 +34,12 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def object_counts() -> collections.Counter:
+    """Live Python objects by type: a leak of Python objects shows here, a high-water mark of the
+    allocator (RSS that a past backlog left behind) does not."""
+    return collections.Counter(type(o).__name__ for o in gc.get_objects())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -44,6 +52,7 @@ def main() -> None:
     gc = replace(gc, zenoh=replace(gc.zenoh, enabled=True, listen=(f"tcp/127.0.0.1:{port}",), connect=()))
     assert isinstance(gc.zenoh, ZenohSettings)
     marks: dict[str, tuple[float, float, int]] = {}
+    counts: dict[str, collections.Counter] = {}
     t0 = time.monotonic()
     end_s = a.minutes * 60.0
 
@@ -54,8 +63,12 @@ def main() -> None:
         el = time.monotonic() - t0
         if "first_minute" not in marks and el >= 60.0:
             marks["first_minute"] = (el, rss_mb(), k)
-        if k % 20000 == 0:
-            print(f"  {el:7.0f} s  cycle {k:>9}  RSS {rss_mb():7.1f} MB", flush=True)
+            counts["first_minute"] = object_counts()
+        if k % 20000 == 10000 and "first_minute" in marks:
+            counts["last"] = object_counts()
+        if k % 20000 == 0:  # the MCAP hand-off queue is bounded (200,000 records): a backlog is not a leak
+            backlog = len(gateway.mcap._worker._items) if gateway.mcap is not None else 0
+            print(f"  {el:7.0f} s  cycle {k:>9}  RSS {rss_mb():7.1f} MB  MCAP backlog {backlog} records", flush=True)
 
     with tempfile.TemporaryDirectory() as d:
         run = run_in_process(rc, gc, 10**9, Path(d) / "soak.mcap", zenoh=True, should_stop=stop, robot_hook=hook)
@@ -70,6 +83,10 @@ def main() -> None:
     print(f"cycles {k_end} in {el:.0f} s; RSS after the first minute {rss1:.1f} MB (cycle {k1}), at the end "
           f"{rss_end:.1f} MB: +{growth:.1f} MB over {el - t1:.0f} s, linear extrapolation {per_hour:.1f} MB/h "
           f"(goal <= 20 MB/h); gateway state {run.gateway.state.value}")
+    if "last" in counts:
+        grown = (counts["last"] - counts["first_minute"]).most_common(8)
+        print(f"live Python objects {sum(counts['first_minute'].values())} after the first minute, "
+              f"{sum(counts['last'].values())} late in the run; most grown types: {grown}")
 
 
 if __name__ == "__main__":
