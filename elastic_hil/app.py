@@ -37,7 +37,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     bus_r = robot_cfg.bus if channel is None else replace(robot_cfg.bus, channel=channel)
     bus_g = gw_cfg.bus if channel is None else replace(gw_cfg.bus, channel=channel)
     rb = open_bus(bus_r, db.received_by("ROBOT", bus_r.bus_layout))
-    gb = open_bus(bus_g, db.received_by("GATEWAY", bus_g.bus_layout))
+    gb = open_bus(bus_g, db.watched_by("GATEWAY", bus_g.bus_layout))
     can_sink = CanLogSink(can_log) if can_log is not None else None
     if can_sink is not None:
         gb = TappedBus(gb, can_sink)

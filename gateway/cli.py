@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     can_log = open_can_log(args)
 
     def open_gateway_bus():  # also how a bus object that died is replaced (the gateway reopens it)
-        b = open_bus(cfg.bus, db.received_by("GATEWAY", cfg.bus.bus_layout))
+        b = open_bus(cfg.bus, db.watched_by("GATEWAY", cfg.bus.bus_layout))
         return TappedBus(b, can_log) if can_log is not None else b
 
     bus = open_gateway_bus()

@@ -25,7 +25,7 @@ CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_co
                         "gain_scheduling"})
 MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
 SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_cycles", "auto_arm",
-                    "external_timeout_cycles", "sample_timeout_s"})
+                    "external_timeout_cycles", "sample_timeout_s", "max_sync_gap", "max_gain_ratio"})
 LOG = frozenset({"mcap", "flush_s"})
 AUTHORITY = frozenset({"lease_s", "required"})
 KINDS = CONTROLLERS + ("external",)
@@ -39,6 +39,8 @@ class SafetySettings:
     auto_arm: bool = True
     external_timeout_cycles: int = 20
     sample_timeout_s: float = 0.0005
+    max_sync_gap: int = 1  # SYNC counter steps 2..max_sync_gap are lost cycles (flagged); beyond: rejected
+    max_gain_ratio: float = 10.0  # run-time gains: at most this times the designed ones (per joint)
 
 
 @dataclass(frozen=True)
@@ -134,7 +136,9 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         limit, get_number(sb, "torque_rate_limit_nm_per_cycle", sw, 200.0, positive=True),
         get_int(sb, "stale_cycles", sw, 5, minimum=1), get_bool(sb, "auto_arm", sw, True),
         get_int(sb, "external_timeout_cycles", sw, 20, minimum=1),
-        get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
+        get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True),
+        get_int(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100),
+        get_number(sb, "max_gain_ratio", sw, 10.0, minimum=1.0, maximum=1e6))
     kind_ff = ff or ("rigid" if kind == "motor_pd" else "elastic")
     refused = move_violations(desc, desc.q_initial_rad, move, 1.0 / bus.cycle_hz, is_tracking(kind, kind_ff))
     if refused:  # planned from the configured initial pose, as the gateway will (it rests there)

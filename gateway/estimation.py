@@ -217,6 +217,8 @@ class EstimationControl:
         self._pending: list[_PlannedMove] = []  # in start order
         self._busy_until: int | None = None  # the cycle the last accepted move ends in
         self._decisions: list[tuple[_PlannedMove, str]] = []
+        self.plan_wait_s: float | None = None  # how long a cycle may wait for a late plan (None: for ever, offline)
+        self.plans_deferred = 0  # cycles a move started late because its plan was not done
         self.reference: ReferenceTable | None = None
         self.k0: int | None = None
         self._u_obs_prev = np.zeros(nominal.n)
@@ -309,10 +311,20 @@ class EstimationControl:
         return not refused
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one
-        (waited for if its planning is not done: the values never depend on timing)."""
+        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one.
+        A plan not done by its start cycle is waited for at most ``plan_wait_s`` (0 in real time: the
+        cycle never waits for a plan); then the present reference holds and the move starts whole
+        in a later cycle (issue 14: a 300 s move held one cycle for 2.4 s)."""
         while self._pending and k >= self._pending[0].k_switch:
             entry = self._pending[0]
+            if not entry.future.done():
+                try:
+                    entry.future.result(timeout=self.plan_wait_s)
+                except TimeoutError:
+                    entry.k0 += k + 1 - entry.k_switch
+                    entry.k_switch = k + 1
+                    self.plans_deferred += 1
+                    break
             if self._decide(entry):
                 self._pending.pop(0)
                 self.k0, self.reference = entry.k0, entry.future.result()[0]

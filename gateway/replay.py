@@ -216,6 +216,7 @@ def _run(config: GatewayConfig, frames: list[tuple[float, can.Message]], events:
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), mcap, publish, clock=lambda: clock["t"])
     gw.authority = None  # the recorded requests are the ones the live run's authority let through
+    gw.core.plan_wait_s = None  # offline: wait for every plan, as the recorded run's start cycles need
     original = gw.process
 
     def process_with_requests(sample) -> None:

@@ -10,6 +10,7 @@ Sinks (Zenoh, MCAP) take data through bounded queues: nothing they do can block 
 from __future__ import annotations
 
 import enum
+import math
 import sys
 import time
 from collections import deque
@@ -21,23 +22,25 @@ import numpy as np
 
 from drivers.can_errors import ControllerState, decode_error_frame
 from drivers.frames import (
-    ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode, TorqueCommand,
+    ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, TorqueCommand,
 )
 from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
 from gateway.authority import ControlAuthority
 from gateway.config import GatewayConfig
 from gateway.control import UnsafeGainError
-from gateway.estimation import EstimationControl
+from gateway.estimation import EstimationControl, mass_matrix
 from gateway.mcap_log import McapLog
+from gateway.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
+from gateway.sampled_loop import sampled_gain_refusal, state_rows
 
 HEARTBEAT_PHASE = 5
-STATS_WINDOW = 600_000
-MAX_PENDING_REQUESTS = 1000
+RECENT_WINDOW = 10_000  # raw latencies kept (benchmarks slice them); percentiles come from the histograms
+MAX_PENDING_REQUESTS = 1000  # ordinary requests; past it the newest are refused (counted, one event a cycle)
+MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; past it E-stop and disarm still latch
 GIL_SWITCH_INTERVAL_S = 2e-4
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
 REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it
-MODES = ("arm", "disarm", "estop", "release")  # requests without a payload (cmd/mode on Zenoh)
-PAYLOAD_REQUESTS = ("setpoint", "gains", "torque", "heartbeat")  # requests that carry a JSON object
+__all__ = ["Gateway", "State", "Request", "MODES", "PAYLOAD_REQUESTS"]  # the request kinds live in gateway.requests
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -60,6 +63,39 @@ class State(enum.Enum):
 _WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState.ACTIVE, State.FAULT: GatewayState.FAULT}
 
 
+class LogHistogram:
+    """Counts in geometric bins (1 % wide, 0.1 us .. 100 s): percentiles of a run of any length within
+    1 % in a fixed 17 kB, where a window of raw samples grew to 46 MB over 600 s."""
+
+    LO, RATIO, BINS = 0.1, 1.01, 2084
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)  # the last bin: everything below LO
+        self.n = 0
+        self.max = 0.0
+        self._log_ratio = math.log(self.RATIO)
+
+    def add(self, v: float) -> None:
+        if v > self.LO:
+            i = min(int(math.log(v / self.LO) / self._log_ratio), self.BINS - 1)
+        else:
+            i = self.BINS
+        self.counts[i] += 1
+        self.n += 1
+        if v > self.max:
+            self.max = v
+
+    def percentile(self, p: float) -> float:
+        """The upper edge of the bin holding the p-th percentile (0 when empty)."""
+        if self.n == 0:
+            return 0.0
+        order = np.concatenate(([self.BINS], np.arange(self.BINS)))  # below LO first
+        cum = np.cumsum(self.counts[order])
+        j = int(np.searchsorted(cum, p / 100.0 * self.n, side="left"))
+        b = order[min(j, self.BINS)]
+        return 0.0 if b == self.BINS else min(self.LO * self.RATIO ** (b + 1), self.max)
+
+
 @dataclass
 class Stats:
     cycles: int = 0
@@ -69,27 +105,28 @@ class Stats:
     incomplete_samples: int = 0
     bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
     error_frames: int = 0  # the CAN controller's error reports (SocketCAN error frames)
-    # the last 10 minutes at 1 kHz: percentiles of a long run without memory that grows for ever
-    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
-    compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    requests_refused: int = 0  # every *_refused event (bad, in FAULT, E-stop latched, queue full)
+    # the whole run as histograms (fixed memory), the last RECENT_WINDOW raw values beside them
+    latency_hist: LogHistogram = field(default_factory=LogHistogram)
+    compute_hist: LogHistogram = field(default_factory=LogHistogram)
+    latency_us: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_WINDOW))
+    compute_us: deque[float] = field(default_factory=lambda: deque(maxlen=RECENT_WINDOW))
+
+    def add(self, latency_us: float | None, compute_us: float) -> None:
+        if latency_us is not None:
+            self.latency_hist.add(latency_us)
+            self.latency_us.append(latency_us)
+        self.compute_hist.add(compute_us)
+        self.compute_us.append(compute_us)
 
     def summary(self) -> dict[str, Any]:
-        lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
-        comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
+        lat, comp = self.latency_hist, self.compute_hist
         return {"cycles": self.cycles, "commands_sent": self.commands_sent, "overruns": self.overruns,
                 "faults": self.faults, "incomplete_samples": self.incomplete_samples, "bus_errors": self.bus_errors,
-                "error_frames": self.error_frames,
-                "latency_us_p50": float(np.percentile(lat, 50)), "latency_us_p99": float(np.percentile(lat, 99)),
-                "latency_us_max": float(lat.max()), "compute_us_p50": float(np.percentile(comp, 50)),
-                "compute_us_p99": float(np.percentile(comp, 99))}
-
-
-@dataclass(frozen=True)
-class Request:
-    """A request from outside the cycle (Zenoh), applied between cycles and logged on /events."""
-
-    kind: str  # arm | disarm | estop | setpoint | gains | torque
-    payload: dict[str, Any]
+                "error_frames": self.error_frames, "requests_refused": self.requests_refused,
+                "latency_us_p50": lat.percentile(50), "latency_us_p99": lat.percentile(99),
+                "latency_us_max": lat.max, "compute_us_p50": comp.percentile(50),
+                "compute_us_p99": comp.percentile(99)}
 
 
 class Gateway:
@@ -116,13 +153,21 @@ class Gateway:
         self.mcap = mcap
         self.publish = publish
         self.clock = clock
-        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s)
+        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s,
+                                        config.safety.max_sync_gap)
+        self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
+        self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=16)  # to tell our echoes from a second master
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
                                       config.gain_scheduling)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
+        # the cycle never waits for a move's plan in real time; lock-step waits a bounded while, so two
+        # runs agree unless planning is very late (then the move starts later, with an event)
+        self.core.plan_wait_s = config.safety.sample_timeout_s / 2 if lockstep else 0.0
+        self._plans_deferred = 0
+        self._move_late = False
         self.state = State.INACTIVE
         self.fault_reason = ""
         self._fault_causes: list[str] = []  # of the present FAULT, first (fault_reason) first
@@ -136,14 +181,26 @@ class Gateway:
         self._last_tau = np.zeros(self.n)
         self._torque_limit = np.broadcast_to(config.safety.torque_limit_nm, (self.n,)).tolist()
         self._applied_prev = np.zeros(self.n)
+        # the torque the robot holds (its last command that arrived in time) and our last command sent
+        self._robot_held = np.zeros(self.n)
+        self._sent_tau = np.zeros(self.n)
+        self._sent_cycle = -2
         self._stale = 0
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
         self._external_age = 0
         self._rearm_pending = config.safety.auto_arm and not listen_only
-        self._estop = False
+        self._estop = False  # latched: only a reset request clears it
         # event heartbeats (re-arm, E-stop) wait for a cycle the schedule has room in (Layout.event_slot)
         self._heartbeat_rearm = self._heartbeat_estop = False
+        # set from a client's thread when the queue is past even its safety room: applied first
+        self._estop_overflow = False
+        self._disarm_overflow = False
+        self._refused_full = 0  # ordinary requests refused by a full queue since the last cycle
+        ctrl = self.core.controller
+        self._design_rows = state_rows(ctrl) if ctrl is not None else None
+        self._design_m = np.diag(mass_matrix(config.nominal.model, config.nominal.model.createData(),
+                                             config.nominal.q_initial_rad))
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
         # one controlling client at a time (None: a replay, whose requests were decided live)
@@ -152,9 +209,32 @@ class Gateway:
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
-        if len(self.requests) >= MAX_PENDING_REQUESTS:
-            return False  # a flooding client is refused, never queued without bound
-        self.requests.append(Request(kind, payload or {}))
+        """Queue one request (any thread); True if it was queued. Validated here (gateway.requests):
+        a bad one is queued as a refusal, logged by the cycle. A full queue refuses the newest
+        ordinary requests (counted, one event) and keeps E-stop, disarm and reset."""
+        if kind == "refused":  # the Zenoh side could not read it: its reason is the payload
+            req = Request("refused", dict(payload or {}))
+        else:
+            req, why = validate(kind, payload, self.n)
+            if req is None:
+                req = Request("refused", {"kind": kind if isinstance(kind, str) else quote(kind), "reason": why,
+                                          "requested": quote(payload)})
+        pending = len(self.requests)
+        if req.kind in SAFETY_KINDS:
+            if pending < MAX_PENDING_REQUESTS + MAX_PENDING_SAFETY:
+                self.requests.append(req)
+                return True
+            if req.kind == "estop":  # never dropped: a flag the next cycle reads first
+                self._estop_overflow = True
+            elif req.kind == "disarm":
+                self._disarm_overflow = True
+            else:
+                self._refused_full += 1
+            return req.kind != "reset"
+        if pending >= MAX_PENDING_REQUESTS:
+            self._refused_full += 1  # a flooding client is refused, never queued without bound
+            return False
+        self.requests.append(req)
         return True
 
     def status(self) -> dict[str, Any]:
@@ -201,7 +281,18 @@ class Gateway:
             if msg is not None:
                 self._last_rx_s = now
                 self._log_frame("/can/rx", msg)
+                if msg.arbitration_id in self._own_ids and (msg.arbitration_id, bytes(msg.data)) not in self._recent_tx:
+                    self.assembler.errors.foreign += 1
+                    self._second_master("frames with the gateway's own IDs that it did not send")
                 samples += self.assembler.feed(msg, now)
+                if self.assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
+                    self._fault(f"{self.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
+                                f"{self.assembler.last_sync_rejection}")
+                alive = self.assembler.last_rejected_alive
+                if alive is not None:
+                    self.assembler.last_rejected_alive = None
+                    if self.state is State.FAULT:  # no cycle is served, but the robot gets the safe command
+                        self._send(self._cmd_type(alive, (0.0,) * self.layout.joints, False))
             for s in samples:
                 try:
                     self.process(s)
@@ -242,10 +333,11 @@ class Gateway:
         if s.flags & MISSING:
             self.stats.incomplete_samples += 1
             self._stale += 1
-            if self._stale >= self.cfg.safety.stale_cycles and self.state is not State.FAULT:
-                self._fault(f"sensors stale for {self._stale} cycles ({SampleFlag(s.flags & MISSING)!r})")
+            if self._stale >= self.cfg.safety.stale_cycles:  # in FAULT too: an arm meanwhile does not win
+                self._fault(f"sensors stale for {self.cfg.safety.stale_cycles} cycles ({SampleFlag(s.flags & MISSING)!r})")
         else:
             self._stale = 0
+        self._account_applied(s)
         if theta is None:
             self.stats.cycles += 1
             return  # nothing to estimate from yet
@@ -253,21 +345,24 @@ class Gateway:
                              acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev,
                              acc_faulted=bool(s.flags & SampleFlag.ACCEL_SATURATED))
         tau = res.tau_cmd
+        late = self.core.plans_deferred != self._plans_deferred
+        if late and not self._move_late:  # one event when a move starts being late, not one a cycle
+            self._event(k, "move_late", {"reason": "the move's plan was not done by its start cycle: the "
+                                                   "reference holds and the move starts whole, later"})
+        self._move_late, self._plans_deferred = late, self.core.plans_deferred
         if self.cfg.controller == "external":
             tau = self._external_torque()
         if not np.all(np.isfinite(tau)):
             self._fault("controller produced a non-finite torque")
-        tau = self._limit(tau)
         if self._rearm_pending and not self._estop:
-            self._activate(k)
+            self._activate(k)  # before the limits: the first command after an arm is ramped too
+        tau = self._limit(tau)
         send = self.state is State.ACTIVE
         cmd_tau = tau if send else np.zeros(self.n)
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
         t_command_s = self._send_command(k, cmd_tau, enable=send) if commands else None
-        robot_running = self.assembler.robot_status is None or self.assembler.robot_status.mode is RobotMode.RUNNING
-        self._applied_prev = cmd_tau if (send and robot_running) else np.zeros(self.n)
         self._last_tau = cmd_tau
         events_due = self._heartbeat_rearm or self._heartbeat_estop
         if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
@@ -280,10 +375,21 @@ class Gateway:
         if t_command_s is not None:
             if latency > 1e6 / self.cfg.bus.cycle_hz:
                 self.stats.overruns += 1
-            self.stats.latency_us.append(latency)
-        self.stats.compute_us.append(compute)
+        self.stats.add(latency if t_command_s is not None else None, compute)
         self.stats.cycles += 1
         self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)
+
+    def _account_applied(self, s: Sample) -> None:
+        """The torque the robot applied in cycle k-1, from its report in cycle k's SYNC: the command
+        for k-1 if it arrived in time (else the older one it holds), or zero. The observer's momentum
+        balance (De Luca et al. (12)) integrates this torque, so a wrong guess biases it from cycle 0."""
+        if s.prev_fresh:
+            if self._sent_cycle == s.cycle - 1:
+                self._robot_held = self._sent_tau
+            else:  # the robot took a command for k-1 that we did not send: a second master on the bus
+                self.assembler.errors.foreign += 1
+                self._second_master("the robot took commands for cycles the gateway did not command")
+        self._applied_prev = self._robot_held if s.prev_applied else np.zeros(self.n)
 
     def _with_hold(self, s: Sample):
         """Missing values are replaced by the last valid ones (flagged in the sample, counted as stale)."""
@@ -301,8 +407,8 @@ class Gateway:
         """The torque limit, then (while ACTIVE) the rate limit against the last command sent."""
         rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
         out = [min(max(t, -lim), lim) for t, lim in zip(tau.tolist(), self._torque_limit)]
-        if self.state is State.ACTIVE:
-            out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
+        # always: the last command is zero after INACTIVE or FAULT, so an (re)arm ramps from zero
+        out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
         return np.array(out)
 
     def _external_torque(self) -> np.ndarray:
@@ -319,13 +425,15 @@ class Gateway:
         self.fault_reason = ""
         self._fault_causes = []
         self._stale = 0
-        self._last_tau = np.zeros(self.n)  # ramp up from zero through the rate limit
+        # no reset of _last_tau: it is the last command sent (zero after INACTIVE or FAULT), so the
+        # rate limit ramps from where the robot really is
         self._heartbeat_rearm = True  # sent this cycle, or the next one with room on the bus
         self._event(k, "activated", {})
 
     def _fault(self, reason: str) -> bool:
         """FAULT with its first cause kept as ``fault_reason``; each new cause is one event (a cause
         that repeats every cycle, like a dead bus, is not). True if the cause was new."""
+        self._rearm_pending = False  # a FAULT raised while an arm is pending is not overwritten by it
         if self.state is State.FAULT and reason in self._fault_causes:
             return False
         if self.state is not State.FAULT:
@@ -340,6 +448,14 @@ class Gateway:
     def _open_cycle(self) -> int:
         """The cycle being assembled, for events raised outside a cycle's processing (-1: none)."""
         return self.assembler.current.cycle if self.assembler.current else -1
+
+    def _second_master(self, detail: str) -> None:
+        """Someone else commands the robot: FAULT, and an E-stop heartbeat, which stops the robot's
+        torque whatever commands it takes (ours are zero, the other's may not be). One line per new cause."""
+        reason = f"a second master on the bus: {detail}"
+        if self._fault(reason):
+            print(f"gateway: {reason}; FAULT, E-stop sent to the robot", file=sys.stderr, flush=True)
+        self._send(Heartbeat(0, GatewayState.FAULT, False, True))
 
     def _controller_report(self, msg: can.Message) -> None:
         """A SocketCAN error frame: counted; a change of the controller's state is one event; bus-off
@@ -393,13 +509,31 @@ class Gateway:
         self._event(self._open_cycle(), "bus_reopened", {"bus": where})
 
     def _apply_requests(self, k: int) -> None:
+        if self._estop_overflow:
+            self._estop_overflow = False
+            self._do_estop(k)
+        if self._disarm_overflow:
+            self._disarm_overflow = False
+            self._do_disarm(k)
+        if self._refused_full:
+            n_refused, self._refused_full = self._refused_full, 0
+            self._event(k, "request_refused", {"reason": f"request queue full: {n_refused} newest ordinary "
+                                                         f"requests refused (E-stop, disarm, reset are kept)"})
         before_first_cycle: list[Request] = []
         for kind, payload in self.authority.expire(k) if self.authority else ():
             self._event(k, kind, payload)
         while self.requests:
             r = self.requests.popleft()
+            if r.kind == "refused":  # a request that failed validation: torque_refused, ..., request_refused
+                what = r.payload.get("kind")
+                self._event(k, f"{what}_refused" if what in COMMANDING else "request_refused", r.payload)
+                continue
             if self.listen_only and r.kind in ("arm", "torque"):
                 self._event(k, "request_refused", {"kind": r.kind, "reason": "listen-only: this gateway never transmits"})
+                continue
+            if self.state is State.FAULT and r.kind in COMMANDING:
+                self._event(k, "request_refused", {"kind": r.kind, "reason": f"in FAULT ({self.fault_reason}): "
+                                                   f"only reset and arm are taken", "requested": quote(r.payload)})
                 continue
             if r.kind == "setpoint" and self.core.k0 is None:
                 # a move starts from the reference the first cycle sets up: one sent while the
@@ -414,38 +548,56 @@ class Gateway:
                     continue
                 r = Request(r.kind, verdict.payload)
             if r.kind == "arm":
-                self._rearm_pending = True
-                self._estop = False
+                if self._estop:
+                    self._event(k, "arm_refused", {"reason": "E-stop latched: send a reset request first"})
+                    continue
+                if self.state is not State.ACTIVE:
+                    self._rearm_pending = True
             elif r.kind == "disarm":
-                self.state = State.INACTIVE
-                self._rearm_pending = False
+                self._do_disarm(k)
+                continue
             elif r.kind == "estop":
-                self._estop = True
-                self._rearm_pending = False
-                self._fault("E-stop requested")
-                self._heartbeat_estop = True  # this cycle's command already has enable off
+                self._do_estop(k)
+                continue
+            elif r.kind == "reset":
+                if self._estop:
+                    print("gateway: E-stop reset by request (torque again only after an arm)", file=sys.stderr,
+                          flush=True)
+                self._estop = False
             elif r.kind == "setpoint":
                 refusal = self._new_move(k, r.payload)
                 if refusal:
-                    self._event(k, "setpoint_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "setpoint_refused", {"reason": refusal, "requested": quote(r.payload)})
                 continue  # accepted: its "setpoint" event comes once its plan passed the torque check
             elif r.kind == "torque":
                 tau, refusal = self._external_request(r.payload)
                 if refusal:  # the last good torque stays; a client that only sends bad ones goes silent
-                    self._event(k, "torque_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "torque_refused", {"reason": refusal, "requested": quote(r.payload)})
                     continue
                 self._external_tau, self._external_age = tau, 0
-            elif r.kind == "refused":  # a request the Zenoh side could not read
-                self._event(k, "request_refused", r.payload)
-                continue
             elif r.kind == "gains":
                 refusal = self._set_gains(r.payload)
                 if refusal:  # the old gains stay; one event says which condition and numbers
-                    self._event(k, "gains_refused", {"reason": refusal, "requested": r.payload})
+                    self._event(k, "gains_refused", {"reason": refusal, "requested": quote(r.payload)})
                     continue
             self._event(k, r.kind, r.payload)
         self.requests.extendleft(reversed(before_first_cycle))
         self._move_decisions(k)
+
+    def _do_estop(self, k: int) -> None:
+        """E-stop: latched (only a reset request clears it), FAULT, the robot told at once."""
+        self._estop = True
+        self._rearm_pending = False
+        self._fault("E-stop requested")
+        self._heartbeat_estop = True  # this cycle's command already has enable off; the robot hears it
+        self._event(k, "estop", {})  # in this cycle or the next with room on the bus (Layout.event_slot)
+
+    def _do_disarm(self, k: int) -> None:
+        """No torque; from ACTIVE to INACTIVE. A FAULT stays a FAULT (only an arm leaves it)."""
+        self._rearm_pending = False
+        if self.state is State.ACTIVE:
+            self.state = State.INACTIVE
+        self._event(k, "disarm", {})
 
     def _external_request(self, payload: Any) -> tuple[np.ndarray | None, str]:
         """An external controller's torque request: (tau_m over the observed joints, '') or (None, why not)."""
@@ -462,11 +614,23 @@ class Gateway:
             return f"no controller takes gains (controller {self.cfg.controller!r})"  # designed before the first cycle
         if not isinstance(payload, dict):
             return f"gains must be a JSON object of gain name to per-joint values, got {payload!r}"
+        old = ctrl.gains
+        schedule = getattr(ctrl, "schedule", None)
         try:
             ctrl.set_gains(payload)
         except (UnsafeGainError, ValueError, TypeError) as e:
             return str(e)
-        return ""
+        rows = state_rows(ctrl)
+        if rows is None or self._design_rows is None:
+            return ""
+        nom = self.cfg.nominal
+        refusal = sampled_gain_refusal(rows, self._design_rows, nom.B, nom.K, nom.D, self._design_m,
+                                       1.0 / self.cfg.bus.cycle_hz, self.cfg.safety.max_gain_ratio)
+        if refusal:  # continuous-time stable, but not at the loop rate (or past the bound): the old ones back
+            ctrl.set_gains(old)
+            if schedule is not None:
+                ctrl.schedule = schedule
+        return refusal
 
     def _new_move(self, k: int, p: Any) -> str:
         """A rest-to-rest move from where the reference rests (planned off the cycle, it starts
@@ -517,6 +681,7 @@ class Gateway:
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
                           bitrate_switch=codec.is_fd)
         t_s = self.clock()
+        self._recent_tx.append((cid, data))
         try:
             self.bus.send(msg)
         except can.CanError as exc:
@@ -528,6 +693,7 @@ class Gateway:
     def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> float:
         full = tuple(tau.tolist()) + self._unobserved_zeros  # joints beyond the observed ones get 0
         t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
+        self._sent_tau, self._sent_cycle = tau, k
         self.stats.commands_sent += 1
         return t_s
 
@@ -545,6 +711,8 @@ class Gateway:
             self.mcap.log(topic, t_ns, msg)  # formatted by the log's thread (frame_record)
 
     def _event(self, k: int, kind: str, payload: dict[str, Any]) -> None:
+        if kind.endswith("_refused"):
+            self.stats.requests_refused += 1
         if self.mcap is not None:
             self.mcap.log("/events", self._t_ns(), {"cycle": k, "kind": kind, "payload": payload})
         if self.publish is not None:

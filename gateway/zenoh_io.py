@@ -7,8 +7,10 @@ published every cycle (JSON, SI units, arrays over the observed joints):
   .../diagnostics   {cycle, latency_us, compute_us, overruns, frame_errors, state}
   .../events        {cycle, kind, payload}
 subscribed (requests; applied between cycles, never inside one):
-  .../cmd/mode      {"mode": "arm" | "disarm" | "estop" | "release", "client": "<id>"}   (arm with a
-                    client id takes control: one controlling client at a time, see gateway.authority)
+  .../cmd/mode      {"mode": "arm" | "disarm" | "estop" | "reset" | "release", "client": "<id>"}
+                    (E-stop latches: only reset clears it, then arm; E-stop, disarm and reset are never
+                    dropped by a full queue; arm with a client id takes control: one controlling client
+                    at a time, see gateway.authority; release gives it up)
   .../cmd/heartbeat {"client": "<id>"}   (renews the holder's lease; any of its requests does too)
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}, or all joints at once
                     {"amplitude_deg": [10, -5, 3], "duration_s": 1.0}   (a new rest-to-rest move,
@@ -24,7 +26,8 @@ subscribed (requests; applied between cycles, never inside one):
                     stability on the linearized joints), refused with a `gains_refused` event
   .../cmd/torque    {"tau_m": [...]}   (external controller mode: forwarded under limits and watchdog;
                     one not of n numbers is refused with a `torque_refused` event, the last good one stays)
-  anything else under cmd/ (not JSON, an unknown mode or key) becomes one `request_refused` event
+  anything else under cmd/ (not JSON, over 4 KiB or 4 levels deep, a non-finite number, a wrong type,
+  an unknown mode or key) becomes one `request_refused` event; in FAULT setpoint, gains, torque too
 queryable:
   .../status        the gateway's state, configuration summary and statistics
 and the virtual robot's ground truth ``<prefix>/<robot>/truth`` is recorded on /truth.
@@ -37,7 +40,9 @@ from typing import Any
 
 from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
-from gateway.runtime import MODES, PAYLOAD_REQUESTS
+from gateway.requests import MAX_PAYLOAD_BYTES, from_key, parse_payload
+
+MAX_MESSAGE_BYTES = 16 * MAX_PAYLOAD_BYTES  # 64 KiB: the truth record of 6 joints is ~1 kB, a request <= 4 KiB
 
 
 def gateway_prefix(settings: ZenohSettings, robot: str) -> str:
@@ -48,7 +53,9 @@ class GatewayZenoh:
     def __init__(self, settings: ZenohSettings, robot: str, joints: int) -> None:
         self.settings = settings
         self.prefix = gateway_prefix(settings, robot)
-        self.session = open_session(settings)
+        # what the keys need: requests of <= MAX_PAYLOAD_BYTES and the robot's truth records (~1 kB);
+        # a 20 MB payload is refused by Zenoh itself, before it is ever held in this process
+        self.session = open_session(settings, MAX_MESSAGE_BYTES)
         self.publisher = NonBlockingPublisher(self.session, settings.queue_size)
         self.gateway = None
         self.mcap = None
@@ -68,28 +75,19 @@ class GatewayZenoh:
     def publish(self, name: str, rec: dict[str, Any]) -> None:
         self.publisher.put(f"{self.prefix}/{name}", rec)
 
-    def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only enqueue
+    def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only validate and enqueue
         if self.gateway is None:
             return
         key = str(sample.key_expr)
         kind = key.rsplit("/", 1)[-1]
-        try:
-            payload = json.loads(sample.payload.to_bytes())
-        except ValueError as exc:  # refused where the cycle logs it: nothing a client sends vanishes unseen
-            self.gateway.request("refused", {"key": key, "reason": f"not JSON: {exc}"})
+        # size and nesting depth bounded before parsing; NaN, Infinity, 1e309 refused (gateway.requests)
+        payload, why = parse_payload(sample.payload.to_bytes())
+        if not why:
+            req, why = from_key(kind, payload, self.joints)
+        if why:  # refused where the cycle logs it: nothing a client sends vanishes unseen
+            self.gateway.request("refused", {"key": key, "reason": why})
             return
-        if kind == "mode":
-            mode = payload.get("mode") if isinstance(payload, dict) else None
-            if mode not in MODES:
-                modes = " | ".join(f'"{m}"' for m in MODES)
-                self.gateway.request("refused", {"key": key, "reason": f'expected {{"mode": {modes}}}, got {payload!r}'})
-                return
-            kind, payload = mode, ({"client": payload["client"]} if "client" in payload else {})
-        elif kind not in PAYLOAD_REQUESTS:
-            keys = ", ".join(f"cmd/{k}" for k in ("mode",) + PAYLOAD_REQUESTS)
-            self.gateway.request("refused", {"key": key, "reason": f"no such request; the keys are {keys}"})
-            return
-        self.gateway.request(kind, payload)
+        self.gateway.request(req.kind, req.payload)
 
     def _on_truth(self, sample) -> None:
         if self.mcap is None and self.on_truth is None:
