@@ -13,12 +13,12 @@ from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
+from gateway.estimation import CONTROLLERS, OBSERVER_KINDS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction", "coupling"})
-OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
+OBSERVER = frozenset({"kind", "omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
                         "gain_scheduling"})
 MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
@@ -57,6 +57,7 @@ class GatewayConfig:
     mcap_path: Path | None = None
     flush_s: float = 0.5
     gain_scheduling: bool = False
+    observer_kind: str = "deluca"  # (12), or "fused" (issue 12: gateway/fused_observer.py)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -79,6 +80,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
     ob = dict(data.get("observer") or {})
     check_keys(ob, OBSERVER, f"{where}: observer")
+    if ob.get("kind", "deluca") not in OBSERVER_KINDS:
+        raise ConfigError(f"{where}: observer.kind: {ob['kind']!r}; expected one of {list(OBSERVER_KINDS)}")
     cb = dict(data.get("controller") or {})
     cw = f"{where}: controller"
     check_keys(cb, CONTROLLER, cw)
@@ -133,7 +136,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        bool(cb.get("gain_scheduling", False)))
+        bool(cb.get("gain_scheduling", False)), str(ob.get("kind", "deluca")))
 
 
 def load_gateway_config(path: str | Path) -> GatewayConfig:

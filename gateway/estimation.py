@@ -21,6 +21,7 @@ from gateway.control import (
     FrictionCompensation, check_albu_schaeffer_gains, design_gain_schedule, full_state_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
+from gateway.fused_observer import estimator_for_layout
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
 from gateway.trajectory import (
     JointLimits, ReferenceTable, elastic_inverse_dynamics, gravity_reference, move_kinematic_violations,
@@ -39,6 +40,7 @@ class _PlannedMove:
     decided: bool = False
 
 
+OBSERVER_KINDS = ("deluca", "fused")  # (12), or the fused estimator of issue 12
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
@@ -191,14 +193,21 @@ class EstimationControl:
                  bandwidth_rad_s: float = 30.0, observer_omega_rad_s: float = 250.0,
                  friction_comp: bool = True, torque_source: str = "observer", move: MoveSpec | None = None,
                  gains: dict | None = None, sigma_min_threshold: float = 0.05,
-                 feedforward: str | None = None, gain_scheduling: bool = False) -> None:
+                 feedforward: str | None = None, gain_scheduling: bool = False, observer_kind: str = "deluca",
+                 wire_layout: str | None = None) -> None:
         from gateway.observer import default_observer_eigenvalues
 
         self.nominal = nominal
         self.period_s = period_s
-        self.observer = AccelerationObserver(
-            nominal.B, nominal.K, nominal.D, period_s, default_observer_eigenvalues(observer_omega_rad_s), nominal.S,
-            nominal.model, nominal.accel_frame_id, sigma_min_threshold)
+        if observer_kind not in OBSERVER_KINDS:
+            raise ValueError(f"observer kind {observer_kind!r}: expected one of {OBSERVER_KINDS}")
+        self.observer_kind = observer_kind
+        if observer_kind == "fused":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
+            self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold)
+        else:
+            self.observer = AccelerationObserver(
+                nominal.B, nominal.K, nominal.D, period_s, default_observer_eigenvalues(observer_omega_rad_s),
+                nominal.S, nominal.model, nominal.accel_frame_id, sigma_min_threshold)
         self.kind = controller_kind
         self.bandwidth = bandwidth_rad_s
         self.torque_source = torque_source
@@ -369,9 +378,13 @@ class EstimationControl:
             acc_faulted or accelerometer_at_full_scale(acc, spec.range_mps2, spec.lsb_mps2))
         if flagged:
             self.acc_flagged_cycles += 1
-            ddq = model_link_acceleration(self.nominal.model, self._model_data, self.observer.xi, self.nominal.K,
-                                          self.nominal.D)
-        est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
+        if self.observer_kind == "fused":  # flagged: it goes on with encoder and torque alone
+            est = self.observer.update(theta, u_obs, tau_j, acc=acc, ddq=ddq, acc_usable=not flagged)
+        else:
+            if flagged:
+                ddq = model_link_acceleration(self.nominal.model, self._model_data, self.observer.xi,
+                                              self.nominal.K, self.nominal.D)
+            est = self.observer.update(theta, u_obs, acc=acc, ddq=ddq)
         if flagged:
             est = est._replace(sigma_min=0.0, singular=True)
         x_d, tau_d = self.reference_at(k)

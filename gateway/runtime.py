@@ -106,7 +106,7 @@ class Gateway:
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
-                                      config.gain_scheduling)
+                                      config.gain_scheduling, config.observer_kind, config.bus.layout)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         self.state = State.INACTIVE
         self.fault_reason = ""
