@@ -37,7 +37,7 @@ def load_run(path: Path, cycle_hz: float = 1000.0) -> RunData:
                              & set(topics["/measurement"])))
     est = {k: np.array([topics["/estimate"][c][k] for c in cycles]) for k in ("theta", "q", "dtheta", "dq")}
     tru = {k: np.array([topics["/truth"][c][k] for c in cycles]) for k in ("theta", "q", "dtheta", "dq")}
-    meas = {k: np.array([topics["/measurement"][c][k] for c in cycles]) for k in ("theta", "tau_j")}
+    meas = {k: np.array([topics["/measurement"][c][k] for c in cycles]) for k in ("theta", "tau_j", "acc", "flags")}
     return RunData(cycles, cycles / cycle_hz, est, tru, np.array([topics["/command"][c]["q_d"] for c in cycles]),
                    np.array([topics["/command"][c]["tau_m"] for c in cycles]), meas)
 
@@ -142,8 +142,39 @@ def mismatch_text(mismatch: dict[str, list[float]]) -> str:
 ESTIMATORS = ("observer_12", "naive_torque_sensor", "naive_no_torque_sensor")
 
 
+def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: float, layout: str | None,
+                          friction_compensation: bool = True) -> dict[str, np.ndarray]:
+    """The fused estimator (issue 12) on a recorded run, beside the loop: the same measurements
+    (theta, tau_J, accelerometer, sample flags) and the same torque input the loop's observer (12)
+    had (the applied command of the last cycle minus the friction compensation the loop computed
+    from its own estimate). The loop itself ran on (12): a comparison from one run, not two."""
+    from gateway.control import FrictionCompensation
+    from gateway.estimation import accelerometer_at_full_scale
+    from gateway.fused_observer import estimator_for_layout
+    from gateway.observer import initial_state_from_rest
+    from gateway.assembler import SampleFlag
+
+    n = nominal.n
+    est = estimator_for_layout(nominal, period_s, layout)
+    friction = FrictionCompensation(nominal.friction, nominal.K)
+    spec = nominal.accelerometer
+    out = np.empty((len(run.cycle), 4 * n))
+    u_prev = np.zeros(n)
+    for i in range(len(run.cycle)):
+        theta, tau_j, acc = run.meas["theta"][i], run.meas["tau_j"][i], run.meas["acc"][i]
+        if i == 0:
+            est.reset(initial_state_from_rest(theta, nominal.K, nominal.model))
+        usable = not (int(run.meas["flags"][i]) & SampleFlag.ACCEL_SATURATED or
+                      accelerometer_at_full_scale(acc, spec.range_mps2, spec.lsb_mps2))
+        out[i] = est.update(theta, u_prev, tau_j, acc=acc, acc_usable=usable).xi
+        tau_f = friction(run.est["dtheta"][i].tolist(), run.est["theta"][i].tolist(), run.est["q"][i].tolist()) \
+            if friction_compensation else np.zeros(n)
+        u_prev = run.tau_m[i] - tau_f
+    return {"theta": out[:, :n], "q": out[:, n:2 * n], "dtheta": out[:, 2 * n:3 * n], "dq": out[:, 3 * n:]}
+
+
 def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: RobotDescription, step: bool,
-            period_s: float = 1e-3) -> dict:
+            period_s: float = 1e-3, fused: dict[str, np.ndarray] | None = None) -> dict:
     """Everything the report states about one run, from cycle 0 on, for every observed joint.
 
     ``move``: the configured move (its largest joint is the one whose response is measured);
@@ -154,6 +185,8 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
     out: dict = {"estimation": {"observer_12": estimation_errors(run.est, run.truth),
                                 "naive_torque_sensor": estimation_errors(naive_ts, run.truth),
                                 "naive_no_torque_sensor": estimation_errors(naive_nt, run.truth)}}
+    if fused is not None:  # fused_shadow_estimate: the fused estimator on the same recorded run
+        out["estimation"]["fused"] = estimation_errors(fused, run.truth)
     first = run.t_s < 0.2
     out["startup_peak_err_dq"] = np.max(np.abs(run.est["dq"] - run.truth["dq"])[first], axis=0).tolist()
     tors = run.truth["theta"] - run.truth["q"]

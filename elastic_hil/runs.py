@@ -14,9 +14,10 @@ import yaml
 
 from elastic_hil.naive import NAIVE_FILTER
 from elastic_hil.report import (
-    ESTIMATORS, VIBRATION_BAND_HZ, load_run, metrics, mismatch_text, plot_comparison, plot_observer,
+    ESTIMATORS, VIBRATION_BAND_HZ, fused_shadow_estimate, load_run, metrics, mismatch_text, plot_comparison,
+    plot_observer,
 )
-from elastic_hil.scenario import CONTROL_GRID, STANDARD_SET, Scenario, load_scenario
+from elastic_hil.scenario import CONTROL_GRID, FUSED_SET, STANDARD_SET, Scenario, load_scenario
 
 
 def _progress(label: str):
@@ -64,7 +65,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
                  "fault": r.gateway.fault_reason, "frame_errors": r.gateway.assembler.errors.__dict__}
     run = load_run(mcap, gc.bus.cycle_hz)
     period = 1.0 / gc.bus.cycle_hz
-    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period)
+    fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation)
+    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused)
     result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller,
               "feedforward": _feedforward(gc), "step": sc.is_step(), "metrics": m, "run": stats}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -74,7 +76,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     if sc.kind == "control":
         plot_comparison({gc.controller: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
         figs[f"{sc.name}: response"] = f"{sc.name}.png"
-    (out / "report.md").write_text(_report([result], figs, f"Run: {sc.title}"))
+    (out / "report.md").write_text(_report([result], figs, f"Run: {sc.title}",
+                                           "\n".join(fused_section({sc.name: result}, (sc.name,)))))
     return result
 
 
@@ -255,6 +258,38 @@ def _facts(by: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
+def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_SET) -> list[str]:
+    """Issue 12.4: fused vs (12) and the naive estimate (torque sensor), per observed joint, from the
+    same recorded runs (the fused estimator shadows the loop, which runs on (12)); the goals:
+    fused <= 0.5x the better of the two on RMS q' error, <= 0.7x on RMS torsion error."""
+    lines = ["## Fused estimator (issue 12): encoder + torque sensor + accelerometer", "",
+             "The loop ran on observer (12); the fused estimator (observer.kind: fused, gateway/fused_observer.py) "
+             "was replayed on the same recorded measurements and torque inputs, so all three estimates come from "
+             "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion).", "",
+             "| scenario | K mismatch | joint | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
+             "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | goals met |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in names:
+        if name not in by:
+            continue
+        m = by[name]["metrics"]
+        e = m["estimation"]
+        if "fused" not in e:
+            continue
+        k_text = mismatch_text({"K": m["mismatch"]["K"]})
+        for j in range(len(m["peak_dq"])):
+            row = {}
+            for key in ("rms_err_dq", "rms_err_torsion"):
+                f, d, nv = (e[x][key][j] for x in ("fused", "observer_12", "naive_torque_sensor"))
+                row[key] = (f, d, nv, f / min(d, nv) if min(d, nv) > 0 else float("nan"))
+            dq, tors = row["rms_err_dq"], row["rms_err_torsion"]
+            ok = dq[3] <= 0.5 and tors[3] <= 0.7
+            lines.append(f"| {name} | {k_text} | {j + 1} | {_f(dq[0])} / {_f(dq[1])} / {_f(dq[2])} | {_f(dq[3], 1, '.2f')} | "
+                         f"{_f(tors[0], 1e3)} / {_f(tors[1], 1e3)} / {_f(tors[2], 1e3)} | {_f(tors[3], 1, '.2f')} | "
+                         f"{'yes' if ok else 'no'} |")
+    return lines
+
+
 def run_demo(out: Path) -> list[dict[str, Any]]:
     """The standard set: observer figures, the 2 x 2 control comparison, state feedback vs PD; one report."""
     out.mkdir(parents=True, exist_ok=True)
@@ -283,7 +318,7 @@ def run_demo(out: Path) -> list[dict[str, Any]]:
     plot_comparison({"PD (Tomei)": runs["lwr_axis2_pd"], "state feedback (6)": runs["lwr_axis2_statefeedback"]}, 1,
                     "LWR axis 2: PD vs Albu-Schaeffer state feedback at 20 rad/s", out / "lwr_axis2.png")
     figs["lwr_axis2: PD vs state feedback (6)"] = "lwr_axis2.png"
-    facts = _facts(by)
+    facts = _facts(by) + [""] + fused_section(by, FUSED_SET + ("control_long_fullstate",))
     (out / "report.md").write_text(_report(results, figs, "elastic-hil demo: the seeds' experiments on the HIL",
                                            "\n".join(facts)))
     (out / "summary.json").write_text(json.dumps(results, indent=2))

@@ -175,6 +175,13 @@ class FusedEstimator:
                 raise ValueError(f"fused estimator ({mode} gains): error map not stable, max |eig| "
                                  f"{np.max(np.abs(eig)):.6f}")
             self.gains[mode], self.eigenvalues[mode], self.P[mode] = L, eig, P
+        # one cycle as two products: the prior's q, q' rows (for T_A, W_A and the model), then the
+        # posterior z_k = (I - L H) (T v + G1 (a_k - a_{k-1})) + L y_k in one stacked product
+        ns = STATES * n
+        rows = np.r_[n:2 * n, 3 * n:4 * n]
+        self._prior_q_dq = self._transition[rows].copy()
+        self._posterior = {mode: np.hstack([(np.eye(ns) - L @ H) @ self._transition, (np.eye(ns) - L @ H) @ self._G1, L])
+                           for mode, L in self.gains.items()}
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self._data = desc.model.createData()
         self.sigma_min_threshold = sigma_min_threshold
@@ -202,12 +209,14 @@ class FusedEstimator:
         """(11) for the accelerometer joints, the other joints' q'' (model) moved to the right side."""
         m = self.accel_joints
         T, W = self._accelerometer.jacobians(q, dq)
-        rhs = acc - W - T[:, m:] @ ddq_model[m:]
+        rhs = acc - W if self.n == m else acc - W - T[:, m:] @ ddq_model[m:]
         x, smin, singular = damped_least_squares(T[:, :m].tolist(), rhs.tolist(), self.sigma_min_threshold)
+        if not (math.isfinite(smin) and math.isfinite(sum(x))):
+            return ddq_model, 0.0, True
+        if self.n == m:
+            return np.array(x), smin, singular
         out = ddq_model.copy()
         out[:m] = x
-        if not (math.isfinite(smin) and all(map(math.isfinite, x))):
-            return ddq_model, 0.0, True
         return out, smin, singular
 
     def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
@@ -217,8 +226,13 @@ class FusedEstimator:
         n = self.n
         a_prev = self._a_prev
         z = self.state
-        pred = z if a_prev is None else self._transition @ np.concatenate((z, u_prev, a_prev, a_prev))
-        q, dq = pred[n:2 * n], pred[3 * n:4 * n]
+        if a_prev is None:
+            v = None
+            q, dq = z[n:2 * n], z[3 * n:4 * n]
+        else:
+            v = np.concatenate((z, u_prev, a_prev, a_prev))
+            q_dq = self._prior_q_dq @ v
+            q, dq = q_dq[:n], q_dq[n:]
         smin, singular, mode = float("inf"), False, "accel"
         if ddq is None:
             a = self.model_ddq(q, dq, tau_j) if (n > self.accel_joints or acc is None or not acc_usable) else None
@@ -232,11 +246,12 @@ class FusedEstimator:
                 self.model_cycles += 1
         else:
             a = np.asarray(ddq, dtype=float).copy()
-        if a_prev is not None:
-            pred = pred + self._G1 @ (a - a_prev)
-        innovation = np.concatenate((theta, tau_j)) - self.H @ pred
-        self.state = pred + self.gains[mode] @ innovation
-        if not np.all(np.isfinite(self.state)):
+        y = np.concatenate((theta, tau_j))
+        if v is None:
+            self.state = z + self.gains[mode] @ (y - self.H @ z)
+        else:
+            self.state = self._posterior[mode] @ np.concatenate((v, a - a_prev, y))
+        if not math.isfinite(float(self.state.sum())):
             singular, smin = True, 0.0  # a NaN reading: flagged, the gateway faults on it
         self._a_prev = a
         return ObserverOutput(self.xi, a, smin, singular)

@@ -1,0 +1,78 @@
+"""Benchmark that prints figures (not a test): `python tests/benchmarks/bench_fused.py [--cycles N]`.
+
+Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
+Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
+wire resolution) and on 6 joints (FD). The two run interleaved in blocks, so a stall of the shared
+host hits both; the figure is the ratio of medians (goal: fused <= 1.3x (12))."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.robot_description import load_robot_description
+from gateway.estimation import EstimationControl, MoveSpec
+from gateway.fused_observer import estimator_for_layout
+from gateway.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
+from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.sensors import SensorModel
+
+ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
+
+
+def record(joints: int, cycles: int) -> tuple[object, list[tuple[np.ndarray, ...]]]:
+    """Sensor readings and the loop's torque input of a closed-loop move (full-state (13) on (12))."""
+    desc = load_robot_description(ROBOT, joints)
+    plant = ElasticJointPlant(desc, substeps=2 if joints <= 3 else 8)
+    sensors = SensorModel(desc, seed=1)
+    move = MoveSpec(1, np.deg2rad(30.0 if joints <= 3 else 10.0), 0.6, 0.1, cycles / 1000.0)
+    ec = EstimationControl(desc, 1e-3, "full_state", move=move)
+    out = []
+    for k in range(cycles):
+        s = plant.state
+        tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        _, r = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        u_prev = ec._u_obs_prev.copy()
+        res = ec.step(k, r.theta, r.tau_j, r.acc)
+        out.append((r.theta.copy(), r.tau_j.copy(), r.acc.copy(), u_prev))
+        plant.step_cycle(res.tau_cmd)
+    return desc, out
+
+
+def time_block(step, stream, start: int, size: int) -> float:
+    t0 = time.perf_counter()
+    for i in range(start, start + size):
+        step(stream[i])
+    return (time.perf_counter() - t0) / size
+
+
+def bench(joints: int, cycles: int, layout: str, block: int = 100) -> tuple[float, float]:
+    desc, stream = record(joints, cycles)
+    xi0 = initial_state_from_rest(stream[0][0], desc.K, desc.model)
+    d12 = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, default_observer_eigenvalues(250.0), desc.S, desc.model,
+                               desc.accel_frame_id)
+    fu = estimator_for_layout(desc, 1e-3, layout)
+    d12.reset(xi0)
+    fu.reset(xi0)
+    t12, tfu = [], []
+    for start in range(0, cycles - block + 1, block):  # interleaved: both see the same host
+        t12.append(time_block(lambda r: d12.update(r[0], r[3], acc=r[2]), stream, start, block))
+        tfu.append(time_block(lambda r: fu.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
+    return float(np.median(t12)), float(np.median(tfu))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--cycles", type=int, default=2000)
+    a = ap.parse_args()
+    for joints, layout in ((3, "classical"), (6, "fd")):
+        t12, tfu = bench(joints, a.cycles, layout)
+        print(f"{joints} joints ({layout}): observer (12) {t12 * 1e6:.1f} us/cycle, fused {tfu * 1e6:.1f} us/cycle, "
+              f"ratio fused / (12) {tfu / t12:.2f} (goal <= 1.3)")
+
+
+if __name__ == "__main__":
+    main()
