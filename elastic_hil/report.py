@@ -38,6 +38,9 @@ def load_run(path: Path, cycle_hz: float = 1000.0) -> RunData:
     est = {k: np.array([topics["/estimate"][c][k] for c in cycles]) for k in ("theta", "q", "dtheta", "dq")}
     tru = {k: np.array([topics["/truth"][c][k] for c in cycles]) for k in ("theta", "q", "dtheta", "dq")}
     meas = {k: np.array([topics["/measurement"][c][k] for c in cycles]) for k in ("theta", "tau_j", "acc", "flags")}
+    # the torque that reached the motors (the command while the gateway sends and the robot runs)
+    meas["tau_applied"] = np.array([topics["/command"][c].get("tau_applied", topics["/command"][c]["tau_m"])
+                                    for c in cycles])
     return RunData(cycles, cycles / cycle_hz, est, tru, np.array([topics["/command"][c]["q_d"] for c in cycles]),
                    np.array([topics["/command"][c]["tau_m"] for c in cycles]), meas)
 
@@ -169,7 +172,7 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
         out[i] = est.update(theta, u_prev, tau_j, acc=acc, acc_usable=usable).xi
         tau_f = friction(run.est["dtheta"][i].tolist(), run.est["theta"][i].tolist(), run.est["q"][i].tolist()) \
             if friction_compensation else np.zeros(n)
-        u_prev = run.tau_m[i] - tau_f
+        u_prev = run.meas["tau_applied"][i] - tau_f
     return {"theta": out[:, :n], "q": out[:, n:2 * n], "dtheta": out[:, 2 * n:3 * n], "dq": out[:, 3 * n:]}
 
 

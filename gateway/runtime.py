@@ -494,7 +494,8 @@ class Gateway:
                          "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0,
                          "acc_flagged": res.acc_flagged},
             "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
-                        "controller": self.cfg.controller},
+                        "controller": self.cfg.controller,
+                        "tau_applied": self._applied_prev},  # what reached the motors (the estimator's next input)
             "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,
                             "frame_errors": self.assembler.errors.total(), "state": self.state.value},
         }
