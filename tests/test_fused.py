@@ -197,3 +197,26 @@ def test_an_unknown_observer_kind_is_refused() -> None:
     with pytest.raises(ConfigError, match="observer.kind"):
         gateway_config_from_mapping({"robot": str(ROBOTS / "kr15_2.yaml"), "observer": {"kind": "kalman"}}, ROBOTS,
                                     "test")
+
+
+def test_six_joint_fd_gateway_run_estimates_and_controls_all_six(tmp_path: Path) -> None:
+    """The whole gateway (runtime, assembler, FD frames on a python-can bus, MCAP) with the virtual
+    robot, scenario fused_fd6: six joints observed by the fused estimator, each moved and tracked."""
+    from elastic_hil.report import load_run
+    from elastic_hil.scenario import load_scenario
+    from elastic_hil.app import run_in_process
+
+    sc = load_scenario("fused_fd6")
+    gc, rc = sc.gateway_config(), sc.robot_config()
+    assert gc.nominal.n == 6 and gc.observer_kind == "fused" and gc.bus.layout == "fd"
+    r = run_in_process(rc, gc, 800, tmp_path / "run.mcap", lockstep=True)
+    assert r.gateway.fault_reason == ""
+    run = load_run(tmp_path / "run.mcap")
+    rms = lambda e: np.sqrt(np.mean(e**2, axis=0))  # noqa: E731
+    dq = rms(run.est["dq"] - run.truth["dq"])
+    torsion = rms((run.est["theta"] - run.est["q"]) - (run.truth["theta"] - run.truth["q"]))
+    print(f"\nfused_fd6: RMS q' err {dq} rad/s, torsion err {torsion * 1e3} mrad")
+    assert run.est["dq"].shape[1] == 6
+    assert np.all(dq < 0.02) and np.all(torsion < 1e-4)
+    moved = run.truth["q"][-1] - run.truth["q"][0]
+    assert np.all(np.abs(moved - np.deg2rad([5, 5, -5, 15, 15, 15])) < np.deg2rad(1.0))  # every joint tracked
