@@ -220,3 +220,31 @@ def test_six_joint_fd_gateway_run_estimates_and_controls_all_six(tmp_path: Path)
     assert np.all(dq < 0.02) and np.all(torsion < 1e-4)
     moved = run.truth["q"][-1] - run.truth["q"][0]
     assert np.all(np.abs(moved - np.deg2rad([5, 5, -5, 15, 15, 15])) < np.deg2rad(1.0))  # every joint tracked
+
+
+def test_at_a_singular_T_A_it_goes_on_with_encoder_and_torque_alone(kr15) -> None:
+    """Folded so the sensor sits on axis 1 (sigma_min(T_A) -> 0, De Luca et al. Fig. 2), at rest in
+    gravity: the cycle is flagged singular, q'' comes from the link row and the measured torque
+    (no accelerometer), the model gains are used, and the estimate stays at the true rest state."""
+    import pinocchio as pin
+
+    from virtual_robot.plant import rest_state
+
+    data = kr15.model.createData()
+    best = None
+    for q3 in np.linspace(0.0, 2.6, 261):
+        q = np.array([0.0, -1.5708, q3])
+        pin.framesForwardKinematics(kr15.model, data, q)
+        r = np.linalg.norm(data.oMf[kr15.accel_frame_id].translation[:2])
+        best = (r, q) if best is None or r < best[0] else best
+    rest = rest_state(kr15, best[1])
+    n = kr15.n
+    tau_j = kr15.K * (rest.theta - rest.q)
+    acc = SensorModel(kr15, noise=False).specific_force(rest.q, np.zeros(n), np.zeros(n)) + np.array([0.05, -0.05, 0.02])
+    est = FusedEstimator(kr15, 1e-3)
+    x_true = np.concatenate([rest.theta, rest.q, np.zeros(2 * n)])
+    est.reset(x_true)
+    for _ in range(500):
+        out = est.update(rest.theta, tau_j, tau_j, acc=acc)  # motor torque = spring torque: at rest
+    assert out.singular and est.singular_cycles == 500 and est.model_cycles == 500
+    assert np.max(np.abs(out.xi - x_true)) < 1e-8
