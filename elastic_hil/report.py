@@ -211,7 +211,7 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
 
 
 def plot_observer(run: RunData, joint: int, title: str, path: Path, nominal: RobotDescription | None = None,
-                  period_s: float = 1e-3) -> None:
+                  period_s: float = 1e-3, fused: dict[str, np.ndarray] | None = None) -> None:
     """theta, q, theta', q' and torsion of one joint: true, observer (12) and (with ``nominal``) the
     practitioner's estimates from the same measurements (elastic_hil.naive)."""
     import matplotlib
@@ -231,6 +231,8 @@ def plot_observer(run: RunData, joint: int, title: str, path: Path, nominal: Rob
         ax.plot(run.t_s, run.est[k][:, j], "--", label="observer (12)", lw=1.2)
         if naive_ts is not None and k in ("q", "dq"):
             ax.plot(run.t_s, naive_ts[k][:, j], ":", label="naive, torque sensor", lw=1.2)
+        if fused is not None:
+            ax.plot(run.t_s, fused[k][:, j], "-", label="fused (issue 12)", lw=0.9, alpha=0.8)
         ax.set_ylabel(label)
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
@@ -242,6 +244,9 @@ def plot_observer(run: RunData, joint: int, title: str, path: Path, nominal: Rob
         axes[4].plot(run.t_s, (naive_ts["theta"] - naive_ts["q"])[:, j] * 1e3, ":", label="naive: tau_J / K", lw=1.2)
         axes[4].plot(run.t_s, (naive_nt["theta"] - naive_nt["q"])[:, j] * 1e3, "-.",
                      label="naive without torque sensor: g(q) / K", lw=1.0)
+    if fused is not None:
+        axes[4].plot(run.t_s, (fused["theta"] - fused["q"])[:, j] * 1e3, "-", label="fused (issue 12)", lw=0.9,
+                     alpha=0.8)
     axes[4].set_ylabel("torsion theta - q [mrad]")
     axes[4].set_xlabel("time [s]")
     axes[4].legend(loc="best", fontsize=8)

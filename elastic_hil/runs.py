@@ -72,7 +72,7 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     figs = {f"{sc.name}: observer (12) and naive estimates": f"{sc.name}.png" if sc.kind == "observer"
             else f"{sc.name}_observer.png"}
-    plot_observer(run, gc.move.joint, sc.title, out / figs[next(iter(figs))], gc.nominal, period)
+    plot_observer(run, gc.move.joint, sc.title, out / figs[next(iter(figs))], gc.nominal, period, fused)
     if sc.kind == "control":
         plot_comparison({gc.controller: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
         figs[f"{sc.name}: response"] = f"{sc.name}.png"

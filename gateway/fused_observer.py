@@ -38,6 +38,11 @@ Discrete form at period T (exact: ZOH for u, first-order hold for q'', as observ
     prediction  z-_k = Phi z_{k-1} + Gu u_{k-1} + G0 a_{k-1} + G1 a_k
     correction  z_k  = z-_k + L (y_k - H z-_k)
 so the noise-free error obeys e_k = (I - L H) Phi e_{k-1}: its eigenvalues are the designed ones.
+
+What it cannot remove (unobservable in this model): a constant torque-sensor offset (it reads as
+torsion offset / K, as for the naive theta - tau_J / K) and an error of the nominal K (the torsion
+is then off by that fraction). Both would need an absolute reference for q (the accelerometer's
+gravity direction at rest) or an online stiffness estimate: not done here.
 """
 
 from __future__ import annotations
