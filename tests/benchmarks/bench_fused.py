@@ -3,7 +3,8 @@
 Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
 wire resolution) and on 6 joints (FD). The two run interleaved in blocks, so a stall of the shared
-host hits both; the figure is the ratio of medians (goal: fused <= 1.3x (12))."""
+host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
+host: the robust one there) and of the medians (goal: fused <= 1.3x (12))."""
 
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def time_block(step, stream, start: int, size: int) -> float:
     return (time.perf_counter() - t0) / size
 
 
-def bench(joints: int, cycles: int, layout: str, block: int = 100) -> tuple[float, float]:
+def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], list[float]]:
     desc, stream = record(joints, cycles)
     xi0 = initial_state_from_rest(stream[0][0], desc.K, desc.model)
     d12 = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, default_observer_eigenvalues(250.0), desc.S, desc.model,
@@ -61,7 +62,7 @@ def bench(joints: int, cycles: int, layout: str, block: int = 100) -> tuple[floa
     for start in range(0, cycles - block + 1, block):  # interleaved: both see the same host
         t12.append(time_block(lambda r: d12.update(r[0], r[3], acc=r[2]), stream, start, block))
         tfu.append(time_block(lambda r: fu.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
-    return float(np.median(t12)), float(np.median(tfu))
+    return t12, tfu
 
 
 def main() -> None:
@@ -70,8 +71,9 @@ def main() -> None:
     a = ap.parse_args()
     for joints, layout in ((3, "classical"), (6, "fd")):
         t12, tfu = bench(joints, a.cycles, layout)
-        print(f"{joints} joints ({layout}): observer (12) {t12 * 1e6:.1f} us/cycle, fused {tfu * 1e6:.1f} us/cycle, "
-              f"ratio fused / (12) {tfu / t12:.2f} (goal <= 1.3)")
+        for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
+            print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle, fused "
+                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio fused / (12) {f(tfu) / f(t12):.2f} (goal <= 1.3)")
 
 
 if __name__ == "__main__":
