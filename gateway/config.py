@@ -15,12 +15,12 @@ from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_in
                             get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
+from gateway.estimation import CONTROLLERS, OBSERVER_KINDS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log", "authority"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction", "coupling"})
-OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
+OBSERVER = frozenset({"kind", "omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
                         "gain_scheduling"})
 MOVE = frozenset({"joint", "amplitude_deg", "duration_s", "start_s"})
@@ -72,6 +72,7 @@ class GatewayConfig:
     flush_s: float = 0.5
     gain_scheduling: bool = False
     authority: AuthoritySettings = AuthoritySettings()
+    observer_kind: str = "deluca"  # (12), or "fused" (issue 12: gateway/fused_observer.py)
     extra: dict[str, Any] = field(default_factory=dict)
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)
@@ -97,6 +98,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
     ob = get_block(data, "observer", where)
     check_keys(ob, OBSERVER, f"{where}: observer")
+    if ob.get("kind", "deluca") not in OBSERVER_KINDS:
+        raise ConfigError(f"{where}: observer.kind: {ob['kind']!r}; expected one of {list(OBSERVER_KINDS)}")
     cb = get_block(data, "controller", where)
     cw = f"{where}: controller"
     check_keys(cb, CONTROLLER, cw)
@@ -158,7 +161,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, get_bool(cb, "friction_compensation", cw, True),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        get_bool(cb, "gain_scheduling", cw, False), authority, resolved=resolved_mapping(data, base))
+        get_bool(cb, "gain_scheduling", cw, False), authority, str(ob.get("kind", "deluca")),
+        resolved=resolved_mapping(data, base))
 
 
 def resolved_mapping(data: Mapping[str, Any], base: Path) -> dict[str, Any]:

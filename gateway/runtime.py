@@ -161,7 +161,7 @@ class Gateway:
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
-                                      config.gain_scheduling)
+                                      config.gain_scheduling, config.observer_kind, config.bus.layout)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         # the cycle never waits for a move's plan in real time; lock-step waits a bounded while, so two
         # runs agree unless planning is very late (then the move starts later, with an event)
@@ -731,7 +731,8 @@ class Gateway:
                          "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0,
                          "acc_flagged": res.acc_flagged},
             "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
-                        "controller": self.cfg.controller},
+                        "controller": self.cfg.controller,
+                        "tau_applied": self._applied_prev},  # what reached the motors (the estimator's next input)
             "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,
                             "frame_errors": self.assembler.errors.total(), "state": self.state.value},
         }
