@@ -162,17 +162,19 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
     friction = FrictionCompensation(nominal.friction, nominal.K)
     spec = nominal.accelerometer
     out = np.empty((len(run.cycle), 4 * n))
-    u_prev = np.zeros(n)
+    tau_f_prev = np.zeros(n)
     for i in range(len(run.cycle)):
         theta, tau_j, acc = run.meas["theta"][i], run.meas["tau_j"][i], run.meas["acc"][i]
         if i == 0:
             est.reset(initial_state_from_rest(theta, nominal.K, nominal.model))
         usable = not (int(run.meas["flags"][i]) & SampleFlag.ACCEL_SATURATED or
                       accelerometer_at_full_scale(acc, spec.range_mps2, spec.lsb_mps2))
-        out[i] = est.update(theta, u_prev, tau_j, acc=acc, acc_usable=usable).xi
-        tau_f = friction(run.est["dtheta"][i].tolist(), run.est["theta"][i].tolist(), run.est["q"][i].tolist()) \
-            if friction_compensation else np.zeros(n)
-        u_prev = run.meas["tau_applied"][i] - tau_f
+        # /command of cycle k records the torque applied in k-1 (the robot's report in k's SYNC): the
+        # input of step k, less the friction compensation that command carried
+        u = run.meas["tau_applied"][i] - tau_f_prev
+        out[i] = est.update(theta, u, tau_j, acc=acc, acc_usable=usable).xi
+        tau_f_prev = friction(run.est["dtheta"][i].tolist(), run.est["theta"][i].tolist(),
+                              run.est["q"][i].tolist()) if friction_compensation else np.zeros(n)
     return {"theta": out[:, :n], "q": out[:, n:2 * n], "dtheta": out[:, 2 * n:3 * n], "dq": out[:, 3 * n:]}
 
 

@@ -255,7 +255,9 @@ class Gateway:
         # waiting up to CPython's switch interval, 5 ms by default: five cycles
         if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self._send_heartbeat(None)  # "here I am": a lock-step robot starts its cycle 0 on it
+        # "here I am": a lock-step robot starts its cycle 0 on it. A gateway that arms by itself also
+        # re-arms the robot with it: cycle 0 carries STATUS, so its own re-arm heartbeat would wait a cycle
+        self._send_heartbeat(None, rearm=self._rearm_pending)
         self._last_rx_s = self._last_hello_s = self.clock()
         while not should_stop():
             if max_cycles is not None and self.stats.cycles >= max_cycles:
@@ -308,7 +310,7 @@ class Gateway:
             if msg is None:
                 self._check_silence(now)
                 if self.stats.cycles == 0 and now - self._last_hello_s > 0.5:
-                    self._send_heartbeat(None)  # repeat "here I am" until the robot's first cycle arrives
+                    self._send_heartbeat(None, rearm=self._rearm_pending)  # repeat until the robot's first cycle
                     self._last_hello_s = now
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
                     return
@@ -359,15 +361,17 @@ class Gateway:
         tau = self._limit(tau)
         send = self.state is State.ACTIVE
         cmd_tau = tau if send else np.zeros(self.n)
+        # an event heartbeat (re-arm, E-stop) goes before the command, so a robot re-armed in this
+        # cycle applies this cycle's command; only in a cycle with room for it (Layout.event_slot)
+        events_due = self._heartbeat_rearm or self._heartbeat_estop
+        if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
+            self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
+            self._heartbeat_rearm = self._heartbeat_estop = False
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
         t_command_s = self._send_command(k, cmd_tau, enable=send) if commands else None
         self._last_tau = cmd_tau
-        events_due = self._heartbeat_rearm or self._heartbeat_estop
-        if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
-            self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
-            self._heartbeat_rearm = self._heartbeat_estop = False
         compute = (time.perf_counter() - t_start) * 1e6
         # from the SYNC's arrival to the command's hand-off. Only a cycle that sends a command has a
         # deadline: INACTIVE cycles show their processing time
@@ -732,7 +736,7 @@ class Gateway:
                          "acc_flagged": res.acc_flagged},
             "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
                         "controller": self.cfg.controller,
-                        "tau_applied": self._applied_prev},  # what reached the motors (the estimator's next input)
+                        "tau_applied": self._applied_prev},  # applied in cycle k-1 (the robot's report): this step's input
             "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,
                             "frame_errors": self.assembler.errors.total(), "state": self.state.value},
         }

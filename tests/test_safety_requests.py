@@ -166,15 +166,19 @@ def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
     from gateway.runtime import Gateway
 
     _, gc = _configs()
+    gc = replace(gc, move=replace(gc.move, duration_s=0.01, total_s=0.26))  # the configured move: short, done first
     with open_bus(replace(gc.bus, channel=f"sr-{next(_ch)}")) as bus:
         gw = Gateway(gc, bus)  # real time: plan_wait_s 0
         core = gw.core
         core.start(0, gc.nominal.q_initial_rad.copy())
-        x_hold, _ = core.reference_at(1)
-        k_start = core.plan_move(1, 1, np.deg2rad(10.0), 300.0)
-        future = core._pending[-1][2]
+        core.wait_planned()
+        core.reference_at(399)  # past the configured move: one move at a time, so the next may come
+        deferred_before = core.plans_deferred
+        k_start = core.plan_move(400, 1, np.deg2rad(10.0), 300.0)
+        future = core._pending[-1].future
         x, _ = core.reference_at(k_start)
-        assert not future.done() and core.plans_deferred == 1 and np.array_equal(x, core.reference.at(k_start - core.k0)[0])
+        assert not future.done() and core.plans_deferred == deferred_before + 1
+        assert np.array_equal(x, core.reference.at(k_start - core.k0)[0])
         core.wait_planned()
         x_late, _ = core.reference_at(k_start + 5)
-        assert core.k0 == k_start + 1 and np.allclose(x_late, future.result().at(4)[0])
+        assert core.k0 == k_start + 1 and np.allclose(x_late, future.result()[0].at(4)[0])

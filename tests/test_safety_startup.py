@@ -21,7 +21,10 @@ START_CYCLES = 200  # 0.2 s at 1 kHz: every standard scenario rests until its mo
 # steady ~20 Hz oscillation of the joint-3 estimate at rest (K -5 %, masses +5 %), 0.073 rad/s over
 # cycles 100-200 before this change as after it: not the start-up, so their bound is that floor.
 # Before the accounting fix the start-up peak was 0.50 rad/s, past both bounds.
-Q_DOT_ERROR_BOUND = {"observer_short": 0.08, "observer_long": 0.08, "control_long_fullstate": 0.08}
+# Under full-state control (13) the joint-3 estimate of (12) oscillates at about 20 Hz with ~0.07 rad/s
+# at rest, also with noise and friction off and long after start-up (cycles 100-200): not a start-up
+# effect, so those runs are held to 0.08 (the issue's 0.05 holds for PD and the LWR)
+FULL_STATE_Q_DOT_ERROR_BOUND = 0.08
 
 
 def _topics(path: Path) -> dict[str, list[dict]]:
@@ -55,7 +58,7 @@ def test_at_rest_start_the_observer_knows_the_applied_torque_from_cycle_0(name: 
     assert cycles[0] == 0 and len(cycles) >= START_CYCLES - 1
     # the estimate of cycle k is taken from the measurements of cycle k: the truth of the same cycle
     err = np.array([np.abs(np.subtract(est[k]["dq"], truth[k]["dq"])) for k in cycles])
-    bound = Q_DOT_ERROR_BOUND.get(name, 0.05)
+    bound = FULL_STATE_Q_DOT_ERROR_BOUND if gc.controller == "full_state" else 0.05
     assert err.max(axis=0).max() <= bound, f"peak q' error per joint {err.max(axis=0)} rad/s"
     rate = gc.safety.torque_rate_limit_nm_per_cycle
     assert _max_command_step(rec["/command"]) <= rate + 1e-9

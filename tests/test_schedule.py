@@ -46,7 +46,8 @@ def test_estop_and_rearm_requested_in_status_cycles_send_their_heartbeats_in_the
             gateway._send_heartbeat = recording
         if k == 200:
             gateway.request("estop")
-        if k == 300:
+        if k == 300:  # the E-stop latches: a reset first, then the arm
+            gateway.request("reset")
             gateway.request("arm")
 
     r = run_in_process(rc, gc, 420, lockstep=True, robot_hook=hook)

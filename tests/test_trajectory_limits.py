@@ -153,4 +153,5 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     refused = [e for e in got if e["kind"] == "setpoint_refused"]
     assert refused and all(e["kind"] == "setpoint_refused" for e in got)
     assert "joint 2: the move ends at +60.0 deg, past its upper position limit +35.0 deg" in refused[0]["payload"]["reason"]
-    assert refused[0]["payload"]["requested"] == bad
+    from gateway.requests import quote
+    assert refused[0]["payload"]["requested"] == quote(bad)  # quoted (bounded) as every refusal quotes
