@@ -122,6 +122,26 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0 if (not res.recorded or same == len(res.recorded)) else 1
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from elastic_hil.campaign import load_campaign, run_campaign
+
+    res = run_campaign(load_campaign(args.file), args.out, args.scheduler, args.workers, not args.no_progress,
+                       args.retry_failed)
+    bad = sum(r["status"] != "ok" for r in res.rows)
+    print(f"{len(res.rows)} runs ({res.ran} run now, {res.skipped} already done), {bad} not ok; wrote {res.table}, "
+          f"{res.report}")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from elastic_hil.tune import load_tuning, tune
+
+    res = tune(load_tuning(args.file), args.out, args.scheduler, args.workers, not args.no_progress)
+    print(f"best cost {res.best_cost:.6g} in trial {res.best_trial} of {res.trials} ({res.pruned} pruned before any "
+          f"run); wrote {res.gains_file} and {res.gateway_file}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="elastic-hil", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -153,6 +173,18 @@ def build_parser() -> argparse.ArgumentParser:
     dm = sub.add_parser("demo", help="the standard scenario set and one report with all figures")
     dm.add_argument("--out", type=Path, default=Path("out/demo"))
     dm.set_defaults(func=cmd_demo)
+    for name, helptext, func in (("campaign", "a campaign of lock-step runs on a Dask cluster: results.csv, report.md",
+                                  cmd_campaign),
+                                 ("tune", "gain tuning with Optuna over campaign runs: a gains file", cmd_tune)):
+        cp = sub.add_parser(name, help=helptext)
+        cp.add_argument("file", help=f"a {name} file or a standard name in configs/campaigns/")
+        cp.add_argument("--out", type=Path, default=Path(f"out/{name}"))
+        cp.add_argument("--scheduler", help="an existing Dask scheduler, e.g. tcp://HOST:8786 (default: a LocalCluster)")
+        cp.add_argument("--workers", type=int, help="LocalCluster worker processes (default: the usable cores)")
+        cp.add_argument("--no-progress", action="store_true", help="no progress bar")
+        if name == "campaign":
+            cp.add_argument("--retry-failed", action="store_true", help="also re-run runs recorded as failed or timed out")
+        cp.set_defaults(func=func)
     rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
     rp.add_argument("log", type=Path)
     rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
