@@ -527,7 +527,7 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
     from elastic_hil.report import load_run, metrics
     from gateway.control import UnsafeGainError
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     out: dict[str, Any] = {"key": spec["key"], "status": "ok", "reason": "", "row": {}, "mcap": None}
     tmp = Path(tempfile.mkdtemp(prefix="elastic-hil-campaign-"))
     try:
@@ -583,7 +583,14 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         out["wall_s"] = time.perf_counter() - t0
+        out["cpu_s"] = _cpu_s() - c0  # this process's threads and the MCAP writer it started and reaped
     return out
+
+
+def _cpu_s() -> float:
+    import resource
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 # ---- the cluster, the results on disk, resume --------------------------------------------------
@@ -627,7 +634,8 @@ class ResultStore:
         if res.get("mcap") is not None:
             (d / "run.mcap").write_bytes(res["mcap"])
         body = {"key": spec["key"], "params": spec["params"], "status": res["status"], "reason": res["reason"],
-                "row": res.get("row") or {}, "wall_s": res.get("wall_s"), "traceback": res.get("traceback")}
+                "row": res.get("row") or {}, "wall_s": res.get("wall_s"), "cpu_s": res.get("cpu_s"),
+                "traceback": res.get("traceback")}
         tmp = d / "result.json.tmp"
         tmp.write_text(json.dumps(body, indent=1, default=float))
         tmp.replace(d / "result.json")  # atomic: a stopped campaign never leaves half a result
@@ -655,7 +663,7 @@ def write_table(specs: Sequence[Mapping[str, Any]], store: ResultStore, path: Pa
         res = store.load(spec["key"]) or {"status": "missing", "reason": "", "row": {}}
         rows.append({"run": i, "key": spec["key"], **_flat_params(spec["params"]), "status": res["status"],
                      "reason": res["reason"], **res.get("row", {})})
-        timings.append({"run": i, "key": spec["key"], "wall_s": res.get("wall_s")})
+        timings.append({"run": i, "key": spec["key"], "wall_s": res.get("wall_s"), "cpu_s": res.get("cpu_s")})
     cols: list[str] = []
     for r in rows:
         cols += [c for c in r if c not in cols]
@@ -664,30 +672,61 @@ def write_table(specs: Sequence[Mapping[str, Any]], store: ResultStore, path: Pa
         w.writeheader()
         w.writerows(rows)
     with open(path.with_name("timings.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, ["run", "key", "wall_s"], lineterminator="\n")
+        w = csv.DictWriter(f, ["run", "key", "wall_s", "cpu_s"], lineterminator="\n")
         w.writeheader()
         w.writerows(timings)
     return rows
 
 
-def _worst_keys(specs: Sequence[Mapping[str, Any]], store: ResultStore, by: str, n: int) -> set[str]:
-    scored = []
-    for s in specs:
-        r = store.load(s["key"])
-        if r and r["status"] in ("ok", "timeout") and isinstance(r["row"].get(by), (int, float)) \
-                and math.isfinite(r["row"][by]):
-            scored.append((-r["row"][by], s["key"]))
-    return {k for _, k in sorted(scored)[:n]}
+def _score(res: Mapping[str, Any] | None, by: str) -> float | None:
+    if not res or res.get("status") not in ("ok", "timeout"):
+        return None
+    v = (res.get("row") or {}).get(by)
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
 
 
-def prune_mcaps(specs: Sequence[Mapping[str, Any]], store: ResultStore, keep: tuple[str, int], by: str) -> None:
-    if keep[0] == "all":
-        return
-    wanted = _worst_keys(specs, store, by, keep[1]) if keep[0] == "worst" else set()
-    for s in specs:
-        p = store.runs / s["key"] / "run.mcap"
-        if p.exists() and s["key"] not in wanted:
-            p.unlink()
+class McapKeeper:
+    """Which runs keep their MCAP: all, none, or the N worst by one figure, decided as results arrive
+    (scores held in memory: a campaign of thousands of runs does not re-read its results each time)."""
+
+    def __init__(self, store: ResultStore, keep: tuple[str, int], by: str, specs: Sequence[Mapping[str, Any]]) -> None:
+        self.store, self.keep, self.by = store, keep, by
+        self.scores: dict[str, float] = {}
+        if keep[0] == "worst":
+            for s in specs:
+                v = _score(store.load(s["key"]), by)
+                if v is not None:
+                    self.scores[s["key"]] = v
+        self.keys = [s["key"] for s in specs]
+
+    def wanted(self) -> set[str]:
+        if self.keep[0] == "all":
+            return set(self.keys)
+        if self.keep[0] == "none":
+            return set()
+        return {k for _, k in sorted((-v, k) for k, v in self.scores.items())[:self.keep[1]]}
+
+    def wants(self, key: str, res: Mapping[str, Any]) -> bool:
+        """Record ``res``; True when its MCAP is to be written (then drop the MCAPs it displaced)."""
+        if self.keep[0] != "worst":
+            return self.keep[0] == "all"
+        before = self.wanted()
+        v = _score(res, self.by)
+        if v is not None:
+            self.scores[key] = v
+        after = self.wanted()
+        for k in before - after:
+            p = self.store.runs / k / "run.mcap"
+            if p.exists():
+                p.unlink()
+        return key in after
+
+    def prune(self) -> None:
+        keep = self.wanted()
+        for k in self.keys:
+            p = self.store.runs / k / "run.mcap"
+            if p.exists() and k not in keep:
+                p.unlink()
 
 
 @dataclass
@@ -745,10 +784,12 @@ def run_campaign(c: Campaign, out: Path, scheduler: str | None = None, workers: 
     todo = [s for s in specs if not store.has(s["key"], retry_failed)]
     todo = list({s["key"]: s for s in todo}.values())  # two equal parameter sets are one run
 
+    keeper = McapKeeper(store, c.keep, c.worst_by, specs)
+
     def on_result(spec: Mapping[str, Any], res: dict) -> None:
+        if not keeper.wants(spec["key"], res):
+            res = dict(res, mcap=None)
         store.write(spec, res)
-        if c.keep[0] == "worst":
-            prune_mcaps(specs, store, c.keep, c.worst_by)
 
     if todo:
         own = client is None
@@ -766,7 +807,7 @@ def run_campaign(c: Campaign, out: Path, scheduler: str | None = None, workers: 
                 client.close()
                 if cluster is not None:
                     cluster.close()
-    prune_mcaps(specs, store, c.keep, c.worst_by)
+    keeper.prune()
     rows = write_table(specs, store, out / "results.csv")
     rep = None
     if report:

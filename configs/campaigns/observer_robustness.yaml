@@ -9,14 +9,15 @@ base: observer_short
 scenario:
   gateway: {nominal_scale: {link_mass: 1.0, stiffness: 1.0, motor_inertia: 1.0, damping: 1.0, friction: 1.0}}
 keep: worst 3
-worst_by: rms_err_dq
+worst_by: rms_err_torsion_j1
 grid:
   stiffness: [0.8, 0.9, 1.0, 1.1, 1.2]      # plant K / nominal K, every joint
   link_mass: [0.8, 1.0, 1.25]               # plant link masses / nominal
   motor_inertia: [1.0, 1.1]                 # plant B / nominal B
 report:
   maps:
-    - {x: stiffness, y: rms_err_dq_j1, by: link_mass, title: "Remark 1: q' error of joint 1 vs K mismatch, one line per link-mass scale"}
-    - {x: link_mass, y: rms_err_dq_j1, by: stiffness, title: "q' error of joint 1 vs link-mass mismatch (flat), one line per K scale"}
+    - {x: stiffness, y: rms_err_torsion_j1, by: link_mass, title: "Remark 1: torsion error of joint 1 vs K mismatch, one line per link-mass scale"}
+    - {x: link_mass, y: rms_err_torsion_j1, by: stiffness, title: "torsion error of joint 1 vs link-mass mismatch (flat), one line per K scale"}
     - {x: stiffness, y: rms_err_torsion_j1, by: motor_inertia, title: "torsion error of joint 1 vs K mismatch, one line per B scale"}
-    - {x: stiffness, y: link_mass, z: rms_err_dq_j1, title: "q' error of joint 1 over K and link-mass mismatch"}
+    - {x: stiffness, y: rms_err_dq_j1, by: link_mass, title: "q' error of joint 1 (noise-dominated) vs K mismatch, one line per link-mass scale"}
+    - {x: stiffness, y: link_mass, z: rms_err_torsion_j1, title: "torsion error of joint 1 over K and link-mass mismatch"}
