@@ -28,6 +28,8 @@ Axes (every run is a pure function of these values and its seed):
   delay_rate, delay_cycles: per cycle and sensor frame, the probability it is sent ``delay_cycles`` late.
   controller: a controller kind, or {kind, bandwidth_rad_s, feedforward, gains, torque_source}.
   bandwidth_rad_s, feedforward, gains ({kP, kD, kT, kS} of (14)), observer_omega_rad_s.
+  scenario.<key>[.<sub>...]: any other scenario key, e.g. scenario.gateway.observer.sigma_min_threshold
+      (checked by the scenario loader for each value when the campaign is loaded).
   move: {joint, amplitude_deg, duration_s, start_s}; amplitude_deg, duration_s alone.
   seed: the robot's noise seed (and of the bus faults).
 """
@@ -152,10 +154,19 @@ def _check_gains(v: Any, where: str, n: int) -> None:
                 raise ConfigError(f"{where}.{k}: expected finite numbers, got {x!r}")
 
 
+def is_scenario_axis(axis: str) -> bool:
+    """``scenario.<key>[.<sub>...]``: any scenario key (e.g. scenario.gateway.observer.omega_rad_s), checked
+    by the scenario loader itself."""
+    parts = axis.split(".")
+    return len(parts) >= 2 and parts[0] == "scenario" and parts[1] in SCENARIO_KEYS - {"name"} and all(parts)
+
+
 def check_axis_value(axis: str, v: Any, where: str, n: int) -> None:
     """One clear message naming the axis and what is wrong with its value."""
+    if is_scenario_axis(axis):
+        return  # validated with the scenario (load_campaign builds one per distinct value)
     if axis not in AXES:
-        raise ConfigError(f"{where}: unknown axis {axis!r}; expected one of {sorted(AXES)}")
+        raise ConfigError(f"{where}: unknown axis {axis!r}; expected one of {sorted(AXES)} or scenario.<key>[.<sub>]")
     w = f"{where}.{axis}"
     if axis in SCALE_AXES:
         _check_scale(v, w, n)
@@ -299,15 +310,24 @@ def campaign_from_mapping(data: Mapping[str, Any], p: Path) -> Campaign:
         if not isinstance(samples["axes"], Mapping) or not samples["axes"]:
             raise ConfigError(f"{sw}.axes: expected a mapping axis -> distribution")
         for axis, spec in samples["axes"].items():
-            if axis not in AXES:
-                raise ConfigError(f"{sw}.axes: unknown axis {axis!r}; expected one of {sorted(AXES)}")
+            if axis not in AXES and not is_scenario_axis(axis):
+                raise ConfigError(f"{sw}.axes: unknown axis {axis!r}; expected one of {sorted(AXES)} or "
+                                  f"scenario.<key>")
             if axis in grid:
                 raise ConfigError(f"{sw}.axes.{axis}: also a grid axis; vary it in one place")
             _check_distribution(spec, f"{sw}.axes.{axis}")
     runs = expand_runs(grid, samples, n)
+    seen: set[tuple[str, str]] = set()
     for i, r in enumerate(runs):  # sampled values too: a choice list may hold a bad entry
         for axis, v in r.items():
             check_axis_value(axis, v, f"{w}: run {i}", n)
+            tag = (axis, json.dumps(v, sort_keys=True, default=repr))
+            if is_scenario_axis(axis) and tag not in seen:
+                seen.add(tag)
+                try:
+                    build_scenario(base, {axis: v}, n)
+                except ConfigError as e:
+                    raise ConfigError(f"{w}: axis {axis} = {v!r}: {e}") from None
     rep = data.get("report") or {}
     check_keys(rep, {"maps"}, f"{w}.report")
     maps = []
@@ -325,10 +345,18 @@ def campaign_from_mapping(data: Mapping[str, Any], p: Path) -> Campaign:
 
 # ---- one run: parameters -> scenario -> plant -> lock-step run -> one row ------------------------
 
+@functools.lru_cache(maxsize=64)
+def _file_digest(portable: str) -> str:
+    p = _resolve_portable(portable)
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "missing"
+
+
 def run_key(base: Mapping[str, Any], params: Mapping[str, Any], run_s: float, lockstep_timeout_s: float | None) -> str:
-    """The run's identity: a hash of everything that decides its result (not of where it runs)."""
-    blob = json.dumps({"base": base, "params": params, "run_s": run_s, "lockstep_timeout_s": lockstep_timeout_s},
-                      sort_keys=True, separators=(",", ":"), default=repr)
+    """The run's identity: a hash of everything in the campaign that decides its result (parameters, the
+    base scenario, the robot and gateway config files' contents), not of where it runs."""
+    files = [_file_digest(str(base[k])) for k in ("robot_config", "gateway_config") if k in base]
+    blob = json.dumps({"base": base, "params": params, "run_s": run_s, "lockstep_timeout_s": lockstep_timeout_s,
+                       "files": files}, sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -376,6 +404,12 @@ def scenario_mapping(base: Mapping[str, Any], params: Mapping[str, Any], n: int 
         s["trajectory"] = traj
     if "seed" in params:
         s["seed"] = int(params["seed"])
+    for axis in sorted(a for a in params if is_scenario_axis(a)):
+        keys = axis.split(".")[1:]
+        over: Any = copy.deepcopy(params[axis])
+        for k in reversed(keys[1:]):
+            over = {k: over}
+        s = deep_merge(s, {keys[0]: over})
     return s
 
 
@@ -876,7 +910,8 @@ def plot_heat_map(rows: Sequence[Mapping[str, Any]], x: str, y: str, z: str, by:
     import matplotlib.pyplot as plt
 
     groups = _groups(rows, by)
-    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups) + 1.0, 3.8), squeeze=False,
+                             layout="constrained")
     vals = [r.get(z) for r in rows if isinstance(r.get(z), float) and math.isfinite(r.get(z))]
     vmin, vmax = (min(vals), max(vals)) if vals else (0.0, 1.0)
     for ax, (label, grp) in zip(axes[0], groups.items()):

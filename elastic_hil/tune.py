@@ -14,8 +14,10 @@ Schema (unknown keys and wrong types named):
   base, scenario, run_s, timeout_s, lockstep_timeout_s: as in a campaign file
   controller: {kind, bandwidth_rad_s, feedforward, torque_source}   the controller being tuned
   over: {axis: [values]}            the grid every trial runs (campaign axes)
-  search: {gain: {low, high, log, per_joint} | number}   kP, kD, kT, kS of (14) (albu_schaeffer
-                                    only; all four or none) and/or bandwidth_rad_s; a number fixes it
+  search: {gain: {low, high, log, per_joint, relative} | number}   kP, kD, kT, kS of (14)
+                                    (albu_schaeffer only; all four or none) and/or bandwidth_rad_s; a
+                                    number fixes it; relative: true searches a factor on the gateway's
+                                    own design at bandwidth_rad_s, per joint
   cost: {figure: residual_p2p, reduce: max | mean}
   trials: int (default 20), parallel: int (trials in flight, default: the workers), seed: int (default 0)
 """
@@ -85,11 +87,13 @@ def load_tuning(path: str | Path) -> Tuning:
             continue
         if not isinstance(s, Mapping):
             raise ConfigError(f"{sw}: expected {{low, high, log, per_joint}} or a number, got {s!r}")
-        check_keys(s, {"low", "high", "log", "per_joint"}, sw, required={"low", "high"})
+        check_keys(s, {"low", "high", "log", "per_joint", "relative"}, sw, required={"low", "high"})
+        if s.get("relative") and k not in GAIN_KEYS:
+            raise ConfigError(f"{sw}.relative: only the gains of (14) scale the gateway's own design")
         lo, hi = get_number(s, "low", sw), get_number(s, "high", sw)
         if not lo <= hi or (s.get("log") and lo <= 0):
             raise ConfigError(f"{sw}: needs low <= high (and low > 0 with log), got [{lo}, {hi}]")
-        for b in ("log", "per_joint"):
+        for b in ("log", "per_joint", "relative"):
             if b in s and not isinstance(s[b], bool):
                 raise ConfigError(f"{sw}.{b}: expected true or false")
     cost = dict(data.get("cost") or {})
@@ -132,13 +136,31 @@ def suggest(trial: Any, search: Mapping[str, Any], n: int) -> dict[str, Any]:
     return out
 
 
-def trial_controller(t: Tuning, values: Mapping[str, Any], n: int) -> dict[str, Any]:
+def design_gains(t: Tuning) -> dict[str, list[float]]:
+    """The gateway's own (14) design at the controller's bandwidth (what ``relative: true`` scales)."""
+    sc = build_scenario(t.campaign.base, {"controller": {k: v for k, v in t.controller.items()}}, t.campaign.joints)
+    gains = gateway_gains_check(sc.gateway_config())
+    if gains is None:
+        raise ConfigError(f"{t.path}: search ... relative: true needs the gateway's (14) design, which this "
+                          f"controller does not have")
+    return gains
+
+
+def trial_controller(t: Tuning, values: Mapping[str, Any], n: int,
+                     design: Mapping[str, list[float]] | None = None) -> dict[str, Any]:
+    """The controller block of a trial; ``relative`` gains are factors on ``design``, per joint."""
     ctrl = copy.deepcopy(t.controller)
     if "bandwidth_rad_s" in values:
         ctrl["bandwidth_rad_s"] = values["bandwidth_rad_s"]
     if "kP" in values:
-        ctrl["gains"] = {k: (list(values[k]) if isinstance(values[k], list) else [float(values[k])] * n)
-                         for k in GAIN_KEYS}
+        gains = {}
+        for k in GAIN_KEYS:
+            v = np.asarray(values[k] if isinstance(values[k], list) else [float(values[k])] * n, dtype=float)
+            s = t.search[k]
+            if isinstance(s, Mapping) and s.get("relative"):
+                v = v * np.asarray((design or {})[k], dtype=float)
+            gains[k] = [float(x) for x in v]
+        ctrl["gains"] = gains
     return ctrl
 
 
@@ -227,8 +249,17 @@ def tune(t: Tuning, out: Path, scheduler: str | None = None, workers: int | None
     out.mkdir(parents=True, exist_ok=True)
     store = ResultStore(out)
     n = t.campaign.joints
+    relative = any(isinstance(s, Mapping) and s.get("relative") for s in t.search.values())
+    design = design_gains(t) if relative else None
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=t.seed),
                                 study_name=t.name)
+    if relative:  # the gateway's own design is trial 0: the tuned gains are never worse on this cost
+        first: dict[str, float] = {}
+        for k, sp in t.search.items():
+            if isinstance(sp, Mapping) and sp.get("relative") and sp["low"] <= 1.0 <= sp["high"]:
+                first.update({f"{k}_j{j + 1}": 1.0 for j in range(n)} if sp.get("per_joint") else {k: 1.0})
+        if first:
+            study.enqueue_trial(first, skip_if_exists=True)
     own = client is None
     cluster = None
 
@@ -278,7 +309,7 @@ def tune(t: Tuning, out: Path, scheduler: str | None = None, workers: int | None
         nonlocal asked, pruned, runs, ac
         trial = study.ask()
         asked += 1
-        ctrl = trial_controller(t, suggest(trial, t.search, n), n)
+        ctrl = trial_controller(t, suggest(trial, t.search, n), n, design)
         why = precheck(t, ctrl)
         if why:  # unsafe: pruned before any simulation
             pruned += 1
@@ -334,7 +365,7 @@ def tune(t: Tuning, out: Path, scheduler: str | None = None, workers: int | None
         raise ValueError(f"tune {t.path}: no trial completed ({pruned} pruned before any run by the stability "
                          f"conditions, {failed} failed); see {out / 'trials.jsonl'}")
     best = study.best_trial
-    best_ctrl = trial_controller(t, suggest(optuna.trial.FixedTrial(best.params), t.search, n), n)
+    best_ctrl = trial_controller(t, suggest(optuna.trial.FixedTrial(best.params), t.search, n), n, design)
     gains_file, gateway_file = write_gains(t, best_ctrl, float(best.value), out)
     return TuneOutcome(float(best.value), best.number, best_ctrl, asked, pruned, failed, runs, gains_file,
                        gateway_file, time.perf_counter() - t0)

@@ -31,6 +31,7 @@ def _write(tmp: Path, name: str, data: dict) -> Path:
 @pytest.mark.parametrize("bad, message", [
     ({"bogus": 1}, "bogus"),
     ({"grid": {"stiffnes": [1.0]}}, "unknown axis 'stiffnes'"),
+    ({"grid": {"scenario.gateway.observer.omega": [100]}}, "omega"),
     ({"grid": {"stiffness": [[1.0, 1.1]]}}, "list of 3 numbers"),
     ({"grid": {"stiffness": ["stiff"]}}, "grid.stiffness"),
     ({"grid": {"drop_rate": [1.5]}}, "drop_rate"),
@@ -100,7 +101,9 @@ def test_bus_faults_follow_the_seed_and_the_rate() -> None:
 
 def _six_run_grid(tmp: Path) -> Path:
     """K scale x link-mass scale of the plant, the nominal model exact: Remark 1 in six short runs."""
+    # a long lock-step timeout: a stalled host never makes a cycle time out, so the runs stay exact
     return _write(tmp, "six", {"name": "six", "base": "observer_short", "run_s": 0.6, "scenario": EXACT_NOMINAL,
+                               "lockstep_timeout_s": 30,
                                "grid": {"stiffness": [1.0, 1.3], "link_mass": [0.8, 1.0, 1.25]},
                                "keep": "worst 2", "worst_by": "rms_err_torsion_j1",
                                "report": {"maps": [{"x": "stiffness", "y": "rms_err_torsion_j1", "by": "link_mass"}]}})
@@ -139,31 +142,34 @@ def test_failed_and_timed_out_runs_are_recorded_and_a_resumed_campaign_runs_only
         tmp_path: Path, capsys) -> None:
     from elastic_hil.cli import main
 
-    base = {"name": "resume", "base": "observer_short", "run_s": 0.3, "timeout_s": 6,
-            "grid": {"controller": ["full_state", "no_such_controller"], "drop_rate": [0.0, 0.3]}}
+    # a robot whose bus goes silent after cycle 0 never finishes its 300 lock-step cycles (each waits
+    # out the lock-step timeout); the other runs need well under a second of CPU
+    silent = [{"kind": "bus_silence", "start": 1}]
+    base = {"name": "resume", "base": "observer_short", "run_s": 0.3, "timeout_s": 20,
+            "grid": {"controller": ["full_state", "no_such_controller"], "scenario.faults": [[], silent]}}
     f = _write(tmp_path, "c", base)
     out = tmp_path / "out"
     assert main(["campaign", str(f), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out / "results.csv")))
-    by = {(r["controller"], float(r["drop_rate"])): r for r in rows}
-    assert by["full_state", 0.0]["status"] == "ok"
-    # every dropped frame costs a lock-step sample timeout: 0.3 x 3 frames x 300 cycles > 6 s
-    assert by["full_state", 0.3]["status"] == "timeout"
-    assert "timed out after 6 s" in by["full_state", 0.3]["reason"]
-    for d in (0.0, 0.3):
-        assert by["no_such_controller", d]["status"] == "failed"
-        assert "no_such_controller" in by["no_such_controller", d]["reason"]
+    by = {(r["controller"], r["scenario.faults"] != "[]"): r for r in rows}
+    assert by["full_state", False]["status"] == "ok"
+    assert by["full_state", True]["status"] == "timeout"
+    assert "timed out after 20 s at cycle" in by["full_state", True]["reason"]
+    for silence in (False, True):
+        assert by["no_such_controller", silence]["status"] == "failed"
+        assert "no_such_controller" in by["no_such_controller", silence]["reason"]
     assert "4 run now, 0 already done" in capsys.readouterr().out
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/result.json")}
     # the same campaign with one more controller, fewer drop rates: only the one new run runs, the
     # failed one is not retried
-    base["grid"] = {"controller": ["full_state", "no_such_controller", "motor_pd"], "drop_rate": [0.0]}
+    base["grid"] = {"controller": ["full_state", "no_such_controller", "motor_pd"], "scenario.faults": [[]]}
     c2 = load_campaign(_write(tmp_path, "c", base))
-    res = run_campaign(c2, out, workers=1, progress=False)
+    with local_cluster(1) as cluster:  # an existing cluster, reached by its scheduler's address
+        res = run_campaign(c2, out, scheduler=cluster.scheduler_address, progress=False)
     assert res.ran == 1 and res.skipped == 2
     assert [r["status"] for r in res.rows] == ["ok", "failed", "ok"]
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing recorded was run again
-    assert run_campaign(c2, out, workers=1, progress=False, report=False).ran == 0
+    assert run_campaign(c2, out, progress=False, report=False).ran == 0  # nothing missing: no cluster started
 
 
 def test_execute_run_never_raises_and_names_the_reason() -> None:
@@ -212,3 +218,14 @@ def test_tuning_writes_gains_the_gateway_loads(tmp_path: Path) -> None:
     assert 800.0 <= gc.gains["kD"][0] <= 1000.0 and gc.gains["kP"] == [LWR_GAINS["kP"]]
     block = yaml.safe_load(res.gains_file.read_text())["controller"]
     assert block["gains"] == {k: [float(v[0])] for k, v in gc.gains.items()}
+
+
+def test_any_scenario_key_is_an_axis_through_the_scenario_loader(tmp_path: Path) -> None:
+    from elastic_hil.campaign import build_scenario
+    c = load_campaign(_write(tmp_path, "c", {"base": "observer_short",
+                                             "grid": {"scenario.gateway.observer.omega_rad_s": [200, 300]}}))
+    got = [build_scenario(c.base, r, c.joints).gateway_config().observer_omega_rad_s for r in c.runs]
+    assert got == [200.0, 300.0]
+    with pytest.raises(ConfigError, match="omega_rad_s"):
+        load_campaign(_write(tmp_path, "d", {"base": "observer_short",
+                                             "grid": {"scenario.gateway.observer.omega_rad_s": [-5]}}))

@@ -1,11 +1,12 @@
 # The observer (12) against a plant whose K, B and link masses differ from its nominal model.
 # De Luca et al., Remark 1: the observer needs no link dynamics, only B, K, D per joint, so its
 # error stays flat in the link-mass mismatch and rises with the stiffness mismatch.
-# 5 x 3 x 2 = 30 runs of 1.5 s (about 1 min on 2 cores). Scale it: more values per axis, more
+# 5 x 3 x 2 = 30 runs of 1.5 s (about 1 min on 2 cores, measured with the machine shared). Scale it: more values per axis, more
 # seeds (add `seed: [1, 2, 3]` to the grid), or `samples:` with per_joint draws.
 name: observer_robustness
 title: Observer (12) vs plant mismatch in K, B and link mass (Remark 1)
 base: observer_short
+lockstep_timeout_s: 10          # no frame drops here: a long lock-step wait keeps a stalled host from changing a run
 scenario:
   gateway: {nominal_scale: {link_mass: 1.0, stiffness: 1.0, motor_inertia: 1.0, damping: 1.0, friction: 1.0}}
 keep: worst 3
