@@ -67,8 +67,9 @@ def main() -> None:
     print(f"campaign: {args.runs} lock-step runs of {args.seconds:g} s (control_long_fullstate, 3 joints, Python "
           f"engine), {os.cpu_count()} CPUs here")
 
+    execute_run(c.specs()[0])  # imports and first-use costs, paid once per worker in a campaign too
     with Meter() as m0:
-        direct = [execute_run(s)["wall_s"] for s in c.specs()[:2]]
+        direct = [execute_run(s)["wall_s"] for s in c.specs()[1:3]]
     print(f"direct, in this process: {statistics.mean(direct):.2f} s per run; {m0.line()}")
 
     per_min, over, cpu, wall_in = {}, {}, {}, {}
@@ -91,9 +92,9 @@ def main() -> None:
     cores_per_run = cpu[1] / wall_in[1]
     print(f"throughput 2 vs 1 worker, measured: {per_min[2] / per_min[1]:.2f}x (goal >= 1.8x; the machine's other "
           f"tenants take their share, see load above)")
-    print(f"one run keeps {cores_per_run:.2f} cores busy (robot thread, gateway thread, MCAP writer process): on 2 idle "
-          f"cores 2 workers can give at most {min(2.0, 2.0 / cores_per_run):.2f}x; runs per CPU-minute "
-          f"{60.0 / cpu[1]:.1f} (1 worker) and {60.0 / cpu[2]:.1f} (2 workers)")
+    print(f"CPU per run {cpu[1]:.2f} s with 1 worker, {cpu[2]:.2f} s with 2 (robot thread, gateway thread, MCAP writer "
+          f"process): runs per CPU-minute {60.0 / cpu[1]:.1f} and {60.0 / cpu[2]:.1f}; one run kept {cores_per_run:.2f} "
+          f"cores busy (below its idle value where the machine is shared)")
     print(f"overhead per run (1 worker: campaign wall per run - run time in the worker): {1e3 * over[1]:.0f} ms = "
           f"{100 * over[1] / mean_run:.1f} % of a {args.seconds:g} s lock-step run ({mean_run:.2f} s wall) (goal <= 5 %); "
           f"2 workers: {1e3 * over[2]:.0f} ms; the same run called directly here: {statistics.mean(direct):.2f} s")
