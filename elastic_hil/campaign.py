@@ -36,6 +36,7 @@ Axes (every run is a pure function of these values and its seed):
 
 from __future__ import annotations
 
+import bisect
 import copy
 import csv
 import functools
@@ -721,39 +722,38 @@ def _score(res: Mapping[str, Any] | None, by: str) -> float | None:
 
 class McapKeeper:
     """Which runs keep their MCAP: all, none, or the N worst by one figure, decided as results arrive
-    (scores held in memory: a campaign of thousands of runs does not re-read its results each time)."""
+    (the N worst held in memory, O(N) per result: thousands of runs are not re-read or re-sorted)."""
 
     def __init__(self, store: ResultStore, keep: tuple[str, int], by: str, specs: Sequence[Mapping[str, Any]]) -> None:
         self.store, self.keep, self.by = store, keep, by
-        self.scores: dict[str, float] = {}
+        self.top: list[tuple[float, str]] = []  # (-score, key), ascending: the worst first
+        self.keys = [s["key"] for s in specs]
         if keep[0] == "worst":
             for s in specs:
-                v = _score(store.load(s["key"]), by)
-                if v is not None:
-                    self.scores[s["key"]] = v
-        self.keys = [s["key"] for s in specs]
+                self._add(s["key"], _score(store.load(s["key"]), by))
+
+    def _add(self, key: str, v: float | None) -> str | None:
+        """Insert; the key that fell out of the N worst (or None)."""
+        if v is None or any(k == key for _, k in self.top):
+            return None
+        bisect.insort(self.top, (-v, key))
+        return self.top.pop()[1] if len(self.top) > self.keep[1] else None
 
     def wanted(self) -> set[str]:
         if self.keep[0] == "all":
             return set(self.keys)
-        if self.keep[0] == "none":
-            return set()
-        return {k for _, k in sorted((-v, k) for k, v in self.scores.items())[:self.keep[1]]}
+        return {k for _, k in self.top} if self.keep[0] == "worst" else set()
 
     def wants(self, key: str, res: Mapping[str, Any]) -> bool:
-        """Record ``res``; True when its MCAP is to be written (then drop the MCAPs it displaced)."""
+        """Record ``res``; True when its MCAP is to be written (the MCAP it displaced is removed)."""
         if self.keep[0] != "worst":
             return self.keep[0] == "all"
-        before = self.wanted()
-        v = _score(res, self.by)
-        if v is not None:
-            self.scores[key] = v
-        after = self.wanted()
-        for k in before - after:
-            p = self.store.runs / k / "run.mcap"
+        out = self._add(key, _score(res, self.by))
+        if out is not None and out != key:
+            p = self.store.runs / out / "run.mcap"
             if p.exists():
                 p.unlink()
-        return key in after
+        return any(k == key for _, k in self.top)
 
     def prune(self) -> None:
         keep = self.wanted()

@@ -229,3 +229,12 @@ def test_any_scenario_key_is_an_axis_through_the_scenario_loader(tmp_path: Path)
     with pytest.raises(ConfigError, match="omega_rad_s"):
         load_campaign(_write(tmp_path, "d", {"base": "observer_short",
                                              "grid": {"scenario.gateway.observer.omega_rad_s": [-5]}}))
+
+
+def test_the_command_line_names_a_bad_campaign_file_in_one_line(tmp_path: Path, capsys) -> None:
+    from elastic_hil.cli import main
+    f = _write(tmp_path, "bad", {"base": "observer_short", "grid": {"payload_kg": [-1]}})
+    assert main(["campaign", str(f), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "payload_kg" in err[0] and "bad.yaml" in err[0]
+    assert not (tmp_path / "out").exists()  # refused before anything ran
