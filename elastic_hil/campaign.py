@@ -545,6 +545,35 @@ def joint_errors(run: Any) -> dict[str, float]:
     return out
 
 
+def figures_of_merit(run: Any, gc: Any, truth: Any, sc: Any) -> dict[str, float]:
+    """The report's figures of merit of one run as flat table columns, from ``elastic_hil.report.metrics``
+    (either of its two forms: the single-joint one, or the per-joint, per-estimator one with response
+    and vibration separated), plus ``joint_errors`` (observer (12), per joint, from 0.1 s on)."""
+    import inspect
+    from elastic_hil import report
+
+    nan = float("nan")
+    if "step" in inspect.signature(report.metrics).parameters:
+        m = report.metrics(run, gc.move, gc.nominal, truth, sc.is_step(), 1.0 / gc.bus.cycle_hz)
+        resp = m.get("response") or {}
+        j = int(m.get("joint", gc.move.joint)) - 1
+        row: dict[str, float] = {"residual_p2p": resp.get("residual_vibration_p2p", nan),
+                                 "residual_rms": resp.get("residual_vibration_rms", nan),
+                                 "overshoot": resp.get("overshoot", nan), "rise_s": resp.get("rise_s", nan),
+                                 "settling_s": resp.get("settling_s", nan), "rms_tracking": m["rms_tracking"],
+                                 "peak_tracking": m.get("peak_tracking", nan), "peak_dq": m["peak_dq"][j],
+                                 "peak_torsion": m["peak_torsion"][j], "torsion_swing": m["torsion_swing"][j]}
+        for est, errs in m["estimation"].items():  # per estimator: "error vs mismatch per estimator" maps
+            for name, vals in errs.items():
+                for i, v in enumerate(vals):
+                    row[f"{est}.{name}_j{i + 1}"] = float(v)
+    else:
+        m = report.metrics(run, gc.move.joint, gc.move.amplitude_rad, gc.move.start_s + gc.move.duration_s)
+        row = {k: float(m[k]) for k in sorted(m)}
+    row.update(joint_errors(run))
+    return {k: float(v) for k, v in row.items()}
+
+
 def _refusals(mcap: Path) -> int:
     from mcap.reader import make_reader
     count = 0
@@ -559,7 +588,7 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
     """One campaign run, a pure function of ``spec`` (parameters and seed): never raises. Returns
     {"key", "status": ok | failed | timeout | refused, "reason", "row": {...}, "wall_s", "mcap": bytes | None}."""
     from elastic_hil.app import run_in_process
-    from elastic_hil.report import load_run, metrics
+    from elastic_hil.report import load_run
     from gateway.control import UnsafeGainError
 
     t0, c0 = time.perf_counter(), _cpu_s()
@@ -598,9 +627,7 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
             with warnings.catch_warnings(), np.errstate(all="ignore"):
                 warnings.simplefilter("ignore", RuntimeWarning)  # a short or stopped run: empty windows are NaN
                 run = load_run(mcap, gc.bus.cycle_hz)
-                m = metrics(run, gc.move.joint, gc.move.amplitude_rad, gc.move.start_s + gc.move.duration_s)
-                row = {k: m[k] for k in sorted(m)}
-                row.update(joint_errors(run))
+                row = figures_of_merit(run, gc, rc.description, sc)
         except (ValueError, IndexError):
             if out["status"] == "ok":
                 raise
