@@ -16,6 +16,7 @@ node:
   seed: 0                        # all sensor noise from this seed
   noise: true
   friction: true
+  engine: native                 # plant + sensors in C++ (virtual_robot/native); python: the reference engine
 zenoh:                           # ground truth under <prefix>/<robot>/truth, one JSON message per cycle
   enabled: true
   prefix: elastic-hil

@@ -1,4 +1,6 @@
-"""Physics facts of the elastic-joint plant (De Luca et al. (1), (2), (9); Albu-Schaeffer (4), (17))."""
+"""Physics facts of the elastic-joint plant (De Luca et al. (1), (2), (9); Albu-Schaeffer (4), (17)).
+
+Each fact is checked on both engines (``engine``: the Python reference and the native kernel)."""
 
 from __future__ import annotations
 
@@ -11,12 +13,18 @@ from scipy.linalg import expm
 
 from drivers.robot_description import load_robot_description, mass_matrix
 from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
-from virtual_robot.plant import ElasticJointPlant, PlantState, friction_torque, rest_state, static_link_position
+from virtual_robot.plant import ENGINES, ElasticJointPlant, PlantState, friction_torque, joint_torque, rest_state, \
+    static_link_position
 from virtual_robot.sensors import SensorModel
 
 ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
 KR15 = ROBOTS / "kr15_2.yaml"
 LWR = ROBOTS / "lwr_axis2.yaml"
+
+
+@pytest.fixture(params=ENGINES)
+def engine(request) -> str:
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +37,10 @@ def lwr():
     return load_robot_description(LWR)
 
 
-def test_energy_is_conserved_without_damping_friction_and_input(kr15) -> None:
+def test_energy_is_conserved_without_damping_friction_and_input(kr15, engine) -> None:
     """D = 0, no friction, tau = 0, gravity on: the arm falls and swings; energy drift < 1e-6."""
     desc = kr15.with_changes(D=np.zeros(3))
-    plant = ElasticJointPlant(desc, friction_enabled=False)  # default step: 1 kHz, 2 substeps
+    plant = ElasticJointPlant(desc, friction_enabled=False, engine=engine)  # default step: 1 kHz, 2 substeps
     plant.state.theta += np.array([0.05, -0.03, 0.04])  # wind the springs up as well
     e0 = plant.energy()
     energies, kinetic_peak = [], 0.0
@@ -56,10 +64,10 @@ def _zero_crossing_frequency(x: np.ndarray, dt: float) -> float:
     return float(np.pi / np.mean(half_periods))
 
 
-def test_single_joint_oscillates_at_sqrt_k_over_b_plus_k_over_m(lwr) -> None:
+def test_single_joint_oscillates_at_sqrt_k_over_b_plus_k_over_m(lwr, engine) -> None:
     """No gravity, no friction, no damping: omega = sqrt(K (1/B + 1/m)) (LWR axis 2, Table 1)."""
     desc = lwr.with_changes(D=np.zeros(1))
-    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False)
+    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False, engine=engine)
     m = mass_matrix(plant.model, plant._data, np.zeros(1))[0, 0]
     assert m == pytest.approx(10.277, rel=1e-4)
     plant.state = PlantState(np.zeros(1), np.array([1e-3]), np.zeros(1), np.zeros(1))
@@ -73,10 +81,10 @@ def test_single_joint_oscillates_at_sqrt_k_over_b_plus_k_over_m(lwr) -> None:
     assert omega == pytest.approx(expected, rel=0.005)
 
 
-def test_damped_single_joint_matches_the_linear_model_exactly(lwr) -> None:
+def test_damped_single_joint_matches_the_linear_model_exactly(lwr, engine) -> None:
     """With damping the free response equals the exact solution of the linear model (decay and phase)."""
     desc = lwr.with_changes(D=np.array([40.0]))
-    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False)
+    plant = ElasticJointPlant(desc, gravity=False, friction_enabled=False, engine=engine)
     m = mass_matrix(plant.model, plant._data, np.zeros(1))[0, 0]
     B, K, D = desc.B[0], desc.K[0], desc.D[0]
     A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [-K / m, K / m, -D / m, D / m], [K / B, -K / B, D / B, -D / B]])  # (q, th)
@@ -93,11 +101,11 @@ def test_damped_single_joint_matches_the_linear_model_exactly(lwr) -> None:
     assert max(errs) < 1e-8 * 2e-3 * 1e3  # < 1e-5 relative to the initial torsion
 
 
-def test_statics_theta_equals_q_plus_k_inverse_g(kr15) -> None:
+def test_statics_theta_equals_q_plus_k_inverse_g(kr15, engine) -> None:
     """At rest under gravity theta = q + K^-1 g(q) (Albu-Schaeffer (17)) to 1e-9."""
     for q in (kr15.q_initial_rad, np.array([0.4, -1.0, 0.6]), np.array([-1.2, -0.3, 1.9])):
         rest = rest_state(kr15, q)
-        plant = ElasticJointPlant(kr15, friction_enabled=False)
+        plant = ElasticJointPlant(kr15, friction_enabled=False, engine=engine)
         plant.state = rest
         data = plant.model.createData()
         hold = pin.computeGeneralizedGravity(plant.model, data, q).copy()  # tau_m = g(q) holds the motor
@@ -111,13 +119,13 @@ def test_statics_theta_equals_q_plus_k_inverse_g(kr15) -> None:
         assert np.max(np.abs(static_link_position(kr15, rest.theta) - q)) < 1e-9
 
 
-def test_coupled_model_small_motion_follows_linearized_model(kr15) -> None:
+def test_coupled_model_small_motion_follows_linearized_model(kr15, engine) -> None:
     """S != 0: small motions about an equilibrium follow the linearization of (2); frequencies agree."""
     S = np.zeros((3, 3))
     S[1, 2] = 3.0  # exaggerated so the coupling moves the frequencies
     desc = kr15.with_changes(S=S, D=np.zeros(3))
     q0 = np.array([0.3, -1.2, 1.0])
-    plant = ElasticJointPlant(desc, friction_enabled=False)
+    plant = ElasticJointPlant(desc, friction_enabled=False, engine=engine)
     rest = rest_state(desc, q0)
     data = plant.model.createData()
     hold = pin.computeGeneralizedGravity(plant.model, data, q0).copy()
@@ -150,10 +158,13 @@ def test_coupled_model_small_motion_follows_linearized_model(kr15) -> None:
     assert _zero_crossing_frequency(np.asarray(mode_coord), 1e-3) == pytest.approx(np.sqrt(lam[hi].real), rel=0.005)
 
 
-def test_accelerometer_reads_gravity_at_rest(kr15) -> None:
-    sensors = SensorModel(kr15, noise=False)
+def test_accelerometer_reads_gravity_at_rest(kr15, engine) -> None:
+    sensors = SensorModel(kr15, noise=False, engine=engine)
+    z = np.zeros(3)
     for q in (kr15.q_initial_rad, np.array([0.7, -0.9, 0.3])):
-        f = sensors.specific_force(q, np.zeros(3), np.zeros(3))
+        truth, r = sensors.sample(0, 0.0, q, q, z, z, z, z, z)
+        f = truth.acc_true
+        assert np.allclose(r.acc, f, atol=kr15.accelerometer.lsb_mps2)  # ideal sensor: f to the LSB
         data = kr15.model.createData()
         pin.framesForwardKinematics(kr15.model, data, q)
         R = data.oMf[kr15.accel_frame_id].rotation
@@ -161,10 +172,10 @@ def test_accelerometer_reads_gravity_at_rest(kr15) -> None:
         assert np.linalg.norm(f) == pytest.approx(9.81)
 
 
-def test_accelerometer_matches_second_difference_of_forward_kinematics(kr15) -> None:
+def test_accelerometer_matches_second_difference_of_forward_kinematics(kr15, engine) -> None:
     """In motion: R^T (p'' - g) with p'' from the second difference of FK positions, De Luca (9)."""
-    plant = ElasticJointPlant(kr15, substeps=8)
-    sensors = SensorModel(kr15, noise=False)
+    plant = ElasticJointPlant(kr15, substeps=8, engine=engine)
+    sensors = SensorModel(kr15, noise=False, engine=engine)
     data = kr15.model.createData()
     fid = kr15.accel_frame_id
     pos, rot, meas = [], [], []
@@ -174,7 +185,9 @@ def test_accelerometer_matches_second_difference_of_forward_kinematics(kr15) -> 
         pin.framesForwardKinematics(kr15.model, data, s.q)
         pos.append(data.oMf[fid].translation.copy())
         rot.append(data.oMf[fid].rotation.copy())
-        meas.append(sensors.specific_force(s.q, s.dq, plant.ddq))
+        tj = joint_torque(kr15.K, kr15.D, s.q, s.theta, s.dq, s.dtheta)
+        truth, _ = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        meas.append(truth.acc_true)
         g = pin.computeGeneralizedGravity(plant.model, data_g, s.q)
         plant.step_cycle(g + np.array([300.0, -400.0, 250.0]) * np.sin(2 * np.pi * 2.0 * k * 1e-3))
     pos = np.asarray(pos)
@@ -189,7 +202,7 @@ def test_accelerometer_matches_second_difference_of_forward_kinematics(kr15) -> 
     assert worst < 0.02 * scale
 
 
-def test_stiff_limit_approaches_the_rigid_robot_with_b_added(lwr) -> None:
+def test_stiff_limit_approaches_the_rigid_robot_with_b_added(lwr, engine) -> None:
     """As K grows the link follows (M + B) q'' + g = tau (rigid joint, rotor inertia added)."""
     rigid = lwr.model.copy()
     rigid.armature = lwr.B.copy()
@@ -213,7 +226,7 @@ def test_stiff_limit_approaches_the_rigid_robot_with_b_added(lwr) -> None:
     errors = []
     for K in (1.4e4, 1.4e5, 1.4e6):
         desc = lwr.with_changes(K=np.array([K]), D=np.array([2 * 0.3 * np.sqrt(K * 3.0)]))
-        plant = ElasticJointPlant(desc, friction_enabled=False, substeps=16)
+        plant = ElasticJointPlant(desc, friction_enabled=False, substeps=16, engine=engine)
         plant.state = rest_state(desc, np.zeros(1))
         err = 0.0
         for k in range(500):
@@ -224,7 +237,7 @@ def test_stiff_limit_approaches_the_rigid_robot_with_b_added(lwr) -> None:
     assert errors[2] < 0.05 * errors[0]
 
 
-def test_stiction_holds_without_chattering_and_breaks_away(kr15) -> None:
+def test_stiction_holds_without_chattering_and_breaks_away(kr15, engine) -> None:
     fr = kr15.friction
     B = kr15.B
     h = 1e-3 / 2
@@ -236,7 +249,7 @@ def test_stiction_holds_without_chattering_and_breaks_away(kr15) -> None:
     f = friction_torque(fr, np.zeros(3), np.zeros(3), 1.5 * fr.stiction_nm, B, h)
     assert np.allclose(f, fr.stiction_nm)
     # a plant pushed just below breakaway keeps its motors exactly still (no chatter)
-    plant = ElasticJointPlant(kr15)
+    plant = ElasticJointPlant(kr15, engine=engine)
     data = plant.model.createData()
     g = pin.computeGeneralizedGravity(plant.model, data, plant.state.q).copy()
     for _ in range(300):
@@ -261,8 +274,8 @@ def test_fast_coupled_path_equals_the_dense_solve(kr15) -> None:
     S = np.zeros((3, 3))
     S[1, 2] = 3.0
     desc = kr15.with_changes(S=S)
-    fast = ElasticJointPlant(desc)
-    dense = ElasticJointPlant(desc)
+    fast = ElasticJointPlant(desc, engine="python")  # the switch below is the Python engine's own
+    dense = ElasticJointPlant(desc, engine="python")
     dense._aba_model = None  # force the generic path
     for p in (fast, dense):
         p.state.theta += np.array([0.01, -0.02, 0.03])

@@ -12,9 +12,11 @@ from drivers.robot_description import RobotDescription, load_robot_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from virtual_robot.faults import Fault, fault_from_mapping
 from virtual_robot.node import NodeConfig
+from virtual_robot.plant import ENGINES
 
 TOP_KEYS = frozenset({"robot", "joints_simulated", "bus", "node", "zenoh", "faults"})
-NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction"})
+NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction",
+                       "engine"})
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,9 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
     for key in ("lockstep", "noise", "friction"):
         if key in block and not isinstance(block[key], bool):
             raise ConfigError(f"{where}.{key}: expected true or false, got {block[key]!r}")
+    engine = block.get("engine", d.engine)
+    if engine not in ENGINES:
+        raise ConfigError(f"{where}.engine: expected native or python, got {engine!r}")
     return NodeConfig(
         cycle_hz=cycle_hz,
         watchdog_cycles=int(get_number(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1)),
@@ -41,7 +46,7 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
         lockstep_timeout_s=get_number(block, "lockstep_timeout_s", where, d.lockstep_timeout_s, positive=True),
         substeps=int(get_number(block, "substeps", where, d.substeps, minimum=1, maximum=64)),
         seed=int(get_number(block, "seed", where, d.seed, minimum=0)),
-        noise=block.get("noise", d.noise), friction=block.get("friction", d.friction),
+        noise=block.get("noise", d.noise), friction=block.get("friction", d.friction), engine=engine,
     )
 
 

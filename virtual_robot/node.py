@@ -44,6 +44,7 @@ class NodeConfig:
     seed: int = 0
     noise: bool = True
     friction: bool = True
+    engine: str = "native"  # plant + sensors: "native" (C++, virtual_robot/native) or "python" (the reference)
 
 
 @dataclass
@@ -78,8 +79,8 @@ class RobotNode:
             raise ValueError(f"robot {self.desc.name} simulates {self.desc.n} joints but bus layout "
                              f"{self.layout.name} carries {self.layout.joints}; use the fd layout")
         self.plant = ElasticJointPlant(self.desc, self.config.cycle_hz, self.config.substeps,
-                                       friction_enabled=self.config.friction)
-        self.sensors = SensorModel(self.desc, self.config.seed, self.config.noise)
+                                       friction_enabled=self.config.friction, engine=self.config.engine)
+        self.sensors = SensorModel(self.desc, self.config.seed, self.config.noise, engine=self.plant.engine)
         self.cycle = 0
         self.stats = NodeStats()
         self.watchdog = WatchdogState.WAITING

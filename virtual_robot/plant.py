@@ -8,16 +8,54 @@
 friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with a Stribeck term.
 Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep, with
 motor torque and friction held over each substep (zero-order hold, as a drive applies them).
+
+Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
+per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
+native engine is tested against: tests/test_native_plant_parity.py).
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
 from drivers.robot_description import Friction, RobotDescription, mass_matrix
+
+ENGINES = ("native", "python")
+_native_module: ModuleType | None = None
+_native_missing_said = False
+
+
+def native_module() -> ModuleType | None:
+    """The compiled plant kernels (virtual_robot._native), or None where they were not built."""
+    global _native_module
+    if _native_module is None:
+        try:
+            from virtual_robot import _native  # type: ignore[attr-defined]
+        except ImportError:
+            return None
+        _native_module = _native
+    return _native_module
+
+
+def resolve_engine(engine: str) -> str:
+    """The engine that will run: ``native`` falls back to ``python`` where the extension is not
+    built, with one line on stderr (once per process) saying so."""
+    global _native_missing_said
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "native" and native_module() is None:
+        if not _native_missing_said:
+            print("virtual robot: the native plant engine (virtual_robot._native) is not built; "
+                  "running engine: python (run `bash .ci/setup` to build it)", file=sys.stderr)
+            _native_missing_said = True
+        return "python"
+    return engine
 
 
 @dataclass
@@ -100,11 +138,14 @@ class ElasticJointPlant:
     substeps: int = 2
     gravity: bool = True
     friction_enabled: bool = True
+    engine: str = "native"  # "native" | "python"; native falls back to python where not built
     state: PlantState = field(init=False)
     _data: pin.Data = field(init=False, repr=False)
     _aba_model: pin.Model | None = field(init=False, repr=False)
+    _kernel: Any = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
+        self.engine = resolve_engine(self.engine)
         self.model = self.desc.model.copy()
         if not self.gravity:
             self.model.gravity.linear = np.zeros(3)
@@ -133,6 +174,18 @@ class ElasticJointPlant:
         self.tau_m_applied = np.zeros(self.desc.n)
         self.ddq = np.zeros(self.desc.n)
         self.ddtheta = np.zeros(self.desc.n)
+        if self.engine == "native":
+            self._kernel = self._make_kernel()
+            self._x_in = np.empty(4 * self.desc.n)
+
+    def _make_kernel(self) -> Any:
+        d, fr = self.desc, self.desc.friction
+        f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
+        return native_module().PlantKernel(  # type: ignore[union-attr]
+            d.model.saveToString(), f64(d.B), f64(d.K), f64(d.D), f64(d.S), f64(d.torque_limit_nm),
+            f64(fr.coulomb_nm), f64(fr.torque_coeff), f64(fr.viscous_nms_per_rad), f64(fr.stiction_nm),
+            f64(fr.stribeck_velocity_rad_s), float(self.cycle_hz), int(self.substeps), bool(self.gravity),
+            bool(self.friction_enabled))
 
     @property
     def h_s(self) -> float:
@@ -158,6 +211,8 @@ class ElasticJointPlant:
 
     def step_cycle(self, tau_m_nm: np.ndarray) -> PlantState:
         """Advance one control cycle with motor torque tau_m (saturated at the torque limit)."""
+        if self._kernel is not None:
+            return self._step_cycle_native(tau_m_nm)
         d = self.desc
         tau_m = np.clip(tau_m_nm, -d.torque_limit_nm, d.torque_limit_nm)
         self.tau_m_applied = tau_m
@@ -173,6 +228,17 @@ class ElasticJointPlant:
         s.q, s.theta, s.dq, s.dtheta = x[:n].copy(), x[n:2 * n].copy(), x[2 * n:3 * n].copy(), x[3 * n:].copy()
         s.t_s += 1.0 / self.cycle_hz
         self.ddq, self.ddtheta = self.accelerations(s.q, s.theta, s.dq, s.dtheta, tau_m - self.tau_f)
+        return s
+
+    def _step_cycle_native(self, tau_m_nm: np.ndarray) -> PlantState:
+        """step_cycle in one C++ call (GIL released). As in the Python engine the state, q'', theta'',
+        tau_F and the applied torque are fresh arrays after each cycle (nobody's old reference moves)."""
+        s, n = self.state, self.desc.n
+        np.concatenate((s.q, s.theta, s.dq, s.dtheta), out=self._x_in)  # the state as it is now, set from outside or not
+        out = np.empty(8 * n)
+        self._kernel.step_cycle(self._x_in, np.ascontiguousarray(tau_m_nm, dtype=float), out)
+        s.q, s.theta, s.dq, s.dtheta, self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out.reshape(8, n)
+        s.t_s += 1.0 / self.cycle_hz
         return s
 
     def _rk4(self, x: np.ndarray, h: float, tau_motor: np.ndarray) -> np.ndarray:

@@ -1,0 +1,175 @@
+"""The native plant engine (virtual_robot/native) against the Python reference (virtual_robot/plant.py).
+
+Both engines integrate De Luca (1)/(2) by the same RK4 with friction (4), saturation, and sample the
+same sensors (encoder counts, torque sensor, specific force (9)) with the same seeded noise. They are
+held to 1e-9 relative on every state, sensor output and command over >= 10 s: KR15/2 with 3 and
+6 joints and the LWR axis 2 under a smooth motor-PD input computed from each engine's own state,
+and KR15/2 closed through the gateway (observer (12) + full-state controller (13)) in lock-step.
+Relative: per quantity, max |native - python| over the run divided by max |python| over the run.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from drivers.robot_description import load_robot_description
+from elastic_hil.app import run_in_process
+from gateway.config import load_gateway_config
+from virtual_robot.config import load_robot_config
+from virtual_robot.plant import ElasticJointPlant, joint_torque, native_module, rest_state
+from virtual_robot.sensors import SensorModel
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+ROBOTS = CONFIGS / "robots"
+PARITY_REL = 1e-9
+_ch = itertools.count()
+
+
+def test_the_native_engine_is_built() -> None:
+    """`bash .ci/setup` builds virtual_robot._native; the README says so, so its absence is a failure."""
+    assert native_module() is not None, "virtual_robot._native is missing: run `bash .ci/setup`"
+    assert ElasticJointPlant(load_robot_description(ROBOTS / "lwr_axis2.yaml")).engine == "native"
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> float:
+    scale = float(np.max(np.abs(b)))
+    return float(np.max(np.abs(a - b))) / scale if scale > 0 else float(np.max(np.abs(a - b)))
+
+
+def _encoder_mismatches(a: np.ndarray, b: np.ndarray, theta_true: np.ndarray, rad_per_count: np.ndarray) -> int:
+    """Encoder readings are whole counts: they must be equal, except where the true angle lies within
+    the parity tolerance of a count boundary (there 1e-16 decides the count). Returns those exceptions."""
+    frac = theta_true / rad_per_count
+    near = np.abs(frac - np.round(frac)) * rad_per_count <= PARITY_REL * np.max(np.abs(theta_true))
+    differ = a != b
+    assert not np.any(differ & ~near), "encoder counts differ away from a count boundary"
+    return int(np.sum(differ))
+
+
+def _motor_pd_run(engine: str, desc, substeps: int, seconds: float, seed: int = 3) -> dict[str, np.ndarray]:
+    """Motor PD with gravity compensation (Albu-Schaeffer (7)) about a smooth moving reference, on the
+    engine's own true motor state, friction and noise on: a bounded, exercised, reproducible run."""
+    plant = ElasticJointPlant(desc, substeps=substeps, engine=engine)
+    sensors = SensorModel(desc, seed=seed, noise=True, engine=engine)
+    assert plant.engine == engine and sensors.engine == engine
+    n = desc.n
+    data = desc.model.createData()
+    w = 30.0  # rad/s, motor PD bandwidth
+    kp, kd = desc.B * w**2, 2.0 * 0.7 * desc.B * w
+    q0 = desc.q_initial_rad
+    amp = np.linspace(0.3, 0.15, n)
+    freq = np.linspace(0.4, 0.9, n)
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "ddq", "ddtheta", "tau_f", "tau_m", "theta_meas",
+                                                        "tau_meas", "acc", "acc_true", "tau_j", "theta_true")}
+    for k in range(int(seconds * 1000)):
+        s = plant.state
+        tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        truth, r = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        t = k * 1e-3
+        q_d = q0 + amp * np.sin(2 * np.pi * freq * t)
+        g = pin.computeGeneralizedGravity(desc.model, data, q_d)
+        tau = g + kp * (q_d + g / desc.K - s.theta) - kd * s.dtheta
+        plant.step_cycle(tau)
+        rec["x"].append(plant.state.vector())
+        for key, v in (("ddq", plant.ddq), ("ddtheta", plant.ddtheta), ("tau_f", plant.tau_f),
+                       ("tau_m", plant.tau_m_applied), ("theta_meas", r.theta), ("tau_meas", r.tau_j),
+                       ("acc", r.acc), ("acc_true", truth.acc_true), ("tau_j", truth.tau_j),
+                       ("theta_true", truth.theta)):
+            rec[key].append(np.array(v, dtype=float))
+    return {k: np.asarray(v) for k, v in rec.items()}
+
+
+CASES = {
+    "kr15_3": (ROBOTS / "kr15_2.yaml", 3, 2),
+    "kr15_6": (ROBOTS / "kr15_2.yaml", 6, 8),  # the wrist modes reach 650 rad/s: 8 substeps (configs/robot.yaml)
+    "lwr_axis2": (ROBOTS / "lwr_axis2.yaml", None, 2),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(CASES))
+def test_native_and_python_agree_for_ten_seconds(case: str) -> None:
+    path, joints, substeps = CASES[case]
+    desc = load_robot_description(path, joints)
+    py = _motor_pd_run("python", desc, substeps, 10.0)
+    nat = _motor_pd_run("native", desc, substeps, 10.0)
+    n = desc.n
+    assert np.ptp(py["x"][:, :n], axis=0).min() > 0.1  # every joint really moved
+    assert np.any(py["tau_f"] != 0.0)  # friction was on
+    errors = {k: _relative(nat[k], py[k]) for k in py if k != "theta_meas"}
+    rad_per_count = 2.0 * np.pi / (desc.gear_ratio * desc.encoder_counts_per_rev)
+    flips = _encoder_mismatches(nat["theta_meas"], py["theta_meas"], py["theta_true"], rad_per_count)
+    worst = max(errors.values())
+    print(f"\n{case}: worst relative difference {worst:.2e} ({max(errors, key=errors.get)}), "
+          f"encoder count flips at a boundary: {flips}")
+    assert worst <= PARITY_REL, errors
+
+
+def test_generic_coupling_path_agrees(tmp_path) -> None:
+    """S whose S B^-1 S^T is not diagonal (two rotors on one link): the dense solve of (2) in both engines."""
+    kr15 = load_robot_description(ROBOTS / "kr15_2.yaml")
+    S = np.zeros((3, 3))
+    S[0, 2], S[1, 2] = 1.0, 3.0
+    desc = kr15.with_changes(S=S)
+    plants = [ElasticJointPlant(desc, engine=e) for e in ("python", "native")]
+    assert plants[0]._aba_model is None and not plants[1]._kernel.diagonal_schur
+    for p in plants:
+        p.state.theta += np.array([0.01, -0.02, 0.03])
+    xs: list[list[np.ndarray]] = [[], []]
+    for k in range(2000):
+        tau = np.array([50.0, -80.0, 30.0]) * np.sin(0.02 * k)
+        for p, x in zip(plants, xs):
+            p.step_cycle(tau)
+            x.append(np.concatenate([p.state.vector(), p.ddq, p.ddtheta]))
+    assert _relative(np.asarray(xs[1]), np.asarray(xs[0])) <= PARITY_REL
+
+
+def test_state_set_from_outside_is_what_the_native_engine_integrates() -> None:
+    """A state assigned or changed in place between cycles is taken as is, as in the Python engine."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml")
+    py, nat = (ElasticJointPlant(desc, engine=e) for e in ("python", "native"))
+    for p in (py, nat):
+        p.state = rest_state(desc, np.array([0.4, -1.0, 0.6]))
+        p.step_cycle(np.zeros(3))
+        p.state.theta += 0.01
+        held = p.state.q  # a reference someone kept
+        p.step_cycle(np.full(3, 5e3))  # saturates: the limit holds on both
+    assert held is not nat.state.q  # fresh arrays each cycle, as the Python engine has them
+    assert np.array_equal(nat.tau_m_applied, desc.torque_limit_nm)
+    assert _relative(nat.state.vector(), py.state.vector()) <= PARITY_REL
+
+
+def _gateway_loop(engine: str, cycles: int) -> tuple[dict[str, np.ndarray], object]:
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, engine=engine, lockstep_timeout_s=1.0))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+    rec: dict[str, list[np.ndarray]] = {"truth": [], "command": [], "readings": []}
+
+    def hook(k, robot, gateway, stop) -> None:
+        if k > 0:  # what the previous cycle produced: the state it sampled, and the command it applied
+            t = robot.last_truth
+            rec["truth"].append(np.concatenate([t.q, t.theta, t.dq, t.dtheta, t.ddq, t.tau_j, t.acc_true]))
+            rec["command"].append(robot.plant.tau_m_applied.copy())
+
+    run = run_in_process(rc, gc, cycles, None, channel=f"parity-{engine}-{next(_ch)}", robot_hook=hook)
+    assert run.robot.plant.engine == engine
+    return {k: np.asarray(v) for k, v in rec.items() if v}, run
+
+
+@pytest.mark.slow
+def test_closed_loop_through_the_gateway_agrees_for_ten_seconds() -> None:
+    """KR15/2, 3 joints, observer (12) + full-state control (13), 30 deg move, noise on, lock-step."""
+    cycles = 10_000
+    py, run_py = _gateway_loop("python", cycles)
+    nat, run_nat = _gateway_loop("native", cycles)
+    assert run_py.robot.stats.commands_fresh >= cycles - 2 and run_nat.robot.stats.commands_fresh >= cycles - 2
+    assert np.rad2deg(np.ptp(py["truth"][:, 0])) > 25.0  # the move happened
+    errors = {k: _relative(nat[k], py[k]) for k in py}
+    print(f"\nclosed loop (gateway): worst relative difference {max(errors.values()):.2e} {errors}")
+    assert max(errors.values()) <= PARITY_REL, errors

@@ -1,0 +1,99 @@
+// nanobind module virtual_robot._native: the plant's cycle and the sensors' deterministic part,
+// one call each per cycle, with the GIL released while they run. The caller passes every buffer
+// (inputs and a preallocated output), so nothing is allocated on the native side of a cycle.
+#include <nanobind/eigen/dense.h>
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/string.h>
+
+#include <string>
+
+#include "plant_kernel.hpp"
+
+namespace nb = nanobind;
+using namespace nb::literals;
+using elastic_hil::plant::Mat;
+using elastic_hil::plant::PlantKernel;
+using elastic_hil::plant::PlantParams;
+using elastic_hil::plant::SensorKernel;
+using elastic_hil::plant::Vec;
+
+using In = nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+using Out = nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+namespace {
+
+template <typename A>
+const A& sized(const A& a, size_t size, const char* what) {
+  if (a.shape(0) != size)
+    throw nb::value_error((std::string(what) + ": expected " + std::to_string(size) + " values, got " +
+                           std::to_string(a.shape(0))).c_str());
+  return a;
+}
+
+}  // namespace
+
+NB_MODULE(_native, m) {
+  m.doc() = "Native plant cycle of the virtual robot: De Luca (1)/(2) by RK4, Albu-Schaeffer (4), De Luca (9).";
+
+  nb::class_<PlantKernel>(m, "PlantKernel", "ElasticJointPlant.step_cycle in C++ (virtual_robot/native/plant_kernel.cpp).")
+      .def("__init__",
+           [](PlantKernel* self, const std::string& model_text, const Vec& B, const Vec& K, const Vec& D, const Mat& S,
+              const Vec& torque_limit_nm, const Vec& coulomb_nm, const Vec& torque_coeff,
+              const Vec& viscous_nms_per_rad, const Vec& stiction_nm, const Vec& stribeck_velocity_rad_s,
+              double cycle_hz, int substeps, bool gravity, bool friction_enabled) {
+             PlantParams p;
+             p.model_text = model_text;
+             p.B = B; p.K = K; p.D = D; p.S = S;
+             p.torque_limit_nm = torque_limit_nm;
+             p.friction = {coulomb_nm, torque_coeff, viscous_nms_per_rad, stiction_nm, stribeck_velocity_rad_s};
+             p.cycle_hz = cycle_hz;
+             p.substeps = substeps;
+             p.gravity = gravity;
+             p.friction_enabled = friction_enabled;
+             new (self) PlantKernel(p);
+           },
+           "model_text"_a, "B"_a, "K"_a, "D"_a, "S"_a, "torque_limit_nm"_a, "coulomb_nm"_a, "torque_coeff"_a,
+           "viscous_nms_per_rad"_a, "stiction_nm"_a, "stribeck_velocity_rad_s"_a, "cycle_hz"_a, "substeps"_a,
+           "gravity"_a, "friction_enabled"_a)
+      .def("step_cycle",
+           [](PlantKernel& k, In x, In tau_cmd_nm, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             const double* xp = sized(x, 4 * n, "x").data();
+             const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
+             double* op = sized(out, 8 * n, "out").data();
+             nb::gil_scoped_release release;
+             k.step_cycle(xp, tp, op);
+           },
+           "x"_a, "tau_cmd_nm"_a, "out"_a,
+           "One control cycle from x = (q, theta, q', theta'); writes out = (q, theta, q', theta', q'', theta'', "
+           "tau_F, tau_m applied).")
+      .def_prop_ro("n", &PlantKernel::n)
+      .def_prop_ro("coupled", &PlantKernel::coupled)
+      .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);
+
+  nb::class_<SensorKernel>(m, "SensorKernel", "SensorModel.sample's deterministic part in C++.")
+      .def(nb::init<const std::string&, int, const Vec&, const Vec&, double>(), "model_text"_a, "accel_frame_id"_a,
+           "gear_ratio"_a, "encoder_counts_per_rev"_a, "lsb_mps2"_a)
+      .def("sample",
+           [](SensorKernel& k, In q, In theta, In dq, In ddq, In tau_j, In acc_noise, In tau_noise, In acc_bias,
+              In tau_offset, double range_mps2, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             const double* qp = sized(q, n, "q").data();
+             const double* thp = sized(theta, n, "theta").data();
+             const double* dqp = sized(dq, n, "dq").data();
+             const double* ap = sized(ddq, n, "ddq").data();
+             const double* tjp = sized(tau_j, n, "tau_j").data();
+             const double* anp = sized(acc_noise, 3, "acc_noise").data();
+             const double* tnp = sized(tau_noise, n, "tau_noise").data();
+             const double* abp = sized(acc_bias, 3, "acc_bias").data();
+             const double* top = sized(tau_offset, n, "tau_offset").data();
+             double* op = sized(out, 2 * n + 7, "out").data();
+             nb::gil_scoped_release release;
+             k.sample(qp, thp, dqp, ap, tjp, anp, tnp, abp, top, range_mps2, op);
+           },
+           "q"_a, "theta"_a, "dq"_a, "ddq"_a, "tau_j"_a, "acc_noise"_a, "tau_noise"_a, "acc_bias"_a, "tau_offset"_a,
+           "range_mps2"_a, "out"_a,
+           "Writes out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)).")
+      .def_prop_ro("n", &SensorKernel::n);
+}

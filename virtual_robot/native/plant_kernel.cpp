@@ -1,0 +1,276 @@
+// The plant cycle of virtual_robot/plant.py and the deterministic sensor model of
+// virtual_robot/sensors.py, operation for operation (see plant_kernel.hpp).
+#include "plant_kernel.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <stdexcept>
+
+#include <pinocchio/algorithm/aba.hpp>
+#include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/frames.hpp>
+#include <pinocchio/algorithm/kinematics.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
+
+namespace elastic_hil::plant {
+
+namespace {
+
+double sign(double v) { return v > 0.0 ? 1.0 : (v < 0.0 ? -1.0 : 0.0); }  // np.sign (0 at 0)
+
+void check_size(const Vec& v, int n, const char* what) {
+  if (v.size() != n) throw std::invalid_argument(std::string(what) + ": expected " + std::to_string(n) + " values, got " + std::to_string(v.size()));
+}
+
+}  // namespace
+
+PlantKernel::PlantKernel(const PlantParams& p) : p_(p) {
+  model_ = model_from_text(p.model_text);
+  n_ = model_.nv;
+  const int n = n_;
+  for (auto [v, what] : {std::pair{&p.B, "B"}, {&p.K, "K"}, {&p.D, "D"}, {&p.torque_limit_nm, "torque_limit_nm"},
+                         {&p.friction.coulomb_nm, "coulomb_nm"}, {&p.friction.torque_coeff, "torque_coeff"},
+                         {&p.friction.viscous_nms_per_rad, "viscous_nms_per_rad"}, {&p.friction.stiction_nm, "stiction_nm"},
+                         {&p.friction.stribeck_velocity_rad_s, "stribeck_velocity_rad_s"}})
+    check_size(*v, n, what);
+  if (p.S.rows() != n || p.S.cols() != n) throw std::invalid_argument("S: expected an n x n matrix");
+  if (p.substeps < 1 || !(p.cycle_hz > 0.0)) throw std::invalid_argument("substeps >= 1 and cycle_hz > 0 required");
+  if (!p.gravity) model_.gravity.linear().setZero();
+  Binv_ = p.B.cwiseInverse();
+  coupled_ = (p.S.array() != 0.0).any();
+  // S B^-1 (B diagonal) and S B^-1 S^T; the latter diagonal -> ABA with a negative "armature"
+  // solves (M - S B^-1 S^T) q'' = ... in O(n) (plant.py: np.allclose, atol 1e-8, off the diagonal)
+  SB_ = p.S * Binv_.asDiagonal();
+  ST_ = p.S.transpose();
+  const Mat SBS = SB_ * p.S.transpose();
+  for (int i = 0; i < n; ++i)
+    for (int j = 0; j < n; ++j)
+      if (i != j && std::abs(SBS(i, j)) > 1e-8) diagonal_schur_ = false;
+  aba_model_ = model_;
+  if (coupled_ && diagonal_schur_) aba_model_.armature = model_.armature - SBS.diagonal();
+  data_ = pinocchio::Data(model_);
+  aba_data_ = pinocchio::Data(aba_model_);
+  h_ = 1.0 / (p.cycle_hz * p.substeps);
+  x_ = xs_ = Vec::Zero(4 * n);
+  tau_f_ = tau_m_ = tau_motor_ = b_m_ = c_ = q_ = v_ = tau_ = ddq_w_ = tj_ = r_m_ = Vec::Zero(n);
+  k_ = Vec::Zero(16 * n);
+  M_ = A_ = Mat::Zero(n, n);
+  lu_ = Eigen::PartialPivLU<Mat>(n);
+}
+
+void PlantKernel::friction_torque(const double* dtheta, const double* tj, const double* tau_drive) {
+  // Albu-Schaeffer (4) with the stick band of plant.friction_torque, element for element.
+  const Friction& fr = p_.friction;
+  for (int i = 0; i < n_; ++i) {
+    const double abs_tj = std::abs(tj[i]);
+    const double coulomb = fr.coulomb_nm[i] + fr.torque_coeff[i] * abs_tj;
+    const double static_max = fr.stiction_nm[i] + fr.torque_coeff[i] * abs_tj;
+    const double vs = std::max(fr.stribeck_velocity_rad_s[i], 1e-9);
+    const double r = dtheta[i] / vs;
+    const double sliding = (coulomb + (fr.stiction_nm[i] - fr.coulomb_nm[i]) * std::exp(-(r * r))) * sign(dtheta[i]) +
+                           fr.viscous_nms_per_rad[i] * dtheta[i];
+    const double stop = tau_drive[i] + p_.B[i] * dtheta[i] / h_;  // friction that zeroes theta' after h
+    const double eps = static_max * h_ / p_.B[i];
+    const bool in_band = std::abs(dtheta[i]) <= eps;
+    const double stick = std::min(std::max(stop, -static_max), static_max);
+    tau_f_[i] = in_band ? stick : sliding;
+  }
+}
+
+void PlantKernel::derivative(const Vec& xs, double* k) {
+  // One RK4 stage of plant._rk4: x' = (q', theta', q'', theta'') of De Luca (2) ((1) when S = 0).
+  const int n = n_;
+  const double* q = xs.data();
+  const double* th = q + n;
+  const double* dq = q + 2 * n;
+  const double* dth = q + 3 * n;
+  for (int i = 0; i < n; ++i) {
+    // tau_J = K (theta - q) + D (theta' - q'), as the row block Kx acting on x
+    tj_[i] = ((-p_.K[i] * q[i] + p_.K[i] * th[i]) + -p_.D[i] * dq[i]) + p_.D[i] * dth[i];
+    q_[i] = q[i];
+    v_[i] = dq[i];
+  }
+  std::copy(dq, dq + 2 * n, k);  // (q', theta')
+  if (coupled_) {
+    // (M - S B^-1 S^T) q'' = (I + S B^-1) tau_J - S B^-1 tau_motor - n(q, q')
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) s += SB_(i, j) * tj_[j];
+      tau_[i] = (tj_[i] + s) - c_[i];
+    }
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) s += ST_(i, j) * a[j];
+      k[2 * n + i] = a[i];
+      k[3 * n + i] = (b_m_[i] - Binv_[i] * tj_[i]) - Binv_[i] * s;
+    }
+  } else {
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tj_);
+    for (int i = 0; i < n; ++i) {
+      k[2 * n + i] = a[i];
+      k[3 * n + i] = b_m_[i] - Binv_[i] * tj_[i];
+    }
+  }
+}
+
+void PlantKernel::accelerations(const Vec& xs, const double* tau_motor, double* ddq_out, double* ddth_out) {
+  // plant.accelerations: (q'', theta'') of De Luca (2) ((1) when S = 0); tau_motor = tau_m - tau_F.
+  const int n = n_;
+  const double* q = xs.data();
+  const double* th = q + n;
+  const double* dq = q + 2 * n;
+  const double* dth = q + 3 * n;
+  for (int i = 0; i < n; ++i) {
+    tj_[i] = p_.K[i] * (th[i] - q[i]) + p_.D[i] * (dth[i] - dq[i]);
+    r_m_[i] = tau_motor[i] - tj_[i];
+    q_[i] = q[i];
+    v_[i] = dq[i];
+  }
+  if (!coupled_) {
+    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_);
+    for (int i = 0; i < n; ++i) {
+      ddq_out[i] = a[i];
+      ddth_out[i] = r_m_[i] * Binv_[i];
+    }
+    return;
+  }
+  if (diagonal_schur_) {
+    // (M - S B^-1 S^T) q'' = tau_J - n(q, q') - S B^-1 r_m
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) s += SB_(i, j) * r_m_[j];
+      tau_[i] = tj_[i] - s;
+    }
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    for (int i = 0; i < n; ++i) ddq_w_[i] = a[i];
+  } else {
+    pinocchio::crba(model_, data_, q_);
+    M_ = data_.M.triangularView<Eigen::Upper>();
+    M_.triangularView<Eigen::StrictlyLower>() = M_.transpose();
+    const Vec& nle = pinocchio::nonLinearEffects(model_, data_, q_, v_);
+    A_.noalias() = SB_ * p_.S.transpose();
+    A_ = M_ - A_;
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) s += SB_(i, j) * r_m_[j];
+      tau_[i] = (tj_[i] - nle[i]) - s;
+    }
+    lu_.compute(A_);
+    ddq_w_ = lu_.solve(tau_);
+  }
+  for (int i = 0; i < n; ++i) {
+    double s = 0.0;
+    for (int j = 0; j < n; ++j) s += ST_(i, j) * ddq_w_[j];
+    ddq_out[i] = ddq_w_[i];
+    ddth_out[i] = Binv_[i] * (r_m_[i] - s);
+  }
+}
+
+void PlantKernel::rk4(double h) {
+  // Classical RK4 on x = (q, theta, q', theta') with tau_motor held (zero-order hold), plant._rk4.
+  const int m = 4 * n_;
+  const bool generic = coupled_ && !diagonal_schur_;
+  if (!generic) {
+    for (int i = 0; i < n_; ++i) b_m_[i] = Binv_[i] * tau_motor_[i];
+    for (int i = 0; i < n_; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n_; ++j) s += SB_(i, j) * tau_motor_[j];
+      c_[i] = s;
+    }
+  }
+  const double steps[4] = {0.5 * h, 0.5 * h, h, 0.0};
+  xs_ = x_;
+  for (int s = 0; s < 4; ++s) {
+    double* ks = k_.data() + s * m;
+    if (generic) {  // _rk4_generic: f(z) = (z[2n:], accelerations(z))
+      std::copy(xs_.data() + 2 * n_, xs_.data() + 4 * n_, ks);
+      accelerations(xs_, tau_motor_.data(), ks + 2 * n_, ks + 3 * n_);
+    } else {
+      derivative(xs_, ks);
+    }
+    if (steps[s] != 0.0)
+      for (int i = 0; i < m; ++i) xs_[i] = x_[i] + steps[s] * ks[i];
+  }
+  const double* k0 = k_.data();
+  const double* k1 = k0 + m;
+  const double* k2 = k1 + m;
+  const double* k3 = k2 + m;
+  const double w = h / 6.0;
+  for (int i = 0; i < m; ++i) x_[i] = x_[i] + w * (((k0[i] + 2.0 * k1[i]) + 2.0 * k2[i]) + k3[i]);
+}
+
+void PlantKernel::step_cycle(const double* x_in, const double* tau_cmd_nm, double* out) {
+  const int n = n_;
+  std::copy(x_in, x_in + 4 * n, x_.data());
+  for (int i = 0; i < n; ++i)  // np.clip(tau, -limit, limit)
+    tau_m_[i] = std::min(std::max(tau_cmd_nm[i], -p_.torque_limit_nm[i]), p_.torque_limit_nm[i]);
+  for (int s = 0; s < p_.substeps; ++s) {
+    if (p_.friction_enabled) {
+      const double* q = x_.data();
+      for (int i = 0; i < n; ++i) {
+        tj_[i] = ((-p_.K[i] * q[i] + p_.K[i] * q[n + i]) + -p_.D[i] * q[2 * n + i]) + p_.D[i] * q[3 * n + i];
+        r_m_[i] = tau_m_[i] - tj_[i];
+      }
+      friction_torque(x_.data() + 3 * n, tj_.data(), r_m_.data());
+    }
+    for (int i = 0; i < n; ++i) tau_motor_[i] = tau_m_[i] - tau_f_[i];
+    rk4(h_);
+  }
+  std::copy(x_.data(), x_.data() + 4 * n, out);
+  accelerations(x_, tau_motor_.data(), out + 4 * n, out + 5 * n);
+  std::copy(tau_f_.data(), tau_f_.data() + n, out + 6 * n);
+  std::copy(tau_m_.data(), tau_m_.data() + n, out + 7 * n);
+}
+
+SensorKernel::SensorKernel(const std::string& model_text, int accel_frame_id, const Vec& gear_ratio,
+                           const Vec& encoder_counts_per_rev, double lsb_mps2)
+    : model_(model_from_text(model_text)), lsb_(lsb_mps2) {
+  n_ = model_.nv;
+  check_size(gear_ratio, n_, "gear_ratio");
+  check_size(encoder_counts_per_rev, n_, "encoder_counts_per_rev");
+  if (accel_frame_id < 0 || accel_frame_id >= static_cast<int>(model_.nframes))
+    throw std::invalid_argument("accel_frame_id: no such frame in the model");
+  if (!(lsb_mps2 > 0.0)) throw std::invalid_argument("lsb_mps2 must be > 0");
+  frame_ = static_cast<pinocchio::FrameIndex>(accel_frame_id);
+  data_ = pinocchio::Data(model_);
+  rad_per_count_ = Vec(n_);
+  for (int i = 0; i < n_; ++i) rad_per_count_[i] = 2.0 * M_PI / (gear_ratio[i] * encoder_counts_per_rev[i]);
+  gravity_ = model_.gravity.linear();
+  q_ = v_ = a_ = Vec::Zero(n_);
+}
+
+void SensorKernel::sample(const double* q, const double* theta, const double* dq, const double* ddq,
+                          const double* tau_j, const double* acc_noise, const double* tau_noise,
+                          const double* acc_bias, const double* tau_offset, double range_mps2, double* out) {
+  const int n = n_;
+  std::copy(q, q + n, q_.data());
+  std::copy(dq, dq + n, v_.data());
+  std::copy(ddq, ddq + n, a_.data());
+  // De Luca (9): S_R_W (W_p_A'' + W_g0) with g0 = -model.gravity (AccelerometerKinematics.specific_force)
+  pinocchio::forwardKinematics(model_, data_, q_, v_, a_);
+  pinocchio::updateFramePlacement(model_, data_, frame_);
+  const pinocchio::Motion acc = pinocchio::getFrameClassicalAcceleration(model_, data_, frame_, pinocchio::LOCAL);
+  const auto& R = data_.oMf[frame_].rotation();
+  bool saturated = false;
+  for (int r = 0; r < 3; ++r) {
+    double s = 0.0;
+    for (int c = 0; c < 3; ++c) s += R(c, r) * gravity_[c];
+    const double f = acc.linear()[r] - s;
+    out[r] = f;
+    // accelerometer_output: + bias + noise, saturated at the range, quantized to the LSB
+    const double raw = (f + acc_bias[r]) + acc_noise[r];
+    saturated = saturated || std::abs(raw) > range_mps2;
+    const double clipped = std::min(std::max(raw, -range_mps2), range_mps2);
+    out[3 + r] = std::nearbyint(clipped / lsb_) * lsb_;  // np.round: half to even
+  }
+  for (int i = 0; i < n; ++i) {
+    // quantize_encoder: whole counts of the motor angle, reported on the link side
+    out[6 + i] = std::floor(theta[i] / rad_per_count_[i]) * rad_per_count_[i];
+    out[6 + n + i] = (tau_j[i] + tau_offset[i]) + tau_noise[i];
+  }
+  out[6 + 2 * n] = saturated ? 1.0 : 0.0;
+}
+
+}  // namespace elastic_hil::plant

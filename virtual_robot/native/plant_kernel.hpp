@@ -1,0 +1,100 @@
+// The virtual robot's plant cycle in C++17 on Pinocchio's C++ API: the mirror of
+// virtual_robot/plant.py (ElasticJointPlant.step_cycle) and of the deterministic part of
+// virtual_robot/sensors.py (SensorModel.sample). The Python code stays the readable reference;
+// every formula here carries the number it has there, and tests/test_native_plant_parity.py holds
+// the two engines to 1e-9 relative.
+//
+// Robot side only: nothing in here knows the gateway (the HIL boundary is the CAN bus).
+#pragma once
+
+#include <Eigen/Core>
+#include <Eigen/LU>
+#include <string>
+
+#include <pinocchio/multibody.hpp>
+
+namespace elastic_hil::plant {
+
+using Vec = Eigen::VectorXd;
+using Mat = Eigen::MatrixXd;
+
+// Albu-Schaeffer (4) parameters per joint, link-side units (drivers.robot_description.Friction).
+struct Friction {
+  Vec coulomb_nm, torque_coeff, viscous_nms_per_rad, stiction_nm, stribeck_velocity_rad_s;
+};
+
+// What ElasticJointPlant reads from the RobotDescription.
+struct PlantParams {
+  std::string model_text;  // the description's Pinocchio model as a boost text archive (pin.Model.saveToString)
+  Vec B, K, D, torque_limit_nm;
+  Mat S;  // constant coupling of De Luca (2), n x n
+  Friction friction;
+  double cycle_hz = 1000.0;
+  int substeps = 2;
+  bool gravity = true;
+  bool friction_enabled = true;
+};
+
+// Loads a model saved by pin.Model.saveToString (exact: the archive keeps 17 digits).
+pinocchio::Model model_from_text(const std::string& text);
+
+// One plant: its own Pinocchio models and data, every buffer allocated in the constructor, so a
+// cycle allocates nothing.
+class PlantKernel {
+ public:
+  explicit PlantKernel(const PlantParams& p);
+
+  // One control cycle from state x_in = (q, theta, q', theta') (4n) with command tau_cmd (n):
+  // torque saturation, `substeps` RK4 substeps of De Luca (2) (of (1) when S = 0) with motor
+  // friction (4) held over each substep, the accelerations at the new state. Writes
+  // out = (q, theta, q', theta', q'', theta'', tau_F, tau_m applied), 8n.
+  void step_cycle(const double* x_in, const double* tau_cmd_nm, double* out);
+
+  int n() const { return n_; }
+  bool coupled() const { return coupled_; }
+  bool diagonal_schur() const { return diagonal_schur_; }
+
+ private:
+  void friction_torque(const double* dtheta, const double* tau_j, const double* tau_drive);
+  void derivative(const Vec& xs, double* k);  // one RK4 stage, ABA path
+  void accelerations(const Vec& xs, const double* tau_motor, double* ddq_out, double* ddth_out);
+  void rk4(double h);
+
+  int n_;
+  PlantParams p_;
+  pinocchio::Model model_, aba_model_;
+  pinocchio::Data data_, aba_data_;
+  bool coupled_ = false, diagonal_schur_ = true;
+  double h_ = 0.0;
+  Vec Binv_;
+  Mat SB_, ST_;
+  // state and work buffers
+  Vec x_, tau_f_, tau_m_, tau_motor_, b_m_, c_, xs_, k_, q_, v_, tau_, ddq_w_, tj_, r_m_;
+  Mat M_, A_;
+  Eigen::PartialPivLU<Mat> lu_;
+};
+
+// The sensors' deterministic part: encoder quantization, torque sensor, the accelerometer's
+// specific force (9) with its bias, range and LSB. Noise is drawn (seeded) in Python and passed in.
+class SensorKernel {
+ public:
+  SensorKernel(const std::string& model_text, int accel_frame_id, const Vec& gear_ratio,
+               const Vec& encoder_counts_per_rev, double lsb_mps2);
+
+  // Writes out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)), 2n + 7.
+  void sample(const double* q, const double* theta, const double* dq, const double* ddq, const double* tau_j,
+              const double* acc_noise, const double* tau_noise, const double* acc_bias, const double* tau_offset,
+              double range_mps2, double* out);
+
+  int n() const { return n_; }
+
+ private:
+  int n_;
+  pinocchio::Model model_;
+  pinocchio::Data data_;
+  pinocchio::FrameIndex frame_;
+  Vec rad_per_count_, gravity_, q_, v_, a_;
+  double lsb_;
+};
+
+}  // namespace elastic_hil::plant
