@@ -147,18 +147,23 @@ def test_state_set_from_outside_is_what_the_native_engine_integrates() -> None:
 
 def _gateway_loop(engine: str, cycles: int) -> tuple[dict[str, np.ndarray], object]:
     rc = load_robot_config(CONFIGS / "robot.yaml")
-    rc = replace(rc, node=replace(rc.node, engine=engine, lockstep_timeout_s=1.0))
+    # a long lock-step timeout: a stall of this shared host must only wait, never skip a command
+    # (a skipped command changes the run itself, and the comparison would compare two different runs)
+    rc = replace(rc, node=replace(rc.node, engine=engine, lockstep_timeout_s=20.0))
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    rec: dict[str, list[np.ndarray]] = {"truth": [], "command": [], "readings": []}
+    keys = ("q", "theta", "dq", "dtheta", "ddq", "tau_j", "acc_true")
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in (*keys, "command")}
 
     def hook(k, robot, gateway, stop) -> None:
         if k > 0:  # what the previous cycle produced: the state it sampled, and the command it applied
-            t = robot.last_truth
-            rec["truth"].append(np.concatenate([t.q, t.theta, t.dq, t.dtheta, t.ddq, t.tau_j, t.acc_true]))
+            for key in keys:
+                rec[key].append(np.array(getattr(robot.last_truth, key)))
             rec["command"].append(robot.plant.tau_m_applied.copy())
 
     run = run_in_process(rc, gc, cycles, None, channel=f"parity-{engine}-{next(_ch)}", robot_hook=hook)
     assert run.robot.plant.engine == engine
+    st = run.robot.stats
+    assert st.commands_fresh == cycles and st.lockstep_timeouts == 0 and st.commands_missed == 0, st
     return {k: np.asarray(v) for k, v in rec.items() if v}, run
 
 
@@ -168,8 +173,9 @@ def test_closed_loop_through_the_gateway_agrees_for_ten_seconds() -> None:
     cycles = 10_000
     py, run_py = _gateway_loop("python", cycles)
     nat, run_nat = _gateway_loop("native", cycles)
-    assert run_py.robot.stats.commands_fresh >= cycles - 2 and run_nat.robot.stats.commands_fresh >= cycles - 2
-    assert np.rad2deg(np.ptp(py["truth"][:, 0])) > 25.0  # the move happened
+    assert np.rad2deg(np.ptp(py["q"][:, 0])) > 25.0  # the move happened
     errors = {k: _relative(nat[k], py[k]) for k in py}
-    print(f"\nclosed loop (gateway): worst relative difference {max(errors.values()):.2e} {errors}")
+    worst = max(errors.values())
+    print(f"\nclosed loop (gateway): worst relative difference {worst:.2e} ({max(errors, key=errors.get)}), "
+          f"commands equal bit for bit: {np.array_equal(nat['command'], py['command'])}")
     assert max(errors.values()) <= PARITY_REL, errors

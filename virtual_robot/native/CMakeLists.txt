@@ -9,3 +9,7 @@ set_target_properties(virtual_robot_native PROPERTIES OUTPUT_NAME _native
                       INSTALL_RPATH "${ELASTIC_HIL_NATIVE_RPATH}" BUILD_WITH_INSTALL_RPATH ON)
 target_link_libraries(virtual_robot_native PRIVATE pinocchio::pinocchio_default Boost::serialization)
 install(TARGETS virtual_robot_native LIBRARY DESTINATION virtual_robot)
+# nanobind_add_module builds for size (-Os) unless told otherwise; for Eigen and Pinocchio code that
+# means calls where there should be inlined loops: the plant cycle ran ~20x slower. The hot
+# translation unit gets -O2 back (the last -O wins; the bindings and the model loading stay small).
+set_source_files_properties(plant_kernel.cpp PROPERTIES COMPILE_OPTIONS "-O2")
