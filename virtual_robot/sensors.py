@@ -106,8 +106,8 @@ class SensorModel:
         d = self.desc
         n = d.n
         acc_noise, tau_noise = self._noise()
-        f64 = np.ascontiguousarray
-        theta, q, dtheta, dq, ddq, tau_j = (f64(a, dtype=float).copy() for a in (theta, q, dtheta, dq, ddq, tau_j))
+        # copies, as Truth has always held them (the kernel wants contiguous float64 anyway)
+        theta, q, dtheta, dq, ddq, tau_j = (np.array(a, dtype=float) for a in (theta, q, dtheta, dq, ddq, tau_j))
         out = np.empty(2 * n + 7)
         rng_limit = d.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
         self._kernel.sample(q, theta, dq, ddq, tau_j, acc_noise, tau_noise, self.acc_bias, self.tau_offset,
