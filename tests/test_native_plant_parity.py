@@ -179,3 +179,21 @@ def test_closed_loop_through_the_gateway_agrees_for_ten_seconds() -> None:
     print(f"\nclosed loop (gateway): worst relative difference {worst:.2e} ({max(errors, key=errors.get)}), "
           f"commands equal bit for bit: {np.array_equal(nat['command'], py['command'])}")
     assert max(errors.values()) <= PARITY_REL, errors
+
+
+def test_engine_key_is_checked_and_a_missing_extension_falls_back_with_one_line(monkeypatch, capsys) -> None:
+    from drivers.config import ConfigError
+    from virtual_robot import plant as plant_module
+    from virtual_robot.config import robot_config_from_mapping
+
+    base = {"robot": "robots/lwr_axis2.yaml", "bus": {"interface": "virtual", "channel": "x"}}
+    assert robot_config_from_mapping(base, CONFIGS, "robot.yaml").node.engine == "native"  # the default
+    with pytest.raises(ConfigError, match=r"node\.engine: expected native or python, got 'fast'"):
+        robot_config_from_mapping({**base, "node": {"engine": "fast"}}, CONFIGS, "robot.yaml")
+    # the extension missing is a fault this checkout cannot produce: the import is stood in for
+    monkeypatch.setattr(plant_module, "native_module", lambda: None)
+    monkeypatch.setattr(plant_module, "_native_missing_said", False)
+    desc = load_robot_description(ROBOTS / "lwr_axis2.yaml")
+    assert ElasticJointPlant(desc).engine == "python" and SensorModel(desc).engine == "python"
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not built" in err and "engine: python" in err
