@@ -1,5 +1,6 @@
 # The gateway. `elastic-hil gateway --config configs/gateway.yaml [-i socketcan -c vcan0] [--log run.mcap]`
 robot: robots/kr15_2.yaml          # the NOMINAL robot the gateway assumes (the virtual robot has its own truth)
+engine: native                     # native (the compiled cycle, gateway/native) | python (the reference it is tested against)
 joints_observed: 3                 # the KUKA setup: three extra signals -> joints 1-3 observed
 nominal_scale:                     # nominal = file x scale: how far the gateway's model is off, on purpose
   link_mass: 1.05

@@ -115,10 +115,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from gateway.config import load_gateway_config
     from gateway.replay import replay
 
-    res = replay(args.log, load_gateway_config(args.config))
+    res = replay(args.log, load_gateway_config(args.config), engine=args.engine)
     same = res.identical()
-    print(f"replay {args.log}: {len(res.replayed)} estimates replayed, {len(res.recorded)} recorded, "
-          f"{same} identical bit for bit")
+    print(f"replay {args.log} (engine {res.engine}): {len(res.replayed)} estimates replayed, "
+          f"{len(res.recorded)} recorded, {same} identical bit for bit")
     return 0 if (not res.recorded or same == len(res.recorded)) else 1
 
 
@@ -156,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="re-run observer and controller on a recorded MCAP / candump / ASC log")
     rp.add_argument("log", type=Path)
     rp.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
+    rp.add_argument("--engine", choices=("native", "python"), default=None,
+                    help="the cycle's engine (default: the one that recorded the MCAP, else the config's)")
     rp.set_defaults(func=cmd_replay)
     rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")
     rm.add_argument("--robot", type=Path, default=CONFIGS / "robots" / "kr15_2.yaml")

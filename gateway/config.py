@@ -13,10 +13,10 @@ from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.config import ConfigError, check_keys, get_number, get_vector, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, FEEDFORWARDS, MoveSpec
+from gateway.estimation import CONTROLLERS, ENGINES, FEEDFORWARDS, MoveSpec, resolve_engine
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
-                 "zenoh", "log"})
+                 "zenoh", "log", "engine"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction"})
 OBSERVER = frozenset({"omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
@@ -58,6 +58,7 @@ class GatewayConfig:
     flush_s: float = 0.5
     gain_scheduling: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    engine: str = "native"  # the cycle's engine that runs: native (gateway/native) or python (the reference)
 
 
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
@@ -109,13 +110,16 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True))
     lb = dict(data.get("log") or {})
     check_keys(lb, LOG, f"{where}: log")
+    engine = data.get("engine", "native")
+    if engine not in ENGINES:
+        raise ConfigError(f"{where}: engine: expected one of {list(ENGINES)}, got {engine!r}")
     return GatewayConfig(
         Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, bool(cb.get("friction_compensation", True)),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        bool(cb.get("gain_scheduling", False)))
+        bool(cb.get("gain_scheduling", False)), engine=resolve_engine(engine))
 
 
 def load_gateway_config(path: str | Path) -> GatewayConfig:

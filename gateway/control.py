@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -289,6 +289,7 @@ class _TrackingStateFeedback:
     name = "state_feedback"
 
     def __init__(self, k_rows: np.ndarray, joints: LinearizedJoints | None) -> None:
+        self.revision = 0  # bumped by every gain change: the native engine re-reads the gains then
         self.joints = joints
         self._k_rows = np.asarray(k_rows, dtype=float)
         self._F = state_feedback_matrix(self._k_rows)
@@ -302,6 +303,12 @@ class _TrackingStateFeedback:
             self.joints.check_stable(k_rows, self.name)
         self._k_rows = k_rows
         self._F = state_feedback_matrix(k_rows)
+        self.revision += 1
+
+    @property
+    def feedback_matrix(self) -> np.ndarray:
+        """F of tau = F (x_d - xi) + tau_d (n x 4n)."""
+        return self._F
 
     def __call__(self, c: ControlInput) -> np.ndarray:
         return self._F @ (c.x_d - c.xi) + c.tau_d
@@ -416,6 +423,9 @@ class AlbuSchaefferController:
         self.schedule = schedule  # gain scheduling with m_ii(q) (their Fig. 7), re-read every 10 cycles
         self.alpha = alpha  # the gravity-stiffness bound of (27), for checking run-time gain changes
         self.D = D
+        self.revision = 0  # bumped by every gain change: the native engine re-reads the gains then
+        # set by the native engine, whose schedule evaluates the gains of Fig. 7: the gains it applies now
+        self.live_gains: Callable[[], tuple[np.ndarray, ...]] | None = None
         self._data = model.createData()
         self._calls = 0
         self._q2d_key: bytes | None = None
@@ -425,10 +435,13 @@ class AlbuSchaefferController:
 
     @property
     def gains(self) -> dict[str, np.ndarray]:
+        if self.live_gains is not None and self.schedule is not None:
+            return dict(zip(self.GAINS, (np.array(g, dtype=float) for g in self.live_gains())))
         return {"kP": self.kP.copy(), "kD": self.kD.copy(), "kT": self.kT.copy(), "kS": self.kS.copy()}
 
     def _apply(self, kP: np.ndarray, kD: np.ndarray, kT: np.ndarray, kS: np.ndarray) -> None:
         self.kP, self.kD, self.kT, self.kS = kP, kD, kT, kS
+        self.revision += 1
         sensor = self.torque_source == "sensor"
         rows = albu_state_gain(self.K, kP, kD, kT, kS).T  # (14) on (q1, q2, q1', q2'), tau = K (q1 - q2)
         if sensor:  # -k_T K^-1 tau from the torque sensor instead of from K (q1 - q2)

@@ -8,6 +8,7 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 
 from __future__ import annotations
 
+import sys
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -26,6 +27,7 @@ from gateway.trajectory import (
 )
 
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
+ENGINES = ("native", "python")  # the compiled cycle (gateway/native) or the Python reference it is tested against
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
 
@@ -48,6 +50,33 @@ class CycleResult(NamedTuple):
 
 
 FEEDFORWARDS = ("elastic", "rigid", "gravity")
+
+
+def native_module():
+    """gateway._native (built by .ci/setup), or None where it is not built."""
+    try:
+        from gateway import _native
+    except ImportError:
+        return None
+    return _native
+
+
+_fallback_said = False
+
+
+def resolve_engine(requested: str = "native") -> str:
+    """The engine that will run: ``requested``, or python where the native core is not built
+    (said once per process, on stderr)."""
+    global _fallback_said
+    if requested not in ENGINES:
+        raise ValueError(f"engine {requested!r}: expected one of {ENGINES}")
+    if requested == "native" and native_module() is None:
+        if not _fallback_said:
+            print("gateway: engine native is not built (gateway._native missing; bash .ci/setup builds it): "
+                  "running the python engine", file=sys.stderr)
+            _fallback_said = True
+        return "python"
+    return requested
 
 
 def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
@@ -116,9 +145,10 @@ class EstimationControl:
                  bandwidth_rad_s: float = 30.0, observer_omega_rad_s: float = 250.0,
                  friction_comp: bool = True, torque_source: str = "observer", move: MoveSpec | None = None,
                  gains: dict | None = None, sigma_min_threshold: float = 0.05,
-                 feedforward: str | None = None, gain_scheduling: bool = False) -> None:
+                 feedforward: str | None = None, gain_scheduling: bool = False, engine: str = "native") -> None:
         from gateway.observer import default_observer_eigenvalues
 
+        self.engine = resolve_engine(engine)
         self.nominal = nominal
         self.period_s = period_s
         self.observer = AccelerationObserver(
@@ -145,6 +175,37 @@ class EstimationControl:
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
+        self._native = self._native_cycle() if self.engine == "native" else None
+        self._bound_revision = -1
+        self._zeros = np.zeros(nominal.n)
+
+    def _native_cycle(self):
+        """The compiled cycle, given the matrices the Python design computed (observer (12)'s exact
+        discretization, friction (4)'s parameters); the controller is bound once designed."""
+        ob, fr, n = self.observer, self._friction_law, self.nominal.n
+        c, a, v, k = (np.array([p[i] for p in fr.params]) for i in range(4))
+        return native_module().GatewayCycle(
+            self.nominal.model.saveToString(), int(self.nominal.accel_frame_id), n,
+            np.ascontiguousarray(ob._transition), np.ascontiguousarray(ob._G1_y2), float(ob.sigma_min_threshold),
+            c, a, v, k, float(fr.band), bool(self.friction_comp))
+
+    def _bind_controller(self) -> None:
+        """Hand the designed (or changed) gains to the native cycle."""
+        ctrl, nat = self.controller, self._native
+        if ctrl is None:
+            nat.set_no_controller()
+        elif isinstance(ctrl, AlbuSchaefferController):
+            nat.set_albu_gains(ctrl.K, ctrl.kP, ctrl.kD, ctrl.kT, ctrl.kS, ctrl.torque_source == "sensor")
+            if ctrl.schedule is not None:
+                sch = ctrl.schedule
+                nat.set_schedule(np.ascontiguousarray(sch.m_grid, dtype=float),
+                                 np.ascontiguousarray(sch.gains, dtype=float).reshape(len(sch.m_grid), -1))
+                ctrl.live_gains = nat.albu_gains
+            else:
+                nat.clear_schedule()
+        else:
+            nat.set_state_feedback(np.ascontiguousarray(ctrl.feedback_matrix))
+        self._bound_revision = -1 if ctrl is None else ctrl.revision
 
     def design(self, q_design: np.ndarray) -> None:
         """Design the controller on the nominal model linearized at q_design. The gateway calls it
@@ -154,12 +215,24 @@ class EstimationControl:
         self.controller = build_controller(self.kind, self.nominal, np.asarray(q_design, dtype=float), self.bandwidth,
                                            self.torque_source, self.gains, self.gain_scheduling)
         self._designed = True
+        if self._native is not None:
+            self._bind_controller()
+
+    def set_controller(self, controller) -> None:
+        """Use a controller designed elsewhere (a twin of another engine's design: the gain search
+        takes seconds), as ``design`` would have built it."""
+        self.controller = controller
+        self._designed = True
+        if self._native is not None:
+            self._bind_controller()
 
     def start(self, k: int, theta: np.ndarray) -> None:
         """Initialize at rest (xi from theta and gravity), plan the move (and design, if not yet)."""
         n = self.nominal.n
         xi0 = initial_state_from_rest(theta, self.nominal.K, self.nominal.model)
         self.observer.reset(xi0)
+        if self._native is not None:
+            self._native.reset(xi0)
         q0 = xi0[n:2 * n]
         if not self._designed:
             self.design(q0)
@@ -224,6 +297,8 @@ class EstimationControl:
         """Cycle k: estimate x_k from theta_k and the accelerometer (or q''), then the command for k."""
         if self.k0 is None:
             self.start(k, theta)
+        if self._native is not None:
+            return self._native_step(k, theta, tau_j, acc, ddq, tau_applied_prev)
         n = self.nominal.n
         # what performed work on theta last cycle: the applied torque minus the friction compensation in it
         u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._tau_f_prev
@@ -239,6 +314,34 @@ class EstimationControl:
         cmd = tau + tau_f
         self._u_obs_prev = tau  # what performs work on theta, per model (1)
         return CycleResult(cmd, est, x_d, q_d)
+
+    def _native_step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
+                     ddq: np.ndarray | None, tau_applied_prev: np.ndarray | None) -> CycleResult:
+        """``step`` on the native engine: the reference from Python (a table look-up), then observer
+        and controller in one call. A fresh output array per cycle: callers may keep the results."""
+        ctrl = self.controller
+        if ctrl is not None and ctrl.revision != self._bound_revision:
+            self._bind_controller()  # a run-time gain change
+        n = self.nominal.n
+        x_d, tau_d = self.reference_at(k)
+        out = np.empty(8 * n + 2)
+        flags = (0 if tau_applied_prev is None else 1) | (0 if ddq is None else 2)
+        z = self._zeros
+        args = (theta, tau_j, acc if acc is not None else self._acc_zero, x_d, tau_d,
+                z if tau_applied_prev is None else tau_applied_prev, z if ddq is None else ddq)
+        try:
+            self._native.step(*args, out, flags)
+        except TypeError:  # lists or other array-likes: as float arrays
+            self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
+        est = ObserverOutput(out[:4 * n], out[4 * n:5 * n], float(out[8 * n]), bool(out[8 * n + 1]))
+        return CycleResult(out[5 * n:6 * n], est, x_d, x_d[n:2 * n])
+
+    _acc_zero = np.zeros(3)
+
+    @property
+    def singular_cycles(self) -> int:
+        """Cycles in which T_A was near singular (damped solve), of the engine that runs."""
+        return self._native.singular_cycles if self._native is not None else self.observer.singular_cycles
 
     def _friction(self, xi: np.ndarray) -> np.ndarray:
         if not self.friction_comp:

@@ -17,6 +17,7 @@ import can
 from drivers.frames import FrameDatabase
 from drivers.jsonenc import dumps
 from gateway.config import GatewayConfig
+from gateway.estimation import resolve_engine
 from gateway.runtime import Gateway
 
 
@@ -37,6 +38,7 @@ class _DiscardBus(can.BusABC):
 class ReplayResult:
     replayed: list[dict[str, Any]] = field(default_factory=list)
     recorded: list[dict[str, Any]] = field(default_factory=list)
+    engine: str = ""  # the cycle's engine the replay ran
 
     def identical(self) -> int:
         """How many recorded /estimate messages the replay reproduced exactly (same JSON)."""
@@ -77,7 +79,9 @@ def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
         yield msg.timestamp, msg
 
 
-def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
+def replay(path: str | Path, config: GatewayConfig, engine: str | None = None) -> ReplayResult:
+    """Replay under ``config`` with ``engine`` (native | python); None: the engine that recorded the
+    MCAP (bit for bit holds within one engine; the two agree to rounding), else the config's."""
     path = Path(path)
     result = ReplayResult()
     if path.suffix == ".mcap":
@@ -85,8 +89,12 @@ def replay(path: str | Path, config: GatewayConfig) -> ReplayResult:
         meta = mcap_metadata(path, "gateway")
         if "sample_timeout_s" in meta:  # the live run's timeout closes the same cycles the same way
             config = replace(config, safety=replace(config.safety, sample_timeout_s=float(meta["sample_timeout_s"])))
+        if engine is None:
+            engine = meta.get("engine")
     else:
         frames, events = list(_log_frames(path)), []
+    config = replace(config, engine=resolve_engine(engine or config.engine))
+    result.engine = config.engine
     requests: dict[int, list[dict]] = {}
     for e in events:
         if e["kind"] in ("arm", "disarm", "estop", "setpoint", "gains", "torque"):

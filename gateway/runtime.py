@@ -42,7 +42,7 @@ def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
     """What an MCAP records about the gateway that produced it (replay reads sample_timeout_s)."""
     return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
-                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s)}}
+                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s), "engine": cfg.engine}}
 
 
 class State(enum.Enum):
@@ -106,7 +106,7 @@ class Gateway:
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
-                                      config.gain_scheduling)
+                                      config.gain_scheduling, engine=config.engine)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         self.state = State.INACTIVE
         self.fault_reason = ""

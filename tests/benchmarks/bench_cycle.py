@@ -1,0 +1,100 @@
+"""Benchmark (prints figures, not pass/fail): the gateway's cycle, observer (12) + each controller,
+3 joints, as called from Python (``EstimationControl.step``), on the python and native engines;
+and the bare Pinocchio C++ calls the cycle needs, timed in the native harness of the same run
+(``GatewayCycle.time_pinocchio_ns``). Goals (issue 10): native <= 15 us and <= 3x the bare calls.
+
+    .venv/bin/python tests/benchmarks/bench_cycle.py [--cycles N] [--repeats R]
+
+The robot is held at rest (the same measurements every cycle) while the reference runs through a
+30 degree move of joint 1 (so the Albu-Schaeffer reference (17) needs g(q_d) every cycle of it);
+each figure is the best of R repeats of N cycles (a shared host stalls: the best is the code's cost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.robot_description import load_robot_description
+from gateway.estimation import EstimationControl, MoveSpec
+from virtual_robot.plant import ElasticJointPlant
+from virtual_robot.sensors import SensorModel
+
+ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
+KINDS = (("motor_pd", False), ("full_state", False), ("albu_schaeffer", False), ("albu_schaeffer", True))
+
+
+def per_cycle_us(ec: EstimationControl, r, cycles: int, repeats: int) -> float:
+    zero = np.zeros(len(r.theta))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(1, cycles + 1):  # cycles 1..N: the move runs from 0.2 s to 0.8 s of them
+            ec.step(k, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
+        best = min(best, (time.perf_counter() - t0) / cycles * 1e6)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cycles", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    desc = load_robot_description(ROBOT, 3)
+    plant = ElasticJointPlant(desc)
+    s = plant.state
+    _, r = SensorModel(desc, seed=0).sample(0, 0.0, s.q, s.theta, s.dq, s.dtheta, plant.ddq, np.zeros(3), np.zeros(3))
+    move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
+    rows = []
+    designs: dict[tuple[str, bool], object] = {}
+    for kind, scheduled in KINDS:
+        us = {}
+        for engine in ("python", "native"):
+            ec = EstimationControl(desc, 1e-3, kind, move=move, engine=engine, gain_scheduling=scheduled)
+            key = (kind, scheduled)
+            if key in designs:  # the same design for both engines (the gain search takes seconds)
+                ec.set_controller(_twin(designs[key]))
+            else:
+                ec.design(desc.q_initial_rad)
+                designs[key] = _twin(ec.controller)  # before a cycle changes its state
+            ec.step(0, r.theta, r.tau_j, r.acc, tau_applied_prev=np.zeros(3))
+            ec.wait_planned()  # the move's INVDYN runs in the planner thread: not part of a cycle
+            us[engine] = per_cycle_us(ec, r, args.cycles, args.repeats)
+            if engine == "native":
+                nat = ec._native
+                q, dq = ec.observer.xi[3:6].copy(), np.zeros(3)
+                bare_obs = min(nat.time_pinocchio_ns(q, dq, args.cycles) for _ in range(args.repeats)) / 1e3
+                gravity = kind == "albu_schaeffer"
+                bare = min(nat.time_pinocchio_ns(q, dq, args.cycles, gravity, scheduled)
+                           for _ in range(args.repeats)) / 1e3
+        rows.append((f"{kind}{' + schedule (Fig. 7)' if scheduled else ''}", us["python"], us["native"], bare,
+                     bare_obs))
+    print("observer (12) + controller per cycle, 3 joints (KR15/2), as called from Python "
+          f"(best of {args.repeats} x {args.cycles} cycles)")
+    print(f"| controller | python engine us | native engine us | speed-up | bare Pinocchio C++ us | native / bare |")
+    print("|---|---|---|---|---|---|")
+    for name, py, nat, bare, _ in rows:
+        print(f"| {name} | {py:.1f} | {nat:.1f} | {py / nat:.1f}x | {bare:.2f} | {nat / bare:.1f}x |")
+    print(f"bare calls: (10)'s kinematics (forward kinematics, frame placement and classical acceleration, joint "
+          f"and frame Jacobians) {rows[0][4]:.2f} us; Albu-Schaeffer adds g(q_d) per cycle of a move, the "
+          f"schedule M(q) every 10th cycle. Goals: native <= 15 us and <= 3x bare.")
+
+
+def _twin(ctrl):
+    """A second controller object with the same design (each engine keeps its own state)."""
+    from gateway.control import AlbuSchaefferController, FullStateController, MotorPD
+
+    if isinstance(ctrl, MotorPD):
+        return MotorPD(ctrl.kp, ctrl.kd, ctrl.joints)
+    if isinstance(ctrl, FullStateController):
+        return FullStateController(ctrl.k_rows, ctrl.joints)
+    assert isinstance(ctrl, AlbuSchaefferController)
+    return AlbuSchaefferController(ctrl.model, ctrl.K, ctrl.kP, ctrl.kD, ctrl.kT, ctrl.kS, ctrl.torque_source,
+                                   schedule=ctrl.schedule, alpha=ctrl.alpha, D=ctrl.D)
+
+
+if __name__ == "__main__":
+    main()

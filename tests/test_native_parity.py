@@ -1,0 +1,164 @@
+"""The gateway's two engines agree (issue 10): the native cycle (gateway/native, one call per cycle)
+against the Python reference it mirrors, in closed loops of 10 s on the virtual robot.
+
+How the loop is closed: the plant is driven by the native engine's command; both engines get the
+same measurements and the torque that was applied (as the gateway runtime calls them, with
+``tau_applied_prev``), so each one's estimate error obeys observer (12)'s stable error dynamics
+A_obs = [A; 0] - L C (Theorem 1). Two engines each closing its own loop do not stay together: the
+friction compensation (4), tanh(theta' / 0.02 rad/s) near rest, is a negative damping of order
+c / band that parts two trajectories which start 1e-16 apart (measured: 1e-12 -> 0.5 relative
+within 0.3 s), whichever engine computes them; and two engines fed the same measurements but each
+its own torque follow A - L C - G F, which the separation principle does not make stable.
+
+The figure: per quantity (motor and link positions, their velocities, q'', the command), the
+largest difference over the run relative to the largest magnitude of that quantity in the run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.robot_description import load_robot_description, mass_matrix, scaled_description
+from gateway.control import (
+    AlbuSchaefferController, FullStateController, GainSchedule, MotorPD, check_albu_schaeffer_gains,
+    gravity_stiffness_bound, motor_pd_for_bandwidth,
+)
+from gateway.estimation import EstimationControl, MoveSpec, inertia_range, native_module, resolve_engine
+from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.sensors import SensorModel
+
+ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
+SECONDS = 10.0
+REL_TOL = 1e-9
+GROUPS = ("theta", "q", "theta'", "q'", "q''", "tau_cmd")
+
+
+def test_the_native_engine_is_built() -> None:
+    # the README says .ci/setup builds it: a missing extension is a failure, not a skip
+    assert native_module() is not None, "gateway._native is not built: run bash .ci/setup"
+    assert resolve_engine("native") == "native"
+    assert resolve_engine("python") == "python"
+    with pytest.raises(ValueError, match="engine"):
+        resolve_engine("cuda")
+
+
+def _albu_gains(nominal, m: np.ndarray, bandwidth: float, alpha: float) -> tuple[np.ndarray, ...]:
+    """Gains of (14) that meet (24), (27), (36) without the gain search (seconds per joint): the
+    motor PD's k_P, k_D for the bandwidth, k_T = K / 2 and k_S = k_T d / k (so (36) holds for any k_D)."""
+    pd = [motor_pd_for_bandwidth(nominal.B[i], nominal.K[i], nominal.D[i], m[i], bandwidth) for i in range(nominal.n)]
+    kP = np.array([p[0] for p in pd]) * 2.0
+    kD = np.array([p[1] for p in pd])
+    kT = 0.5 * nominal.K
+    kS = kT * nominal.D / nominal.K
+    check_albu_schaeffer_gains(nominal.K, nominal.D, kP, kD, kT, kS, alpha)
+    return kP, kD, kT, kS
+
+
+def _controller_twins(kind: str, nominal, schedule: bool, torque_source: str):
+    """The same design twice (one controller object per engine: each keeps its own state)."""
+    m = np.diag(mass_matrix(nominal.model, nominal.model.createData(), nominal.q_initial_rad))
+    if kind in ("motor_pd", "full_state"):
+        ec = EstimationControl(nominal, 1e-3, kind, engine="python")
+        ec.design(nominal.q_initial_rad)
+        c = ec.controller
+        if kind == "motor_pd":
+            return [MotorPD(c.kp, c.kd, c.joints) for _ in range(2)]
+        return [FullStateController(c.k_rows, c.joints) for _ in range(2)]
+    alpha = gravity_stiffness_bound(nominal.model, nominal.q_lower_rad, nominal.q_upper_rad, 300)
+    kP, kD, kT, kS = _albu_gains(nominal, m, 30.0, alpha)
+    sched = None
+    if schedule:  # Fig. 7's evaluation on a grid of m_ii over the workspace (gains within the conditions)
+        lo, hi = inertia_range(nominal, samples=100)
+        grid = np.vstack([np.geomspace(lo[i], hi[i], 3) for i in range(nominal.n)])
+        factors = np.array([0.8, 1.0, 1.25])
+        gains = np.stack([np.stack([np.array([kP[i] * f, kD[i] * f, kT[i], kS[i]]) for f in factors])
+                          for i in range(nominal.n)])
+        for g in range(3):
+            check_albu_schaeffer_gains(nominal.K, nominal.D, gains[:, g, 0], gains[:, g, 1], gains[:, g, 2],
+                                       gains[:, g, 3], alpha)
+        sched = GainSchedule(grid, gains)
+    return [AlbuSchaefferController(nominal.model, nominal.K, kP, kD, kT, kS, torque_source, schedule=sched,
+                                    alpha=alpha, D=nominal.D) for _ in range(2)]
+
+
+def _gain_change(kind: str, ctrl) -> dict:
+    """A run-time change (as cmd/gains brings it): the native engine must pick it up in the next cycle."""
+    if kind == "motor_pd":
+        return {"kp": (ctrl.kp * 1.1).tolist()}
+    if kind == "full_state":
+        return {"k_rows": (ctrl.k_rows * 1.02).tolist()}
+    return {"kD": (ctrl.gains["kD"] * 1.1).tolist()}
+
+
+def shadow_loop(robot: str, joints: int, kind: str, schedule: bool = False, torque_source: str = "observer",
+                seconds: float = SECONDS) -> dict[str, float]:
+    desc = load_robot_description(ROBOTS / f"{robot}.yaml", joints)
+    nominal = scaled_description(desc, link_mass=1.05, stiffness=0.95, friction=0.8)  # as configs/gateway.yaml
+    move = MoveSpec(1, np.deg2rad(20.0), 0.8, 0.2, seconds)
+    engines = [EstimationControl(nominal, 1e-3, kind, move=move, engine=e, torque_source=torque_source)
+               for e in ("native", "python")]
+    for ec, ctrl in zip(engines, _controller_twins(kind, nominal, schedule, torque_source)):
+        ec.set_controller(ctrl)
+    assert engines[0].engine == "native" and engines[1].engine == "python"
+    plant = ElasticJointPlant(desc)
+    sensors = SensorModel(desc, seed=3, noise=True)
+    n, cycles = joints, int(round(seconds * 1000))
+    rec = np.zeros((2, cycles, 6 * n))
+    sigma = np.zeros((2, cycles))
+    singular = np.zeros((2, cycles), dtype=bool)
+    applied = np.zeros(n)
+    for k in range(cycles):
+        if k == cycles // 2:  # a run-time gain change, and a second move planned at run time
+            payload = _gain_change(kind, engines[1].controller)
+            for ec in engines:
+                ec.controller.set_gains(payload)
+                ec.plan_move(k, n, np.deg2rad(-10.0), 0.5)
+        s = plant.state
+        tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        _, r = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        for i, ec in enumerate(engines):
+            res = ec.step(k, r.theta, r.tau_j, r.acc, tau_applied_prev=applied)
+            rec[i, k, :4 * n] = res.estimate.xi
+            rec[i, k, 4 * n:5 * n] = res.estimate.ddq
+            rec[i, k, 5 * n:] = res.tau_cmd
+            sigma[i, k], singular[i, k] = res.estimate.sigma_min, res.estimate.singular
+        applied = rec[0, k, 5 * n:].copy()
+        plant.step_cycle(applied)
+    assert np.array_equal(singular[0], singular[1])
+    assert np.all(np.isfinite(rec))
+    native, python = rec
+    figures = {g: float(np.max(np.abs(native[:, j * n:(j + 1) * n] - python[:, j * n:(j + 1) * n]))
+                        / np.max(np.abs(python[:, j * n:(j + 1) * n])))
+               for j, g in enumerate(GROUPS)}
+    figures["sigma_min"] = float(np.max(np.abs(sigma[0] - sigma[1]) / np.abs(sigma[1])))
+    # the loop did what it should: link 1 made its 20 degree move before the gain change
+    assert abs(python[cycles // 2 - 1, n] - python[0, n] - np.deg2rad(20.0)) < 0.01
+    return figures
+
+
+CASES = [
+    ("kr15_2", 3, "motor_pd", False, "observer"),
+    ("kr15_2", 3, "full_state", False, "observer"),
+    ("kr15_2", 3, "albu_schaeffer", False, "observer"),
+    ("kr15_2", 3, "albu_schaeffer", True, "sensor"),
+    ("lwr_axis2", 1, "motor_pd", False, "observer"),
+    ("lwr_axis2", 1, "full_state", False, "observer"),
+    ("lwr_axis2", 1, "albu_schaeffer", True, "observer"),
+    ("kr15_2", 6, "albu_schaeffer", True, "observer"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot, joints, kind, schedule, torque_source", CASES,
+                         ids=[f"{c[0]}-{c[1]}j-{c[2]}{'-scheduled' if c[3] else ''}-{c[4]}" for c in CASES])
+def test_native_and_python_engines_agree_over_a_10_s_closed_loop(robot, joints, kind, schedule, torque_source) -> None:
+    fig = shadow_loop(robot, joints, kind, schedule, torque_source)
+    worst = max(fig[g] for g in GROUPS)
+    print(f"\n{robot} {joints} joints {kind} schedule={schedule} tau from {torque_source}: worst relative "
+          f"difference {worst:.2e} (" + ", ".join(f"{g} {fig[g]:.1e}" for g in GROUPS) +
+          f", sigma_min {fig['sigma_min']:.1e})")
+    assert worst <= REL_TOL, fig
+    assert fig["sigma_min"] <= REL_TOL
