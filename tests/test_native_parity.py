@@ -47,12 +47,14 @@ def test_the_native_engine_is_built() -> None:
 
 def _albu_gains(nominal, m: np.ndarray, bandwidth: float, alpha: float) -> tuple[np.ndarray, ...]:
     """Gains of (14) that meet (24), (27), (36) without the gain search (seconds per joint): the
-    motor PD's k_P, k_D for the bandwidth, k_T = K / 2 and k_S = k_T d / k (so (36) holds for any k_D)."""
+    motor PD's k_P, k_D for the bandwidth, k_T = K / 2 and k_S = k_T d / k (so (36) holds for any k_D),
+    k_P raised to twice what (27) needs where that is more."""
     pd = [motor_pd_for_bandwidth(nominal.B[i], nominal.K[i], nominal.D[i], m[i], bandwidth) for i in range(nominal.n)]
-    kP = np.array([p[0] for p in pd]) * 2.0
+    K = nominal.K
+    kT = 0.5 * K
+    kS = kT * nominal.D / K
+    kP = np.maximum(np.array([p[0] for p in pd]), 2.0 * alpha * (kT + K) / (K - alpha))  # (27): alpha < k k_P / (k_P + k_T + k)
     kD = np.array([p[1] for p in pd])
-    kT = 0.5 * nominal.K
-    kS = kT * nominal.D / nominal.K
     check_albu_schaeffer_gains(nominal.K, nominal.D, kP, kD, kT, kS, alpha)
     return kP, kD, kT, kS
 
@@ -73,8 +75,10 @@ def _controller_twins(kind: str, nominal, schedule: bool, torque_source: str):
     if schedule:  # Fig. 7's evaluation on a grid of m_ii over the workspace (gains within the conditions)
         lo, hi = inertia_range(nominal, samples=100)
         grid = np.vstack([np.geomspace(lo[i], hi[i], 3) for i in range(nominal.n)])
-        factors = np.array([0.8, 1.0, 1.25])
-        gains = np.stack([np.stack([np.array([kP[i] * f, kD[i] * f, kT[i], kS[i]]) for f in factors])
+        # k_P, k_D growing with the inertia as sqrt(m) (continuous in m: a wrist joint whose m_ii
+        # is constant gets one design, as design_gain_schedule would give it)
+        factors = np.sqrt(grid / grid[:, 1:2])
+        gains = np.stack([np.stack([np.array([kP[i] * f, kD[i] * f, kT[i], kS[i]]) for f in factors[i]])
                           for i in range(nominal.n)])
         for g in range(3):
             check_albu_schaeffer_gains(nominal.K, nominal.D, gains[:, g, 0], gains[:, g, 1], gains[:, g, 2],
@@ -162,3 +166,52 @@ def test_native_and_python_engines_agree_over_a_10_s_closed_loop(robot, joints, 
           f", sigma_min {fig['sigma_min']:.1e})")
     assert worst <= REL_TOL, fig
     assert fig["sigma_min"] <= REL_TOL
+
+
+# ---- the engine switch: config, MCAP metadata, replay -----------------------------------------
+
+def test_the_engine_is_a_config_key_checked_on_load(tmp_path) -> None:
+    from drivers.config import ConfigError, load_yaml
+    from gateway.config import gateway_config_from_mapping
+
+    base = Path(__file__).resolve().parents[1] / "configs"
+    data = load_yaml(base / "gateway.yaml")
+    assert gateway_config_from_mapping({**data, "engine": "python"}, base, "gw.yaml").engine == "python"
+    assert gateway_config_from_mapping({k: v for k, v in data.items() if k != "engine"}, base, "gw.yaml").engine \
+        == "native"  # the default
+    with pytest.raises(ConfigError, match=r"gw.yaml: engine: expected one of \['native', 'python'\], got 'gpu'"):
+        gateway_config_from_mapping({**data, "engine": "gpu"}, base, "gw.yaml")
+
+
+def test_the_mcap_records_the_engine_and_replay_uses_it(tmp_path) -> None:
+    from dataclasses import replace
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from gateway.replay import mcap_metadata, replay
+    from virtual_robot.config import load_robot_config
+
+    base = Path(__file__).resolve().parents[1] / "configs"
+    rc = load_robot_config(base / "robot.yaml")
+    gc = load_gateway_config(base / "gateway.yaml")
+    runs = {}
+    for engine in ("python", "native"):
+        path = tmp_path / f"{engine}.mcap"
+        run_in_process(rc, replace(gc, engine=engine), 400, path, channel=f"parity-{engine}")
+        assert mcap_metadata(path, "gateway")["engine"] == engine
+        runs[engine] = path
+    for engine, path in runs.items():  # the config says native: the recording's engine wins
+        res = replay(path, replace(gc, engine="native"))
+        assert res.engine == engine and len(res.recorded) == 400 and res.identical() == 400
+    # told otherwise: the other engine, equal to rounding at first. Only at first: a replay feeds the
+    # observer the replayed gateway's own torque (the robot is not there to apply it), so the two
+    # engines' rounding differences grow with A - L C - G F as in the module doc (2e-6 after 0.4 s)
+    other = replay(runs["native"], gc, engine="python")
+    assert other.engine == "python"
+    rec = {r["cycle"]: r for r in other.recorded}
+    assert sorted(rec) == [r["cycle"] for r in other.replayed]
+    first = [r for r in other.replayed if r["cycle"] < 100]
+    for key in ("theta", "q", "dtheta", "dq", "ddq"):
+        a = np.array([r[key] for r in first])
+        b = np.array([rec[r["cycle"]][key] for r in first])
+        assert np.max(np.abs(a - b)) <= REL_TOL * np.max(np.abs(b)), key
