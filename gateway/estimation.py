@@ -325,13 +325,18 @@ class EstimationControl:
         n = self.nominal.n
         x_d, tau_d = self.reference_at(k)
         out = np.empty(8 * n + 2)
-        flags = (0 if tau_applied_prev is None else 1) | (0 if ddq is None else 2)
         z = self._zeros
-        args = (theta, tau_j, acc if acc is not None else self._acc_zero, x_d, tau_d,
-                z if tau_applied_prev is None else tau_applied_prev, z if ddq is None else ddq)
+        flags = 1
+        if tau_applied_prev is None:
+            tau_applied_prev, flags = z, 0
+        if ddq is not None:
+            flags |= 2
         try:
-            self._native.step(*args, out, flags)
+            self._native.step(theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
+                              z if ddq is None else ddq, out, flags)
         except TypeError:  # lists or other array-likes: as float arrays
+            args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
+                    z if ddq is None else ddq)
             self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
         est = ObserverOutput(out[:4 * n], out[4 * n:5 * n], float(out[8 * n]), bool(out[8 * n + 1]))
         return CycleResult(out[5 * n:6 * n], est, x_d, x_d[n:2 * n])

@@ -274,7 +274,34 @@ class GatewayCycle {
     nb::gil_scoped_release released;
     const CMap th(theta.data(), n), tj(tau_j.data(), n), a(acc.data(), 3), xd(x_d.data(), 4 * n),
         taud(tau_d.data(), n), applied(tau_applied_prev.data(), n), ddq_in(ddq_given.data(), n);
-    double* o = out.data();
+    cycle(th, tj, a, xd, taud, applied, ddq_in, out.data(), flags);
+  }
+
+  // The cycle itself, timed in the native harness with the given inputs repeated (ns per cycle,
+  // mean of reps): what ``step`` costs without the call from Python. It runs the engine on: its
+  // state is not the one it had (benchmarks only).
+  double time_step_ns(const In1& theta, const In1& tau_j, const In1& acc, const In1& x_d, const In1& tau_d,
+                      long reps) {
+    const int n = n_;
+    need(theta, n, "theta");
+    need(tau_j, n, "tau_j");
+    need(acc, 3, "acc");
+    need(x_d, 4 * n, "x_d");
+    need(tau_d, n, "tau_d");
+    const CMap th(theta.data(), n), tj(tau_j.data(), n), a(acc.data(), 3), xd(x_d.data(), 4 * n),
+        taud(tau_d.data(), n), z(zero_.data(), n);
+    Vec out(8 * n + 2), applied = Vec::Zero(n);
+    const CMap ap(applied.data(), n);
+    nb::gil_scoped_release released;
+    const auto t0 = std::chrono::steady_clock::now();
+    for (long r = 0; r < reps; ++r) cycle(th, tj, a, xd, taud, ap, z, out.data(), 1);
+    const auto t1 = std::chrono::steady_clock::now();
+    return std::chrono::duration<double, std::nano>(t1 - t0).count() / static_cast<double>(reps);
+  }
+
+  void cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
+             const CMap& ddq_in, double* o, int flags) {
+    const int n = n_;
     if (flags & 1)
       u_obs_ = applied - tau_f_prev_;  // what performed work on theta: applied minus its friction compensation
     else
@@ -429,7 +456,8 @@ class GatewayCycle {
   }
 
   // AlbuSchaefferController._apply: (14) as one matrix on (q1, q2, q1', q2'), tau = K (q1 - q2)
-  void apply_albu(const Vec& kP, const Vec& kD, const Vec& kT, const Vec& kS) {
+  using VecRef = Eigen::Ref<const Vec>;  // a view: the schedule's gains go in without a temporary
+  void apply_albu(const VecRef& kP, const VecRef& kD, const VecRef& kT, const VecRef& kS) {
     const int n = n_;
     kP_ = kP; kD_ = kD; kT_ = kT; kS_ = kS;
     F_.setZero();
@@ -541,6 +569,8 @@ NB_MODULE(_native, m) {
       .def("albu_gains", &GatewayCycle::albu_gains)
       .def("step", &GatewayCycle::step, nb::arg("theta"), nb::arg("tau_j"), nb::arg("acc"), nb::arg("x_d"),
            nb::arg("tau_d"), nb::arg("tau_applied_prev"), nb::arg("ddq"), nb::arg("out").noconvert(), nb::arg("flags"))
+      .def("time_step_ns", &GatewayCycle::time_step_ns, nb::arg("theta"), nb::arg("tau_j"), nb::arg("acc"),
+           nb::arg("x_d"), nb::arg("tau_d"), nb::arg("reps"))
       .def("time_pinocchio_ns", &GatewayCycle::time_pinocchio_ns, nb::arg("q"), nb::arg("dq"), nb::arg("reps"),
            nb::arg("gravity") = false, nb::arg("crba") = false);
 }

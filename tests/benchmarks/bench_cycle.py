@@ -8,6 +8,9 @@ and the bare Pinocchio C++ calls the cycle needs, timed in the native harness of
 The robot is held at rest (the same measurements every cycle) while the reference runs through a
 30 degree move of joint 1 (so the Albu-Schaeffer reference (17) needs g(q_d) every cycle of it);
 each figure is the best of R repeats of N cycles (a shared host stalls: the best is the code's cost).
+"native kernel in harness" is the same cycle timed inside C++ (``GatewayCycle.time_step_ns``, held
+inputs): the difference to "native engine" is the call from Python (the reference look-up, the
+argument conversion, the results as arrays).
 """
 
 from __future__ import annotations
@@ -49,17 +52,18 @@ def main() -> None:
     _, r = SensorModel(desc, seed=0).sample(0, 0.0, s.q, s.theta, s.dq, s.dtheta, plant.ddq, np.zeros(3), np.zeros(3))
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
     rows = []
-    designs: dict[tuple[str, bool], object] = {}
+    designs: dict[str, object] = {}
     for kind, scheduled in KINDS:
         us = {}
         for engine in ("python", "native"):
-            ec = EstimationControl(desc, 1e-3, kind, move=move, engine=engine, gain_scheduling=scheduled)
-            key = (kind, scheduled)
-            if key in designs:  # the same design for both engines (the gain search takes seconds)
-                ec.set_controller(_twin(designs[key]))
-            else:
+            ec = EstimationControl(desc, 1e-3, kind, move=move, engine=engine)
+            if kind not in designs:  # the same design for both engines (the gain search takes seconds)
                 ec.design(desc.q_initial_rad)
-                designs[key] = _twin(ec.controller)  # before a cycle changes its state
+                designs[kind] = _twin(ec.controller)  # before a cycle changes its state
+            ctrl = _twin(designs[kind])
+            if scheduled:
+                ctrl = _twin(ctrl, _schedule_around(desc, ctrl))
+            ec.set_controller(ctrl)
             ec.step(0, r.theta, r.tau_j, r.acc, tau_applied_prev=np.zeros(3))
             ec.wait_planned()  # the move's INVDYN runs in the planner thread: not part of a cycle
             us[engine] = per_cycle_us(ec, r, args.cycles, args.repeats)
@@ -70,20 +74,48 @@ def main() -> None:
                 gravity = kind == "albu_schaeffer"
                 bare = min(nat.time_pinocchio_ns(q, dq, args.cycles, gravity, scheduled)
                            for _ in range(args.repeats)) / 1e3
+                # the kernel alone, in the harness, at one reference point of the move: q_d held, so
+                # Albu-Schaeffer's g(q_d) is cached: compared with the bare calls without g (the
+                # engine is spent after this: last figure of its row)
+                x_a, tau_a = ec.reference_at(500)
+                kernel = min(nat.time_step_ns(r.theta, r.tau_j, r.acc, x_a, tau_a, args.cycles)
+                             for _ in range(args.repeats)) / 1e3
+                kernel_bare = min(nat.time_pinocchio_ns(q, dq, args.cycles, False, scheduled)
+                                  for _ in range(args.repeats)) / 1e3
         rows.append((f"{kind}{' + schedule (Fig. 7)' if scheduled else ''}", us["python"], us["native"], bare,
-                     bare_obs))
+                     bare_obs, kernel, kernel / kernel_bare))
     print("observer (12) + controller per cycle, 3 joints (KR15/2), as called from Python "
           f"(best of {args.repeats} x {args.cycles} cycles)")
-    print(f"| controller | python engine us | native engine us | speed-up | bare Pinocchio C++ us | native / bare |")
-    print("|---|---|---|---|---|---|")
-    for name, py, nat, bare, _ in rows:
-        print(f"| {name} | {py:.1f} | {nat:.1f} | {py / nat:.1f}x | {bare:.2f} | {nat / bare:.1f}x |")
+    print("| controller | python engine us | native engine us | speed-up | native kernel in harness us "
+          "| bare Pinocchio C++ us | native / bare | kernel / bare |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, py, nat, bare, _, kernel, kernel_ratio in rows:
+        print(f"| {name} | {py:.1f} | {nat:.1f} | {py / nat:.1f}x | {kernel:.2f} | {bare:.2f} | {nat / bare:.1f}x "
+              f"| {kernel_ratio:.1f}x |")
     print(f"bare calls: (10)'s kinematics (forward kinematics, frame placement and classical acceleration, joint "
           f"and frame Jacobians) {rows[0][4]:.2f} us; Albu-Schaeffer adds g(q_d) per cycle of a move, the "
-          f"schedule M(q) every 10th cycle. Goals: native <= 15 us and <= 3x bare.")
+          f"schedule M(q) every 10th cycle (kernel / bare: against the bare calls without g, the kernel's q_d being "
+          f"held). Goals: native <= 15 us and <= 3x bare.")
 
 
-def _twin(ctrl):
+def _schedule_around(desc, ctrl):
+    """A gain schedule of Fig. 7 on 5 inertias over the workspace, k_P and k_D growing as sqrt(m_ii)
+    from the design (the design of a schedule by the gain search finds no gains at 30 rad/s for
+    every inertia of the KR15/2's joints; the cycle's cost does not depend on the values)."""
+    from gateway.control import GainSchedule, check_albu_schaeffer_gains
+    from gateway.estimation import inertia_range
+
+    lo, hi = inertia_range(desc, samples=100)
+    grid = np.vstack([np.geomspace(lo[i], hi[i], 5) for i in range(desc.n)])
+    f = np.sqrt(grid / grid[:, 2:3])
+    gains = np.stack([np.stack([[ctrl.kP[i] * x, ctrl.kD[i] * x, ctrl.kT[i], ctrl.kS[i]] for x in f[i]])
+                      for i in range(desc.n)])
+    for g in range(grid.shape[1]):
+        check_albu_schaeffer_gains(ctrl.K, ctrl.D, *(gains[:, g, j] for j in range(4)), ctrl.alpha)
+    return GainSchedule(grid, gains)
+
+
+def _twin(ctrl, schedule=None):
     """A second controller object with the same design (each engine keeps its own state)."""
     from gateway.control import AlbuSchaefferController, FullStateController, MotorPD
 
@@ -93,7 +125,7 @@ def _twin(ctrl):
         return FullStateController(ctrl.k_rows, ctrl.joints)
     assert isinstance(ctrl, AlbuSchaefferController)
     return AlbuSchaefferController(ctrl.model, ctrl.K, ctrl.kP, ctrl.kD, ctrl.kT, ctrl.kS, ctrl.torque_source,
-                                   schedule=ctrl.schedule, alpha=ctrl.alpha, D=ctrl.D)
+                                   schedule=schedule or ctrl.schedule, alpha=ctrl.alpha, D=ctrl.D)
 
 
 if __name__ == "__main__":
