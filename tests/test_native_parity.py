@@ -215,3 +215,19 @@ def test_the_mcap_records_the_engine_and_replay_uses_it(tmp_path) -> None:
         a = np.array([r[key] for r in first])
         b = np.array([rec[r["cycle"]][key] for r in first])
         assert np.max(np.abs(a - b)) <= REL_TOL * np.max(np.abs(b)), key
+
+
+def test_without_the_extension_the_python_engine_runs_and_says_so_once() -> None:
+    import subprocess
+    import sys
+
+    # a process in which gateway._native cannot be imported (as where it was never built)
+    code = ("import sys; sys.modules['gateway._native'] = None\n"
+            "from gateway.estimation import resolve_engine\n"
+            "print(resolve_engine('native'), resolve_engine('native'), resolve_engine('python'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["python", "python", "python"]
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "engine native is not built" in lines[0] and "python engine" in lines[0]
