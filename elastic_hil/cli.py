@@ -262,10 +262,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     elif args.config is not None:
         from gateway.config import load_gateway_config
         config = load_gateway_config(args.config)
-    res = replay(args.log, config, args.sample_timeout, args.out)
+    res = replay(args.log, config, args.sample_timeout, args.out, engine=args.engine)
     diff = res.largest_difference()
     ok = (not res.recorded) or res.within(args.tolerance)
-    report = {"log": str(args.log), "configuration": res.config_source, "sample_timeout_s": res.sample_timeout_s,
+    report = {"log": str(args.log), "configuration": res.config_source, "engine": res.engine,
+              "sample_timeout_s": res.sample_timeout_s,
               "cycles_replayed": len(res.replayed), "estimates_recorded": len(res.recorded),
               "identical_bit_for_bit": res.identical(), "largest_difference": diff, "tolerance": args.tolerance,
               "reproduced": ok, "out": str(args.out) if args.out else None}
@@ -273,7 +274,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         _emit_json(report)
     else:
         diffs = ", ".join(f"{t} {'-' if d is None else f'{d:.3g}'}" for t, d in diff.items())
-        print(f"replay {args.log} ({res.config_source}, sample timeout {res.sample_timeout_s:g} s): "
+        print(f"replay {args.log} ({res.config_source}, engine {res.engine}, sample timeout {res.sample_timeout_s:g} s): "
               f"{len(res.replayed)} cycles replayed, {len(res.recorded)} estimates recorded, {res.identical()} "
               f"identical bit for bit; largest difference per topic: {diffs}"
               + ("" if not res.recorded else ("; reproduced" if ok else "; NOT reproduced")
@@ -373,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tolerance", type=float, default=0.0,
                     help="largest difference accepted (default 0: bit for bit; for a log from another machine)")
     add_json_argument(rp)
+    rp.add_argument("--engine", choices=("native", "python"), default=None,
+                    help="the cycle's engine (default: the one that recorded the MCAP, else the config's)")
     rp.set_defaults(func=cmd_replay)
     rm = sub.add_parser("robot-modes", help="lowest elastic frequencies of a robot description over its workspace")
     rm.add_argument("--robot", type=Path, default=CONFIGS / "robots" / "kr15_2.yaml")

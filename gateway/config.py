@@ -15,10 +15,11 @@ from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_in
                             get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import CONTROLLERS, OBSERVER_KINDS, FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
+from gateway.estimation import (CONTROLLERS, ENGINES, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
+                                move_violations, resolve_engine)
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
-                 "zenoh", "log", "authority"})
+                 "zenoh", "log", "authority", "engine"})
 SCALE = frozenset({"link_mass", "stiffness", "motor_inertia", "damping", "friction", "coupling"})
 OBSERVER = frozenset({"kind", "omega_rad_s", "sigma_min_threshold"})
 CONTROLLER = frozenset({"kind", "bandwidth_rad_s", "torque_source", "friction_compensation", "feedforward", "gains",
@@ -77,6 +78,7 @@ class GatewayConfig:
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)
     resolved: dict[str, Any] = field(default_factory=dict)
+    engine: str = "native"  # the cycle's engine that runs: native (gateway/native) or python (the reference)
 
 
 def nominal_scale(block: Mapping[str, Any], key: str, where: str, n: int) -> float | np.ndarray:
@@ -155,14 +157,20 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     check_keys(lb, LOG, f"{where}: log")
     if lb.get("mcap") is not None and not isinstance(lb["mcap"], str):
         raise ConfigError(f"{where}: log.mcap: expected a file path or null, got {lb['mcap']!r}")
+    engine = data.get("engine", "native")
+    if engine not in ENGINES:
+        raise ConfigError(f"{where}: engine: expected one of {list(ENGINES)}, got {engine!r}")
+    observer_kind = str(ob.get("kind", "deluca"))
+    # the native cycle implements observer (12): the fused estimator runs on the python engine
+    engine = resolve_engine(engine) if observer_kind == "deluca" else "python"
     return GatewayConfig(
         Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
         get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, get_bool(cb, "friction_compensation", cw, True),
         ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        get_bool(cb, "gain_scheduling", cw, False), authority, str(ob.get("kind", "deluca")),
-        resolved=resolved_mapping(data, base))
+        get_bool(cb, "gain_scheduling", cw, False), authority, observer_kind,
+        resolved=resolved_mapping(data, base), engine=engine)
 
 
 def resolved_mapping(data: Mapping[str, Any], base: Path) -> dict[str, Any]:

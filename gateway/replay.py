@@ -28,6 +28,7 @@ import can
 from drivers.frames import FrameDatabase
 from drivers.jsonenc import dumps
 from gateway.config import GatewayConfig, gateway_config_from_mapping
+from gateway.estimation import resolve_engine
 from gateway.mcap_log import McapFileError, read_mcap
 from gateway.runtime import Gateway
 
@@ -56,6 +57,7 @@ class ReplayResult:
     recorded_commands: list[dict[str, Any]] = field(default_factory=list)
     config_source: str = ""  # where the configuration came from (the MCAP, a file)
     sample_timeout_s: float = 0.0
+    engine: str = ""  # the cycle's engine the replay ran
 
     def identical(self) -> int:
         """How many recorded /estimate messages the replay reproduced exactly (same JSON)."""
@@ -161,9 +163,11 @@ def _log_frames(path: Path) -> Iterator[tuple[float, can.Message]]:
 
 
 def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout_s: float | None = None,
-           out: Path | None = None) -> ReplayResult:
+           out: Path | None = None, engine: str | None = None) -> ReplayResult:
     """Replay ``path`` (MCAP or CAN log) through the gateway; ``config`` overrides an MCAP's embedded
-    one (a log needs it); ``out`` writes the replayed run as an MCAP."""
+    one (a log needs it); ``out`` writes the replayed run as an MCAP; ``engine`` (native | python):
+    None runs the engine that recorded the MCAP (bit for bit holds within one engine; the two agree
+    to rounding), else the config's."""
     path = Path(path)
     result = ReplayResult()
     with tempfile.TemporaryDirectory(prefix="elastic-hil-replay-") as tmp:
@@ -179,6 +183,8 @@ def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout
             meta = metadata.get("gateway", {})
             if sample_timeout_s is None and "sample_timeout_s" in meta:  # the live run's: same cycles closed
                 sample_timeout_s = float(meta["sample_timeout_s"])
+            if engine is None:
+                engine = meta.get("engine")
         else:
             if config is None:
                 raise ValueError(f"{path}: a CAN log records no configuration: give --config or --scenario")
@@ -188,7 +194,8 @@ def replay(path: str | Path, config: GatewayConfig | None = None, sample_timeout
                 sample_timeout_s = LOG_SAMPLE_TIMEOUT_S
         if sample_timeout_s is not None:
             config = replace(config, safety=replace(config.safety, sample_timeout_s=sample_timeout_s))
-        result.sample_timeout_s = config.safety.sample_timeout_s
+        config = replace(config, engine=resolve_engine(engine or config.engine))
+        result.sample_timeout_s, result.engine = config.safety.sample_timeout_s, config.engine
         _run(config, frames, events, result, out)
     return result
 

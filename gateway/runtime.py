@@ -50,7 +50,7 @@ def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
 
     return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
-                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s),
+                        "sample_timeout_s": repr(cfg.safety.sample_timeout_s), "engine": cfg.engine,
                         "resolved_config": json.dumps(cfg.resolved, sort_keys=True, default=str)}}
 
 
@@ -161,7 +161,8 @@ class Gateway:
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
                                       config.move, config.gains, config.sigma_min_threshold, config.feedforward,
-                                      config.gain_scheduling, config.observer_kind, config.bus.layout)
+                                      config.gain_scheduling, config.observer_kind, config.bus.layout,
+                                      engine=config.engine)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         # the cycle never waits for a move's plan in real time; lock-step waits a bounded while, so two
         # runs agree unless planning is very late (then the move starts later, with an event)
