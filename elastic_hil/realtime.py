@@ -59,17 +59,6 @@ def refusal_without_namespace(problem: str) -> str:
             f"sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0)")
 
 
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _absolute(mapping: dict[str, Any], base: Path) -> dict[str, Any]:
-    m = dict(mapping)
-    m["robot"] = str((base / str(m["robot"])).resolve())
-    return m
 
 
 def bus_block(interface: str | None, channel: str | None) -> dict[str, Any]:
@@ -86,6 +75,8 @@ def run_realtime_processes(sc, out: Path, cycles: int, interface: str | None = N
     if (interface or UDP_MULTICAST) == UDP_MULTICAST and not in_private_namespace():  # -i udp_multicast here
         raise BusConfigError(udp_multicast_refusal(namespace_interfaces()) or "")
     sc = sc.with_bus(**bus_block(interface, channel))
+    from elastic_hil.runs import _absolute, _free_port  # as the lock-step two-process run writes them
+
     port = _free_port()
     robot = _absolute(sc.robot_mapping, sc.robot_base)
     gateway = _absolute(sc.gateway_mapping, sc.gateway_base)

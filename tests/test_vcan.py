@@ -209,7 +209,7 @@ def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path
     sc = replace(load_scenario("observer_short"), run_s=0.12)
     # the emulated guest is ~70x slower: lock-step waits long enough that no cycle ever times out
     sc.robot_mapping.setdefault("node", {})["lockstep_timeout_s"] = 20.0
-    run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0")
+    run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0", can_log=tmp_path / "vcan" / "bus.log")
     run_scenario(sc, tmp_path / "inproc")
 
     def estimates(path):
@@ -226,3 +226,14 @@ def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path
     in_process = estimates(tmp_path / "inproc" / "run.mcap")
     assert len(over_vcan) == len(in_process) == 120
     assert over_vcan == in_process
+
+    # the candump log the gateway wrote through SocketCAN (python-can's writer) replays to the same
+    # estimates: within 1e-9 rad, rad/s (it records no configuration: the scenario's is given)
+    from gateway.replay import replay
+
+    replayed = {r["cycle"]: r for r in replay(tmp_path / "vcan" / "bus.log", sc.gateway_config()).replayed}
+    recorded = {k: json.loads(v) for k, v in in_process.items()}
+    assert set(recorded) <= set(replayed)
+    worst = max(abs(a - b) for k, r in recorded.items() for key in ("theta", "q", "dtheta", "dq")
+                for a, b in zip(r[key], replayed[k][key]))
+    assert worst <= 1e-9, worst
