@@ -2,7 +2,8 @@
 `python tests/benchmarks/bench_campaign.py [--runs 8] [--seconds 2.0]`.
 
 - runs per minute on a Dask LocalCluster with 1 and with 2 worker processes, the same campaign of
-  2 s lock-step runs (Python engine), and their ratio (goal >= 1.8x on 2 cores);
+  2 s lock-step runs (both sides on ``--engine``, native by default), and their ratio (goal >= 1.8x
+  on 2 cores);
 - overhead per run: the campaign's wall time per run minus the run's own time inside the worker
   (scheduling, transfer, result writing), against that run time (goal <= 5 %); and the same run
   called directly in this process, for comparison;
@@ -53,6 +54,8 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--runs", type=int, default=8, help="runs per measurement")
     p.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per run")
+    p.add_argument("--engine", choices=("native", "python"), default="native",
+                   help="the robot's and the gateway's engine in every run")
     args = p.parse_args()
 
     from distributed import Client
@@ -62,10 +65,12 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
     f = tmp / "bench.yaml"
     f.write_text(yaml.safe_dump({"name": "bench", "base": "control_long_fullstate", "run_s": args.seconds,
-                                 "keep": "none", "grid": {"seed": list(range(1, args.runs + 1))}}))
+                                 "keep": "none", "grid": {"seed": list(range(1, args.runs + 1))},
+                                 "scenario": {"gateway": {"engine": args.engine},
+                                              "robot": {"node": {"engine": args.engine}}}}))
     c = load_campaign(f)
-    print(f"campaign: {args.runs} lock-step runs of {args.seconds:g} s (control_long_fullstate, 3 joints, Python "
-          f"engine), {os.cpu_count()} CPUs here")
+    print(f"campaign: {args.runs} lock-step runs of {args.seconds:g} s (control_long_fullstate, 3 joints, "
+          f"{args.engine} engine on both sides), {os.cpu_count()} CPUs here")
 
     execute_run(c.specs()[0])  # imports and first-use costs, paid once per worker in a campaign too
     with Meter() as m0:
