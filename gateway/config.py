@@ -11,11 +11,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
+from drivers.engines import ENGINES
 from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
                             get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import (CONTROLLERS, ENGINES, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
+from gateway.estimation import (CONTROLLERS, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
                                 move_violations, resolve_engine)
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",

@@ -8,7 +8,6 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 
 from __future__ import annotations
 
-import sys
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -16,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from drivers.engines import EngineChoice
 from drivers.robot_description import RobotDescription, mass_matrix
 from gateway.control import (
     AlbuSchaefferController, ControlInput, FullStateController, LinearizedJoints, MotorPD, albu_gains_for_bandwidth,
@@ -43,7 +43,6 @@ class _PlannedMove:
 
 OBSERVER_KINDS = ("deluca", "fused")  # (12), or the fused estimator of issue 12
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
-ENGINES = ("native", "python")  # the compiled cycle (gateway/native) or the Python reference it is tested against
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
 
@@ -140,22 +139,14 @@ def native_module():
     return _native
 
 
-_fallback_said = False
+_ENGINE = EngineChoice("gateway: engine native is not built (gateway._native missing; bash .ci/setup builds it): "
+                       "running the python engine")
 
 
 def resolve_engine(requested: str = "native") -> str:
     """The engine that will run: ``requested``, or python where the native core is not built
-    (said once per process, on stderr)."""
-    global _fallback_said
-    if requested not in ENGINES:
-        raise ValueError(f"engine {requested!r}: expected one of {ENGINES}")
-    if requested == "native" and native_module() is None:
-        if not _fallback_said:
-            print("gateway: engine native is not built (gateway._native missing; bash .ci/setup builds it): "
-                  "running the python engine", file=sys.stderr)
-            _fallback_said = True
-        return "python"
-    return requested
+    (said once per process, on stderr; drivers.engines)."""
+    return _ENGINE.resolve(requested, lambda: native_module() is not None)
 
 
 def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,

@@ -192,7 +192,7 @@ def test_engine_key_is_checked_and_a_missing_extension_falls_back_with_one_line(
         robot_config_from_mapping({**base, "node": {"engine": "fast"}}, CONFIGS, "robot.yaml")
     # the extension missing is a fault this checkout cannot produce: the import is stood in for
     monkeypatch.setattr(plant_module, "native_module", lambda: None)
-    monkeypatch.setattr(plant_module, "_native_missing_said", False)
+    monkeypatch.setattr(plant_module._ENGINE, "said", False)
     desc = load_robot_description(ROBOTS / "lwr_axis2.yaml")
     assert ElasticJointPlant(desc).engine == "python" and SensorModel(desc).engine == "python"
     err = capsys.readouterr().err

@@ -13,7 +13,8 @@ from scipy.linalg import expm
 
 from drivers.robot_description import load_robot_description, mass_matrix
 from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
-from virtual_robot.plant import ENGINES, ElasticJointPlant, PlantState, friction_torque, joint_torque, rest_state, \
+from drivers.engines import ENGINES
+from virtual_robot.plant import ElasticJointPlant, PlantState, friction_torque, joint_torque, rest_state, \
     static_link_position
 from virtual_robot.sensors import SensorModel
 

@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
+from drivers.engines import ENGINES
 from drivers.config import ConfigError, as_block, check_keys, get_int, get_number, get_path, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from virtual_robot.faults import Fault, fault_from_mapping
 from virtual_robot.node import NodeConfig
-from virtual_robot.plant import ENGINES
 
 TOP_KEYS = frozenset({"robot", "joints_simulated", "bus", "node", "zenoh", "faults"})
 NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction",

@@ -16,7 +16,6 @@ native engine is tested against: tests/test_native_plant_parity.py).
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
@@ -24,11 +23,10 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from drivers.engines import EngineChoice
 from drivers.robot_description import Friction, RobotDescription, mass_matrix
 
-ENGINES = ("native", "python")
 _native_module: ModuleType | None = None
-_native_missing_said = False
 
 
 def native_module() -> ModuleType | None:
@@ -43,19 +41,14 @@ def native_module() -> ModuleType | None:
     return _native_module
 
 
+_ENGINE = EngineChoice("virtual robot: the native plant engine (virtual_robot._native) is not built; "
+                       "running engine: python (run `bash .ci/setup` to build it)")
+
+
 def resolve_engine(engine: str) -> str:
     """The engine that will run: ``native`` falls back to ``python`` where the extension is not
-    built, with one line on stderr (once per process) saying so."""
-    global _native_missing_said
-    if engine not in ENGINES:
-        raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
-    if engine == "native" and native_module() is None:
-        if not _native_missing_said:
-            print("virtual robot: the native plant engine (virtual_robot._native) is not built; "
-                  "running engine: python (run `bash .ci/setup` to build it)", file=sys.stderr)
-            _native_missing_said = True
-        return "python"
-    return engine
+    built, with one line on stderr (once per process) saying so (drivers.engines)."""
+    return _ENGINE.resolve(engine, lambda: native_module() is not None)
 
 
 @dataclass
