@@ -58,7 +58,7 @@ import numpy as np
 import yaml
 
 from drivers.config import ConfigError, check_keys, get_number, load_yaml
-from elastic_hil.scenario import SCENARIOS, KEYS as SCENARIO_KEYS, deep_merge
+from elastic_hil.scenario import SCENARIOS, KEYS as SCENARIO_KEYS, deep_merge, standard_file
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 CAMPAIGNS = CONFIGS / "campaigns"
@@ -258,9 +258,7 @@ def expand_runs(grid: Mapping[str, list[Any]] | None, samples: Mapping[str, Any]
 
 
 def load_campaign(path: str | Path) -> Campaign:
-    p = Path(path)
-    if not p.exists() and (CAMPAIGNS / f"{path}.yaml").exists():
-        p = CAMPAIGNS / f"{path}.yaml"
+    p = standard_file(path, CAMPAIGNS)
     return campaign_from_mapping(load_yaml(p), p)
 
 

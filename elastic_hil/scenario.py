@@ -97,10 +97,17 @@ def deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def standard_file(path: str | Path, folder: Path) -> Path:
+    """``path`` as given, or the standard file of that name in ``folder`` (``observer_short`` ->
+    configs/scenarios/observer_short.yaml) when no such file exists."""
     p = Path(path)
-    if not p.exists() and (SCENARIOS / f"{path}.yaml").exists():
-        p = SCENARIOS / f"{path}.yaml"
+    if not p.exists() and (folder / f"{path}.yaml").exists():
+        return folder / f"{path}.yaml"
+    return p
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = standard_file(path, SCENARIOS)
     data = load_yaml(p)
     w = str(p)
     check_keys(data, KEYS, w, required={"name"})

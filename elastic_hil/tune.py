@@ -38,6 +38,7 @@ import yaml
 from drivers.config import ConfigError, check_keys, get_number, load_yaml
 from elastic_hil.campaign import (CAMPAIGNS, CONTROLLER_KEYS, GAIN_KEYS, Campaign, ResultStore, build_scenario,
                                   campaign_from_mapping, gateway_gains_check, local_cluster, run_spec)
+from elastic_hil.scenario import standard_file
 
 TOP = frozenset({"name", "title", "base", "scenario", "run_s", "timeout_s", "lockstep_timeout_s", "controller",
                  "over", "search", "cost", "trials", "parallel", "seed"})
@@ -61,9 +62,7 @@ class Tuning:
 
 
 def load_tuning(path: str | Path) -> Tuning:
-    p = Path(path)
-    if not p.exists() and (CAMPAIGNS / f"{path}.yaml").exists():
-        p = CAMPAIGNS / f"{path}.yaml"
+    p = standard_file(path, CAMPAIGNS)
     data = load_yaml(p)
     w = str(p)
     check_keys(data, TOP, w, required={"base", "controller", "search"})
