@@ -17,17 +17,24 @@ SLICE = 16  # items between two voluntary GIL hand-overs
 
 
 class SinkWorker:
-    """``put`` never blocks; when ``max_items`` are pending it drops the new item, or the oldest
-    (``drop_oldest``: a live stream wants the latest data), and counts it."""
+    """``put`` never blocks in real time; when ``max_items`` are pending it drops the new item, or
+    the oldest (``drop_oldest``: a live stream wants the latest data), and counts it.
+
+    ``wait_when_full``: lock-step and offline use, where no deadline exists and a lost record would
+    make an exact run inexact: ``put`` waits for the worker to make room instead (back-pressure),
+    which also bounds the memory a backlog can take (a 1 h lock-step soak ran ahead of its MCAP
+    serializer and kept the allocator's high-water mark of a 200,000-record backlog)."""
 
     def __init__(self, handle: Callable[[Any], None], name: str, max_items: int, poll_s: float,
-                 drop_oldest: bool = False, on_idle: Callable[[], None] | None = None) -> None:
+                 drop_oldest: bool = False, on_idle: Callable[[], None] | None = None,
+                 wait_when_full: bool = False) -> None:
         self._handle = handle
         self._on_idle = on_idle
         self._items: deque[Any] = deque()
         self.max_items = max_items
         self.poll_s = poll_s
         self.drop_oldest = drop_oldest
+        self.wait_when_full = wait_when_full
         self.handled = 0
         self.dropped = 0
         self.errors = 0
@@ -37,6 +44,9 @@ class SinkWorker:
         self._thread.start()
 
     def put(self, item: Any) -> bool:
+        if self.wait_when_full:
+            while len(self._items) >= self.max_items and self._thread.is_alive() and not self._closing:
+                time.sleep(self.poll_s)  # the worker drains; a dead worker falls through to dropping
         if len(self._items) >= self.max_items:
             self.dropped += 1
             if not self.drop_oldest:

@@ -44,7 +44,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
     if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
         gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))
-    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg),
+    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg), lossless=lockstep,
                    attachments=run_files(gw_cfg.path, gw_cfg.nominal, DEFAULT_DBC)) if mcap_path else None
     fox = None
     if mcap is not None or (foxglove is not None and foxglove.live):

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     bus = open_gateway_bus()
     gw = None
-    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg),
+    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg), lossless=args.lockstep,
                    attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
     fox_settings = foxglove_settings(args)
     zen = fox = None

@@ -110,6 +110,10 @@ def check_log_path(path: str | Path, where: str = "--log") -> Path:
     return p
 
 
+REALTIME_QUEUE = 200_000  # records (~10 a cycle): a 20 s stall of the serializer before anything drops
+LOSSLESS_QUEUE = 10_000  # records: 1 s of a lock-step run's records ahead of the serializer at most
+
+
 class McapLog:
     """Non-blocking MCAP sink. ``log(topic, t_ns, obj)`` only appends to a hand-off; a thread here
     serializes (orjson) and pipes batches to a writer *process* (``python -m gateway.mcap_log``)
@@ -123,9 +127,12 @@ class McapLog:
     process group reaches the gateway, which then closes the log in order.
     """
 
-    def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int = 200_000,
+    def __init__(self, path: str | Path, flush_s: float = 0.5, queue_size: int | None = None,
                  metadata: dict[str, dict[str, str]] | None = None, poll_s: float = 0.002,
-                 attachments: list[Path] | None = None) -> None:
+                 attachments: list[Path] | None = None, lossless: bool = False) -> None:
+        """``lossless`` (lock-step, replay): the cycle waits for room in a hand-off of
+        ``LOSSLESS_QUEUE`` records instead of dropping; real time: never waits, drops beyond
+        ``REALTIME_QUEUE`` records (about 20 s of records) and counts them."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         open(self.path, "wb").close()  # a path that cannot be written fails here, not in the writer
@@ -146,7 +153,10 @@ class McapLog:
         files = [{"name": Path(f).name, "media_type": _media_type(Path(f)), "data": Path(f).read_text()}
                  for f in (attachments or [])]
         self._write_pipe(json.dumps({"metadata": meta, "attachments": files}).encode())
-        self._worker = SinkWorker(self._pack, "mcap-serializer", queue_size, poll_s, on_idle=self._send_batch)
+        if queue_size is None:
+            queue_size = LOSSLESS_QUEUE if lossless else REALTIME_QUEUE
+        self._worker = SinkWorker(self._pack, "mcap-serializer", queue_size, poll_s, on_idle=self._send_batch,
+                                  wait_when_full=lossless)
 
     @property
     def dropped(self) -> int:

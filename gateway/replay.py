@@ -219,7 +219,7 @@ def _run(config: GatewayConfig, frames: list[tuple[float, can.Message]], events:
     if out is not None:
         from gateway.mcap_log import McapLog
         from gateway.runtime import gateway_metadata
-        mcap = McapLog(out, metadata=gateway_metadata(config))
+        mcap = McapLog(out, metadata=gateway_metadata(config), lossless=True)  # offline: nothing may drop
     bus = _DiscardBus()
     gw = Gateway(config, bus, FrameDatabase(), mcap, publish, clock=lambda: clock["t"])
     gw.authority = None  # the recorded requests are the ones the live run's authority let through

@@ -38,6 +38,20 @@ def test_a_stuck_sink_never_blocks_put_and_drops_the_right_end(drop_oldest: bool
     assert seen == [0] + (list(range(16, 26)) if drop_oldest else list(range(1, 11)))
 
 
+def test_a_lossless_sink_makes_the_producer_wait_and_keeps_every_item_within_its_bound() -> None:
+    # lock-step and replay: no deadline, so a slow sink slows the producer instead of losing data,
+    # and the backlog (the memory it takes) never exceeds max_items
+    seen: list[int] = []
+    peak = [0]
+    w = SinkWorker(lambda i: (time.sleep(0.0005), seen.append(i)), "test-sink", max_items=8, poll_s=0.001,
+                   wait_when_full=True)
+    for i in range(200):
+        w.put(i)
+        peak[0] = max(peak[0], len(w._items))
+    assert w.close(10)
+    assert seen == list(range(200)) and w.dropped == 0 and peak[0] <= 8
+
+
 def test_sink_json_takes_numpy_and_writes_valid_json_for_non_finite_values() -> None:
     out = dumps({"theta": np.array([0.1, -2.5e-7, 3.0]), "sigma_min": float("nan"), "cycle": np.int64(7)})
     assert out == b'{"theta":[0.1,-2.5e-7,3.0],"sigma_min":null,"cycle":7}'
