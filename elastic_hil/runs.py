@@ -56,10 +56,12 @@ def _feedforward(gc) -> str:
 
 
 def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel: str | None = None,
-                 stop=None, foxglove=None, can_log: Path | None = None, realtime: bool = False) -> dict[str, Any]:
+                 stop=None, foxglove=None, can_log: Path | None = None, realtime: bool = False,
+                 figures: bool = True) -> dict[str, Any]:
     """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figures. Returns the result.
     ``foxglove`` (gateway.foxglove_io.FoxgloveSettings) with ``live`` serves the run to Foxglove too;
-    ``can_log`` writes the bus as a candump/ASC/BLF file as well; ``realtime``: two real-time processes."""
+    ``can_log`` writes the bus as a candump/ASC/BLF file as well; ``realtime``: two real-time processes;
+    ``figures=False``: no PNGs (matplotlib's import and drawing are most of a short run's time)."""
     out.mkdir(parents=True, exist_ok=True)
     mcap = out / "run.mcap"
     gc = sc.gateway_config()
@@ -83,12 +85,14 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller,
               "feedforward": _feedforward(gc), "step": sc.is_step(), "metrics": m, "run": stats}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
-    figs = {f"{sc.name}: observer (12) and naive estimates": f"{sc.name}.png" if sc.kind == "observer"
-            else f"{sc.name}_observer.png"}
-    plot_observer(run, gc.move.joint, sc.title, out / figs[next(iter(figs))], gc.nominal, period, fused)
-    if sc.kind == "control":
-        plot_comparison({gc.controller: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
-        figs[f"{sc.name}: response"] = f"{sc.name}.png"
+    figs: dict[str, str] = {}
+    if figures:
+        figs[f"{sc.name}: observer (12) and naive estimates"] = (f"{sc.name}.png" if sc.kind == "observer"
+                                                                 else f"{sc.name}_observer.png")
+        plot_observer(run, gc.move.joint, sc.title, out / figs[next(iter(figs))], gc.nominal, period, fused)
+        if sc.kind == "control":
+            plot_comparison({gc.controller: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
+            figs[f"{sc.name}: response"] = f"{sc.name}.png"
     (out / "report.md").write_text(_report([result], figs, f"Run: {sc.title}",
                                            "\n".join(fused_section({sc.name: result}, (sc.name,)))))
     return result

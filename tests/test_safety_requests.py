@@ -106,25 +106,27 @@ def test_estop_latches_is_never_dropped_and_only_a_reset_clears_it(tmp_path) -> 
 
 
 def test_a_fault_while_an_arm_is_pending_is_not_overwritten(tmp_path) -> None:
+    # 20 cycles without motor positions (each waits out half the lock-step timeout): stale -> FAULT
+    # after 5; arms while still stale are refused, the arm after the sensors are back is taken
     rc, gc = _configs()
-    rc = replace(rc, faults=(Fault("drop_frame", 200, 260, {"frame": "ROBOT_MOTOR_POS"}),))
+    rc = replace(rc, faults=(Fault("drop_frame", 200, 220, {"frame": "ROBOT_MOTOR_POS"}),))
     seen = {}
 
     def operator(k, robot, gateway, stop) -> None:
-        if k in (210, 230):  # arms while the sensors are still stale
+        if k in (208, 212):  # arms while the sensors are still stale
             gateway.request("arm")
-        if k == 250:
+        if k == 216:
             seen["stale"] = gateway.state
             gateway.request("setpoint", {"joint": 1, "amplitude_deg": 5.0, "duration_s": 1.0})
-        if k == 280:
+        if k == 240:
             gateway.request("arm")
-        if k == 300:
+        if k == 260:
             seen["recovered"] = gateway.state
 
-    run_in_process(rc, gc, 310, tmp_path / "f.mcap", channel=f"sr-{next(_ch)}", robot_hook=operator)
+    run_in_process(rc, gc, 270, tmp_path / "f.mcap", channel=f"sr-{next(_ch)}", robot_hook=operator)
     assert seen == {"stale": State.FAULT, "recovered": State.ACTIVE}
     ev = _events(tmp_path / "f.mcap")
-    assert [e["cycle"] for e in ev if e["kind"] == "activated"][1] >= 280
+    assert [e["cycle"] for e in ev if e["kind"] == "activated"][1] >= 240
     assert any(e["kind"] == "request_refused" and "in FAULT" in e["payload"]["reason"] for e in ev)
 
 

@@ -209,8 +209,9 @@ def test_scenario_over_vcan_as_two_processes_matches_the_in_process_run(tmp_path
     sc = replace(load_scenario("observer_short"), run_s=0.12)
     # the emulated guest is ~70x slower: lock-step waits long enough that no cycle ever times out
     sc.robot_mapping.setdefault("node", {})["lockstep_timeout_s"] = 20.0
-    run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0", can_log=tmp_path / "vcan" / "bus.log")
-    run_scenario(sc, tmp_path / "inproc")
+    # no figures: in the emulated guest matplotlib's import and drawing took most of this test's time
+    run_scenario(sc, tmp_path / "vcan", "socketcan", "vcan0", can_log=tmp_path / "vcan" / "bus.log", figures=False)
+    run_scenario(sc, tmp_path / "inproc", figures=False)
 
     def estimates(path):
         out = {}
