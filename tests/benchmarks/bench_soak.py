@@ -68,7 +68,8 @@ def main() -> None:
             counts["last"] = object_counts()
         if k % 20000 == 0:  # the MCAP hand-off queue is bounded (200,000 records): a backlog is not a leak
             backlog = len(gateway.mcap._worker._items) if gateway.mcap is not None else 0
-            print(f"  {el:7.0f} s  cycle {k:>9}  RSS {rss_mb():7.1f} MB  MCAP backlog {backlog} records", flush=True)
+            print(f"  {el:7.0f} s  cycle {k:>9}  RSS {rss_mb():7.1f} MB  MCAP backlog {backlog} records  "
+                  f"{gateway.state.value}{' (' + gateway.fault_reason + ')' if gateway.fault_reason else ''}", flush=True)
 
     with tempfile.TemporaryDirectory() as d:
         run = run_in_process(rc, gc, 10**9, Path(d) / "soak.mcap", zenoh=True, should_stop=stop, robot_hook=hook)
@@ -82,7 +83,8 @@ def main() -> None:
     per_hour = growth / max(el - t1, 1e-9) * 3600.0
     print(f"cycles {k_end} in {el:.0f} s; RSS after the first minute {rss1:.1f} MB (cycle {k1}), at the end "
           f"{rss_end:.1f} MB: +{growth:.1f} MB over {el - t1:.0f} s, linear extrapolation {per_hour:.1f} MB/h "
-          f"(goal <= 20 MB/h); gateway state {run.gateway.state.value}")
+          f"(goal <= 20 MB/h); gateway state {run.gateway.state.value}"
+          + (f" ({run.gateway.fault_reason}; {run.gateway.stats.faults} faults)" if run.gateway.fault_reason else ""))
     if "last" in counts:
         grown = (counts["last"] - counts["first_minute"]).most_common(8)
         print(f"live Python objects {sum(counts['first_minute'].values())} after the first minute, "
