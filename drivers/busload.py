@@ -11,6 +11,11 @@ CAN FD with bit-rate switch (ISO 11898-1:2015 frame layout), conservative worst 
 - data rate: ESI and DLC (5 bits), 8 n data bits with floor((5 + 8 n) / 4) stuff bits, the stuff
   count (4 bits) and the CRC (17 bits up to 16 data bytes, 21 above) with a fixed stuff bit
   every 4 bits plus one before the stuff count.
+
+The classical layout at 1 kHz on 1 Mbit/s: the per-cycle frames take 605 bit times and every cycle
+has room for one 3-byte frame more (85): STATUS (k mod 10 == 0), the heartbeat (5), the absolute
+motor position ROBOT_MOTOR_ABS (k mod 5 == 2, drivers/motor_wire.py) or an event heartbeat in the
+other seven. The busiest cycle is 690 of 1000 bit times (69 %), with or without ROBOT_MOTOR_ABS.
 """
 
 from __future__ import annotations

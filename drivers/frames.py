@@ -27,6 +27,12 @@ from drivers.errors import CounterError, CrcError, FrameError, FrameLengthError,
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "configs" / "elastic_hil.dbc"
 ALIVE_MODULO = 16
+# ROBOT_MOTOR_POS carries positions modulo its signals' range (drivers/motor_wire.py): encoding keeps
+# the low bits of the raw value instead of saturating
+WRAPPING_FRAMES = frozenset({"ROBOT_MOTOR_POS"})
+MOTOR_LSB_RAD = 1e-6  # = drivers.motor_wire.THETA_LSB_RAD (tests/test_wire.py checks it against the DBC)
+MOTOR_COARSE_SHIFT = 13
+WRAP_LIMIT = 1e6  # a wrapping signal keeps the low bits of any |value| below this; beyond it saturates
 
 
 class RobotMode(enum.IntEnum):
@@ -76,11 +82,30 @@ class Sync:
 
 @dataclass(frozen=True, slots=True)
 class MotorPosition:
-    """ROBOT_MOTOR_POS: motor positions theta of joints 1-3, reflected through the gear (rad)."""
+    """ROBOT_MOTOR_POS: motor positions theta of joints 1-3, reflected through the gear (rad), on the
+    wire as the low 17 bits of round(theta / 1e-6 rad): encoded from any theta, decoded as theta
+    modulo 0.131072 rad in [0, 0.131072). The gateway unwraps it (drivers/motor_wire.py)."""
 
     NAME: ClassVar[str] = "ROBOT_MOTOR_POS"
     alive: int
     theta_rad: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class MotorAbsolute:
+    """ROBOT_MOTOR_ABS: the coarse absolute motor position of one joint (1-3), floor(u / 8192) 8.192 mrad
+    steps of the same cycle's u = round(theta / 1e-6 rad) (``of`` computes it): references and checks
+    the gateway's unwrapping of ROBOT_MOTOR_POS."""
+
+    NAME: ClassVar[str] = "ROBOT_MOTOR_ABS"
+    alive: int
+    joint: int
+    theta_coarse_rad: float
+
+    @classmethod
+    def of(cls, alive: int, joint: int, theta_rad: float) -> "MotorAbsolute":
+        u = int(round(theta_rad / MOTOR_LSB_RAD))
+        return cls(alive, joint, (u >> MOTOR_COARSE_SHIFT) * MOTOR_LSB_RAD * (1 << MOTOR_COARSE_SHIFT))
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,7 +179,7 @@ class Heartbeat:
     estop: bool
 
 
-TypedFrame = Union[Sync, MotorPosition, JointTorque, Accel, TorqueCommand, FdSensors, FdTorqueCommand, RobotStatus, Heartbeat]
+TypedFrame = Union[Sync, MotorPosition, MotorAbsolute, JointTorque, Accel, TorqueCommand, FdSensors, FdTorqueCommand, RobotStatus, Heartbeat]
 
 _ACC = ("AccX", "AccY", "AccZ")
 
@@ -168,6 +193,7 @@ def _n(prefix: str, count: int) -> tuple[str, ...]:
 _FIELD_SIGNALS: dict[type, dict[str, str | tuple[str, ...]]] = {
     Sync: {"cycle": "CycleCounter", "prev_applied": "PrevApplied", "prev_fresh": "PrevFresh"},
     MotorPosition: {"theta_rad": _n("Theta", 3)},
+    MotorAbsolute: {"joint": "Joint", "theta_coarse_rad": "ThetaCoarse"},
     JointTorque: {"tau_j_nm": _n("TauJ", 3)},
     Accel: {"acc_mps2": _ACC},
     TorqueCommand: {"tau_m_nm": _n("TauCmd", 3), "enable": "TorqueEnable"},
@@ -178,6 +204,7 @@ _FIELD_SIGNALS: dict[type, dict[str, str | tuple[str, ...]]] = {
 }
 _CONVERTERS: dict[str, Callable[[float], Any]] = {
     "cycle": int,
+    "joint": lambda v: _joint_number(int(v)),
     "enable": bool,
     "prev_applied": bool,
     "prev_fresh": bool,
@@ -188,6 +215,14 @@ _CONVERTERS: dict[str, Callable[[float], Any]] = {
     "watchdog": lambda v: WatchdogState(int(v)),
     "state": lambda v: GatewayState(int(v)),
 }
+
+
+def _joint_number(j: int) -> int:
+    if not 1 <= j <= 3:
+        raise ValueError(f"joint number {j}, expected 1..3")
+    return j
+
+
 FRAME_TYPES: dict[str, type] = {cls.NAME: cls for cls in _FIELD_SIGNALS}  # type: ignore[attr-defined]
 
 
@@ -261,7 +296,9 @@ class MessageCodec:
         # the raw range (checked here); elsewhere an empty range sends every value to to_raw
         self._pack_plan = tuple(
             (s.name, s.start_bit, (1 << s.length_bits) - 1,
-             *((s.minimum, s.maximum) if self._range_fits_raw(s) else (math.inf, -math.inf)), s.scale, s.offset, s)
+             *((-WRAP_LIMIT, WRAP_LIMIT) if self.name in WRAPPING_FRAMES and s.name.startswith("Theta")
+               else (s.minimum, s.maximum) if self._range_fits_raw(s) else (math.inf, -math.inf)),
+             s.scale, s.offset, s)
             for s in layouts if s.name != "CRC"
         )
         self._unpack_plan = tuple(
@@ -341,8 +378,11 @@ class Layout:
 STATUS_PERIOD_CYCLES = 10
 _PERIODIC = (("ROBOT_STATUS", STATUS_PERIOD_CYCLES, 0), ("GW_HEARTBEAT", STATUS_PERIOD_CYCLES, 5))
 _EVENT = ("GW_HEARTBEAT",)
+# the absolute motor position, one joint in turn, in two of the cycles an event heartbeat could
+# take (= drivers.motor_wire.ABS_PERIOD_CYCLES, ABS_PHASE): the busiest cycle is no busier
+MOTOR_ABS_SLOT = ("ROBOT_MOTOR_ABS", 5, 2)
 CLASSICAL = Layout("classical", 3, False, ("ROBOT_SYNC", "ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL"),
-                   ("GW_TORQUE_CMD",), _PERIODIC, _EVENT)
+                   ("GW_TORQUE_CMD",), _PERIODIC + (MOTOR_ABS_SLOT,), _EVENT)
 FD = Layout("fd", 6, True, ("ROBOT_SYNC", "ROBOT_FD_SENSORS"), ("GW_FD_TORQUE_CMD",), _PERIODIC, _EVENT)
 LAYOUTS: dict[str, Layout] = {CLASSICAL.name: CLASSICAL, FD.name: FD}
 

@@ -1,6 +1,13 @@
 """Frames in, one sample per robot cycle out: counters and CRC checked; late, missing, repeated and
 out-of-order frames detected and counted (never silently used).
 
+Classical layout: ROBOT_MOTOR_POS carries the positions modulo 0.131072 rad; they are unwrapped here
+(drivers/motor_wire.py) once ROBOT_MOTOR_ABS referenced every observed joint. Until then a sample
+has no theta and says POSITION_UNREFERENCED (not a missing frame): the runtime neither estimates nor
+arms. An absolute frame that disagrees with the unwrapped position is a counted frame error
+(``abs_mismatch``); a second one in a row for a joint, or a gap past the unwrap bridge, loses that
+joint's position: its samples miss theta (MISSING_POSITION), and the stale rule faults.
+
 The robot's ROBOT_SYNC opens cycle k; the sensor frames of cycle k carry alive = k mod 16. A
 cycle's sample is complete when all sensor frames of the layout arrived; it is closed incomplete
 (with the missing frames flagged) when the next SYNC arrives or ``timeout_s`` after its SYNC.
@@ -16,8 +23,10 @@ import numpy as np
 
 from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
 from drivers.frames import (
-    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorPosition, RobotFault, RobotStatus, Sync,
+    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorAbsolute, MotorPosition, RobotFault,
+    RobotStatus, Sync,
 )
+from drivers.motor_wire import COARSE_LSB_RAD, THETA_LSB_RAD, MotorUnwrapper
 
 
 class SampleFlag(enum.IntFlag):
@@ -32,6 +41,7 @@ class SampleFlag(enum.IntFlag):
     TIMEOUT = 128  # closed by the timeout, not by completion
     ROBOT_FAULT = 256  # the robot's last ROBOT_STATUS reported fault bits (RobotFault)
     ACCEL_SATURATED = 512  # ... among them ACCEL_SATURATED: the accelerometer reading is not to be used
+    POSITION_UNREFERENCED = 1024  # classical layout: no absolute frame has referenced every joint yet
 
 
 RESYNC_RUN = 20  # rejected SYNCs counting up by 1 among themselves: the robot restarted, follow it
@@ -66,6 +76,7 @@ class FrameErrorCounts:
     bad_flags: int = 0  # extended, FD or remote flag not as the DBC says
     sync_rejected: int = 0  # SYNC repeated, gone back (a restart) or jumped past the allowed gap
     foreign: int = 0  # a frame with one of the gateway's own IDs that the gateway did not send
+    abs_mismatch: int = 0  # ROBOT_MOTOR_ABS disagrees with the unwrapped ROBOT_MOTOR_POS (or with its own low bits)
 
     def total(self) -> int:
         return sum(vars(self).values())
@@ -88,6 +99,11 @@ class CycleAssembler:
         self._sensor_ids = {self.db.frame_id(t): t for t in sensor_types}
         self._own_ids = {self.db.codecs_by_name[n].frame_id for n in self.layout.gateway_cycle_frames}
         self._own_ids.add(self.db.codecs_by_name["GW_HEARTBEAT"].frame_id)
+        # classical: positions arrive modulo a wrap and are unwrapped; FD: absolute 32-bit positions
+        self._abs_id = None if self.layout.fd else self.db.frame_id(MotorAbsolute)
+        self.unwrapper = None if self.layout.fd else MotorUnwrapper(self.joints)
+        self.last_position_loss = ""
+        self._pending_flags = SampleFlag.OK
         self.current: Sample | None = None
         self._got: set[int] = set()
         self._last_cycle16: int | None = None
@@ -136,6 +152,9 @@ class CycleAssembler:
             return out
         if cid == self._status_id:
             self.robot_status = frame  # type: ignore[assignment]
+            return out
+        if cid == self._abs_id:
+            self._absolute(frame)  # type: ignore[arg-type]
             return out
         if cid in self._sensor_ids:
             cur = self.current
@@ -200,13 +219,45 @@ class CycleAssembler:
                 flags |= SampleFlag.CYCLE_JUMP
             self._cycle += step
         self._last_cycle16 = c16
-        self.current = Sample(self._cycle, t_s, flags=flags, prev_applied=sync.prev_applied, prev_fresh=sync.prev_fresh)
+        self.current = Sample(self._cycle, t_s, flags=flags | self._pending_flags, prev_applied=sync.prev_applied,
+                              prev_fresh=sync.prev_fresh)
+        self._pending_flags = SampleFlag.OK
         self._got = set()
+
+    def _absolute(self, frame: MotorAbsolute) -> None:
+        """ROBOT_MOTOR_ABS, sent after its cycle's sensor frames: checked against (or referencing) the
+        position unwrapped from that cycle's ROBOT_MOTOR_POS."""
+        u = self.unwrapper
+        assert u is not None
+        if u.last_cycle is None or u.last_cycle % ALIVE_MODULO != frame.alive:
+            self.errors.late += 1  # no position frame of its cycle to compare it with
+            self._flag(SampleFlag.LATE_FRAME)
+            return
+        coarse = int(round(frame.theta_coarse_rad / COARSE_LSB_RAD))
+        if u.feed_abs(u.last_cycle, frame.joint, coarse) is False:
+            self.errors.abs_mismatch += 1
+            lost = frame.joint <= self.joints and u.position[frame.joint - 1] is None and u.ever_referenced
+            if lost:
+                self.last_position_loss = (f"joint {frame.joint}: ROBOT_MOTOR_ABS disagreed twice in a row with the "
+                                           f"unwrapped position")
+            if self.current is not None:
+                self.current.flags |= SampleFlag.BAD_FRAME
+            else:
+                self._pending_flags |= SampleFlag.BAD_FRAME
 
     def _store(self, s: Sample, frame: object) -> None:
         n = self.joints
         if isinstance(frame, MotorPosition):
-            s.theta = np.asarray(frame.theta_rad[:n])
+            if self.unwrapper is None:
+                s.theta = np.asarray(frame.theta_rad[:n])
+                return
+            lows = tuple(int(round(t / THETA_LSB_RAD)) for t in frame.theta_rad[:n])
+            if not self.unwrapper.feed_low(s.cycle, lows):
+                self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
+                                           f"{self.unwrapper.bridge_cycles} cycles")
+            s.theta = self.unwrapper.theta_rad()
+            if s.theta is None and not self.unwrapper.ever_referenced:
+                s.flags |= SampleFlag.POSITION_UNREFERENCED
         elif isinstance(frame, JointTorque):
             s.tau_j = np.asarray(frame.tau_j_nm[:n])
         elif isinstance(frame, Accel):
@@ -220,7 +271,9 @@ class CycleAssembler:
         s = self.current
         assert s is not None
         s.t_complete_s = t_s
-        for missing, flag in ((s.theta is None, SampleFlag.MISSING_POSITION), (s.tau_j is None, SampleFlag.MISSING_TORQUE),
+        # a position frame that came before any absolute one: no estimate, no arm, but not a lost frame
+        unreferenced = bool(s.flags & SampleFlag.POSITION_UNREFERENCED)
+        for missing, flag in ((s.theta is None and not unreferenced, SampleFlag.MISSING_POSITION), (s.tau_j is None, SampleFlag.MISSING_TORQUE),
                               (s.acc is None, SampleFlag.MISSING_ACCEL)):
             if missing:
                 s.flags |= flag

@@ -12,6 +12,7 @@ import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.engines import ENGINES
+from drivers.motor_wire import check_description_on_layout
 from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
                             get_vector, load_yaml)
 from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
@@ -99,6 +100,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
+    check_description_on_layout(desc, bus.bus_layout.fd, bus.cycle_hz, where)  # the classical wire's unwrap speed
     ob = get_block(data, "observer", where)
     check_keys(ob, OBSERVER, f"{where}: observer")
     if ob.get("kind", "deluca") not in OBSERVER_KINDS:

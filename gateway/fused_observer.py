@@ -272,7 +272,7 @@ class FusedEstimator:
 
 # The wire's resolution per layout (configs/elastic_hil.dbc; tests/test_fused.py checks them against it):
 # (theta rad, tau_J N m, acceleration m/s^2) per least significant bit.
-WIRE_LSB = {"classical": (5e-5, 0.25, 0.0048), "fd": (1e-6, 0.1, 0.0012)}
+WIRE_LSB = {"classical": (1e-6, 0.25, 0.0048), "fd": (1e-6, 0.1, 0.0012)}
 
 
 def estimator_for_layout(desc: RobotDescription, period_s: float, layout: str | None,

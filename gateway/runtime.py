@@ -341,9 +341,11 @@ class Gateway:
         else:
             self._stale = 0
         self._account_applied(s)
-        if theta is None:
+        if theta is None:  # nothing to estimate from yet (classical: no absolute position frame so far)
+            if self.lockstep or self.state is State.FAULT:  # a lock-step robot waits for an answer: the safe one
+                self._send_command(k, np.zeros(self.n), enable=False)
             self.stats.cycles += 1
-            return  # nothing to estimate from yet
+            return
         res = self.core.step(k, theta, tau_j if tau_j is not None else np.zeros(self.n),
                              acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev,
                              acc_faulted=bool(s.flags & SampleFlag.ACCEL_SATURATED))

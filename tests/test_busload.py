@@ -44,3 +44,21 @@ def test_over_budget_is_refused_with_the_numbers(db) -> None:
     rep = bus_load(db, CLASSICAL, 2000, 1_000_000)
     with pytest.raises(BusBudgetError, match=r"138\.0 % worst-case load, above the 70 % limit"):
         check_bus_budget(rep)
+
+
+def test_the_absolute_position_frame_does_not_make_the_busiest_cycle_busier(db) -> None:
+    """ROBOT_MOTOR_ABS (issue 12) takes cycles an event heartbeat could have taken, and is no longer
+    than one: the worst case stays 690 of 1000 bit times; without the frame it is the same."""
+    from dataclasses import replace
+
+    from drivers.busload import format_report
+
+    rep = bus_load(db, CLASSICAL, 1000, 1_000_000)
+    without = replace(CLASSICAL, periodic_frames=tuple(p for p in CLASSICAL.periodic_frames if p[0] != "ROBOT_MOTOR_ABS"))
+    before = bus_load(db, without, 1000, 1_000_000)
+    print("\n" + format_report(rep))
+    assert rep.worst_cycle_bits == before.worst_cycle_bits == 690
+    ab = next(r for r in rep.frames if r.name == "ROBOT_MOTOR_ABS")
+    assert ab.worst_bits_nominal_equiv <= next(r.worst_bits_nominal_equiv for r in rep.frames if r.name == "GW_HEARTBEAT")
+    assert rep.mean_cycle_bits == pytest.approx(before.mean_cycle_bits + ab.worst_bits_nominal_equiv / 5)
+    assert not any(CLASSICAL.event_slot(k, "GW_HEARTBEAT") for k in range(10) if "ROBOT_MOTOR_ABS" in CLASSICAL.due(k))

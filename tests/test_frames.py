@@ -8,7 +8,7 @@ from drivers.crc import crc8_j1850, frame_crc
 from drivers.errors import CrcError, FrameError, FrameLengthError, SignalRangeError, UnknownFrameError, CounterError
 from drivers.frames import (
     Accel, AliveCounterMonitor, CounterStatus, FdSensors, FdTorqueCommand, FrameDatabase, GatewayState,
-    Heartbeat, JointTorque, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand,
+    Heartbeat, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand,
     WatchdogState, FRAME_TYPES, CLASSICAL, FD,
 )
 
@@ -17,7 +17,9 @@ from drivers.frames import (
 GOLDEN = [
     # cycle 12345 = 0x3039 little endian in bytes 2-3, alive 5 in byte 1
     (Sync(alive=5, cycle=12345), 0x080, "27053930"),
-    (MotorPosition(alive=7, theta_rad=(0.5, -1.25, 3.0)), 0x0A0, "5c077102cb33983a"),
+    # positions modulo 0.131072 rad at 1e-6 rad, unsigned: Theta1 = 12345 = 0x3039 from bit 12: byte 1 =
+    # 0x97 (alive 7, then the low nibble 9), byte 2 = 0x03; Theta3 = 131071, the top of the wrap
+    (MotorPosition(alive=7, theta_rad=(0.012345, 0.1, 0.131071)), 0x0A0, "b3970303d4f0ff7f"),
     # TauJ1 = 100.25 / 0.25 = 401 = 0x191 from bit 12: byte 1 = 0x1F (alive 15), byte 2 = 0x19
     (JointTorque(alive=15, tau_j_nm=(100.25, -512.5, 0.0)), 0x0A1, "6b1f19f8df0000"),
     (Accel(alive=0, acc_mps2=(0.0048, -9.8112, 39.0)), 0x0A2, "20100010e0bd1f"),
@@ -30,6 +32,8 @@ GOLDEN = [
     (RobotStatus(alive=2, mode=RobotMode.WATCHDOG_TRIPPED, faults=RobotFault.CMD_TIMEOUT | RobotFault.OVERRUN,
                  watchdog=WatchdogState.TRIPPED), 0x0B0, "ac3291"),
     (Heartbeat(alive=4, state=GatewayState.ACTIVE, rearm=True, estop=False), 0x0B1, "1a1401"),
+    # joint 2 (bits 12-13), ThetaCoarse = -1.253376 / 0.008192 = -153 (10 bits signed) from bit 14
+    (MotorAbsolute(alive=12, joint=2, theta_coarse_rad=-1.253376), 0x0A3, "b0ecd9"),
 ]
 
 
@@ -73,12 +77,12 @@ def test_range_ends_round_trip_exactly(db: FrameDatabase) -> None:
 
 
 def test_out_of_range_saturates_and_is_reported(db: FrameDatabase) -> None:
-    frame = MotorPosition(1, (10.0, -10.0, 0.0))
+    frame = JointTorque(1, (3000.0, -3000.0, 0.0))
     data, saturated = db.encode_checked(frame)
-    assert saturated == ("Theta1", "Theta2")
-    back = db.decode(0x0A0, data)
-    assert back.theta_rad == (pytest.approx(3.27675), pytest.approx(-3.2768), 0.0)
-    with pytest.raises(SignalRangeError, match="Theta1"):
+    assert saturated == ("TauJ1", "TauJ2")
+    back = db.decode(0x0A1, data)
+    assert back.tau_j_nm == (2047.75, -2048.0, 0.0)
+    with pytest.raises(SignalRangeError, match="TauJ1"):
         db.encode(frame, saturate=False)
     with pytest.raises(SignalRangeError, match="NaN"):
         db.encode(MotorPosition(1, (float("nan"), 0.0, 0.0)))

@@ -189,7 +189,7 @@ def test_wire_resolutions_match_the_dbc() -> None:
 
 def test_noise_figures_take_the_coarser_of_encoder_and_wire(kr15) -> None:
     fine, coarse = noise_figures(kr15), noise_figures(kr15, *WIRE_LSB["classical"])
-    assert np.allclose(coarse.theta_rad, 5e-5 / np.sqrt(12))
+    assert np.allclose(coarse.theta_rad, WIRE_LSB["classical"][0] / np.sqrt(12))  # the wire is the coarser
     assert np.all(fine.theta_rad < coarse.theta_rad) and np.all(fine.ddq_accel_rad_s2 < fine.ddq_model_rad_s2)
 
 

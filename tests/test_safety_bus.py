@@ -12,7 +12,8 @@ import can
 import numpy as np
 
 from drivers.bus import open_bus
-from drivers.frames import CLASSICAL, Accel, FrameDatabase, JointTorque, MotorPosition, RobotMode, Sync, TorqueCommand
+from drivers.frames import (CLASSICAL, Accel, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition, RobotMode, Sync,
+                            TorqueCommand)
 from elastic_hil.app import run_in_process
 from gateway.assembler import CycleAssembler, SampleFlag
 from gateway.config import load_gateway_config
@@ -53,7 +54,7 @@ def test_a_forged_sync_jump_is_rejected_and_the_next_true_cycle_goes_on() -> Non
 
 def test_a_duplicated_sync_does_not_open_a_second_cycle() -> None:
     asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
-    _feed(asm, _cycle(0))
+    _feed(asm, _cycle(0) + [_msg(MotorAbsolute.of(0, j, 0.0)) for j in (1, 2, 3)])  # positions referenced
     msgs = _cycle(1)
     out = _feed(asm, msgs[:1] + msgs[:1] + msgs[1:])  # the SYNC twice, then the sensors
     assert [s.cycle for s in out] == [1] and asm.errors.sync_rejected == 1

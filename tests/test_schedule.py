@@ -13,9 +13,12 @@ from tests.test_gateway_runtime import _configs
 
 
 def test_an_event_slot_is_a_cycle_without_another_periodic_frame() -> None:
-    for layout in (CLASSICAL, FD):
-        slots = [k for k in range(20) if layout.event_slot(k, "GW_HEARTBEAT")]
-        assert slots == [k for k in range(20) if k % 10 != 0]
+    slots = [k for k in range(20) if FD.event_slot(k, "GW_HEARTBEAT")]
+    assert slots == [k for k in range(20) if k % 10 != 0]
+    # classical: ROBOT_MOTOR_ABS takes two of the ten cycles (k mod 5 == 2); seven stay for events,
+    # the longest wait for one is two cycles
+    slots = [k for k in range(20) if CLASSICAL.event_slot(k, "GW_HEARTBEAT")]
+    assert slots == [k for k in range(20) if k % 10 not in (0, 2, 7)]
 
 
 def test_the_model_counts_the_event_heartbeat_where_the_schedule_lets_it_go() -> None:

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
 from drivers.engines import ENGINES
+from drivers.motor_wire import check_description_on_layout
 from drivers.config import ConfigError, as_block, check_keys, get_int, get_number, get_path, load_yaml
 from drivers.robot_description import RobotDescription, load_robot_description
 from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
@@ -59,6 +60,7 @@ def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -
     if desc.n > bus.bus_layout.joints:
         raise ConfigError(f"{where}: robot simulates {desc.n} joints but bus layout {bus.layout!r} carries "
                           f"{bus.bus_layout.joints}; use layout: fd (with fd: true) for six joints")
+    check_description_on_layout(desc, bus.bus_layout.fd, bus.cycle_hz, where)  # the classical wire's unwrap speed
     node = node_config_from_mapping(data.get("node"), bus.cycle_hz, f"{where}: node")
     zen = zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh")
     faults_list = data.get("faults") or []

@@ -22,9 +22,10 @@ import numpy as np
 
 from drivers.errors import CrcError, FrameError
 from drivers.frames import (
-    ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorPosition,
-    RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
+    ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorAbsolute,
+    MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
 )
+from drivers.motor_wire import abs_joint_for_cycle
 from drivers.robot_description import RobotDescription
 from virtual_robot.faults import FaultInjector
 from virtual_robot.plant import ElasticJointPlant, joint_torque
@@ -194,6 +195,9 @@ class RobotNode:
             if name == RobotStatus.NAME and k % period == phase:
                 frames.append(RobotStatus(a, self._mode(), self.fault_bits, self.watchdog))
                 self.fault_bits &= RobotFault.CMD_TIMEOUT | RobotFault.ESTOP  # latched ones stay
+            elif name == MotorAbsolute.NAME and k % period == phase:  # one joint in turn (drivers/motor_wire.py)
+                j = abs_joint_for_cycle(k)
+                frames.append(MotorAbsolute.of(a, j, self._pad(r.theta)[j - 1]))
         return frames
 
     def _message(self, frame) -> can.Message:
