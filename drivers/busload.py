@@ -14,8 +14,8 @@ CAN FD with bit-rate switch (ISO 11898-1:2015 frame layout), conservative worst 
 
 The classical layout at 1 kHz on 1 Mbit/s: the per-cycle frames take 605 bit times and every cycle
 has room for one 3-byte frame more (85): STATUS (k mod 10 == 0), the heartbeat (5), the absolute
-motor position ROBOT_MOTOR_ABS (k mod 5 == 2, drivers/motor_wire.py) or an event heartbeat in the
-other seven. The busiest cycle is 690 of 1000 bit times (69 %), with or without ROBOT_MOTOR_ABS.
+motor position ROBOT_MOTOR_ABS (2, 4, 6: drivers/motor_wire.py) or an event heartbeat in the
+other five. The busiest cycle is 690 of 1000 bit times (69 %), with or without ROBOT_MOTOR_ABS.
 """
 
 from __future__ import annotations

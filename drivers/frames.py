@@ -378,11 +378,11 @@ class Layout:
 STATUS_PERIOD_CYCLES = 10
 _PERIODIC = (("ROBOT_STATUS", STATUS_PERIOD_CYCLES, 0), ("GW_HEARTBEAT", STATUS_PERIOD_CYCLES, 5))
 _EVENT = ("GW_HEARTBEAT",)
-# the absolute motor position, one joint in turn, in two of the cycles an event heartbeat could
-# take (= drivers.motor_wire.ABS_PERIOD_CYCLES, ABS_PHASE): the busiest cycle is no busier
-MOTOR_ABS_SLOT = ("ROBOT_MOTOR_ABS", 5, 2)
+# the absolute motor position of joints 1, 2, 3 in three of the cycles an event heartbeat could take
+# (= drivers.motor_wire.ABS_PERIOD_CYCLES, ABS_PHASES): the busiest cycle is no busier
+MOTOR_ABS_SLOTS = tuple(("ROBOT_MOTOR_ABS", STATUS_PERIOD_CYCLES, phase) for phase in (2, 4, 6))
 CLASSICAL = Layout("classical", 3, False, ("ROBOT_SYNC", "ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL"),
-                   ("GW_TORQUE_CMD",), _PERIODIC + (MOTOR_ABS_SLOT,), _EVENT)
+                   ("GW_TORQUE_CMD",), _PERIODIC + MOTOR_ABS_SLOTS, _EVENT)
 FD = Layout("fd", 6, True, ("ROBOT_SYNC", "ROBOT_FD_SENSORS"), ("GW_FD_TORQUE_CMD",), _PERIODIC, _EVENT)
 LAYOUTS: dict[str, Layout] = {CLASSICAL.name: CLASSICAL, FD.name: FD}
 

@@ -6,8 +6,7 @@ The wire (configs/elastic_hil.dbc):
   link-side motor position in micro-radians (the KR15's encoder resolves 2 pi / (600 * 16384) =
   6.4e-7 rad, so 1e-6 rad is the FD layout's resolution and about 1.6 encoder counts, where the old
   17-bit signal at 5e-5 rad threw away 78 counts). Wrap range W = 2**17 urad = 0.131072 rad.
-- ROBOT_MOTOR_ABS, every ABS_PERIOD_CYCLES-th cycle, one joint at a time (joint number in the
-  frame): ``u >> 13`` as 10 signed bits (8.192 mrad, +-4.194 rad), of the same cycle's ``u``. It
+- ROBOT_MOTOR_ABS, in cycles k mod 10 = 2, 4, 6 for joints 1, 2, 3 (joint number in the frame): ``u >> 13`` as 10 signed bits (8.192 mrad, +-4.194 rad), of the same cycle's ``u``. It
   references the unwrapping at start-up and checks it afterwards: ``u >> 13`` must equal what the
   gateway unwrapped, exactly (the 4 bits 13..16 overlap the low bits; the 6 above them count wraps).
 
@@ -28,8 +27,12 @@ costs 690 of 1000 bit times at 1 Mbit/s (the event heartbeat fills the cycles wi
 heartbeat), so a new frame may not be longer than a 3-byte heartbeat (85 bit times) and must take
 a cycle an event heartbeat would otherwise use. 3 bytes leave 12 bits after CRC and counter: not
 enough for three absolute positions, so the frame carries one joint (2 bits) and its coarse
-position (10 bits); two slots in ten cycles (k mod 5 == 2) reference all three joints in 15
-cycles and leave six of ten cycles to event heartbeats. Sending the integer encoder count instead
+position (10 bits). Three slots in ten cycles (k mod 10 = 2, 4, 6) reference all three joints by
+cycle 6, re-check each joint every 10 cycles, and leave five of ten cycles (1, 3, 5, 7, 8, 9 less
+the heartbeat's own 5, which an event may take) to event heartbeats: no cycle waits more than one
+cycle for an event slot, as before (k = 0 carries STATUS). Until cycle 7 the gateway has no
+position and the robot applies no torque: the earlier the reference, the less the arm sags under
+gravity before the first command (2, 3, 4 would reference a cycle sooner, at a 3-cycle E-stop wait). Sending the integer encoder count instead
 of micro-radians would carry the encoder exactly (6.4e-7 rad here), but then the DBC's scale
 would depend on the robot (gear, counts per rev); 1e-6 rad keeps the contract robot-independent
 and equal to the FD layout's, and the rounding it adds (RMS 2.9e-7 rad) is below the encoder's own.
@@ -51,9 +54,9 @@ COARSE_SHIFT = 13  # ROBOT_MOTOR_ABS carries u >> 13 (8.192 mrad per LSB)
 COARSE_BITS = 10
 COARSE_LSB_RAD = (1 << COARSE_SHIFT) * THETA_LSB_RAD
 COARSE_RANGE_RAD = (1 << (COARSE_BITS - 1)) * COARSE_LSB_RAD  # +-4.194304 rad
-ABS_PERIOD_CYCLES = 5
-ABS_PHASE = 2
-ABS_JOINTS = 3  # the classical layout's joints, referenced in turn
+ABS_PERIOD_CYCLES = 10
+ABS_PHASES = (2, 4, 6)  # the cycles (mod 10) of joints 1, 2, 3's absolute frames
+ABS_JOINTS = len(ABS_PHASES)
 UNWRAP_BRIDGE_CYCLES = 5  # the longest gap between two position frames that is unwrapped (4 lost)
 ABS_MISMATCH_LIMIT = 2  # consecutive disagreeing absolute frames of one joint: its position is lost
 
@@ -75,7 +78,7 @@ def coarse_counts(u: int) -> int:
 
 def abs_joint_for_cycle(k: int) -> int:
     """Which joint (1..3) the robot's ROBOT_MOTOR_ABS of cycle k carries (it is named in the frame)."""
-    return (k // ABS_PERIOD_CYCLES) % ABS_JOINTS + 1
+    return ABS_PHASES.index(k % ABS_PERIOD_CYCLES) + 1
 
 
 def unwrap(u_prev: int, low: int) -> int:
@@ -196,5 +199,5 @@ def check_description_on_layout(desc: object, layout_fd: bool, cycle_hz: float, 
                          desc.q_upper_rad, desc.joint_names, cycle_hz, where)  # type: ignore[attr-defined]
 
 
-# the robot references joint 1, 2, 3 in cycles 2, 7, 12: the first cycle with an unwrapped theta
-FIRST_REFERENCED_CYCLE = ABS_PHASE + (ABS_JOINTS - 1) * ABS_PERIOD_CYCLES + 1
+# the robot references joints 1, 2, 3 in cycles 2, 4, 6: the first cycle with an unwrapped theta
+FIRST_REFERENCED_CYCLE = max(ABS_PHASES) + 1

@@ -60,5 +60,5 @@ def test_the_absolute_position_frame_does_not_make_the_busiest_cycle_busier(db) 
     assert rep.worst_cycle_bits == before.worst_cycle_bits == 690
     ab = next(r for r in rep.frames if r.name == "ROBOT_MOTOR_ABS")
     assert ab.worst_bits_nominal_equiv <= next(r.worst_bits_nominal_equiv for r in rep.frames if r.name == "GW_HEARTBEAT")
-    assert rep.mean_cycle_bits == pytest.approx(before.mean_cycle_bits + ab.worst_bits_nominal_equiv / 5)
+    assert rep.mean_cycle_bits == pytest.approx(before.mean_cycle_bits + 3 * ab.worst_bits_nominal_equiv / 10)
     assert not any(CLASSICAL.event_slot(k, "GW_HEARTBEAT") for k in range(10) if "ROBOT_MOTOR_ABS" in CLASSICAL.due(k))

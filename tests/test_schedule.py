@@ -15,10 +15,9 @@ from tests.test_gateway_runtime import _configs
 def test_an_event_slot_is_a_cycle_without_another_periodic_frame() -> None:
     slots = [k for k in range(20) if FD.event_slot(k, "GW_HEARTBEAT")]
     assert slots == [k for k in range(20) if k % 10 != 0]
-    # classical: ROBOT_MOTOR_ABS takes two of the ten cycles (k mod 5 == 2); seven stay for events,
-    # the longest wait for one is two cycles
+    # classical: ROBOT_MOTOR_ABS takes cycles 2, 4, 6 of ten; an event still waits one cycle at most
     slots = [k for k in range(20) if CLASSICAL.event_slot(k, "GW_HEARTBEAT")]
-    assert slots == [k for k in range(20) if k % 10 not in (0, 2, 7)]
+    assert slots == [k for k in range(20) if k % 10 not in (0, 2, 4, 6)]
 
 
 def test_the_model_counts_the_event_heartbeat_where_the_schedule_lets_it_go() -> None:

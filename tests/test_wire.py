@@ -17,7 +17,7 @@ from drivers.frames import (
     Sync,
 )
 from drivers.motor_wire import (
-    ABS_PERIOD_CYCLES, ABS_PHASE, COARSE_BITS, COARSE_LSB_RAD, COARSE_SHIFT, FIRST_REFERENCED_CYCLE, LOW_BITS,
+    ABS_PERIOD_CYCLES, ABS_PHASES, COARSE_BITS, COARSE_LSB_RAD, COARSE_SHIFT, FIRST_REFERENCED_CYCLE, LOW_BITS,
     THETA_LSB_RAD, UNWRAP_BRIDGE_CYCLES, WRAP_RAD, abs_joint_for_cycle, coarse_counts, low_counts, max_unwrap_speed_rad_s,
     micro_counts, reference, unwrap,
 )
@@ -42,7 +42,7 @@ def _cycle_frames(k: int, theta: np.ndarray, *, drop_position: bool = False, abs
     if not drop_position:
         frames.append(MotorPosition(a, tuple(float(t) for t in theta)))
     frames += [JointTorque(a, (0.0,) * 3), Accel(a, (0.0, 0.0, 9.81))]
-    if k % ABS_PERIOD_CYCLES == ABS_PHASE:
+    if k % ABS_PERIOD_CYCLES in ABS_PHASES:
         j = abs_joint_for_cycle(k)
         frame = MotorAbsolute.of(a, j, float(theta[j - 1]))
         if abs_joint_value is not None:
@@ -68,7 +68,9 @@ def test_the_dbc_says_what_the_unwrapper_assumes() -> None:
     c = ab.signal("ThetaCoarse")
     assert (c.scale, c.length_bits, c.signed) == (pytest.approx(COARSE_LSB_RAD), COARSE_BITS, True)
     assert (MOTOR_LSB_RAD, MOTOR_COARSE_SHIFT) == (THETA_LSB_RAD, COARSE_SHIFT)
-    assert ("ROBOT_MOTOR_ABS", ABS_PERIOD_CYCLES, ABS_PHASE) in CLASSICAL.periodic_frames
+    assert sorted(p for f, period, p in CLASSICAL.periodic_frames if f == "ROBOT_MOTOR_ABS"
+                  and period == ABS_PERIOD_CYCLES) == list(ABS_PHASES)
+    assert [abs_joint_for_cycle(k) for k in (2, 4, 6, 12, 14, 16)] == [1, 2, 3, 1, 2, 3]
     assert "ROBOT_MOTOR_ABS" not in FD.all_frames()
     assert ab.length == 3  # no longer than a heartbeat: the busiest cycle stays as it was (test_busload)
 
@@ -142,7 +144,7 @@ def test_past_the_promised_speed_a_bridged_gap_aliases_and_the_absolute_frame_ca
 def test_a_corrupted_absolute_frame_is_detected_counted_and_persisting_loses_the_position() -> None:
     asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
     theta = np.array([0.3, -0.7, 1.1])
-    corrupt_at = {22, 37}  # joint 2's slot (k // 5 % 3 == 1), twice in a row for that joint
+    corrupt_at = {24, 34}  # joint 2's slot (k mod 10 == 4), twice in a row for that joint
 
     def corrupt(k):  # a good CRC over a wrong value: one coarse step (8.192 mrad) off
         return lambda f: replace(f, theta_coarse_rad=f.theta_coarse_rad + COARSE_LSB_RAD) if k in corrupt_at else f
@@ -151,12 +153,12 @@ def test_a_corrupted_absolute_frame_is_detected_counted_and_persisting_loses_the
     by_cycle = {s.cycle: s for s in samples}
     assert [abs_joint_for_cycle(k) for k in sorted(corrupt_at)] == [2, 2]
     assert asm.errors.abs_mismatch == 2
-    assert by_cycle[23].flags & SampleFlag.BAD_FRAME and by_cycle[23].theta is not None  # once: counted, kept
-    assert np.allclose(by_cycle[23].theta, theta, atol=1e-6)
-    assert all(by_cycle[k].flags & SampleFlag.MISSING_POSITION for k in range(38, 45))  # twice: lost -> stale
+    assert by_cycle[25].flags & SampleFlag.BAD_FRAME and by_cycle[25].theta is not None  # once: counted, kept
+    assert np.allclose(by_cycle[25].theta, theta, atol=1e-6)
+    assert all(by_cycle[k].flags & SampleFlag.MISSING_POSITION for k in range(35, 45))  # twice: lost -> stale
     assert "joint 2" in asm.last_position_loss
     # the next absolute frame of joint 2 references it again (the runtime has faulted by then)
-    more = [s for k in range(45, 55) for s in _feed(asm, _cycle_frames(k, theta))]
+    more = [s for k in range(45, 50) for s in _feed(asm, _cycle_frames(k, theta))]
     assert more[-1].theta is not None and np.allclose(more[-1].theta, theta, atol=1e-6)
 
 
@@ -165,14 +167,14 @@ def test_a_frame_whose_halves_contradict_is_counted_and_does_not_reference() -> 
     theta = np.array([0.3, -0.7, 1.1])
     bad = lambda f: replace(f, theta_coarse_rad=f.theta_coarse_rad + 3 * COARSE_LSB_RAD)  # noqa: E731
     samples = [s for k in range(8) for s in _feed(asm, _cycle_frames(k, theta, abs_joint_value=bad))]
-    assert asm.errors.abs_mismatch == 2 and asm.unwrapper is not None and asm.unwrapper.position[0] is None
+    assert asm.errors.abs_mismatch == 3 and asm.unwrapper is not None and asm.unwrapper.position == [None] * 3
     assert all(s.theta is None and s.flags & SampleFlag.POSITION_UNREFERENCED for s in samples)
 
 
 def test_at_start_up_no_theta_until_every_joint_is_referenced_and_a_late_absolute_frame_is_refused() -> None:
     asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
     theta = np.array([0.3, -0.7, 1.1])
-    # joint 1's absolute frame of cycle 2 arrives a cycle late (its counter says 2, the position is 3's)
+    # joint 1's absolute frame of cycle 2 arrives a cycle late (its counter says 2, the last position 3's)
     late = []
     out = []
     for k in range(30):
@@ -183,8 +185,8 @@ def test_at_start_up_no_theta_until_every_joint_is_referenced_and_a_late_absolut
             msgs += late
         out += _feed(asm, msgs)
     first = min(s.cycle for s in out if s.theta is not None)
-    # joint 1 waits for its next slot (cycle 17): the first referenced cycle is 18, not 13
-    assert first == 18
+    # joint 1 waits for its next slot (cycle 12): the first referenced cycle is 13, not 7
+    assert first == 13 and FIRST_REFERENCED_CYCLE == 7
     assert asm.errors.late == 1 and asm.errors.missing == 0 and asm.errors.abs_mismatch == 0
     assert all(s.flags & SampleFlag.POSITION_UNREFERENCED and not s.flags & MISSING for s in out if s.cycle < first)
 
@@ -200,10 +202,10 @@ def test_the_gateway_neither_estimates_nor_arms_before_the_first_absolute_frame(
     run = run_in_process(rc, gc, 120, tmp_path / "w.mcap", channel="wire-startup")
     topics = _read(tmp_path / "w.mcap")
     est = [m["cycle"] for m in topics["/estimate"]]
-    # the first absolute frames after the drop: joints 3, 1, 2 in cycles 42, 47, 52
-    assert est[0] == 53 and est == list(range(53, 120))
+    # the first absolute frames after the drop: joints 1, 2, 3 in cycles 42, 44, 46
+    assert est == list(range(47, 120))
     cmds = topics["/command"]
-    assert cmds[0]["cycle"] == 53 and run.gateway.state is State.ACTIVE
+    assert cmds[0]["cycle"] == 47 and run.gateway.state is State.ACTIVE
     assert run.gateway.assembler.errors.total() == 0  # waiting is not an error
     assert run.robot.stats.watchdog_trips == 0
 

@@ -1,0 +1,92 @@
+"""Benchmark that prints figures (not a test): `python tests/benchmarks/bench_wire.py [--cycles N]`.
+
+Observer (12)'s q' error on joints 1-3 over three wires, same robot and run (issue 12 goal: the
+classical layout within 1.5x of the FD layout's, same estimator):
+
+- classical, 5e-5 rad (before): the old ROBOT_MOTOR_POS, emulated exactly on the new wire: the robot
+  rounds its encoder reading to 5e-5 rad steps, as the old 17-bit signal did (its +-3.28 rad range is
+  not reached here), and the new wire carries such steps without loss;
+- classical, 1e-6 rad (this wire): the low 17 bits, unwrapped, referenced by ROBOT_MOTOR_ABS;
+- FD, 1e-6 rad: ROBOT_FD_SENSORS, the same 3-joint plant on the CAN FD layout.
+
+Everything else is the same: configs/robot.yaml and configs/gateway.yaml (KR15/2, joints 1-3, the
+30 deg move of joint 1 under full-state control (13), seed 0, sensor noise and friction on),
+lock-step in one process, the engine named below on both sides. What still differs between the
+classical and FD rows: the accelerometer's wire LSB (0.0048 vs 0.0012 m/s^2) and the joint torque's
+(0.25 vs 0.1 N m, unused by (12)). Errors: RMS over the cycles every wire estimated (from the first
+cycle the classical wire is referenced, cycle 13, to the end), against the plant's truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from drivers.motor_wire import FIRST_REFERENCED_CYCLE
+from elastic_hil.app import run_in_process
+from elastic_hil.report import estimation_errors, load_run
+from gateway.config import load_gateway_config
+from virtual_robot.config import load_robot_config
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+OLD_LSB_RAD = 5e-5
+
+
+def _coarse_encoder(robot) -> None:
+    """Round the robot's encoder readings to the old wire's 5e-5 rad steps (before any frame is made)."""
+    sample = robot.sample
+
+    def sample_coarse(k):
+        truth, r = sample(k)
+        return truth, replace(r, theta=np.round(r.theta / OLD_LSB_RAD) * OLD_LSB_RAD)
+    robot.sample = sample_coarse
+
+
+def run(wire: str, cycles: int, engine: str, out: Path) -> dict[str, np.ndarray]:
+    rc, gc = load_robot_config(CONFIGS / "robot.yaml"), load_gateway_config(CONFIGS / "gateway.yaml")
+    rc = replace(rc, node=replace(rc.node, engine=engine))
+    gc = replace(gc, engine=engine)
+    if wire == "fd":
+        rc = replace(rc, bus=replace(rc.bus, fd=True, layout="fd"))
+        gc = replace(gc, bus=replace(gc.bus, fd=True, layout="fd"))
+
+    def hook(k, robot, gateway, stop) -> None:
+        if k == 0 and wire == "classical-5e-5":
+            _coarse_encoder(robot)
+    path = out / f"{wire}.mcap"
+    r = run_in_process(rc, gc, cycles, path, lockstep=True, channel=f"bench-wire-{wire}", robot_hook=hook)
+    data = load_run(path)
+    keep = data.cycle >= FIRST_REFERENCED_CYCLE
+    errs = estimation_errors({k: v[keep] for k, v in data.est.items()}, {k: v[keep] for k, v in data.truth.items()})
+    return {"dq": np.array(errs["rms_err_dq"]), "torsion": np.array(errs["rms_err_torsion"]),
+            "first": int(data.cycle[0]), "engine": r.gateway.cfg.engine}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--cycles", type=int, default=1500)
+    ap.add_argument("--engine", default="native", choices=("native", "python"))
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        res = {w: run(w, a.cycles, a.engine, Path(tmp)) for w in ("classical-5e-5", "classical", "fd")}
+    fd = res["fd"]["dq"]
+    print(f"observer (12) RMS q' error, KR15/2 joints 1-3, 30 deg move of joint 1, {a.cycles} cycles lock-step, "
+          f"engine {res['fd']['engine']}; cycles {FIRST_REFERENCED_CYCLE}..{a.cycles - 1}")
+    print(f"  {'wire':<26} {'first est.':>10} {'q1 rad/s':>10} {'q2 rad/s':>10} {'q3 rad/s':>10} "
+          f"{'/ FD (j1,j2,j3)':>20} {'torsion j1 mrad':>16}")
+    labels = {"classical-5e-5": "classical 5e-5 rad (before)", "classical": "classical 1e-6 rad (now)",
+              "fd": "FD 1e-6 rad"}
+    for w, r in res.items():
+        ratio = ", ".join(f"{x:.2f}" for x in r["dq"] / fd)
+        print(f"  {labels[w]:<26} {r['first']:>10} " + " ".join(f"{x:>10.2e}" for x in r["dq"])
+              + f" {ratio:>20} {r['torsion'][0] * 1e3:>16.4f}")
+    worst = float(np.max(res["classical"]["dq"] / fd))
+    print(f"  classical (now) / FD, worst joint: {worst:.2f} (goal <= 1.5)")
+
+
+if __name__ == "__main__":
+    main()
