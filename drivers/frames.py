@@ -362,7 +362,9 @@ class Layout:
     event_frames: tuple[str, ...] = ()
 
     def all_frames(self) -> tuple[str, ...]:
-        return self.robot_cycle_frames + self.gateway_cycle_frames + tuple(f for f, _, _ in self.periodic_frames)
+        # a frame with several periodic slots (ROBOT_MOTOR_ABS) is named once
+        return tuple(dict.fromkeys(self.robot_cycle_frames + self.gateway_cycle_frames
+                                   + tuple(f for f, _, _ in self.periodic_frames)))
 
     def due(self, k: int) -> tuple[str, ...]:
         """The periodic frames scheduled in cycle k."""

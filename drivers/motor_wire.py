@@ -30,9 +30,12 @@ enough for three absolute positions, so the frame carries one joint (2 bits) and
 position (10 bits). Three slots in ten cycles (k mod 10 = 2, 4, 6) reference all three joints by
 cycle 6, re-check each joint every 10 cycles, and leave five of ten cycles (1, 3, 5, 7, 8, 9 less
 the heartbeat's own 5, which an event may take) to event heartbeats: no cycle waits more than one
-cycle for an event slot, as before (k = 0 carries STATUS). Until cycle 7 the gateway has no
-position and the robot applies no torque: the earlier the reference, the less the arm sags under
-gravity before the first command (2, 3, 4 would reference a cycle sooner, at a 3-cycle E-stop wait). Sending the integer encoder count instead
+cycle for an event slot, as before (k = 0 carries STATUS). At start-up the robot sends all three
+joints' absolute frames of cycle 0 before SYNC 0, a burst of its own (255 bit times; in real time a
+cycle period ahead of SYNC 0), so the gateway estimates and commands from cycle 0 as on the FD
+layout; a gateway that missed it waits for the periodic frames (theta from cycle 7 on at the latest)
+and sends nothing but the safe command meanwhile: without a command the robot applies no torque and
+the arm sags under gravity, so the reference has to come early. Sending the integer encoder count instead
 of micro-radians would carry the encoder exactly (6.4e-7 rad here), but then the DBC's scale
 would depend on the robot (gear, counts per rev); 1e-6 rad keeps the contract robot-independent
 and equal to the FD layout's, and the rounding it adds (RMS 2.9e-7 rad) is below the encoder's own.
@@ -199,5 +202,7 @@ def check_description_on_layout(desc: object, layout_fd: bool, cycle_hz: float, 
                          desc.q_upper_rad, desc.joint_names, cycle_hz, where)  # type: ignore[attr-defined]
 
 
-# the robot references joints 1, 2, 3 in cycles 2, 4, 6: the first cycle with an unwrapped theta
+# the robot sends every joint's absolute frame of cycle 0 before SYNC 0 (virtual_robot/node.py): a
+# gateway that heard it has theta from cycle 0. One that missed it has it from this cycle of the
+# periodic frames (joints 1, 2, 3 in cycles 2, 4, 6) on
 FIRST_REFERENCED_CYCLE = max(ABS_PHASES) + 1

@@ -104,6 +104,8 @@ class CycleAssembler:
         self.unwrapper = None if self.layout.fd else MotorUnwrapper(self.joints)
         self.last_position_loss = ""
         self._pending_flags = SampleFlag.OK
+        # absolute frames that came before their cycle's position frame (the robot's start-up reference)
+        self._pending_abs: dict[int, MotorAbsolute] = {}
         self.current: Sample | None = None
         self._got: set[int] = set()
         self._last_cycle16: int | None = None
@@ -230,11 +232,15 @@ class CycleAssembler:
         u = self.unwrapper
         assert u is not None
         if u.last_cycle is None or u.last_cycle % ALIVE_MODULO != frame.alive:
-            self.errors.late += 1  # no position frame of its cycle to compare it with
-            self._flag(SampleFlag.LATE_FRAME)
+            self._pending_abs[frame.joint] = frame  # its position frame may still come; else late
             return
+        self._check_absolute(u.last_cycle, frame)
+
+    def _check_absolute(self, cycle: int, frame: MotorAbsolute) -> None:
+        u = self.unwrapper
+        assert u is not None
         coarse = int(round(frame.theta_coarse_rad / COARSE_LSB_RAD))
-        if u.feed_abs(u.last_cycle, frame.joint, coarse) is False:
+        if u.feed_abs(cycle, frame.joint, coarse) is False:
             self.errors.abs_mismatch += 1
             lost = frame.joint <= self.joints and u.position[frame.joint - 1] is None and u.ever_referenced
             if lost:
@@ -255,6 +261,13 @@ class CycleAssembler:
             if not self.unwrapper.feed_low(s.cycle, lows):
                 self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
                                            f"{self.unwrapper.bridge_cycles} cycles")
+            pending, self._pending_abs = self._pending_abs, {}
+            for ab in pending.values():
+                if ab.alive == s.cycle % ALIVE_MODULO:
+                    self._check_absolute(s.cycle, ab)
+                else:
+                    self.errors.late += 1  # no position frame of its cycle came to compare it with
+                    s.flags |= SampleFlag.LATE_FRAME
             s.theta = self.unwrapper.theta_rad()
             if s.theta is None and not self.unwrapper.ever_referenced:
                 s.flags |= SampleFlag.POSITION_UNREFERENCED

@@ -76,7 +76,7 @@ def test_a_node_receives_only_the_contract_frames_meant_for_it(db: FrameDatabase
 def test_receive_ids_follow_the_dbc_senders(db: FrameDatabase) -> None:
     from drivers.errors import FrameError
     from drivers.frames import CLASSICAL, FD
-    assert db.received_by("GATEWAY", CLASSICAL) == (0x080, 0x0A0, 0x0A1, 0x0A2, 0x0B0)
+    assert db.received_by("GATEWAY", CLASSICAL) == (0x080, 0x0A0, 0x0A1, 0x0A2, 0x0A3, 0x0B0)
     assert db.received_by("ROBOT", CLASSICAL) == (0x090, 0x0B1)
     assert db.received_by("GATEWAY", FD) == (0x080, 0x0A8, 0x0B0) and db.received_by("ROBOT", FD) == (0x098, 0x0B1)
     with pytest.raises(FrameError, match="unknown bus node 'PLC'"):

@@ -331,7 +331,7 @@ def test_replay_from_a_candump_log(tmp_path, closed_loop) -> None:
     import can
     _, path, topics, gc = closed_loop
     log = tmp_path / "run.log"
-    frames = topics["/can/rx"][:4000]
+    frames = topics["/can/rx"][:4400]  # about 1000 cycles: 4.4 frames a cycle (ROBOT_MOTOR_ABS in 3 of 10)
     cut = max(i for i, m in enumerate(frames) if m["id"] == 0x080)  # end at a cycle boundary
     with can.Logger(str(log)) as writer:
         t = 1000.0

@@ -236,3 +236,12 @@ def test_a_config_too_fast_to_unwrap_is_refused_in_one_line(tmp_path) -> None:
 def test_the_shipped_configs_pass_the_check() -> None:
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
     assert np.all(np.asarray(gc.nominal.model.velocityLimit) < max_unwrap_speed_rad_s(gc.bus.cycle_hz))
+
+
+def test_the_start_up_burst_before_sync_0_gives_theta_in_cycle_0() -> None:
+    asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
+    theta = np.array([0.3, -0.7, 1.1])
+    burst = [_msg(MotorAbsolute.of(0, j, float(theta[j - 1]))) for j in (1, 2, 3)]
+    out = _feed(asm, burst + _cycle_frames(0, theta) + _cycle_frames(1, theta))
+    assert [s.cycle for s in out] == [0, 1] and all(s.theta is not None for s in out)
+    assert np.allclose(out[0].theta, theta, atol=1e-6) and asm.errors.total() == 0

@@ -130,6 +130,8 @@ class RobotNode:
         self.last_truth = truth
         if self.truth_sink is not None:
             self.truth_sink(truth)
+        if k == 0:
+            self._send_start_reference(readings)
         self._send_cycle_frames(k, readings)
         got_fresh = self._receive_commands(k)
         self._update_watchdog(got_fresh)
@@ -199,6 +201,24 @@ class RobotNode:
                 j = abs_joint_for_cycle(k)
                 frames.append(MotorAbsolute.of(a, j, self._pad(r.theta)[j - 1]))
         return frames
+
+    def _send_start_reference(self, r: Readings) -> None:
+        """Classical layout: every joint's ROBOT_MOTOR_ABS of cycle 0 before its SYNC, so a gateway that
+        listens from the start has positions from cycle 0 on (drivers/motor_wire.py). A burst of its
+        own (3 x 85 bit times), a cycle period ahead of SYNC 0 in real time: no cycle gets busier."""
+        if self.layout.fd:
+            return
+        theta = self._pad(r.theta)
+        for j in range(1, self.layout.joints + 1):
+            if self.faults.drops(0, MotorAbsolute.NAME):
+                continue
+            try:
+                self.bus.send(self._message(MotorAbsolute.of(0, j, theta[j - 1])))
+                self.stats.frames_sent += 1
+            except can.CanError:
+                self.stats.tx_errors += 1
+        if not self.config.lockstep:
+            time.sleep(1.0 / self.config.cycle_hz)
 
     def _message(self, frame) -> can.Message:
         cid, data = self.db.encode(frame)

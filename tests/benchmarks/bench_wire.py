@@ -46,7 +46,7 @@ def _coarse_encoder(robot) -> None:
     robot.sample = sample_coarse
 
 
-def run(wire: str, cycles: int, engine: str, out: Path) -> dict[str, np.ndarray]:
+def run(wire: str, cycles: int, engine: str, out: Path, windows: tuple[int, ...]) -> dict[str, object]:
     rc, gc = load_robot_config(CONFIGS / "robot.yaml"), load_gateway_config(CONFIGS / "gateway.yaml")
     rc = replace(rc, node=replace(rc.node, engine=engine))
     gc = replace(gc, engine=engine)
@@ -60,32 +60,43 @@ def run(wire: str, cycles: int, engine: str, out: Path) -> dict[str, np.ndarray]
     path = out / f"{wire}.mcap"
     r = run_in_process(rc, gc, cycles, path, lockstep=True, channel=f"bench-wire-{wire}", robot_hook=hook)
     data = load_run(path)
-    keep = data.cycle >= FIRST_REFERENCED_CYCLE
-    errs = estimation_errors({k: v[keep] for k, v in data.est.items()}, {k: v[keep] for k, v in data.truth.items()})
-    return {"dq": np.array(errs["rms_err_dq"]), "torsion": np.array(errs["rms_err_torsion"]),
-            "first": int(data.cycle[0]), "engine": r.gateway.cfg.engine}
+    out_: dict[str, object] = {"first": int(data.cycle[0]), "engine": r.gateway.cfg.engine,
+                               "flagged": int(np.count_nonzero(data.meas["flags"])),
+                               "sag_mrad": float(np.max(np.abs(data.truth["q"][0] - rc.description.q_initial_rad[:3])) * 1e3)}
+    for w in windows:
+        keep = data.cycle >= w
+        errs = estimation_errors({k: v[keep] for k, v in data.est.items()}, {k: v[keep] for k, v in data.truth.items()})
+        out_[w] = (np.array(errs["rms_err_dq"]), np.array(errs["rms_err_torsion"]))
+    return out_
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=1500)
     ap.add_argument("--engine", default="native", choices=("native", "python"))
+    ap.add_argument("--settled-from", type=int, default=100,
+                    help="second window: from this cycle on (past the start-up transient, before the move at 200)")
     a = ap.parse_args()
+    windows = (FIRST_REFERENCED_CYCLE, a.settled_from)
     with tempfile.TemporaryDirectory() as tmp:
-        res = {w: run(w, a.cycles, a.engine, Path(tmp)) for w in ("classical-5e-5", "classical", "fd")}
-    fd = res["fd"]["dq"]
-    print(f"observer (12) RMS q' error, KR15/2 joints 1-3, 30 deg move of joint 1, {a.cycles} cycles lock-step, "
-          f"engine {res['fd']['engine']}; cycles {FIRST_REFERENCED_CYCLE}..{a.cycles - 1}")
-    print(f"  {'wire':<26} {'first est.':>10} {'q1 rad/s':>10} {'q2 rad/s':>10} {'q3 rad/s':>10} "
-          f"{'/ FD (j1,j2,j3)':>20} {'torsion j1 mrad':>16}")
+        res = {w: run(w, a.cycles, a.engine, Path(tmp), windows) for w in ("classical-5e-5", "classical", "fd")}
     labels = {"classical-5e-5": "classical 5e-5 rad (before)", "classical": "classical 1e-6 rad (now)",
               "fd": "FD 1e-6 rad"}
+    print(f"observer (12) RMS q' error, KR15/2 joints 1-3, 30 deg move of joint 1, {a.cycles} cycles lock-step, "
+          f"engine {res['fd']['engine']} (both sides)")
+    for win in windows:
+        fd = res["fd"][win][0]  # type: ignore[index]
+        print(f" cycles {win}..{a.cycles - 1}:")
+        print(f"  {'wire':<28} {'q1 rad/s':>10} {'q2 rad/s':>10} {'q3 rad/s':>10} {'/ FD (j1, j2, j3)':>20} "
+              f"{'torsion j1 mrad':>16}")
+        for w, r in res.items():
+            dq, tors = r[win]  # type: ignore[misc]
+            ratio = ", ".join(f"{x:.2f}" for x in dq / fd)
+            print(f"  {labels[w]:<28} " + " ".join(f"{x:>10.2e}" for x in dq) + f" {ratio:>20} {tors[0] * 1e3:>16.4f}")
+        print(f"  classical (now) / FD, worst joint: {float(np.max(res['classical'][win][0] / fd)):.2f} (goal <= 1.5)")
     for w, r in res.items():
-        ratio = ", ".join(f"{x:.2f}" for x in r["dq"] / fd)
-        print(f"  {labels[w]:<26} {r['first']:>10} " + " ".join(f"{x:>10.2e}" for x in r["dq"])
-              + f" {ratio:>20} {r['torsion'][0] * 1e3:>16.4f}")
-    worst = float(np.max(res["classical"]["dq"] / fd))
-    print(f"  classical (now) / FD, worst joint: {worst:.2f} (goal <= 1.5)")
+        print(f" {labels[w]}: first estimate in cycle {r['first']}, the arm sagged {r['sag_mrad']:.4f} mrad by then"
+              f" (no torque before the first command); {r['flagged']} samples flagged")
 
 
 if __name__ == "__main__":
