@@ -13,8 +13,9 @@ Everything else is the same: configs/robot.yaml and configs/gateway.yaml (KR15/2
 30 deg move of joint 1 under full-state control (13), seed 0, sensor noise and friction on),
 lock-step in one process, the engine named below on both sides. What still differs between the
 classical and FD rows: the accelerometer's wire LSB (0.0048 vs 0.0012 m/s^2) and the joint torque's
-(0.25 vs 0.1 N m, unused by (12)). Errors: RMS over the cycles every wire estimated (from the first
-cycle the classical wire is referenced, cycle 13, to the end), against the plant's truth.
+(0.25 vs 0.1 N m, unused by (12)). Errors: RMS against the plant's truth over every cycle (each wire
+estimates from cycle 0: the robot's start-up burst of ROBOT_MOTOR_ABS references the classical one),
+and from cycle 100 on (past the observer's start-up transient, before the move at 200).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.motor_wire import FIRST_REFERENCED_CYCLE
 from elastic_hil.app import run_in_process
 from elastic_hil.report import estimation_errors, load_run
 from gateway.config import load_gateway_config
@@ -62,7 +62,7 @@ def run(wire: str, cycles: int, engine: str, out: Path, windows: tuple[int, ...]
     data = load_run(path)
     out_: dict[str, object] = {"first": int(data.cycle[0]), "engine": r.gateway.cfg.engine,
                                "flagged": int(np.count_nonzero(data.meas["flags"])),
-                               "sag_mrad": float(np.max(np.abs(data.truth["q"][0] - rc.description.q_initial_rad[:3])) * 1e3)}
+                               }
     for w in windows:
         keep = data.cycle >= w
         errs = estimation_errors({k: v[keep] for k, v in data.est.items()}, {k: v[keep] for k, v in data.truth.items()})
@@ -77,7 +77,7 @@ def main() -> None:
     ap.add_argument("--settled-from", type=int, default=100,
                     help="second window: from this cycle on (past the start-up transient, before the move at 200)")
     a = ap.parse_args()
-    windows = (FIRST_REFERENCED_CYCLE, a.settled_from)
+    windows = (0, a.settled_from)
     with tempfile.TemporaryDirectory() as tmp:
         res = {w: run(w, a.cycles, a.engine, Path(tmp), windows) for w in ("classical-5e-5", "classical", "fd")}
     labels = {"classical-5e-5": "classical 5e-5 rad (before)", "classical": "classical 1e-6 rad (now)",
@@ -95,8 +95,7 @@ def main() -> None:
             print(f"  {labels[w]:<28} " + " ".join(f"{x:>10.2e}" for x in dq) + f" {ratio:>20} {tors[0] * 1e3:>16.4f}")
         print(f"  classical (now) / FD, worst joint: {float(np.max(res['classical'][win][0] / fd)):.2f} (goal <= 1.5)")
     for w, r in res.items():
-        print(f" {labels[w]}: first estimate in cycle {r['first']}, the arm sagged {r['sag_mrad']:.4f} mrad by then"
-              f" (no torque before the first command); {r['flagged']} samples flagged")
+        print(f" {labels[w]}: first estimate in cycle {r['first']}; {r['flagged']} samples flagged")
 
 
 if __name__ == "__main__":
