@@ -245,3 +245,21 @@ def test_the_start_up_burst_before_sync_0_gives_theta_in_cycle_0() -> None:
     out = _feed(asm, burst + _cycle_frames(0, theta) + _cycle_frames(1, theta))
     assert [s.cycle for s in out] == [0, 1] and all(s.theta is not None for s in out)
     assert np.allclose(out[0].theta, theta, atol=1e-6) and asm.errors.total() == 0
+
+
+def test_an_absolute_frame_for_no_joint_is_refused_and_counted() -> None:
+    from drivers.errors import FrameError
+
+    codec = DB.codec("ROBOT_MOTOR_ABS")
+    from drivers.crc import frame_crc
+
+    packed, _ = codec.pack({"AliveCounter": 0, "Joint": 1, "ThetaCoarse": 0.0})
+    raw = bytearray(packed)
+    raw[1] &= 0xCF  # Joint (bits 12-13) = 0, beyond what the encoder lets out; then a good CRC
+    raw[0] = frame_crc(codec.frame_id, raw)
+    data = bytes(raw)
+    with pytest.raises(FrameError, match="joint number 0"):
+        DB.decode(codec.frame_id, data)
+    asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
+    _feed(asm, [can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False)])
+    assert asm.errors.invalid == 1
