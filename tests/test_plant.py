@@ -285,3 +285,94 @@ def test_fast_coupled_path_equals_the_dense_solve(kr15) -> None:
         fast.step_cycle(tau)
         dense.step_cycle(tau)
     assert np.max(np.abs(fast.state.vector() - dense.state.vector())) < 1e-10
+
+
+def test_noise_drawn_in_blocks_is_the_per_cycle_sequence_bit_for_bit(kr15, engine) -> None:
+    """The seed still reproduces main's run: blocks of NOISE_BLOCK_CYCLES give, cycle by cycle, the very
+    numbers of rng.normal(0, sigma_a, 3) then rng.normal(0, 1, n) * sigma_tau (across two block edges)."""
+    from virtual_robot.sensors import NOISE_BLOCK_CYCLES, accelerometer_output
+
+    sensors = SensorModel(kr15, seed=11, engine=engine)
+    ref = np.random.default_rng(11)
+    s = rest_state(kr15, kr15.q_initial_rad)
+    z = np.zeros(3)
+    tau_j = kr15.K * (s.theta - s.q)
+    for k in range(2 * NOISE_BLOCK_CYCLES + 5):
+        acc_ref = ref.normal(0.0, kr15.accelerometer.noise_rms_mps2, 3)
+        tau_ref = ref.normal(0.0, 1.0, 3) * kr15.torque_noise_nm
+        truth, r = sensors.sample(k, 0.0, s.q, s.theta, z, z, z, tau_j, z)
+        assert np.array_equal(r.tau_j, tau_j + sensors.tau_offset + tau_ref), k
+        acc, _ = accelerometer_output(truth.acc_true, kr15.accelerometer, sensors.acc_bias, acc_ref)
+        assert np.array_equal(r.acc, acc), k
+
+
+def test_native_truth_holds_its_own_copies(kr15) -> None:
+    """Truth's arrays do not move when the caller changes its arrays in place afterwards (both engines
+    copy; the native one in its single output buffer)."""
+    sensors = SensorModel(kr15, seed=1, engine="native")
+    s = rest_state(kr15, kr15.q_initial_rad)
+    q, th, v = s.q.copy(), s.theta.copy(), np.full(3, 0.1)
+    tau_m = np.ones(3)
+    truth, r = sensors.sample(0, 0.0, q, th, v, v, v, v, tau_m)
+    before = (truth.q.copy(), truth.theta.copy(), truth.tau_m.copy())
+    q += 1.0
+    th += 1.0
+    tau_m += 1.0
+    assert all(np.array_equal(a, b) for a, b in zip(before, (truth.q, truth.theta, truth.tau_m)))
+    # a list and ints are taken as the Python engine takes them
+    truth2, r2 = sensors.sample(1, 0.0, list(s.q), list(s.theta), [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0])
+    assert np.array_equal(truth2.q, s.q) and truth2.tau_m.dtype == float
+
+
+def test_six_joints_stiffest_modes_leave_rk4_far_inside_its_stability_limit() -> None:
+    """The substeps are an accuracy choice, not a stability one: the largest |lambda| of the 6-joint
+    linearization of De Luca (2) (with D) over the workspace is ~650 rad/s, and RK4 is stable for
+    |lambda| h < 2.78 (real axis; 2.83 imaginary): at 1 kHz even one substep has |lambda| h ~ 0.65."""
+    from virtual_robot.plant import stiffest_mode_rad_s
+
+    desc = load_robot_description(KR15, 6)
+    lam = stiffest_mode_rad_s(desc, samples=100)
+    assert 600.0 < lam < 700.0  # the wrist modes of configs/robot.yaml's comment
+    assert lam * 1e-3 < 2.78
+
+
+def test_rk4_error_is_far_below_the_sensor_resolution_the_friction_hold_is_not() -> None:
+    """Where the 6-joint substeps come from (plant.py, "Substeps"): over 1 s of a motor-PD move with a
+    torque step that rings the wrist modes, RK4 itself at 2 substeps stays within 1e-3 of an encoder
+    count of a 16-substep reference (friction off); with friction (4) on, its stick band and hold scale
+    with h, and 2 substeps differ from 16 by more than a count: that, not stability, asks for 8."""
+    desc = load_robot_description(KR15, 6)
+    rk4 = _integration_error(desc, 2, 16, friction=False)
+    assert rk4[0] < 1e-3 and rk4[2] < 0.01, rk4
+    with_friction = _integration_error(desc, 2, 16, friction=True)
+    assert with_friction[0] > 1.0, with_friction
+
+
+def _integration_error(desc, substeps: int, ref_substeps: int, friction: bool,
+                       seconds: float = 1.0) -> tuple[float, float, float]:
+    """Worst (theta error / encoder count, tau_J error / tau noise, f error / accelerometer noise)."""
+    runs = [_pd_move(desc, s, seconds, friction) for s in (substeps, ref_substeps)]
+    (th, tj, f), (th_r, tj_r, f_r) = runs
+    count = 2 * np.pi / (desc.gear_ratio * desc.encoder_counts_per_rev)
+    return (float(np.max(np.abs(th - th_r) / count)), float(np.max(np.abs(tj - tj_r) / desc.torque_noise_nm)),
+            float(np.max(np.abs(f - f_r)) / desc.accelerometer.noise_rms_mps2))
+
+
+def _pd_move(desc, substeps: int, seconds: float, friction: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    plant = ElasticJointPlant(desc, substeps=substeps, friction_enabled=friction, engine="native")
+    sensors = SensorModel(desc, noise=False, engine="native")
+    data = desc.model.createData()
+    n, w = desc.n, 30.0
+    kp, kd = desc.B * w**2, 2.0 * 0.7 * desc.B * w
+    amp, freq = np.linspace(0.3, 0.15, n), np.linspace(0.4, 0.9, n)
+    th, tj, f = [], [], []
+    for k in range(int(seconds * 1000)):
+        s = plant.state
+        tau_j = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        truth, _ = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tau_j, plant.tau_m_applied)
+        th.append(s.theta.copy()), tj.append(tau_j), f.append(truth.acc_true.copy())
+        q_d = desc.q_initial_rad + amp * np.sin(2 * np.pi * freq * k * 1e-3)
+        g = pin.computeGeneralizedGravity(desc.model, data, q_d)
+        step = 5.0 if 200 <= k < 260 else 0.0  # N m on every motor: rings the wrist modes
+        plant.step_cycle(g + kp * (q_d + g / desc.K - s.theta) - kd * s.dtheta + step)
+    return np.asarray(th), np.asarray(tj), np.asarray(f)

@@ -9,6 +9,21 @@ friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with 
 Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep, with
 motor torque and friction held over each substep (zero-order hold, as a drive applies them).
 
+Substeps (why 2 for 3 joints and 8 for 6, and why the integrator stays classical RK4). Stability
+is not what limits the step: the stiffest modes of (2) with its damping reach |lambda| = 127 rad/s for
+3 joints and 650 rad/s for 6 (the wrist; ``stiffest_mode_rad_s`` over the workspace), and RK4 is
+stable up to |lambda| h = 2.78, so one substep at 1 kHz (0.65) would do. Nor is RK4's accuracy: over
+1 s of a motor-PD move that also rings the wrist modes, 6 joints without friction, one substep stays
+within 0.002 encoder counts and 0.03 accelerometer-noise RMS of a 32-substep reference (2 substeps:
+1e-4 counts). What sets the substeps is friction (4): its stick band and its hold over a substep
+scale with h (first order), so with friction on the same move differs from the reference by up to
+18 counts at 2 substeps, 3 at 4, 1 at 8 (tau_J: 0.8, 0.35, 0.06 of its noise; specific force: 1.5,
+0.6, 0.1 of its noise). An integrator that split the stiff springs off, or froze M over a substep,
+would save ABA calls where the error is already negligible and leave the friction error as it is
+(sliding friction evaluated in every RK4 stage instead of held, tried: 2 substeps then differ by 2.3
+counts and 0.4 noise RMS in f, about what 4 held substeps give, still above a count). So the step stays, and 6 joints keep 8 substeps; the speed
+comes from the cycle's glue instead (tests/benchmarks/bench_plant.py).
+
 Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
 per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
 native engine is tested against: tests/test_native_plant_parity.py).
@@ -72,6 +87,29 @@ def joint_torque(K: np.ndarray, D: np.ndarray, q: np.ndarray, theta: np.ndarray,
                  dtheta: np.ndarray) -> np.ndarray:
     """Transmitted elastic torque tau_J = K (theta - q) + D (theta' - q'), De Luca (1)."""
     return K * (theta - q) + D * (dtheta - dq)
+
+
+def stiffest_mode_rad_s(desc: RobotDescription, samples: int = 200, seed: int = 0) -> float:
+    """Largest |lambda| (rad/s) of De Luca (2) linearized with its damping, over sampled poses.
+
+    x = (q, theta, q', theta'), A = [[0, I], [-M_f^-1 K_f, -M_f^-1 D_f]] (virtual_robot.modes for M_f,
+    K_f; D_f is D in K's pattern). RK4 is stable for |lambda| h up to 2.78 on the real axis and 2.83
+    on the imaginary one: this number over the substep rate says how far the integrator is from it.
+    """
+    from virtual_robot.modes import linearized_matrices  # modes needs nothing of the plant
+
+    n = desc.n
+    D = np.diag(desc.D)
+    Df = np.block([[D, -D], [-D, D]])
+    rng = np.random.default_rng(seed)
+    poses = [desc.q_initial_rad, *rng.uniform(desc.q_lower_rad, desc.q_upper_rad, size=(samples, n))]
+    worst = 0.0
+    for q in poses:
+        Mf, Kf = linearized_matrices(desc, q)
+        A = np.block([[np.zeros((2 * n, 2 * n)), np.eye(2 * n)],
+                      [-np.linalg.solve(Mf, Kf), -np.linalg.solve(Mf, Df)]])
+        worst = max(worst, float(np.max(np.abs(np.linalg.eigvals(A)))))
+    return worst
 
 
 def static_link_position(desc: RobotDescription, theta: np.ndarray, q_guess: np.ndarray | None = None,
@@ -169,7 +207,8 @@ class ElasticJointPlant:
         self.ddtheta = np.zeros(self.desc.n)
         if self.engine == "native":
             self._kernel = self._make_kernel()
-            self._x_in = np.empty(4 * self.desc.n)
+            self._out_size = 8 * self.desc.n
+        self._cycle_s = 1.0 / self.cycle_hz
 
     def _make_kernel(self) -> Any:
         d, fr = self.desc, self.desc.friction
@@ -226,12 +265,16 @@ class ElasticJointPlant:
     def _step_cycle_native(self, tau_m_nm: np.ndarray) -> PlantState:
         """step_cycle in one C++ call (GIL released). As in the Python engine the state, q'', theta'',
         tau_F and the applied torque are fresh arrays after each cycle (nobody's old reference moves)."""
-        s, n = self.state, self.desc.n
-        np.concatenate((s.q, s.theta, s.dq, s.dtheta), out=self._x_in)  # the state as it is now, set from outside or not
-        out = np.empty(8 * n)
-        self._kernel.step_cycle(self._x_in, np.ascontiguousarray(tau_m_nm, dtype=float), out)
-        s.q, s.theta, s.dq, s.dtheta, self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out.reshape(8, n)
-        s.t_s += 1.0 / self.cycle_hz
+        s = self.state
+        out = np.empty(self._out_size)
+        # the state as it is now, set from outside or not, read in place by the kernel
+        inputs = (s.q, s.theta, s.dq, s.dtheta, tau_m_nm)
+        try:
+            self._kernel.step_cycle(*inputs, out)
+        except TypeError:  # not contiguous float64 (a list, ints, a strided view): convert and retry
+            self._kernel.step_cycle(*(np.ascontiguousarray(a, dtype=float) for a in inputs), out)
+        s.q, s.theta, s.dq, s.dtheta, self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out.reshape(8, -1)
+        s.t_s += self._cycle_s
         return s
 
     def _rk4(self, x: np.ndarray, h: float, tau_motor: np.ndarray) -> np.ndarray:

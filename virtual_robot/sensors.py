@@ -4,6 +4,11 @@ All randomness comes from one seeded ``numpy.random.Generator``, so a run is rep
 noise stays drawn here, in Python, on both engines (the same draws in the same order); with
 ``engine="native"`` the deterministic rest (specific force (9), bias, range and LSB, encoder
 counts, torque offset) is one C++ call (virtual_robot/native/plant_kernel.cpp, SensorKernel).
+
+The noise is drawn ``NOISE_BLOCK_CYCLES`` cycles at a time (one call of the Generator instead of
+two per cycle): row k of a block is cycle k's 3 accelerometer values, then its n torque values,
+which is the order in which one cycle at a time has always drawn them, so a seed gives the same
+numbers bit for bit whatever the block size (tests/test_plant.py checks it across a block edge).
 """
 
 from __future__ import annotations
@@ -58,6 +63,21 @@ def accelerometer_output(f_true: np.ndarray, spec: AccelerometerSpec, bias: np.n
     return np.round(clipped / spec.lsb_mps2) * spec.lsb_mps2, sat
 
 
+NOISE_BLOCK_CYCLES = 1024  # cycles of sensor noise drawn in one call of the Generator
+
+
+def noise_block(rng: np.random.Generator, cycles: int, acc_rms_mps2: float, tau_rms_nm: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``cycles`` rows of (accelerometer noise (3), torque noise (n)), white and Gaussian.
+
+    One standard-normal draw of cycles x (3 + n) values, filled row by row: the same numbers, in the
+    same order, as ``rng.normal(0, acc_rms, 3)`` then ``rng.normal(0, 1, n) * tau_rms`` once per cycle
+    (numpy's normal(loc, scale) is loc + scale * standard_normal, one value after the other).
+    """
+    z = rng.standard_normal((cycles, 3 + len(tau_rms_nm)))
+    return np.ascontiguousarray(z[:, :3] * acc_rms_mps2), np.ascontiguousarray(z[:, 3:] * tau_rms_nm)
+
+
 class SensorModel:
     """Samples truth and readings from the plant; ``noise=False`` gives ideal sensors."""
 
@@ -70,6 +90,8 @@ class SensorModel:
         self.acc_bias = np.ascontiguousarray(desc.accelerometer.bias_mps2 if noise else np.zeros(3), dtype=float)
         self.tau_offset = np.ascontiguousarray(desc.torque_offset_nm if noise else np.zeros(desc.n), dtype=float)
         self._zero_acc, self._zero_tau = np.zeros(3), np.zeros(desc.n)
+        self._acc_noise, self._tau_noise = np.empty((0, 3)), np.empty((0, desc.n))  # the block being used
+        self._noise_row = 0
         self._kernel = None
         if self.engine == "native":
             self._kernel = native_module().SensorKernel(  # type: ignore[union-attr]
@@ -95,22 +117,34 @@ class SensorModel:
 
     def _noise(self) -> tuple[np.ndarray, np.ndarray]:
         """This sample's noise draws, in the order the Python engine has always drawn them."""
-        d = self.desc
         if not self.noise:
             return self._zero_acc, self._zero_tau
-        return self.rng.normal(0.0, d.accelerometer.noise_rms_mps2, 3), self.rng.normal(0.0, 1.0, d.n) * d.torque_noise_nm
+        i = self._noise_row
+        if i == len(self._acc_noise):
+            d = self.desc
+            self._acc_noise, self._tau_noise = noise_block(self.rng, NOISE_BLOCK_CYCLES, d.accelerometer.noise_rms_mps2,
+                                                           d.torque_noise_nm)
+            i = 0
+        self._noise_row = i + 1
+        return self._acc_noise[i], self._tau_noise[i]
 
     def _sample_native(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray,
                        dtheta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray,
                        acc_range_mps2: float | None) -> tuple[Truth, Readings]:
-        d = self.desc
-        n = d.n
+        n = self.desc.n
         acc_noise, tau_noise = self._noise()
-        # copies, as Truth has always held them (the kernel wants contiguous float64 anyway)
-        theta, q, dtheta, dq, ddq, tau_j = (np.array(a, dtype=float) for a in (theta, q, dtheta, dq, ddq, tau_j))
-        out = np.empty(2 * n + 7)
-        rng_limit = d.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
-        self._kernel.sample(q, theta, dq, ddq, tau_j, acc_noise, tau_noise, self.acc_bias, self.tau_offset,
-                            rng_limit, out)
-        truth = Truth(cycle, t_s, theta, q, dtheta, dq, ddq, tau_j, np.array(tau_m, dtype=float), out[0:3])
-        return truth, Readings(out[6:6 + n], out[6 + n:6 + 2 * n], out[3:6], bool(out[6 + 2 * n]))
+        rng_limit = self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
+        # one buffer per cycle: the truth's copies of the inputs (as Truth has always held them), then
+        # the readings; the kernel writes all of it and Python only slices
+        out = np.empty(9 * n + 7)
+        inputs = (q, theta, dq, dtheta, ddq, tau_j, tau_m)
+        try:
+            self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
+        except TypeError:  # not contiguous float64 (a list, a strided view): convert, as the Python engine would
+            inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in inputs)
+            self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
+        theta_t, q_t, dtheta_t, dq_t, ddq_t, tau_j_t, tau_m_t = out[:7 * n].reshape(7, n)
+        m = 7 * n
+        truth = Truth(cycle, t_s, theta_t, q_t, dtheta_t, dq_t, ddq_t, tau_j_t, tau_m_t, out[m:m + 3])
+        return truth, Readings(out[m + 6:m + 6 + n], out[m + 6 + n:m + 6 + 2 * n], out[m + 3:m + 6],
+                               bool(out[m + 6 + 2 * n]))

@@ -1,12 +1,24 @@
 """Benchmark that prints figures (not a test): the plant + sensors real-time factor at 1 kHz.
 
-    python tests/benchmarks/bench_plant.py [--seconds S]
+    python tests/benchmarks/bench_plant.py [--seconds S] [--repeats R]
 
-Per cycle it does what the robot node does: tau_J, SensorModel.sample (seeded noise on), then
-ElasticJointPlant.step_cycle, for the Python engine and the native one (virtual_robot/native), in the
-same run, so the ratio is measured on one machine in one load. Also the bare native calls (the two
-C++ kernels without the Python around them), to show where the rest of a native cycle goes.
-Goals (issue 10): >= 50x real time for 3 joints, >= 20x for 6 joints.
+What one timed cycle is (the same before and after): what the robot node does per cycle apart from
+the bus, i.e. tau_J (joint_torque), SensorModel.sample (seeded noise on, truth and readings) and
+ElasticJointPlant.step_cycle. No CAN frames are built or sent (frame packing is the node's, not
+the plant's). KR15/2, a smooth torque about the gravity hold.
+
+"before" is main at 48c4e92: its Python glue around the native calls (the state concatenated into
+one array, six copies for the truth made one by one, two Generator calls per cycle for the noise)
+kept here verbatim as subclasses (MainGluePlant, MainGlueSensors) that call the kernels' entry
+points of that time, which the extension still has. "after" is the code as it is. Both run the
+same C++ kernels, in the same process, alternated ``--repeats`` times (the best of each is shown:
+this host is shared, and the best is the least disturbed). The Python engine is timed too, before
+and after (its only change is the noise drawn in blocks).
+
+Goals (issue 10): >= 50x real time for 3 joints (2 substeps), >= 20x for 6 joints. For 6 joints
+the substeps are a choice (virtual_robot/plant.py, "Substeps"): 8 was main's, 4 is the fewest
+at which the integrator's error stays below a tenth of every sensor's resolution; both are shown.
+Also the bare native calls (the two kernels without the Python around them).
 """
 
 from __future__ import annotations
@@ -18,17 +30,57 @@ from pathlib import Path
 import numpy as np
 
 from drivers.robot_description import load_robot_description
-from virtual_robot.plant import ElasticJointPlant, joint_torque
-from virtual_robot.sensors import SensorModel
+from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque
+from virtual_robot.sensors import Readings, SensorModel, Truth
 
 ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
 
 
-def plant_rtf(engine: str, joints: int, substeps: int, cycles: int) -> float:
+class MainGluePlant(ElasticJointPlant):
+    """ElasticJointPlant with main's (48c4e92) Python around the native call, verbatim."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._x_in = np.empty(4 * self.desc.n)
+
+    def _step_cycle_native(self, tau_m_nm: np.ndarray) -> PlantState:
+        s, n = self.state, self.desc.n
+        np.concatenate((s.q, s.theta, s.dq, s.dtheta), out=self._x_in)
+        out = np.empty(8 * n)
+        self._kernel.step_cycle(self._x_in, np.ascontiguousarray(tau_m_nm, dtype=float), out)
+        s.q, s.theta, s.dq, s.dtheta, self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out.reshape(8, n)
+        s.t_s += 1.0 / self.cycle_hz
+        return s
+
+
+class MainGlueSensors(SensorModel):
+    """SensorModel with main's (48c4e92) noise draws and Python around the native call, verbatim."""
+
+    def _noise(self) -> tuple[np.ndarray, np.ndarray]:
+        d = self.desc
+        if not self.noise:
+            return self._zero_acc, self._zero_tau
+        return self.rng.normal(0.0, d.accelerometer.noise_rms_mps2, 3), self.rng.normal(0.0, 1.0, d.n) * d.torque_noise_nm
+
+    def _sample_native(self, cycle, t_s, q, theta, dq, dtheta, ddq, tau_j, tau_m, acc_range_mps2):
+        d = self.desc
+        n = d.n
+        acc_noise, tau_noise = self._noise()
+        theta, q, dtheta, dq, ddq, tau_j = (np.array(a, dtype=float) for a in (theta, q, dtheta, dq, ddq, tau_j))
+        out = np.empty(2 * n + 7)
+        rng_limit = d.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
+        self._kernel.sample(q, theta, dq, ddq, tau_j, acc_noise, tau_noise, self.acc_bias, self.tau_offset,
+                            rng_limit, out)
+        truth = Truth(cycle, t_s, theta, q, dtheta, dq, ddq, tau_j, np.array(tau_m, dtype=float), out[0:3])
+        return truth, Readings(out[6:6 + n], out[6 + n:6 + 2 * n], out[3:6], bool(out[6 + 2 * n]))
+
+
+def plant_rtf(engine: str, joints: int, substeps: int, cycles: int, glue: str) -> float:
     """Real-time factor (simulated seconds per wall second) of plant + sensors at 1 kHz."""
     desc = load_robot_description(ROBOT, joints)
-    plant = ElasticJointPlant(desc, substeps=substeps, engine=engine)
-    sensors = SensorModel(desc, seed=0, engine=engine)
+    plant_cls, sensor_cls = (MainGluePlant, MainGlueSensors) if glue == "before" else (ElasticJointPlant, SensorModel)
+    plant = plant_cls(desc, substeps=substeps, engine=engine)
+    sensors = sensor_cls(desc, seed=0, engine=engine)
     g = plant.state.theta - plant.state.q  # K^-1 g at rest
     hold = desc.K * g
     t0 = time.perf_counter()
@@ -46,34 +98,50 @@ def bare_native_us(joints: int, substeps: int, cycles: int) -> tuple[float, floa
     plant = ElasticJointPlant(desc, substeps=substeps, engine="native")
     sensors = SensorModel(desc, seed=0, engine="native")
     n = desc.n
-    x, out = plant.state.vector(), np.empty(8 * n)
-    tau = desc.K * (plant.state.theta - plant.state.q)
+    s, out = plant.state, np.empty(8 * n)
+    tau = desc.K * (s.theta - s.q)
     t0 = time.perf_counter()
     for _ in range(cycles):
-        plant._kernel.step_cycle(x, tau, out)
+        plant._kernel.step_cycle(s.q, s.theta, s.dq, s.dtheta, tau, out)
     step = (time.perf_counter() - t0) / cycles * 1e6
-    z3, zn, sout = np.zeros(3), np.zeros(n), np.empty(2 * n + 7)
-    q, th = plant.state.q.copy(), plant.state.theta.copy()
+    z3, zn, sout = np.zeros(3), np.zeros(n), np.empty(9 * n + 7)
+    q, th = s.q.copy(), s.theta.copy()
     t0 = time.perf_counter()
     for _ in range(cycles):
-        sensors._kernel.sample(q, th, zn, zn, zn, z3, zn, z3, zn, 39.2, sout)
+        sensors._kernel.sample(q, th, zn, zn, zn, zn, zn, z3, zn, z3, zn, 39.2, sout)
     return step, (time.perf_counter() - t0) / cycles * 1e6
+
+
+def best_of(repeats: int, runs: dict[str, callable]) -> dict[str, float]:
+    """Each run ``repeats`` times, alternated (before, after, before, ...): the best of each."""
+    best = {k: 0.0 for k in runs}
+    for _ in range(repeats):
+        for k, f in runs.items():
+            best[k] = max(best[k], f())
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per Python-engine row")
+    ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per Python-engine run "
+                    "(native runs: 10 times as many)")
+    ap.add_argument("--repeats", type=int, default=3, help="alternated runs of each variant; the best is shown")
     a = ap.parse_args()
     cyc = int(a.seconds * 1000)
-    print("plant + sensors at 1 kHz, real-time factor (x), KR15/2, both engines in this run")
-    print(f"{'joints':>6} {'substeps':>8} {'python':>9} {'native':>9} {'native/python':>14} {'goal':>6}"
-          f" {'step us':>8} {'sample us':>10}")
-    for joints, substeps, goal in ((3, 2, 50), (6, 8, 20), (6, 2, None)):
-        py = plant_rtf("python", joints, substeps, cyc)
-        nat = plant_rtf("native", joints, substeps, 10 * cyc)
+    print("plant + sensors at 1 kHz (tau_J, SensorModel.sample, ElasticJointPlant.step_cycle; no frames), "
+          f"real-time factor (x), KR15/2, best of {a.repeats} alternated runs; before = main 48c4e92's glue")
+    print(f"{'joints':>6} {'substeps':>8} {'py before':>10} {'py after':>9} {'nat before':>11} {'nat after':>10}"
+          f" {'after/before':>13} {'goal':>6} {'step us':>8} {'sample us':>10}")
+    for joints, substeps, goal in ((3, 2, 50), (6, 8, 20), (6, 4, 20), (6, 2, None)):
+        r = best_of(a.repeats, {
+            "pb": lambda: plant_rtf("python", joints, substeps, cyc, "before"),
+            "pa": lambda: plant_rtf("python", joints, substeps, cyc, "after"),
+            "nb": lambda: plant_rtf("native", joints, substeps, 10 * cyc, "before"),
+            "na": lambda: plant_rtf("native", joints, substeps, 10 * cyc, "after"),
+        })
         step, sample = bare_native_us(joints, substeps, 10 * cyc)
-        print(f"{joints:>6} {substeps:>8} {py:>8.2f}x {nat:>8.1f}x {nat / py:>13.1f}x {('>=' + str(goal)) if goal else '':>6}"
-              f" {step:>8.2f} {sample:>10.2f}")
+        print(f"{joints:>6} {substeps:>8} {r['pb']:>9.2f}x {r['pa']:>8.2f}x {r['nb']:>10.1f}x {r['na']:>9.1f}x"
+              f" {r['na'] / r['nb']:>12.2f}x {('>=' + str(goal)) if goal else '':>6} {step:>8.2f} {sample:>10.2f}")
 
 
 if __name__ == "__main__":

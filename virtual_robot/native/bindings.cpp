@@ -57,17 +57,32 @@ NB_MODULE(_native, m) {
            "viscous_nms_per_rad"_a, "stiction_nm"_a, "stribeck_velocity_rad_s"_a, "cycle_hz"_a, "substeps"_a,
            "gravity"_a, "friction_enabled"_a)
       .def("step_cycle",
+           [](PlantKernel& k, In q, In theta, In dq, In dtheta, In tau_cmd_nm, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             const double* qp = sized(q, n, "q").data();
+             const double* thp = sized(theta, n, "theta").data();
+             const double* dqp = sized(dq, n, "dq").data();
+             const double* dthp = sized(dtheta, n, "dtheta").data();
+             const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
+             double* op = sized(out, 8 * n, "out").data();
+             nb::gil_scoped_release release;
+             k.step_cycle(qp, thp, dqp, dthp, tp, op);
+           },
+           "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "tau_cmd_nm"_a, "out"_a,
+           "One control cycle from the state (q, theta, q', theta'); writes out = (q, theta, q', theta', q'', "
+           "theta'', tau_F, tau_m applied). The state comes as four arrays: no concatenation in Python.")
+      .def("step_cycle",
            [](PlantKernel& k, In x, In tau_cmd_nm, Out out) {
              const size_t n = static_cast<size_t>(k.n());
              const double* xp = sized(x, 4 * n, "x").data();
              const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
              double* op = sized(out, 8 * n, "out").data();
              nb::gil_scoped_release release;
-             k.step_cycle(xp, tp, op);
+             k.step_cycle(xp, xp + n, xp + 2 * n, xp + 3 * n, tp, op);
            },
            "x"_a, "tau_cmd_nm"_a, "out"_a,
-           "One control cycle from x = (q, theta, q', theta'); writes out = (q, theta, q', theta', q'', theta'', "
-           "tau_F, tau_m applied).")
+           "The same from x = (q, theta, q', theta') in one array (the call as it was; the benchmark's "
+           "\"before\" row).")
       .def_prop_ro("n", &PlantKernel::n)
       .def_prop_ro("coupled", &PlantKernel::coupled)
       .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);
@@ -75,6 +90,29 @@ NB_MODULE(_native, m) {
   nb::class_<SensorKernel>(m, "SensorKernel", "SensorModel.sample's deterministic part in C++.")
       .def(nb::init<const std::string&, int, const Vec&, const Vec&, double>(), "model_text"_a, "accel_frame_id"_a,
            "gear_ratio"_a, "encoder_counts_per_rev"_a, "lsb_mps2"_a)
+      .def("sample",
+           [](SensorKernel& k, In q, In theta, In dq, In dtheta, In ddq, In tau_j, In tau_m, In acc_noise,
+              In tau_noise, In acc_bias, In tau_offset, double range_mps2, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             const double* qp = sized(q, n, "q").data();
+             const double* thp = sized(theta, n, "theta").data();
+             const double* dqp = sized(dq, n, "dq").data();
+             const double* dthp = sized(dtheta, n, "dtheta").data();
+             const double* ap = sized(ddq, n, "ddq").data();
+             const double* tjp = sized(tau_j, n, "tau_j").data();
+             const double* tmp = sized(tau_m, n, "tau_m").data();
+             const double* anp = sized(acc_noise, 3, "acc_noise").data();
+             const double* tnp = sized(tau_noise, n, "tau_noise").data();
+             const double* abp = sized(acc_bias, 3, "acc_bias").data();
+             const double* top = sized(tau_offset, n, "tau_offset").data();
+             double* op = sized(out, 9 * n + 7, "out").data();
+             nb::gil_scoped_release release;
+             k.sample(qp, thp, dqp, dthp, ap, tjp, tmp, anp, tnp, abp, top, range_mps2, op);
+           },
+           "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "ddq"_a, "tau_j"_a, "tau_m"_a, "acc_noise"_a, "tau_noise"_a,
+           "acc_bias"_a, "tau_offset"_a, "range_mps2"_a, "out"_a,
+           "Writes out = (theta, q, theta', q', q'', tau_J, tau_m (the truth's copies), f_true (3), acc (3), "
+           "theta_meas (n), tau_meas (n), saturated (1)), 9n + 7.")
       .def("sample",
            [](SensorKernel& k, In q, In theta, In dq, In ddq, In tau_j, In acc_noise, In tau_noise, In acc_bias,
               In tau_offset, double range_mps2, Out out) {
@@ -90,10 +128,11 @@ NB_MODULE(_native, m) {
              const double* top = sized(tau_offset, n, "tau_offset").data();
              double* op = sized(out, 2 * n + 7, "out").data();
              nb::gil_scoped_release release;
-             k.sample(qp, thp, dqp, ap, tjp, anp, tnp, abp, top, range_mps2, op);
+             k.measure(qp, thp, dqp, ap, tjp, anp, tnp, abp, top, range_mps2, op);
            },
            "q"_a, "theta"_a, "dq"_a, "ddq"_a, "tau_j"_a, "acc_noise"_a, "tau_noise"_a, "acc_bias"_a, "tau_offset"_a,
            "range_mps2"_a, "out"_a,
-           "Writes out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)).")
+           "The deterministic part alone, out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)) "
+           "(the call as it was; the benchmark's \"before\" row).")
       .def_prop_ro("n", &SensorKernel::n);
 }

@@ -201,9 +201,13 @@ void PlantKernel::rk4(double h) {
   for (int i = 0; i < m; ++i) x_[i] = x_[i] + w * (((k0[i] + 2.0 * k1[i]) + 2.0 * k2[i]) + k3[i]);
 }
 
-void PlantKernel::step_cycle(const double* x_in, const double* tau_cmd_nm, double* out) {
+void PlantKernel::step_cycle(const double* q, const double* theta, const double* dq, const double* dtheta,
+                             const double* tau_cmd_nm, double* out) {
   const int n = n_;
-  std::copy(x_in, x_in + 4 * n, x_.data());
+  std::copy(q, q + n, x_.data());
+  std::copy(theta, theta + n, x_.data() + n);
+  std::copy(dq, dq + n, x_.data() + 2 * n);
+  std::copy(dtheta, dtheta + n, x_.data() + 3 * n);
   for (int i = 0; i < n; ++i)  // np.clip(tau, -limit, limit)
     tau_m_[i] = std::min(std::max(tau_cmd_nm[i], -p_.torque_limit_nm[i]), p_.torque_limit_nm[i]);
   for (int s = 0; s < p_.substeps; ++s) {
@@ -241,9 +245,22 @@ SensorKernel::SensorKernel(const std::string& model_text, int accel_frame_id, co
   q_ = v_ = a_ = Vec::Zero(n_);
 }
 
-void SensorKernel::sample(const double* q, const double* theta, const double* dq, const double* ddq,
-                          const double* tau_j, const double* acc_noise, const double* tau_noise,
-                          const double* acc_bias, const double* tau_offset, double range_mps2, double* out) {
+void SensorKernel::sample(const double* q, const double* theta, const double* dq, const double* dtheta,
+                          const double* ddq, const double* tau_j, const double* tau_m, const double* acc_noise,
+                          const double* tau_noise, const double* acc_bias, const double* tau_offset,
+                          double range_mps2, double* out) {
+  const int n = n_;
+  // the truth's copies (sensors.Truth: theta, q, theta', q', q'', tau_J, tau_m)
+  for (const double* a : {theta, q, dtheta, dq, ddq, tau_j, tau_m}) {
+    std::copy(a, a + n, out);
+    out += n;
+  }
+  measure(q, theta, dq, ddq, tau_j, acc_noise, tau_noise, acc_bias, tau_offset, range_mps2, out);
+}
+
+void SensorKernel::measure(const double* q, const double* theta, const double* dq, const double* ddq,
+                           const double* tau_j, const double* acc_noise, const double* tau_noise,
+                           const double* acc_bias, const double* tau_offset, double range_mps2, double* out) {
   const int n = n_;
   std::copy(q, q + n, q_.data());
   std::copy(dq, dq + n, v_.data());

@@ -44,11 +44,12 @@ class PlantKernel {
  public:
   explicit PlantKernel(const PlantParams& p);
 
-  // One control cycle from state x_in = (q, theta, q', theta') (4n) with command tau_cmd (n):
+  // One control cycle from state (q, theta, q', theta') (n each) with command tau_cmd (n):
   // torque saturation, `substeps` RK4 substeps of De Luca (2) (of (1) when S = 0) with motor
   // friction (4) held over each substep, the accelerations at the new state. Writes
   // out = (q, theta, q', theta', q'', theta'', tau_F, tau_m applied), 8n.
-  void step_cycle(const double* x_in, const double* tau_cmd_nm, double* out);
+  void step_cycle(const double* q, const double* theta, const double* dq, const double* dtheta,
+                  const double* tau_cmd_nm, double* out);
 
   int n() const { return n_; }
   bool coupled() const { return coupled_; }
@@ -81,10 +82,18 @@ class SensorKernel {
   SensorKernel(const std::string& model_text, int accel_frame_id, const Vec& gear_ratio,
                const Vec& encoder_counts_per_rev, double lsb_mps2);
 
-  // Writes out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)), 2n + 7.
-  void sample(const double* q, const double* theta, const double* dq, const double* ddq, const double* tau_j,
-              const double* acc_noise, const double* tau_noise, const double* acc_bias, const double* tau_offset,
-              double range_mps2, double* out);
+  // Writes out = (theta, q, theta', q', q'', tau_J, tau_m (n each: the truth's copies of the inputs),
+  // f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)), 9n + 7: one buffer the
+  // caller slices, instead of seven copies made one by one in Python.
+  void sample(const double* q, const double* theta, const double* dq, const double* dtheta, const double* ddq,
+              const double* tau_j, const double* tau_m, const double* acc_noise, const double* tau_noise,
+              const double* acc_bias, const double* tau_offset, double range_mps2, double* out);
+
+  // The deterministic part alone: out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)),
+  // 2n + 7 (the call as it was before the truth's copies moved in; the benchmark's "before" row uses it).
+  void measure(const double* q, const double* theta, const double* dq, const double* ddq, const double* tau_j,
+               const double* acc_noise, const double* tau_noise, const double* acc_bias, const double* tau_offset,
+               double range_mps2, double* out);
 
   int n() const { return n_; }
 
