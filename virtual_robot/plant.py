@@ -207,7 +207,9 @@ class ElasticJointPlant:
         self.ddtheta = np.zeros(self.desc.n)
         if self.engine == "native":
             self._kernel = self._make_kernel()
-            self._out_size = 8 * self.desc.n
+            n = self.desc.n
+            self._out_size = 8 * n
+            self._out_slices = tuple(slice(i * n, (i + 1) * n) for i in range(8))
         self._cycle_s = 1.0 / self.cycle_hz
 
     def _make_kernel(self) -> Any:
@@ -273,7 +275,9 @@ class ElasticJointPlant:
             self._kernel.step_cycle(*inputs, out)
         except TypeError:  # not contiguous float64 (a list, ints, a strided view): convert and retry
             self._kernel.step_cycle(*(np.ascontiguousarray(a, dtype=float) for a in inputs), out)
-        s.q, s.theta, s.dq, s.dtheta, self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out.reshape(8, -1)
+        q, th, dq, dth, ddq, ddth, tf, tm = self._out_slices  # views of one fresh buffer (slicing: no copies)
+        s.q, s.theta, s.dq, s.dtheta = out[q], out[th], out[dq], out[dth]
+        self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out[ddq], out[ddth], out[tf], out[tm]
         s.t_s += self._cycle_s
         return s
 

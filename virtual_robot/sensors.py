@@ -93,6 +93,11 @@ class SensorModel:
         self._acc_noise, self._tau_noise = np.empty((0, 3)), np.empty((0, desc.n))  # the block being used
         self._noise_row = 0
         self._kernel = None
+        # the native kernel's output buffer, (theta, q, theta', q', q'', tau_J, tau_m, f_true (3), acc (3),
+        # theta_meas, tau_meas, saturated): slice objects made once (slicing is faster than unpacking rows)
+        n = desc.n
+        bounds = np.cumsum([0, *[n] * 7, 3, 3, n, n, 1])
+        self._out_slices = tuple(slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]))
         if self.engine == "native":
             self._kernel = native_module().SensorKernel(  # type: ignore[union-attr]
                 desc.model.saveToString(), int(desc.accel_frame_id), np.asarray(desc.gear_ratio, dtype=float),
@@ -143,8 +148,6 @@ class SensorModel:
         except TypeError:  # not contiguous float64 (a list, a strided view): convert, as the Python engine would
             inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in inputs)
             self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
-        theta_t, q_t, dtheta_t, dq_t, ddq_t, tau_j_t, tau_m_t = out[:7 * n].reshape(7, n)
-        m = 7 * n
-        truth = Truth(cycle, t_s, theta_t, q_t, dtheta_t, dq_t, ddq_t, tau_j_t, tau_m_t, out[m:m + 3])
-        return truth, Readings(out[m + 6:m + 6 + n], out[m + 6 + n:m + 6 + 2 * n], out[m + 3:m + 6],
-                               bool(out[m + 6 + 2 * n]))
+        th, q_, dth, dq_, ddq_, tj, tm, f, acc, th_meas, tau_meas, sat = self._out_slices  # views: no copies
+        truth = Truth(cycle, t_s, out[th], out[q_], out[dth], out[dq_], out[ddq_], out[tj], out[tm], out[f])
+        return truth, Readings(out[th_meas], out[tau_meas], out[acc], bool(out[sat]))

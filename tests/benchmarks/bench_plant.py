@@ -1,6 +1,6 @@
 """Benchmark that prints figures (not a test): the plant + sensors real-time factor at 1 kHz.
 
-    python tests/benchmarks/bench_plant.py [--seconds S] [--repeats R]
+    python tests/benchmarks/bench_plant.py [--chunks N] [--cycles C]
 
 What one timed cycle is (the same before and after): what the robot node does per cycle apart from
 the bus, i.e. tau_J (joint_torque), SensorModel.sample (seeded noise on, truth and readings) and
@@ -11,13 +11,13 @@ the plant's). KR15/2, a smooth torque about the gravity hold.
 one array, six copies for the truth made one by one, two Generator calls per cycle for the noise)
 kept here verbatim as subclasses (MainGluePlant, MainGlueSensors) that call the kernels' entry
 points of that time, which the extension still has. "after" is the code as it is. Both run the
-same C++ kernels, in the same process, alternated ``--repeats`` times (the best of each is shown:
-this host is shared, and the best is the least disturbed). The Python engine is timed too, before
-and after (its only change is the noise drawn in blocks).
+same C++ kernels, in the same process, in alternated chunks of cycles (``best_rtf``: the fastest
+chunk of each variant counts; this host is shared, and the fastest chunk is the least disturbed).
+The Python engine is timed too, before and after (its only change is the noise drawn in blocks).
 
-Goals (issue 10): >= 50x real time for 3 joints (2 substeps), >= 20x for 6 joints. For 6 joints
-the substeps are a choice (virtual_robot/plant.py, "Substeps"): 8 was main's, 4 is the fewest
-at which the integrator's error stays below a tenth of every sensor's resolution; both are shown.
+Goals (issue 10): >= 50x real time for 3 joints (2 substeps), >= 20x for 6 joints (8 substeps;
+virtual_robot/plant.py, "Substeps", says why 8 stay: friction (4), not RK4, sets them). The row
+6 joints / 2 substeps shows what the substeps cost.
 Also the bare native calls (the two kernels without the Python around them).
 """
 
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -75,21 +76,29 @@ class MainGlueSensors(SensorModel):
         return truth, Readings(out[6:6 + n], out[6 + n:6 + 2 * n], out[3:6], bool(out[6 + 2 * n]))
 
 
-def plant_rtf(engine: str, joints: int, substeps: int, cycles: int, glue: str) -> float:
-    """Real-time factor (simulated seconds per wall second) of plant + sensors at 1 kHz."""
+def plant_cycles(engine: str, joints: int, substeps: int, glue: str) -> Callable[[int], float]:
+    """A plant + sensors at 1 kHz; the returned function runs it on for ``cycles`` cycles and returns
+    the wall seconds they took."""
     desc = load_robot_description(ROBOT, joints)
     plant_cls, sensor_cls = (MainGluePlant, MainGlueSensors) if glue == "before" else (ElasticJointPlant, SensorModel)
     plant = plant_cls(desc, substeps=substeps, engine=engine)
     sensors = sensor_cls(desc, seed=0, engine=engine)
     g = plant.state.theta - plant.state.q  # K^-1 g at rest
     hold = desc.K * g
-    t0 = time.perf_counter()
-    for k in range(cycles):
-        s = plant.state
-        tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
-        sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
-        plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
-    return cycles * 1e-3 / (time.perf_counter() - t0)
+    done = 0
+
+    def run(cycles: int) -> float:
+        nonlocal done
+        t0 = time.perf_counter()
+        for k in range(done, done + cycles):
+            s = plant.state
+            tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+            sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+            plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
+        done += cycles
+        return time.perf_counter() - t0
+
+    return run
 
 
 def bare_native_us(joints: int, substeps: int, cycles: int) -> tuple[float, float]:
@@ -112,34 +121,34 @@ def bare_native_us(joints: int, substeps: int, cycles: int) -> tuple[float, floa
     return step, (time.perf_counter() - t0) / cycles * 1e6
 
 
-def best_of(repeats: int, runs: dict[str, callable]) -> dict[str, float]:
-    """Each run ``repeats`` times, alternated (before, after, before, ...): the best of each."""
-    best = {k: 0.0 for k in runs}
-    for _ in range(repeats):
-        for k, f in runs.items():
-            best[k] = max(best[k], f())
-    return best
+def best_rtf(chunks: int, runs: dict[str, tuple[Callable[[int], float], int]]) -> dict[str, float]:
+    """Real-time factor of each variant: ``chunks`` chunks of its cycles, the variants alternated chunk
+    by chunk (a load burst of this shared host hits all of them alike); the fastest chunk of each counts."""
+    best = {k: float("inf") for k in runs}
+    for _ in range(chunks):
+        for k, (run, cycles) in runs.items():
+            best[k] = min(best[k], run(cycles) / cycles)
+    return {k: 1e-3 / v for k, v in best.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per Python-engine run "
-                    "(native runs: 10 times as many)")
-    ap.add_argument("--repeats", type=int, default=3, help="alternated runs of each variant; the best is shown")
+    ap.add_argument("--chunks", type=int, default=12, help="alternated chunks per variant; the fastest counts")
+    ap.add_argument("--cycles", type=int, default=200, help="cycles per Python-engine chunk (native: 10 times)")
     a = ap.parse_args()
-    cyc = int(a.seconds * 1000)
     print("plant + sensors at 1 kHz (tau_J, SensorModel.sample, ElasticJointPlant.step_cycle; no frames), "
-          f"real-time factor (x), KR15/2, best of {a.repeats} alternated runs; before = main 48c4e92's glue")
+          f"real-time factor (x), KR15/2, fastest of {a.chunks} alternated chunks; before = main 48c4e92's glue")
     print(f"{'joints':>6} {'substeps':>8} {'py before':>10} {'py after':>9} {'nat before':>11} {'nat after':>10}"
           f" {'after/before':>13} {'goal':>6} {'step us':>8} {'sample us':>10}")
-    for joints, substeps, goal in ((3, 2, 50), (6, 8, 20), (6, 4, 20), (6, 2, None)):
-        r = best_of(a.repeats, {
-            "pb": lambda: plant_rtf("python", joints, substeps, cyc, "before"),
-            "pa": lambda: plant_rtf("python", joints, substeps, cyc, "after"),
-            "nb": lambda: plant_rtf("native", joints, substeps, 10 * cyc, "before"),
-            "na": lambda: plant_rtf("native", joints, substeps, 10 * cyc, "after"),
+    for joints, substeps, goal in ((3, 2, 50), (6, 8, 20), (6, 2, None)):
+        py_cycles = a.cycles // 4 if substeps > 2 else a.cycles
+        r = best_rtf(a.chunks, {
+            "pb": (plant_cycles("python", joints, substeps, "before"), py_cycles),
+            "pa": (plant_cycles("python", joints, substeps, "after"), py_cycles),
+            "nb": (plant_cycles("native", joints, substeps, "before"), 10 * a.cycles),
+            "na": (plant_cycles("native", joints, substeps, "after"), 10 * a.cycles),
         })
-        step, sample = bare_native_us(joints, substeps, 10 * cyc)
+        step, sample = bare_native_us(joints, substeps, 10 * a.cycles)
         print(f"{joints:>6} {substeps:>8} {r['pb']:>9.2f}x {r['pa']:>8.2f}x {r['nb']:>10.1f}x {r['na']:>9.1f}x"
               f" {r['na'] / r['nb']:>12.2f}x {('>=' + str(goal)) if goal else '':>6} {step:>8.2f} {sample:>10.2f}")
 
