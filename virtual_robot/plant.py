@@ -9,20 +9,21 @@ friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with 
 Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep, with
 motor torque and friction held over each substep (zero-order hold, as a drive applies them).
 
-Substeps (why 2 for 3 joints and 8 for 6, and why the integrator stays classical RK4). Stability
-is not what limits the step: the stiffest modes of (2) with its damping reach |lambda| = 127 rad/s for
-3 joints and 650 rad/s for 6 (the wrist; ``stiffest_mode_rad_s`` over the workspace), and RK4 is
-stable up to |lambda| h = 2.78, so one substep at 1 kHz (0.65) would do. Nor is RK4's accuracy: over
-1 s of a motor-PD move that also rings the wrist modes, 6 joints without friction, one substep stays
-within 0.002 encoder counts and 0.03 accelerometer-noise RMS of a 32-substep reference (2 substeps:
-1e-4 counts). What sets the substeps is friction (4): its stick band and its hold over a substep
-scale with h (first order), so with friction on the same move differs from the reference by up to
-18 counts at 2 substeps, 3 at 4, 1 at 8 (tau_J: 0.8, 0.35, 0.06 of its noise; specific force: 1.5,
-0.6, 0.1 of its noise). An integrator that split the stiff springs off, or froze M over a substep,
-would save ABA calls where the error is already negligible and leave the friction error as it is
-(sliding friction evaluated in every RK4 stage instead of held, tried: 2 substeps then differ by 2.3
-counts and 0.4 noise RMS in f, about what 4 held substeps give, still above a count). So the step stays, and 6 joints keep 8 substeps; the speed
-comes from the cycle's glue instead (tests/benchmarks/bench_plant.py).
+Substeps (why 6 joints take 8, and why the integrator stays classical RK4). Stability is not what
+limits the step: the stiffest modes of (2) with its damping reach |lambda| = 127 rad/s for 3 joints
+and 650 rad/s for 6 (the wrist; ``stiffest_mode_rad_s`` over the workspace), and RK4 is stable up to
+|lambda| h = 2.78, so one substep at 1 kHz (0.65) would do. Nor is RK4's accuracy: over 1 s of a
+motor-PD move that also rings the wrist modes, 6 joints without friction, one substep stays within
+0.002 encoder counts and 0.03 accelerometer-noise RMS of a 32-substep reference (2 substeps: 1e-4
+counts). What sets the substeps is friction (4): its stick band and its hold over a substep scale
+with h (first order), so with friction on the same move differs from the reference by up to 18
+counts at 2 substeps, 3 at 4, 1 at 8 (tau_J: 0.8, 0.35, 0.06 of its noise; specific force: 1.5, 0.6,
+0.1 of its noise). An integrator that split the stiff springs off, or froze M over a substep, would
+save ABA calls where the error is already negligible and leave the friction error as it is (sliding
+friction evaluated in every RK4 stage instead of held, tried: 2 substeps then differ by 2.3 counts
+and 0.4 noise RMS in f, about what 4 held substeps give, still above a count). So the step stays,
+6 joints keep 8 substeps, and the speed comes from the cycle's glue (tests/benchmarks/bench_plant.py;
+tests/test_plant.py checks the RK4 and friction facts above).
 
 Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
 per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
