@@ -12,7 +12,7 @@ node:
   watchdog_cycles: 20            # no valid command for 20 cycles -> zero torque until re-armed
   lockstep: false                # true: advance a cycle when its command arrives (or the timeout passes)
   lockstep_timeout_s: 1.0
-  substeps: 2                    # RK4 substeps per cycle (6 elastic joints: use 8, the wrist modes reach 650 rad/s)
+  substeps: 2                    # RK4 substeps per cycle (6 joints: use 8; friction's stick band, not RK4, needs them: plant.py)
   seed: 0                        # all sensor noise from this seed
   noise: true
   friction: true
