@@ -145,6 +145,17 @@ def mismatch_text(mismatch: dict[str, list[float]]) -> str:
 ESTIMATORS = ("observer_12", "naive_torque_sensor", "naive_no_torque_sensor")
 
 
+def torsion_floor_from_k(run: RunData, nominal: RobotDescription, truth: RobotDescription) -> np.ndarray:
+    """RMS torsion error, per joint, of an estimate that reads the torsion through the nominal K:
+    delta_hat = tau_J / K_nom = delta K / K_nom, so the error is delta (K / K_nom - 1) and its RMS
+    |K / K_nom - 1| RMS(delta) (zero where K is matched). A floor for the naive estimate and the fused
+    one (whose torque-sensor row is K_nom delta + D delta' + o) whatever their noise: an error of the
+    same size, of the other sign and correlated with delta, could lower it, nothing else can."""
+    n = nominal.n
+    ratio = np.asarray(truth.K, dtype=float)[:n] / np.asarray(nominal.K, dtype=float)[:n]
+    return np.abs(ratio - 1.0) * _rms(run.truth["theta"] - run.truth["q"])
+
+
 def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: float, layout: str | None,
                           friction_compensation: bool = True) -> dict[str, np.ndarray]:
     """The fused estimator (issue 12) on a recorded run, beside the loop: the same measurements
@@ -192,6 +203,7 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
                                 "naive_no_torque_sensor": estimation_errors(naive_nt, run.truth)}}
     if fused is not None:  # fused_shadow_estimate: the fused estimator on the same recorded run
         out["estimation"]["fused"] = estimation_errors(fused, run.truth)
+    out["torsion_floor_k"] = torsion_floor_from_k(run, nominal, truth).tolist()
     first = run.t_s < 0.2
     out["startup_peak_err_dq"] = np.max(np.abs(run.est["dq"] - run.truth["dq"])[first], axis=0).tolist()
     tors = run.truth["theta"] - run.truth["q"]

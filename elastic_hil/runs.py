@@ -287,10 +287,13 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
     lines = ["## Fused estimator (issue 12): encoder + torque sensor + accelerometer", "",
              "The loop ran on observer (12); the fused estimator (observer.kind: fused, gateway/fused_observer.py) "
              "was replayed on the same recorded measurements and torque inputs, so all three estimates come from "
-             "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion).", "",
+             "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion). "
+             "K floor: the RMS torsion error |K / K_nom - 1| RMS(delta) of any estimate that reads the torsion "
+             "as tau_J / K_nom, over the same better one: where it exceeds 0.7 the torsion goal is out of reach "
+             "for an estimator with the nominal K (an online stiffness estimate would be needed).", "",
              "| scenario | K mismatch | joint | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
-             "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | goals met |",
-             "|---|---|---|---|---|---|---|---|"]
+             "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | K floor | goals met |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name in names:
         if name not in by:
             continue
@@ -306,9 +309,10 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
                 row[key] = (f, d, nv, f / min(d, nv) if min(d, nv) > 0 else float("nan"))
             dq, tors = row["rms_err_dq"], row["rms_err_torsion"]
             ok = dq[3] <= 0.5 and tors[3] <= 0.7
+            floor = m.get("torsion_floor_k", [float("nan")] * (j + 1))[j] / min(tors[1], tors[2])
             lines.append(f"| {name} | {k_text} | {j + 1} | {_f(dq[0])} / {_f(dq[1])} / {_f(dq[2])} | {_f(dq[3], 1, '.2f')} | "
                          f"{_f(tors[0], 1e3)} / {_f(tors[1], 1e3)} / {_f(tors[2], 1e3)} | {_f(tors[3], 1, '.2f')} | "
-                         f"{'yes' if ok else 'no'} |")
+                         f"{_f(floor, 1, '.2f')} | {'yes' if ok else 'no'} |")
     return lines
 
 
