@@ -12,7 +12,7 @@ sensor's offset:
     d' = w_d,  b' = w_b,  o' = w_o                                         random walks
     y1 = theta                                                             encoder
     y2 = K (theta - q) + D (theta' - q') + o                               torque sensor
-    y3 = tau_J,meas - (M(q) q'' + c(q, q') + g(q) + S theta'') = o       link row of (1), q'' = a - b/(2)
+    y3 = tau_J,meas - (M(q) (a - b) + c(q, q') + g(q) + S theta'') - M0 b = o - M0 b     link row of (1)/(2)
 
 y3 is the link row of De Luca (1) (M(q) q'' + S theta'' + c(q, q') + g(q) = tau_J), the rigid link
 model from Pinocchio (RNEA at the prior q, q'), used as a measurement: with q'' = a - b from the
@@ -35,11 +35,14 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
   nothing corrects it, nothing moves it), the rest of the state is designed as before.
 - a wrong nominal K is not observable here either: y2 fixes K delta + D delta' + o, and only an
   absolute q (or an online stiffness estimate from delta'' = theta'' - q'' against tau_J'') would
-  separate K from delta. With K_nom = (1 + e) K every estimate that reads the torsion through
-  tau_J / K_nom (naive, this one, and (12), whose motor row reads it as tau_J / K_nom too) is off
-  by delta e / (1 + e): the RMS torsion error is at least |e| / (1 + e) RMS(delta) (0.091 RMS(delta)
-  at +10 %, 0.111 at -10 %), whatever the noise; 0.7x the naive error is then reachable only where
-  the naive estimate has other errors of about that size (report, fused section).
+  separate K from delta. With K_nom = (1 + e) K an estimate that reads the torsion through
+  tau_J / K_nom (naive, and this one: its y2 row is K_nom delta + D delta' + o) is off by
+  -delta e / (1 + e), an RMS torsion error of |e| / (1 + e) RMS(delta) (0.091 RMS(delta) at +10 %,
+  0.111 at -10 %) whatever the noise: the report's "K floor". Observer (12) reads the torsion from
+  the motor row, (u - B theta'' + friction error) / K_nom: the same K error plus its friction bias,
+  which can partly cancel it (it does on joint 2 of the 30 deg move at -10 %). 0.7x the better of
+  the two is then out of reach wherever the floor exceeds 0.7x of it (it does on every joint of
+  the K +-10 % scenarios).
 
 Rest calibration at start-up (``rest_calibration``, on by default): the gateway starts with the
 arm at rest (as initial_state_from_rest assumes), where q'' = 0 and tau_J = g(q) exactly, so the
@@ -264,6 +267,7 @@ class FusedEstimator:
         self.B, self.K, self.D = desc.B, desc.K, desc.D
         S = desc.S if desc.S is not None and np.any(desc.S) else None
         self.S = S
+        self._S_over_B = None if S is None else S / self.B  # S B^-1 (columns scaled)
         self.noise = noise or noise_figures(desc)
         self.accel_joints = m = min(n, ACCEL_JOINTS)
         self.offset_state = offset_state
@@ -303,8 +307,7 @@ class FusedEstimator:
         # posterior z_k = (I - L H) (T v + G1 (a_k - a_{k-1})) + L y_k in one stacked product
         ns = STATES * n
         rows = np.r_[n:2 * n, 3 * n:4 * n]
-        self._prior_q_dq = self._transition[rows].copy()
-        self._prior_dbo = self._transition[4 * n:].copy()
+        self._prior = self._transition[np.r_[rows, 4 * n:7 * n]].copy()  # q, q', d, b, o of the prior
         self._posterior = {mode: np.hstack([(np.eye(ns) - gs.L @ gs.H) @ self._transition,
                                             (np.eye(ns) - gs.L @ gs.H) @ self._G1, gs.L])
                            for mode, gs in self.design.items()}
@@ -337,9 +340,9 @@ class FusedEstimator:
         and o (only where S is not zero). Its model is o - M0 b: the prior's b inside the RNEA and
         M0 b outside make the error of the constant M0 (M(q) - M0)(b_hat - b), zero where b is known."""
         ddq = a - b
-        r = tau_j - np.asarray(pin.rnea(self.desc.model, self._data, q, dq, ddq)) - self.M0 @ b
+        r = tau_j - pin.rnea(self.desc.model, self._data, q, dq, ddq) - self.M0 @ b
         if self.S is not None:
-            r = r - self.S @ ((u_prev + d - (tau_j - o) - self.S.T @ ddq) / self.B)
+            r -= self._S_over_B @ (u_prev + d - tau_j + o - self.S.T @ ddq)
         return r
 
     def accel_ddq(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq_model: np.ndarray
@@ -376,9 +379,8 @@ class FusedEstimator:
             dbo = z[4 * n:].copy()
         else:
             v = np.concatenate((z, u_prev, a_prev, a_prev))
-            q_dq = self._prior_q_dq @ v
-            q, dq = q_dq[:n], q_dq[n:]
-            dbo = self._prior_dbo @ v
+            prior = self._prior @ v
+            q, dq, dbo = prior[:n], prior[n:2 * n], prior[2 * n:]
         o = dbo[2 * n:]
         tau_link = tau_j - o  # the measured torque less the offset estimate: the model's q'' input
         smin, singular, mode = float("inf"), False, "accel"
@@ -399,7 +401,7 @@ class FusedEstimator:
         gs = self.design[mode]
         if gs.link_rows:
             r = self.link_row_residual(q, dq, a, tau_j, u_prev, dbo[:n], o, dbo[n:2 * n])
-            y = np.concatenate((theta, tau_j, r[list(gs.link_rows)]))
+            y = np.concatenate((theta, tau_j, r[:len(gs.link_rows)]))  # the link rows are the first joints
         else:
             y = np.concatenate((theta, tau_j))
         if v is None:

@@ -2,7 +2,8 @@
 
 Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
-wire resolution) and on 6 joints (FD). The two run interleaved in blocks, so a stall of the shared
+wire resolution) and on 6 joints (FD), and the fused estimator without its torque-offset state
+(offset_state=False: no link row y3, no RNEA) beside it. They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
 host: the robust one there) and of the medians (goal: fused <= 1.3x (12))."""
 
@@ -50,19 +51,21 @@ def time_block(step, stream, start: int, size: int) -> float:
     return (time.perf_counter() - t0) / size
 
 
-def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], list[float]]:
+def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], list[float], list[float]]:
     desc, stream = record(joints, cycles)
     xi0 = initial_state_from_rest(stream[0][0], desc.K, desc.model)
     d12 = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, default_observer_eigenvalues(250.0), desc.S, desc.model,
                                desc.accel_frame_id)
     fu = estimator_for_layout(desc, 1e-3, layout)
-    d12.reset(xi0)
-    fu.reset(xi0)
-    t12, tfu = [], []
-    for start in range(0, cycles - block + 1, block):  # interleaved: both see the same host
+    f0 = estimator_for_layout(desc, 1e-3, layout, offset_state=False)  # without the link row y3
+    for e in (d12, fu, f0):
+        e.reset(xi0)
+    t12, tfu, tf0 = [], [], []
+    for start in range(0, cycles - block + 1, block):  # interleaved: all see the same host
         t12.append(time_block(lambda r: d12.update(r[0], r[3], acc=r[2]), stream, start, block))
         tfu.append(time_block(lambda r: fu.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
-    return t12, tfu
+        tf0.append(time_block(lambda r: f0.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
+    return t12, tfu, tf0
 
 
 def main() -> None:
@@ -70,10 +73,11 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=2000)
     a = ap.parse_args()
     for joints, layout in ((3, "classical"), (6, "fd")):
-        t12, tfu = bench(joints, a.cycles, layout)
+        t12, tfu, tf0 = bench(joints, a.cycles, layout)
         for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
             print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle, fused "
-                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio fused / (12) {f(tfu) / f(t12):.2f} (goal <= 1.3)")
+                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio fused / (12) {f(tfu) / f(t12):.2f} (goal <= 1.3); "
+                  f"fused without the offset state {f(tf0) * 1e6:.1f} us/cycle ({f(tf0) / f(t12):.2f})")
 
 
 if __name__ == "__main__":
