@@ -311,6 +311,7 @@ class FusedEstimator:
         self._posterior = {mode: np.hstack([(np.eye(ns) - gs.L @ gs.H) @ self._transition,
                                             (np.eye(ns) - gs.L @ gs.H) @ self._G1, gs.L])
                            for mode, gs in self.design.items()}
+        self._fast = {mode: self._folded(mode) for mode in self.design}
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self._data = desc.model.createData()
         self.sigma_min_threshold = sigma_min_threshold
@@ -399,19 +400,48 @@ class FusedEstimator:
         if v is None and self.rest_calibration:
             z[5 * n:6 * n] = dbo[n:2 * n] = a
         gs = self.design[mode]
-        if gs.link_rows:
-            r = self.link_row_residual(q, dq, a, tau_j, u_prev, dbo[:n], o, dbo[n:2 * n])
-            y = np.concatenate((theta, tau_j, r[:len(gs.link_rows)]))  # the link rows are the first joints
-        else:
-            y = np.concatenate((theta, tau_j))
+        rows = len(gs.link_rows)  # the link rows are the first joints
         if v is None:
+            y = np.concatenate((theta, tau_j, self.link_row_residual(q, dq, a, tau_j, u_prev, dbo[:n], o,
+                                                                     dbo[n:2 * n])[:rows]))
             self.state = z + gs.L @ (y - gs.H @ z)
+        elif rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
+            y3_nl = tau_j[:rows] - pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])[:rows]
+            self.state = self._fast[mode] @ np.concatenate((v, a - a_prev, theta, tau_j, y3_nl))
         else:
-            self.state = self.linear_step(mode, v, a - a_prev, y)
+            self.state = self._fast[mode] @ np.concatenate((v, a - a_prev, theta, tau_j))
         if not math.isfinite(float(self.state.sum())):
             singular, smin = True, 0.0  # a NaN reading: flagged, the gateway faults on it
         self._a_prev = a
         return ObserverOutput(self.xi, a, smin, singular)
+
+    def _folded(self, mode: str) -> np.ndarray:
+        """The posterior with y3's terms that are linear in (v, a_k - a_{k-1}, tau_J) folded in, so a
+        cycle computes only y3_nl = tau_J,meas - RNEA(q, q', a - b) and one product:
+        y3 = y3_nl + C_v v + C_da da + C_tau tau_J (link_row_residual, with b, d, o from the prior
+        and a = da + a_{k-1}); z_k = Post (v, da, y1, y2, y3) = Post' (v, da, y1, y2, y3_nl)."""
+        n, gs = self.n, self.design[mode]
+        post = self._posterior[mode].copy()
+        rows = list(gs.link_rows)
+        if not rows:
+            return post
+        nv = STATES * n + 3 * n
+        P = self._transition  # prior of z from v (the d, b, o rows have no a_k term)
+        Pb, Pd, Po = P[5 * n:6 * n], P[4 * n:5 * n], P[6 * n:7 * n]
+        Eu = np.zeros((n, nv))
+        Eu[:, STATES * n:STATES * n + n] = np.eye(n)
+        Ea = np.zeros((n, nv))
+        Ea[:, STATES * n + n:STATES * n + 2 * n] = np.eye(n)  # a_{k-1}
+        SB = np.zeros((n, n)) if self._S_over_B is None else self._S_over_B
+        ST = np.zeros((n, n)) if self.S is None else self.S.T
+        C_v = -self.M0 @ Pb - SB @ (Eu + Pd + Po) + SB @ ST @ (Ea - Pb)
+        C_da = SB @ ST
+        C_tau = SB
+        L3 = post[:, nv + n + 2 * n:]  # the y3 columns
+        post[:, :nv] += L3 @ C_v[rows]
+        post[:, nv:nv + n] += L3 @ C_da[rows]
+        post[:, nv + 2 * n:nv + 3 * n] += L3 @ C_tau[rows]
+        return post
 
     def linear_step(self, mode: str, v: np.ndarray, da: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The designed linear part of a cycle: z_k = (I - L H) (T v + G1 (a_k - a_{k-1})) + L y_k,

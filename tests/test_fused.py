@@ -73,6 +73,29 @@ def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int
         assert _match(est.eigenvalues[mode], np.concatenate([designed, held])) < 1e-9
 
 
+def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) -> None:
+    """update() folds y3's linear terms (M0 b, S theta'') into one product; for random states and
+    inputs it equals linear_step on (theta, tau_J, link_row_residual(prior)) to rounding."""
+    rng = np.random.default_rng(11)
+    n = kr15.n
+    est = FusedEstimator(kr15, 1e-3)
+    ref = FusedEstimator(kr15, 1e-3)
+    for _ in range(5):
+        z = np.concatenate([kr15.q_initial_rad + rng.normal(0, 0.1, n), kr15.q_initial_rad, rng.normal(0, 0.3, 2 * n),
+                            rng.normal(0, 10, n), rng.normal(0, 0.05, n), rng.normal(0, 2, n)])
+        z[n:2 * n] = z[:n] - rng.normal(0, 1e-3, n)
+        u, a_prev, a = rng.normal(0, 300, n), rng.normal(0, 2, n), rng.normal(0, 2, n)
+        theta, tau_j = z[:n] + rng.normal(0, 1e-4, n), rng.normal(0, 500, n)
+        est.state, est._a_prev = z.copy(), a_prev.copy()
+        est.update(theta, u, tau_j, ddq=a)
+        v = np.concatenate([z, u, a_prev, a_prev])
+        prior = ref._transition @ v
+        r = ref.link_row_residual(prior[n:2 * n], prior[3 * n:4 * n], a, tau_j, u, prior[4 * n:5 * n],
+                                  prior[6 * n:], prior[5 * n:6 * n])
+        want = ref.linear_step("accel", v, a - a_prev, np.concatenate([theta, tau_j, r]))
+        assert np.max(np.abs(est.state - want) / (1.0 + np.abs(want))) < 1e-9
+
+
 def test_model_matrices_are_the_motor_row_with_d_and_the_sensors_with_the_offset(kr15) -> None:
     """A z' = theta'' of the motor row B theta'' = u + d - tau_J - S^T q'', q'' = a - b; H z = (theta,
     tau_J + o, o - M0 b) for the link rows."""
@@ -152,7 +175,7 @@ def _at_rest(kr15, q0: np.ndarray, offset: np.ndarray, f: np.ndarray, cycles: in
 def test_a_constant_torque_sensor_offset_is_estimated_and_the_torsion_is_unbiased(kr15) -> None:
     """At rest in gravity with the accelerometer's bias, a friction torque f holding the motor and
     the torque sensor's offset o (configs/robots/kr15_2.yaml: 1, -2, 0.5 N m): the offset state
-    converges to o and d to -f (1e-9), the torsion to the truth (1e-9 rad); without the offset
+    converges to o (1e-9 N m) and d to -f (1e-9 relative), the torsion to the truth (1e-9 rad); without the offset
     state (the previous design) the torsion is off by o / K, as for the naive theta - tau_J / K."""
     n = kr15.n
     q0 = np.array([0.1, -1.4, 1.5])
@@ -163,7 +186,7 @@ def test_a_constant_torque_sensor_offset_is_estimated_and_the_torsion_is_unbiase
     print(f"\noffset error {est.torque_offset_nm - offset} N m, torsion error {torsion - delta} rad")
     assert np.max(np.abs(est.torque_offset_nm - offset)) < 1e-9
     assert np.max(np.abs(torsion - delta)) < 1e-9
-    assert np.max(np.abs(est.disturbance_nm + f)) < 1e-9
+    assert np.all(np.abs(est.disturbance_nm + f) < 1e-9 * np.abs(f))  # relative: d is 12-25 N m
     assert np.max(np.abs(out.xi[2 * n:])) < 1e-9  # at rest
     old, out_old, _ = _at_rest(kr15, q0, offset, f, 30000, offset_state=False, rest_calibration=False)
     torsion_old = out_old.xi[:n] - out_old.xi[n:2 * n]
