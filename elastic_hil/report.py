@@ -157,11 +157,12 @@ def torsion_floor_from_k(run: RunData, nominal: RobotDescription, truth: RobotDe
 
 
 def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: float, layout: str | None,
-                          friction_compensation: bool = True) -> dict[str, np.ndarray]:
+                          friction_compensation: bool = True, link: bool = False) -> dict[str, np.ndarray]:
     """The fused estimator (issue 12) on a recorded run, beside the loop: the same measurements
     (theta, tau_J, accelerometer, sample flags) and the same torque input the loop's observer (12)
     had (the applied command of the last cycle minus the friction compensation the loop computed
-    from its own estimate). The loop itself ran on (12): a comparison from one run, not two."""
+    from its own estimate). The loop itself ran on (12): a comparison from one run, not two.
+    ``link``: observer.kind fused_link (the torque-offset state on the link row, rest calibration)."""
     from gateway.control import FrictionCompensation
     from gateway.estimation import accelerometer_at_full_scale
     from gateway.fused_observer import estimator_for_layout
@@ -169,7 +170,7 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
     from gateway.assembler import SampleFlag
 
     n = nominal.n
-    est = estimator_for_layout(nominal, period_s, layout)
+    est = estimator_for_layout(nominal, period_s, layout, offset_state=link, rest_calibration=link)
     friction = FrictionCompensation(nominal.friction, nominal.K)
     spec = nominal.accelerometer
     out = np.empty((len(run.cycle), 4 * n))
@@ -190,7 +191,8 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
 
 
 def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: RobotDescription, step: bool,
-            period_s: float = 1e-3, fused: dict[str, np.ndarray] | None = None) -> dict:
+            period_s: float = 1e-3, fused: dict[str, np.ndarray] | None = None,
+            fused_link: dict[str, np.ndarray] | None = None) -> dict:
     """Everything the report states about one run, from cycle 0 on, for every observed joint.
 
     ``move``: the configured move (its largest joint is the one whose response is measured);
@@ -203,6 +205,8 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
                                 "naive_no_torque_sensor": estimation_errors(naive_nt, run.truth)}}
     if fused is not None:  # fused_shadow_estimate: the fused estimator on the same recorded run
         out["estimation"]["fused"] = estimation_errors(fused, run.truth)
+    if fused_link is not None:  # the same with observer.kind fused_link
+        out["estimation"]["fused_link"] = estimation_errors(fused_link, run.truth)
     out["torsion_floor_k"] = torsion_floor_from_k(run, nominal, truth).tolist()
     first = run.t_s < 0.2
     out["startup_peak_err_dq"] = np.max(np.abs(run.est["dq"] - run.truth["dq"])[first], axis=0).tolist()

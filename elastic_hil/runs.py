@@ -79,7 +79,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     run = load_run(mcap, gc.bus.cycle_hz)
     period = 1.0 / gc.bus.cycle_hz
     fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation)
-    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused)
+    fused_link = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation, link=True)
+    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused, fused_link)
     result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller,
               "feedforward": _feedforward(gc), "step": sc.is_step(), "metrics": m, "run": stats}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -291,9 +292,11 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
              "K floor: the RMS torsion error |K / K_nom - 1| RMS(delta) of any estimate that reads the torsion "
              "as tau_J / K_nom, over the same better one: where it exceeds 0.7 the torsion goal is out of reach "
              "for an estimator with the nominal K (an online stiffness estimate would be needed).", "",
-             "| scenario | K mismatch | joint | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
+             "fused_link: the same with the torque sensor's offset estimated on the link row of (1) and a rest "
+             "calibration at start-up (it needs the link model right: a link-mass error is read as offset).", "",
+             "| scenario | K mismatch | joint | estimator | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
              "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | K floor | goals met |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name in names:
         if name not in by:
             continue
@@ -303,16 +306,19 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
             continue
         k_text = mismatch_text({"K": m["mismatch"]["K"]})
         for j in range(len(m["peak_dq"])):
-            row = {}
-            for key in ("rms_err_dq", "rms_err_torsion"):
-                f, d, nv = (e[x][key][j] for x in ("fused", "observer_12", "naive_torque_sensor"))
-                row[key] = (f, d, nv, f / min(d, nv) if min(d, nv) > 0 else float("nan"))
-            dq, tors = row["rms_err_dq"], row["rms_err_torsion"]
-            ok = dq[3] <= 0.5 and tors[3] <= 0.7
-            floor = m.get("torsion_floor_k", [float("nan")] * (j + 1))[j] / min(tors[1], tors[2])
-            lines.append(f"| {name} | {k_text} | {j + 1} | {_f(dq[0])} / {_f(dq[1])} / {_f(dq[2])} | {_f(dq[3], 1, '.2f')} | "
-                         f"{_f(tors[0], 1e3)} / {_f(tors[1], 1e3)} / {_f(tors[2], 1e3)} | {_f(tors[3], 1, '.2f')} | "
-                         f"{_f(floor, 1, '.2f')} | {'yes' if ok else 'no'} |")
+            for kind in ("fused", "fused_link"):
+                if kind not in e:
+                    continue
+                row = {}
+                for key in ("rms_err_dq", "rms_err_torsion"):
+                    f, d, nv = (e[x][key][j] for x in (kind, "observer_12", "naive_torque_sensor"))
+                    row[key] = (f, d, nv, f / min(d, nv) if min(d, nv) > 0 else float("nan"))
+                dq, tors = row["rms_err_dq"], row["rms_err_torsion"]
+                ok = dq[3] <= 0.5 and tors[3] <= 0.7
+                floor = m.get("torsion_floor_k", [float("nan")] * (j + 1))[j] / min(tors[1], tors[2])
+                lines.append(f"| {name} | {k_text} | {j + 1} | {kind} | {_f(dq[0])} / {_f(dq[1])} / {_f(dq[2])} | "
+                             f"{_f(dq[3], 1, '.2f')} | {_f(tors[0], 1e3)} / {_f(tors[1], 1e3)} / {_f(tors[2], 1e3)} | "
+                             f"{_f(tors[3], 1, '.2f')} | {_f(floor, 1, '.2f')} | {'yes' if ok else 'no'} |")
     return lines
 
 

@@ -41,7 +41,9 @@ class _PlannedMove:
     decided: bool = False
 
 
-OBSERVER_KINDS = ("deluca", "fused")  # (12), or the fused estimator of issue 12
+# (12), the fused estimator of issue 12, or it with the torque-offset state on the link row of (1)
+# (fused_link: needs the link model right, gateway/fused_observer.py)
+OBSERVER_KINDS = ("deluca", "fused", "fused_link")
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
@@ -223,8 +225,9 @@ class EstimationControl:
         if observer_kind not in OBSERVER_KINDS:
             raise ValueError(f"observer kind {observer_kind!r}: expected one of {OBSERVER_KINDS}")
         self.observer_kind = observer_kind
-        if observer_kind == "fused":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
-            self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold)
+        if observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
+            link = observer_kind == "fused_link"
+            self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold, link, link)
         else:
             self.observer = AccelerationObserver(
                 nominal.B, nominal.K, nominal.D, period_s, default_observer_eigenvalues(observer_omega_rad_s),
@@ -469,7 +472,7 @@ class EstimationControl:
             return res
         # what performed work on theta last cycle: the applied torque minus the friction compensation in it
         u_obs = self._u_obs_prev if tau_applied_prev is None else tau_applied_prev - self._tau_f_prev
-        if self.observer_kind == "fused":  # flagged: it goes on with encoder and torque alone
+        if self.observer_kind != "deluca":  # fused: flagged, it goes on with encoder and torque alone
             est = self.observer.update(theta, u_obs, tau_j, acc=acc, ddq=ddq, acc_usable=not flagged)
         else:
             if flagged:

@@ -44,7 +44,13 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
   the two is then out of reach wherever the floor exceeds 0.7x of it (it does on every joint of
   the K +-10 % scenarios).
 
-Rest calibration at start-up (``rest_calibration``, on by default): the gateway starts with the
+Two kinds (observer.kind): ``fused``, the previous design (offset_state and rest_calibration
+False: o held at zero, the outputs y1, y2 only), and ``fused_link``, with both: better wherever the
+link model is right (the report's fused scenarios: torsion error 3-18x smaller), worse where it is
+not, since y3 and the rest calibration read a link-model error as offset (the standard gateway
+config's link mass +5 %: torsion error 1.3-2x larger than without). So fused stays the default.
+
+Rest calibration at start-up (``rest_calibration``): the gateway starts with the
 arm at rest (as initial_state_from_rest assumes), where q'' = 0 and tau_J = g(q) exactly, so the
 first sample gives o = tau_J,meas - g(q) on every joint (no accelerometer needed, joints 4-6 too)
 and b = a - 0: both start at their values up to one sample's noise, rather than at zero, and the
@@ -261,7 +267,7 @@ class FusedEstimator:
     (theta, q, theta', q'), ``state`` the full z with the offset o last."""
 
     def __init__(self, desc: RobotDescription, period_s: float, noise: NoiseFigures | None = None,
-                 sigma_min_threshold: float = 0.05, offset_state: bool = True, rest_calibration: bool = True) -> None:
+                 sigma_min_threshold: float = 0.05, offset_state: bool = False, rest_calibration: bool = False) -> None:
         self.n = n = desc.n
         self.desc = desc
         self.B, self.K, self.D = desc.B, desc.K, desc.D
@@ -467,8 +473,8 @@ WIRE_LSB = {"classical": (5e-5, 0.25, 0.0048), "fd": (1e-6, 0.1, 0.0012)}
 
 
 def estimator_for_layout(desc: RobotDescription, period_s: float, layout: str | None,
-                         sigma_min_threshold: float = 0.05, offset_state: bool = True,
-                         rest_calibration: bool = True) -> FusedEstimator:
+                         sigma_min_threshold: float = 0.05, offset_state: bool = False,
+                         rest_calibration: bool = False) -> FusedEstimator:
     """The fused estimator with the noise figures of ``layout``'s wire (None: the sensors' own)."""
     lsb = WIRE_LSB.get(layout or "", (0.0, 0.0, 0.0))
     return FusedEstimator(desc, period_s, noise_figures(desc, *lsb), sigma_min_threshold, offset_state,

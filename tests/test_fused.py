@@ -47,16 +47,17 @@ def _match(a: np.ndarray, b: np.ndarray) -> float:
     return worst
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int) -> None:
+@pytest.mark.parametrize("seed, link", [(0, True), (1, True), (2, True), (3, False)])
+def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int, link: bool) -> None:
     """The implemented linear step, applied to an error alone (true state, inputs and outputs zero),
     is the map e_k = (I - L H) Phi e_{k-1}; its eigenvalues equal the Kalman design's closed loop
     Phi - Phi P H^T (H P H^T + R)^-1 H (from the DARE solution P), to 1e-9. In the model mode (no
-    link row y3) the offsets are held: the design's eigenvalues plus n eigenvalues exactly 1."""
+    link row y3; and in every mode of ``fused``, offset_state False) the offsets are held: the
+    design's eigenvalues plus n eigenvalues exactly 1."""
     rng = np.random.default_rng(seed)
     n = kr15.n
     desc = kr15.with_changes(B=rng.uniform(0.5, 60.0, n), K=rng.uniform(2e3, 2e5, n), D=rng.uniform(1.0, 150.0, n))
-    est = FusedEstimator(desc, 1e-3)
+    est = FusedEstimator(desc, 1e-3, offset_state=link)
     m = STATES * n
     for mode in ("accel", "model"):
         gs = est.design[mode]
@@ -67,7 +68,7 @@ def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int
         k = gs.keep
         designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
         held = np.ones(m - len(k))
-        assert len(held) == (0 if mode == "accel" else n)
+        assert len(held) == (0 if mode == "accel" and link else n)
         assert _match(np.linalg.eigvals(implemented), np.concatenate([designed, held])) < 1e-9
         assert np.max(np.abs(designed)) < 1.0
         assert _match(est.eigenvalues[mode], np.concatenate([designed, held])) < 1e-9
@@ -78,8 +79,8 @@ def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) 
     inputs it equals linear_step on (theta, tau_J, link_row_residual(prior)) to rounding."""
     rng = np.random.default_rng(11)
     n = kr15.n
-    est = FusedEstimator(kr15, 1e-3)
-    ref = FusedEstimator(kr15, 1e-3)
+    est = FusedEstimator(kr15, 1e-3, offset_state=True)
+    ref = FusedEstimator(kr15, 1e-3, offset_state=True)
     for _ in range(5):
         z = np.concatenate([kr15.q_initial_rad + rng.normal(0, 0.1, n), kr15.q_initial_rad, rng.normal(0, 0.3, 2 * n),
                             rng.normal(0, 10, n), rng.normal(0, 0.05, n), rng.normal(0, 2, n)])
@@ -150,8 +151,9 @@ def test_the_offset_is_observable_exactly_where_the_link_row_is_measured(kr15) -
     assert observability_rank(A, H0) == STATES * n - n
     assert observability_rank(A, H3) == STATES * n
     # and the estimator's own gain sets: the model mode leaves the offsets out of its design
-    est = FusedEstimator(kr15, 1e-3)
+    est = FusedEstimator(kr15, 1e-3, offset_state=True)
     assert len(est.design["accel"].keep) == STATES * n and len(est.design["model"].keep) == STATES * n - n
+    assert len(FusedEstimator(kr15, 1e-3).design["accel"].keep) == STATES * n - n  # kind fused: o held at 0
 
 
 def _at_rest(kr15, q0: np.ndarray, offset: np.ndarray, f: np.ndarray, cycles: int, **kw):
@@ -181,7 +183,7 @@ def test_a_constant_torque_sensor_offset_is_estimated_and_the_torsion_is_unbiase
     q0 = np.array([0.1, -1.4, 1.5])
     offset = np.array([1.0, -2.0, 0.5])
     f = np.array([15.0, -25.0, 12.0])
-    est, out, delta = _at_rest(kr15, q0, offset, f, 30000, rest_calibration=False)
+    est, out, delta = _at_rest(kr15, q0, offset, f, 30000, offset_state=True, rest_calibration=False)
     torsion = out.xi[:n] - out.xi[n:2 * n]
     print(f"\noffset error {est.torque_offset_nm - offset} N m, torsion error {torsion - delta} rad")
     assert np.max(np.abs(est.torque_offset_nm - offset)) < 1e-9
@@ -207,7 +209,7 @@ def test_the_rest_calibration_gives_the_offset_from_the_first_sample(kr15) -> No
     tau_j = kr15.K * (rest.theta - rest.q)
     acc = SensorModel(kr15, noise=False).specific_force(rest.q, np.zeros(n), np.zeros(n)) + kr15.accelerometer.bias_mps2
     for calibrate, bound in ((True, 1e-6), (False, None)):
-        est = FusedEstimator(kr15, 1e-3, rest_calibration=calibrate)
+        est = FusedEstimator(kr15, 1e-3, offset_state=True, rest_calibration=calibrate)
         est.reset(initial_state_from_rest(rest.theta, kr15.K, kr15.model))
         est.update(rest.theta, tau_j, tau_j + offset, acc=acc)
         err = np.max(np.abs(est.torque_offset_nm - offset))
@@ -217,7 +219,8 @@ def test_the_rest_calibration_gives_the_offset_from_the_first_sample(kr15) -> No
             assert err > 0.3
 
 
-def test_steady_state_is_unbiased_under_a_constant_motor_friction_torque(kr15) -> None:
+@pytest.mark.parametrize("link", [False, True])
+def test_steady_state_is_unbiased_under_a_constant_motor_friction_torque(kr15, link: bool) -> None:
     """At rest in gravity (the link row holds: tau_J = g(q)) with the torsion held by a constant
     friction f the estimator does not know of (applied u = g + f), the fused estimate converges to
     the true torsion and d to -f; observer (12), fed the same torque, keeps a torsion bias."""
@@ -230,7 +233,7 @@ def test_steady_state_is_unbiased_under_a_constant_motor_friction_torque(kr15) -
     f = np.array([15.0, -25.0, 12.0])
     tau_j = kr15.K * delta
     u = tau_j + f
-    est = FusedEstimator(kr15, 1e-3)
+    est = FusedEstimator(kr15, 1e-3, offset_state=link)
     est.reset(np.concatenate([theta, theta, np.zeros(2 * n)]))
     obs = AccelerationObserver(kr15.B, kr15.K, kr15.D, 1e-3, S=kr15.S)
     obs.reset(np.concatenate([theta, theta, np.zeros(2 * n)]))
@@ -277,7 +280,7 @@ def test_noise_free_closed_loop_the_offset_is_estimated_and_the_torsion_nearly_u
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.2)
     n = kr15.n
     offsets: list = []
-    err, ec = _closed_loop(kr15, move, 2500, noise=False, offsets=offsets)
+    err, ec = _closed_loop(kr15, move, 2500, kind="fused_link", noise=False, offsets=offsets)
     o_err = np.abs(offsets[-1] - kr15.torque_offset_nm)
     torsion, _ = _torsion_dq(err, n)
     print(f"\nnoise-free closed loop at 2.5 s: offset error {o_err} N m, torsion error {torsion[-1]} rad "
@@ -290,17 +293,18 @@ def _torsion_dq(err: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.abs(err[:, :n] - err[:, n:2 * n]), np.abs(err[:, 3 * n:])
 
 
-def test_accelerometer_flagged_for_200_cycles_the_estimate_stays_bounded_and_recovers(kr15) -> None:
+@pytest.mark.parametrize("kind", ["fused", "fused_link"])
+def test_accelerometer_flagged_for_200_cycles_the_estimate_stays_bounded_and_recovers(kr15, kind: str) -> None:
     """Flagged in the middle of the 30 deg move (cycles 400-599): encoder and torque alone, bounded;
     once the flag clears, the errors are back to those of an unflagged run."""
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.2)
     n = kr15.n
     offsets: list = []
-    flagged, ec = _closed_loop(kr15, move, 1200, flag=range(400, 600), offsets=offsets)
-    clean, _ = _closed_loop(kr15, move, 1200)
+    flagged, ec = _closed_loop(kr15, move, 1200, kind=kind, flag=range(400, 600), offsets=offsets)
+    clean, _ = _closed_loop(kr15, move, 1200, kind=kind)
     assert ec.acc_flagged_cycles == 200 and ec.observer.model_cycles == 200
     held = np.asarray(offsets[399:600])  # no link row while flagged: the offset estimate is held
-    assert np.all(held == held[0]) and np.any(offsets[700] != held[0])
+    assert np.all(held == held[0]) and (kind == "fused") == np.all(offsets[700] == held[0])
     tf, dqf = _torsion_dq(flagged, n)
     tc, dqc = _torsion_dq(clean, n)
     assert np.all(np.isfinite(flagged))
@@ -334,7 +338,7 @@ def test_six_joint_fd_closed_loop_estimates_all_six_joints() -> None:
     assert gc.observer_kind == "fused" and gc.nominal.n == 6
     move = MoveSpec(amplitudes_rad=(0.1, 0.1, -0.1, 0.3, 0.3, 0.3), duration_s=0.5, start_s=0.1, total_s=0.8)
     offsets: list = []
-    err, ec = _closed_loop(desc, move, 800, substeps=8, wire_layout="fd", offsets=offsets)
+    err, ec = _closed_loop(desc, move, 800, kind="fused_link", substeps=8, wire_layout="fd", offsets=offsets)
     n = 6
     o = np.asarray(offsets)  # joints 4-6: no accelerometer, no link row: held from the rest calibration
     assert np.all(o[:, 3:] == o[0, 3:]) and np.all(np.ptp(o[:, :3], axis=0) > 0)

@@ -46,6 +46,6 @@ def test_a_run_report_has_the_fused_section(tmp_path: Path) -> None:
     sc = replace(load_scenario("fused_30deg"), run_s=0.4)
     result = run_scenario(sc, tmp_path)
     e = result["metrics"]["estimation"]
-    assert len(e["fused"]["rms_err_dq"]) == 3
+    assert len(e["fused"]["rms_err_dq"]) == 3 and len(e["fused_link"]["rms_err_torsion"]) == 3
     text = (tmp_path / "report.md").read_text()
     assert "## Fused estimator" in text and "| fused_30deg |" in text

@@ -2,8 +2,8 @@
 
 Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
-wire resolution) and on 6 joints (FD), and the fused estimator without its torque-offset state
-(offset_state=False: no link row y3, no RNEA) beside it. They run interleaved in blocks, so a stall of the shared
+wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and fused_link
+(with the link row y3: one RNEA more per cycle). They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
 host: the robust one there) and of the medians (goal: fused <= 1.3x (12))."""
 
@@ -56,8 +56,8 @@ def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[
     xi0 = initial_state_from_rest(stream[0][0], desc.K, desc.model)
     d12 = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, default_observer_eigenvalues(250.0), desc.S, desc.model,
                                desc.accel_frame_id)
-    fu = estimator_for_layout(desc, 1e-3, layout)
-    f0 = estimator_for_layout(desc, 1e-3, layout, offset_state=False)  # without the link row y3
+    fu = estimator_for_layout(desc, 1e-3, layout, offset_state=True, rest_calibration=True)  # fused_link
+    f0 = estimator_for_layout(desc, 1e-3, layout)  # fused: without the link row y3
     for e in (d12, fu, f0):
         e.reset(xi0)
     t12, tfu, tf0 = [], [], []
@@ -75,9 +75,9 @@ def main() -> None:
     for joints, layout in ((3, "classical"), (6, "fd")):
         t12, tfu, tf0 = bench(joints, a.cycles, layout)
         for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
-            print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle, fused "
-                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio fused / (12) {f(tfu) / f(t12):.2f} (goal <= 1.3); "
-                  f"fused without the offset state {f(tf0) * 1e6:.1f} us/cycle ({f(tf0) / f(t12):.2f})")
+            print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle; fused "
+                  f"{f(tf0) * 1e6:.1f} us/cycle, ratio to (12) {f(tf0) / f(t12):.2f}; fused_link "
+                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f} (goal <= 1.3)")
 
 
 if __name__ == "__main__":
