@@ -46,9 +46,10 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
 
 Two kinds (observer.kind): ``fused``, the previous design (offset_state and rest_calibration
 False: o held at zero, the outputs y1, y2 only), and ``fused_link``, with both: better wherever the
-link model is right (the report's fused scenarios: torsion error 3-18x smaller), worse where it is
-not, since y3 and the rest calibration read a link-model error as offset (the standard gateway
-config's link mass +5 %: torsion error 1.3-2x larger than without). So fused stays the default.
+link model is right (the report's fused scenarios, matched: RMS torsion error 2-8x smaller than
+fused's), worse where it is not, since y3 and the rest calibration read a link-model error as offset
+(control_long_fullstate, the standard gateway config's link mass +5 %: 1.3-2.1x larger). So fused
+stays as it was and fused_link is chosen by the user who trusts the link model.
 
 Rest calibration at start-up (``rest_calibration``): the gateway starts with the
 arm at rest (as initial_state_from_rest assumes), where q'' = 0 and tau_J = g(q) exactly, so the
