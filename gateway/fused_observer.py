@@ -77,7 +77,7 @@ noise figures in the robot description (encoder counts or the wire's resolution,
 coarser; torque-sensor noise and wire resolution; accelerometer noise density, mapped to q'' through
 T_A at the initial pose; for the model-based q'', the torque noise through M^-1 plus a model floor).
 Why Kalman rather than pole placement: with two or three measured outputs per joint the gain is not
-unique for given poles, and the weights between a 5e-5 rad encoder wire and a 0.5 N m torque sensor
+unique for given poles, and the weights between a 1e-6 rad encoder wire and a 0.5 N m torque sensor
 are exactly what the noise figures decide. Two gain sets (accelerometer q'' with y3 / model q''
 without), chosen per cycle; where a mode has no y3 for a joint, its o is left out of that design
 (gain row zero). The same check as for (12): the error map's eigenvalues are computed and must lie
