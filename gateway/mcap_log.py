@@ -37,7 +37,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import orjson
 from mcap.writer import CompressionType, Writer
@@ -316,16 +316,22 @@ def write_mcap_from_stdin(path: str, flush_s: float) -> None:
         good_end = f.tell()
         channels: dict[str, int] = {}
         last_flush = time.monotonic()
+
+        def chunk_written() -> None:
+            """After every message: a chunk that went out is on disk now, or the error shows. Per
+            message, not per batch: a batch of many chunks cut back to its start on a full disk
+            would lose every chunk of it that fitted."""
+            nonlocal good_end
+            if f.tell() != good_end:
+                f.flush()
+                good_end = f.tell()
         while True:
             while frames:
                 blob = frames.pop(0)
                 if not blob:
                     open_ = False
                     break
-                _write_batch(w, channels, blob, lost)
-                if f.tell() != good_end:  # a chunk went out with this batch: on disk now, or the error shows
-                    f.flush()
-                    good_end = f.tell()
+                _write_batch(w, channels, blob, lost, chunk_written)
             if not open_:
                 break
             open_ = read_more(flush_s)
@@ -358,7 +364,8 @@ def _disk_failed(path: str, f, good_end: int, exc: OSError) -> None:
     os._exit(WRITER_DISK_FAILED)  # not sys.exit: closing the file would try to flush what did not fit
 
 
-def _write_batch(w: Writer, channels: dict[str, int], blob: bytes, lost: dict[str, Any]) -> None:
+def _write_batch(w: Writer, channels: dict[str, int], blob: bytes, lost: dict[str, Any],
+                 after_message: Callable[[], None] = lambda: None) -> None:
     """One batch, message by message: a record that cannot be written costs only itself (an I/O
     error is the disk's, not the record's: it goes up)."""
     try:
@@ -376,6 +383,7 @@ def _write_batch(w: Writer, channels: dict[str, int], blob: bytes, lost: dict[st
                 sid = w.register_schema(name=name, encoding="jsonschema", data=schema)
                 cid = channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             w.add_message(cid, log_time=t_ns, data=orjson.dumps(obj), publish_time=t_ns)
+            after_message()
         except OSError:
             raise
         except Exception as exc:
