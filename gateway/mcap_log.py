@@ -257,6 +257,10 @@ class McapLog:
         if self._proc.returncode != 0 and self.failure is None:
             self._worker.errors += 1
             self._worker.last_error = f"MCAP writer exited with {self._proc.returncode}"
+            reason = (self._proc.stdout.read() or b"").decode(errors="replace").strip()
+            if reason:  # the disk failed while the writer caught up after the last cycle: its own words
+                self.failure = reason
+                return
         if self.failure is not None:
             return  # the writer said why, once, when it happened
         if self.errors or self.dropped:  # one clear line: the log is not complete

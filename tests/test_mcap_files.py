@@ -45,7 +45,9 @@ FULL_DISK_RUN = textwrap.dedent("""
 
 
 def test_a_full_disk_stops_the_log_at_once_and_the_gateway_runs_on(tmp_path) -> None:
-    path, limit, cycles = tmp_path / "full.mcap", 600_000, 2500  # room for the first chunk (up to ~300 kB)
+    # room for the attachments and the first chunk (~160 kB); the writer may lag the lock-step run by
+    # its bounded hand-off (10,000 records, ~1000 cycles) and a pipe read: the limit is hit well before the end
+    path, limit, cycles = tmp_path / "full.mcap", 400_000, 4000
     proc = subprocess.run([sys.executable, "-c", FULL_DISK_RUN, str(path), str(limit), str(cycles)], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
