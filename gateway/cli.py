@@ -116,7 +116,10 @@ def run(args: argparse.Namespace) -> int:
         s = gw.stats.summary()
         print(f"gateway: {s['cycles']} cycles, state {gw.state.value} {gw.fault_reason}; latency p50 "
               f"{s['latency_us_p50']:.0f} us p99 {s['latency_us_p99']:.0f} us; overruns {s['overruns']}; "
-              f"frame errors {gw.assembler.errors.total()}; bus errors {s['bus_errors']}", flush=True)
+              f"frame errors {gw.assembler.errors.total()}; bus errors {s['bus_errors']}; CPU per cycle "
+              f"{s['cpu_us_per_cycle']:.0f} us (cycle thread {s['cycle_thread_cpu_us_per_cycle']:.0f} us)", flush=True)
+        if gw.stages is not None:
+            print(gw.stages.summary_line(), flush=True)
     finally:
         if zen is not None:
             zen.close()

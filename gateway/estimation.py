@@ -8,6 +8,7 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -506,6 +507,8 @@ class EstimationControl:
             tau_applied_prev, flags = z, 0
         if ddq is not None:
             flags |= 2
+        st = self.stage_times
+        t0 = time.perf_counter_ns() if st is not None else 0
         try:
             self._native.step(theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                               z if ddq is None else ddq, out, flags)
@@ -513,10 +516,13 @@ class EstimationControl:
             args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                     z if ddq is None else ddq)
             self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
+        if st is not None:
+            st.native_ns = time.perf_counter_ns() - t0
         est = ObserverOutput(out[:4 * n], out[4 * n:5 * n], float(out[8 * n]), bool(out[8 * n + 1]))
         return CycleResult(out[5 * n:6 * n], est, x_d, x_d[n:2 * n])
 
     _acc_zero = np.zeros(3)
+    stage_times = None  # a gateway.stage_times.StageTimes while the gateway times its stages
 
     @property
     def singular_cycles(self) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 import math
+import os
 import sys
 import time
 from collections import deque
@@ -32,12 +33,17 @@ from gateway.estimation import EstimationControl, mass_matrix
 from gateway.mcap_log import McapLog
 from gateway.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
 from gateway.sampled_loop import sampled_gain_refusal, state_rows
+from gateway import stage_times as stg
 
 HEARTBEAT_PHASE = 5
+# the flags as plain ints: an IntFlag operation costs microseconds, a cycle tests three
+_MISSING = int(MISSING)
+_ACCEL_SATURATED = int(SampleFlag.ACCEL_SATURATED)
 RECENT_WINDOW = 10_000  # raw latencies kept (benchmarks slice them); percentiles come from the histograms
 MAX_PENDING_REQUESTS = 1000  # ordinary requests; past it the newest are refused (counted, one event a cycle)
 MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; past it E-stop and disarm still latch
-GIL_SWITCH_INTERVAL_S = 2e-4
+# a sink thread holding the GIL when a frame arrives delays the cycle up to this (benchmarks vary it)
+GIL_SWITCH_INTERVAL_S = float(os.environ.get("ELASTIC_HIL_SWITCH_INTERVAL_S", "2e-4"))
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
 REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it
 __all__ = ["Gateway", "State", "Request", "MODES", "PAYLOAD_REQUESTS"]  # the request kinds live in gateway.requests
@@ -106,6 +112,10 @@ class Stats:
     bus_errors: int = 0  # failed receives and sends (an adapter gone, a full TX queue)
     error_frames: int = 0  # the CAN controller's error reports (SocketCAN error frames)
     requests_refused: int = 0  # every *_refused event (bad, in FAULT, E-stop latched, queue full)
+    # CPU time of Gateway.run: the whole process (sink threads too) and the cycle's thread alone
+    cpu_process_ns: int = 0
+    cpu_thread_ns: int = 0
+    cpu_cycles: int = 0
     # the whole run as histograms (fixed memory), the last RECENT_WINDOW raw values beside them
     latency_hist: LogHistogram = field(default_factory=LogHistogram)
     compute_hist: LogHistogram = field(default_factory=LogHistogram)
@@ -126,15 +136,20 @@ class Stats:
                 "error_frames": self.error_frames, "requests_refused": self.requests_refused,
                 "latency_us_p50": lat.percentile(50), "latency_us_p99": lat.percentile(99),
                 "latency_us_max": lat.max, "compute_us_p50": comp.percentile(50),
-                "compute_us_p99": comp.percentile(99)}
+                "compute_us_p99": comp.percentile(99),
+                "cpu_us_per_cycle": self.cpu_process_ns / 1e3 / max(self.cpu_cycles, 1),
+                "cycle_thread_cpu_us_per_cycle": self.cpu_thread_ns / 1e3 / max(self.cpu_cycles, 1)}
 
 
 class Gateway:
     def __init__(self, config: GatewayConfig, bus: can.BusABC, db: FrameDatabase | None = None,
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
                  clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False,
-                 reopen_bus: Callable[[], can.BusABC] | None = None) -> None:
+                 reopen_bus: Callable[[], can.BusABC] | None = None,
+                 stage_times: stg.StageTimes | None = None) -> None:
         self.cfg = config
+        # per-stage timing of each cycle (gateway.stage_times): given, or ELASTIC_HIL_STAGES=1; else off
+        self.stages = stage_times if stage_times is not None else stg.from_environment()
         # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
         self.listen_only = listen_only
         # a bus object that died (a USB adapter unplugged) is closed and opened anew by this, with backoff;
@@ -180,6 +195,12 @@ class Gateway:
         self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
         self._unobserved_zeros = (0.0,) * (self.layout.joints - self.n)
         self._last_tau = np.zeros(self.n)
+        self._last_tau_list = [0.0] * self.n  # the same, as floats (the rate limit's operand)
+        self._zero_list = [0.0] * self.n
+        self._zeros_n = np.zeros(self.n)  # what stands in for a value not measured yet (never written)
+        self._zeros_n.flags.writeable = False
+        self._zeros_3 = np.zeros(3)
+        self._zeros_3.flags.writeable = False
         self._torque_limit = np.broadcast_to(config.safety.torque_limit_nm, (self.n,)).tolist()
         self._applied_prev = np.zeros(self.n)
         # the torque the robot holds (its last command that arrived in time) and our last command sent
@@ -252,9 +273,19 @@ class Gateway:
     # ---- the loop ----------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool], max_cycles: int | None = None, idle_timeout_s: float | None = None) -> None:
         """Serve cycles until ``should_stop()``, ``max_cycles`` samples, or no frame for ``idle_timeout_s``."""
+        cpu0, thread0, cycles0 = time.process_time_ns(), time.thread_time_ns(), self.stats.cycles
+        try:
+            self._run(should_stop, max_cycles, idle_timeout_s)
+        finally:  # CPU time per cycle: what load disturbs less than wall time
+            self.stats.cpu_process_ns += time.process_time_ns() - cpu0
+            self.stats.cpu_thread_ns += time.thread_time_ns() - thread0
+            self.stats.cpu_cycles += self.stats.cycles - cycles0
+
+    def _run(self, should_stop: Callable[[], bool], max_cycles: int | None, idle_timeout_s: float | None) -> None:
+        st = self.stages
         # a sink thread (MCAP, Zenoh) that holds the GIL when a frame arrives would keep the cycle
         # waiting up to CPython's switch interval, 5 ms by default: five cycles
-        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S or "ELASTIC_HIL_SWITCH_INTERVAL_S" in os.environ:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         # "here I am": a lock-step robot starts its cycle 0 on it. A gateway that arms by itself also
         # re-arms the robot with it: cycle 0 carries STATUS, so its own re-arm heartbeat would wait a cycle
@@ -272,6 +303,8 @@ class Gateway:
                 else:
                     time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
                 msg = None
+            if st is not None and msg is not None:
+                st.frame(msg.timestamp)
             if msg is not None and msg.is_error_frame:  # the controller's report, not a frame of the contract
                 self._controller_report(msg)
                 msg = None
@@ -283,11 +316,17 @@ class Gateway:
             samples: list[Sample] = self.assembler.poll(now)
             if msg is not None:
                 self._last_rx_s = now
+                if st is not None:
+                    st.mark(stg.DECODE)
                 self._log_frame("/can/rx", msg)
+                if st is not None:
+                    st.mark(stg.RX_SINK)
                 if msg.arbitration_id in self._own_ids and (msg.arbitration_id, bytes(msg.data)) not in self._recent_tx:
                     self.assembler.errors.foreign += 1
                     self._second_master("frames with the gateway's own IDs that it did not send")
                 samples += self.assembler.feed(msg, now)
+                if st is not None:
+                    st.mark(stg.DECODE)
                 if self.assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
                     self._fault(f"{self.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
                                 f"{self.assembler.last_sync_rejection}")
@@ -329,24 +368,36 @@ class Gateway:
     def process(self, s: Sample) -> None:
         k = s.cycle
         t_start = time.perf_counter()
+        st = self.stages
+        if st is not None:
+            st.restart()
         self._apply_requests(k)
         if self.mcap is not None and (why := self.mcap.take_failure()):  # the disk failed: said once, run on
             self._event(k, "log_failed", {"path": str(self.mcap.path), "reason": why})
         theta, tau_j, acc = self._with_hold(s)
-        if s.flags & MISSING:
+        flags = int(s.flags)
+        if flags & _MISSING:
             self.stats.incomplete_samples += 1
             self._stale += 1
             if self._stale >= self.cfg.safety.stale_cycles:  # in FAULT too: an arm meanwhile does not win
-                self._fault(f"sensors stale for {self.cfg.safety.stale_cycles} cycles ({SampleFlag(s.flags & MISSING)!r})")
+                self._fault(f"sensors stale for {self.cfg.safety.stale_cycles} cycles ({SampleFlag(flags & _MISSING)!r})")
         else:
             self._stale = 0
         self._account_applied(s)
         if theta is None:
             self.stats.cycles += 1
+            if st is not None:
+                st.end_cycle()
             return  # nothing to estimate from yet
-        res = self.core.step(k, theta, tau_j if tau_j is not None else np.zeros(self.n),
-                             acc if acc is not None else np.zeros(3), tau_applied_prev=self._applied_prev,
-                             acc_faulted=bool(s.flags & SampleFlag.ACCEL_SATURATED))
+        if st is not None:
+            st.mark(stg.REQUESTS)
+            self.core.stage_times = st  # the engine times its native call into it
+        res = self.core.step(k, theta, tau_j if tau_j is not None else self._zeros_n,
+                             acc if acc is not None else self._zeros_3, tau_applied_prev=self._applied_prev,
+                             acc_faulted=bool(flags & _ACCEL_SATURATED))
+        if st is not None:
+            st.mark(stg.GLUE)
+            st.split_native()
         tau = res.tau_cmd
         late = self.core.plans_deferred != self._plans_deferred
         if late and not self._move_late:  # one event when a move starts being late, not one a cycle
@@ -355,24 +406,34 @@ class Gateway:
         self._move_late, self._plans_deferred = late, self.core.plans_deferred
         if self.cfg.controller == "external":
             tau = self._external_torque()
-        if not np.all(np.isfinite(tau)):
+        tau_list = tau.tolist()  # the limits on plain floats: numpy's per-call overhead is most of their cost
+        if not all(map(math.isfinite, tau_list)):
             self._fault("controller produced a non-finite torque")
         if self._rearm_pending and not self._estop:
             self._activate(k)  # before the limits: the first command after an arm is ramped too
-        tau = self._limit(tau)
+        limited = self._limit(tau_list)
         send = self.state is State.ACTIVE
-        cmd_tau = tau if send else np.zeros(self.n)
+        cmd_list = limited if send else self._zero_list
+        cmd_tau = np.array(cmd_list)
+        if st is not None:
+            st.mark(stg.LIMITS)
         # an event heartbeat (re-arm, E-stop) goes before the command, so a robot re-armed in this
-        # cycle applies this cycle's command; only in a cycle with room for it (Layout.event_slot)
+        # cycle applies this cycle's command; only in a cycle with room for it (Layout.event_slot).
+        # The periodic one (state only: no effect on the robot's cycle) goes after it, with the sinks
         events_due = self._heartbeat_rearm or self._heartbeat_estop
-        if k % 10 == HEARTBEAT_PHASE or (events_due and self.layout.event_slot(k, "GW_HEARTBEAT")):
+        event_heartbeat = events_due and self.layout.event_slot(k, "GW_HEARTBEAT")
+        if event_heartbeat:
             self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
             self._heartbeat_rearm = self._heartbeat_estop = False
+            if st is not None:
+                st.mark(stg.EVENT_HB)
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
-        t_command_s = self._send_command(k, cmd_tau, enable=send) if commands else None
-        self._last_tau = cmd_tau
+        t_command_s = self._send_command(k, cmd_tau, enable=send, tau_list=cmd_list) if commands else None
+        if st is not None:
+            st.mark(stg.SEND)
+        self._last_tau, self._last_tau_list = cmd_tau, cmd_list
         compute = (time.perf_counter() - t_start) * 1e6
         # from the SYNC's arrival to the command's hand-off. Only a cycle that sends a command has a
         # deadline: INACTIVE cycles show their processing time
@@ -383,6 +444,14 @@ class Gateway:
         self.stats.add(latency if t_command_s is not None else None, compute)
         self.stats.cycles += 1
         self._emit(k, s, theta, tau_j, acc, res, cmd_tau, latency, compute)
+        if st is not None:
+            st.mark(stg.SINKS)
+        if k % 10 == HEARTBEAT_PHASE and not event_heartbeat:
+            self._send_heartbeat(k)
+            if st is not None:
+                st.mark(stg.PERIODIC_HB)
+        if st is not None:
+            st.end_cycle()
 
     def _account_applied(self, s: Sample) -> None:
         """The torque the robot applied in cycle k-1, from its report in cycle k's SYNC: the command
@@ -398,23 +467,28 @@ class Gateway:
 
     def _with_hold(self, s: Sample):
         """Missing values are replaced by the last valid ones (flagged in the sample, counted as stale)."""
-        out = []
-        for name in ("theta", "tau_j", "acc"):
-            v = getattr(s, name)
-            if v is None:
-                v = self._hold.get(name)
-            else:
-                self._hold[name] = v
-            out.append(v)
-        return out
+        hold = self._hold
+        theta, tau_j, acc = s.theta, s.tau_j, s.acc
+        if theta is None:
+            theta = hold.get("theta")
+        else:
+            hold["theta"] = theta
+        if tau_j is None:
+            tau_j = hold.get("tau_j")
+        else:
+            hold["tau_j"] = tau_j
+        if acc is None:
+            acc = hold.get("acc")
+        else:
+            hold["acc"] = acc
+        return theta, tau_j, acc
 
-    def _limit(self, tau: np.ndarray) -> np.ndarray:
-        """The torque limit, then (while ACTIVE) the rate limit against the last command sent."""
+    def _limit(self, tau: list[float]) -> list[float]:
+        """The torque limit, then (while ACTIVE) the rate limit against the last command sent (N m)."""
         rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
-        out = [min(max(t, -lim), lim) for t, lim in zip(tau.tolist(), self._torque_limit)]
+        out = [min(max(t, -lim), lim) for t, lim in zip(tau, self._torque_limit)]
         # always: the last command is zero after INACTIVE or FAULT, so an (re)arm ramps from zero
-        out = [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau.tolist())]
-        return np.array(out)
+        return [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau_list)]
 
     def _external_torque(self) -> np.ndarray:
         self._external_age += 1
@@ -695,8 +769,9 @@ class Gateway:
         self._log_frame("/can/tx", msg)
         return t_s
 
-    def _send_command(self, k: int, tau: np.ndarray, enable: bool) -> float:
-        full = tuple(tau.tolist()) + self._unobserved_zeros  # joints beyond the observed ones get 0
+    def _send_command(self, k: int, tau: np.ndarray, enable: bool, tau_list: list[float] | None = None) -> float:
+        # joints beyond the observed ones get 0
+        full = tuple(tau.tolist() if tau_list is None else tau_list) + self._unobserved_zeros
         t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
         self._sent_tau, self._sent_cycle = tau, k
         self.stats.commands_sent += 1

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -219,3 +220,79 @@ def test_run_realtime_on_udp_multicast_named_outside_a_private_namespace_is_refu
     assert "refusing python-can's udp_multicast" in r.stderr and "besides lo" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "run.mcap").exists() and not (tmp_path / "robot.yaml").exists()
+
+
+# ---- where the cycle spends its time; what goes out first -----------------------------------------
+def _lockstep_run(tmp_path, cycles: int, monkeypatch, stages: bool):
+    from dataclasses import replace
+
+    from elastic_hil.app import run_in_process
+    from gateway.config import load_gateway_config
+    from virtual_robot.config import load_robot_config
+
+    if stages:
+        monkeypatch.setenv("ELASTIC_HIL_STAGES", "1")
+    else:
+        monkeypatch.delenv("ELASTIC_HIL_STAGES", raising=False)
+    rc = load_robot_config(ROOT / "configs" / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=1.0))
+    gc = load_gateway_config(ROOT / "configs" / "gateway.yaml")
+    path = tmp_path / "run.mcap"
+    return run_in_process(rc, gc, cycles, path, channel=f"stages-{os.getpid()}-{stages}"), path
+
+
+def test_stage_times_cover_every_cycle_and_add_up_to_no_more_than_the_cycle(tmp_path, monkeypatch):
+    from gateway import stage_times as stg
+
+    run, _ = _lockstep_run(tmp_path, 300, monkeypatch, stages=True)
+    st = run.gateway.stages
+    assert st is not None and st.cycles == run.gateway.stats.cycles == 300
+    t = st.table()
+    assert t.shape == (300, len(stg.STAGES)) and (t >= 0).all()
+    if run.gateway.core.engine == "native":  # the native call is timed apart from the Python glue around it
+        assert (t[1:, stg.NATIVE] > 0).all()
+    assert (t[1:, stg.SEND] > 0).all() and (t[1:, stg.SINKS] > 0).all()
+    # the stages of processing (from the requests to the sink hand-off) lie inside the cycle's compute time
+    inside = t[:, stg.REQUESTS:stg.SINKS].sum(axis=1)
+    compute = np.asarray(run.gateway.stats.compute_us)[-300:]
+    assert (inside[1:] <= compute[1:] + 1.0).all()
+    # the periodic heartbeat is timed in its cycles only (k % 10 == 5, no event heartbeat in them)
+    periodic = np.nonzero(t[:, stg.PERIODIC_HB])[0]
+    assert len(periodic) and all(k % 10 == 5 for k in periodic)
+    figures = stg.parse_summary(st.summary_line())
+    assert set(figures) == set(stg.STAGES) | {"own work"}
+    s = run.gateway.stats.summary()
+    assert s["cpu_us_per_cycle"] > 0 and 0 < s["cycle_thread_cpu_us_per_cycle"] <= s["cpu_us_per_cycle"] + 1e-9
+
+
+def test_stage_times_are_off_unless_asked_for(tmp_path, monkeypatch):
+    run, _ = _lockstep_run(tmp_path, 20, monkeypatch, stages=False)
+    assert run.gateway.stages is None and run.gateway.core.stage_times is None
+
+
+def test_the_command_goes_out_before_the_periodic_heartbeat_and_after_an_event_one(tmp_path, monkeypatch):
+    """Only an event heartbeat (re-arm, E-stop) must reach the robot before the cycle's command; the
+    periodic one (state only) waits until the command is out."""
+    from drivers.frames import FrameDatabase, Heartbeat
+
+    run, path = _lockstep_run(tmp_path, 60, monkeypatch, stages=False)
+    db = FrameDatabase()
+    hb_id = db.frame_id(Heartbeat)
+    tx = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=["/can/tx"]):
+            rec = json.loads(message.data)
+            frame = db.decode(rec["id"], bytes.fromhex(rec["data"]))
+            tx.append((rec["id"] == hb_id, frame))
+    periodic_after, event_before = 0, 0
+    for i, (is_hb, frame) in enumerate(tx):
+        if not is_hb or i == 0:
+            continue
+        before = tx[i - 1]
+        if frame.rearm or frame.estop:  # the event: the command of its cycle comes right after it
+            assert i + 1 < len(tx) and not tx[i + 1][0] and tx[i + 1][1].alive == frame.alive
+            event_before += 1
+        elif not before[0] and before[1].alive == frame.alive:  # the command of the same cycle before it
+            periodic_after += 1
+    assert event_before >= 1  # auto-arm re-arms the robot once
+    assert periodic_after >= 4  # cycles 5, 15, ..., 55 (one may carry the event instead)

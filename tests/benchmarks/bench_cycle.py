@@ -11,6 +11,12 @@ each figure is the best of R repeats of N cycles (a shared host stalls: the best
 "native kernel in harness" is the same cycle timed inside C++ (``GatewayCycle.time_step_ns``, held
 inputs): the difference to "native engine" is the call from Python (the reference look-up, the
 argument conversion, the results as arrays).
+
+A second table: the gateway's whole cycle in its real code path (``Gateway.run``: receive, decode and
+CRC, assembly, requests, estimation and control, limits, command encode and send, sink hand-off), the
+robot's frames of N cycles queued beforehand on a python-can virtual bus, so the loop never waits:
+CPU time of the cycle's thread per cycle (``time.thread_time_ns``, what load disturbs least), without
+sinks and with the MCAP log (the Foxglove topics in it) on; best of R repeats.
 """
 
 from __future__ import annotations
@@ -41,11 +47,70 @@ def per_cycle_us(ec: EstimationControl, r, cycles: int, repeats: int) -> float:
     return best
 
 
+def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None) -> float:
+    """CPU time of the cycle thread per cycle of ``Gateway.run`` on frames queued beforehand."""
+    import can
+    import yaml
+
+    from drivers.frames import FrameDatabase
+    from gateway.config import load_gateway_config
+    from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings
+    from gateway.mcap_log import McapLog
+    from gateway.runtime import Gateway
+    from virtual_robot.config import load_robot_config
+    from virtual_robot.faults import FaultInjector
+    from virtual_robot.node import RobotNode
+
+    configs = ROBOT.parents[1]
+    rc = load_robot_config(configs / "robot.yaml")
+    gc = load_gateway_config(configs / "gateway.yaml")
+    channel = f"bench-cycle-{time.monotonic_ns()}"
+    robot_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    gw_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    db = FrameDatabase()
+    node = RobotNode(rc.description, robot_bus, db, rc.bus.bus_layout, rc.node, FaultInjector([]), None)
+    for k in range(cycles + 1):
+        for m in node.cycle_messages(k, node.sample(k)[1]):
+            robot_bus.send(m)
+    mcap = McapLog(mcap_path) if mcap_path is not None else None
+    fox = FoxgloveBridge(gc.nominal, gc.bus.cycle_hz, FoxgloveSettings(), mcap) if mcap is not None else None
+    gw = Gateway(gc, gw_bus, db, mcap, fox.publish if fox else None)
+    try:
+        gw.run(lambda: False, 1, 1.0)  # cycle 0 (its first-cycle work) outside the figure
+        t0 = time.thread_time_ns()
+        gw.run(lambda: False, cycles + 1, 1.0)
+        return (time.thread_time_ns() - t0) / 1e3 / cycles
+    finally:
+        if fox is not None:
+            fox.close()
+        if mcap is not None:
+            mcap.close()
+        gw_bus.shutdown()
+        robot_bus.shutdown()
+
+
+def gateway_table(cycles: int, repeats: int) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        no_sinks = min(gateway_cycle_cpu_us(cycles, None) for _ in range(repeats))
+        with_mcap = min(gateway_cycle_cpu_us(cycles, Path(d) / f"c{i}.mcap") for i in range(repeats))
+    print(f"the gateway's cycle in Gateway.run, 3 joints, frames queued beforehand (best of {repeats} x {cycles} "
+          f"cycles), CPU time of the cycle thread per cycle")
+    print("| sinks | CPU us per cycle |")
+    print("|---|---|")
+    print(f"| none | {no_sinks:.1f} |")
+    print(f"| MCAP (+ Foxglove topics) | {with_mcap:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--gateway-only", action="store_true", help="only the second table (Gateway.run)")
     args = ap.parse_args()
+    if args.gateway_only:
+        return gateway_table(args.cycles, args.repeats)
     desc = load_robot_description(ROBOT, 3)
     plant = ElasticJointPlant(desc)
     s = plant.state
@@ -96,6 +161,8 @@ def main() -> None:
           f"and frame Jacobians) {rows[0][4]:.2f} us; Albu-Schaeffer adds g(q_d) per cycle of a move, the "
           f"schedule M(q) every 10th cycle (kernel / bare: against the bare calls without g, the kernel's q_d being "
           f"held). Goals: native <= 15 us and <= 3x bare.")
+    print()
+    gateway_table(args.cycles, args.repeats)
 
 
 def _schedule_around(desc, ctrl):

@@ -224,12 +224,13 @@ def _stop(p: subprocess.Popen, timeout: float = 30.0) -> str:
 
 
 def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, seconds: float,
-             hygiene: bool = True) -> dict[str, Any]:
+             hygiene: bool = True, env: dict[str, str] | None = None) -> dict[str, Any]:
     """The stand-in robot against ``responder`` (a command line) for ``seconds``."""
     me = [sys.executable, str(Path(__file__).resolve())] + ([] if hygiene else ["--no-rt-hygiene"])
     responder = responder + ([] if hygiene else ["--no-rt-hygiene"])
     result = tmp / f"{name}.json"
-    resp = subprocess.Popen(responder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    resp = subprocess.Popen(responder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, **(env or {})))
     steal0 = None
     try:
         sender = subprocess.Popen(me + ["--role", "sender", "--robot-config", str(robot_cfg), "--seconds", str(seconds),
@@ -271,6 +272,16 @@ def gateway_line(log: str) -> str:
     return lines[-1] if lines else "(no summary line)"
 
 
+def stage_table(log: str) -> list[str]:
+    """The gateway's per-stage p50/p99 (gateway.stage_times) as table rows."""
+    from gateway.stage_times import parse_summary
+
+    lines = [ln for ln in log.splitlines() if ln.startswith("gateway: stages")]
+    if not lines:
+        return ["(no stage line)"]
+    return [f"| {name} | {p50:.1f} | {p99:.1f} |" for name, (p50, p99) in parse_summary(lines[-1]).items()]
+
+
 def row(r: dict[str, Any]) -> str:
     return (f"| {r['name']} | {r['p50']:.0f} | {r['p99']:.0f} | {r['max']:.0f} | {r['misses']} of {r['cycles']} "
             f"({r['miss_pct']:.2f} %) | {r['lost']} | {r['late_sender']} | {r['steal']:.1f} % |")
@@ -288,6 +299,9 @@ def main() -> None:
     p.add_argument("--no-rt-hygiene", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--without-hygiene", action="store_true",
                    help="also the floor and the gateway (MCAP + Zenoh on) with no real-time hygiene in either process")
+    p.add_argument("--no-fd", action="store_true", help="leave out the 6-joint FD runs (a quicker look)")
+    p.add_argument("--switch-interval", type=float, action="append", default=[],
+                   help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     a = p.parse_args()
     if a.role == "sender":
         return role_sender(a)
@@ -318,17 +332,28 @@ def main() -> None:
                                                          str(tmp / "bench.mcap"), *n],
                        r3, a.seconds)
         rows.append(gwz)
+        stages = run_pair(tmp, "gateway, MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
+                          str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
+                          env={"ELASTIC_HIL_STAGES": "1"})
+        rows.append(stages)
+        for si in a.switch_interval:
+            rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, switch interval {si * 1e6:g} us",
+                                 [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
+                                  str(tmp / f"bench-si{si}.mcap"), *n], r3, a.seconds,
+                                 env={"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}))
         if a.without_hygiene:
             rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
                                  a.seconds, hygiene=False))
             rows.append(run_pair(tmp, "gateway, MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
                                  "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
                                  hygiene=False))
-        r6, g6 = configs(tmp, bus, 6, None)
-        fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config", str(g6)],
-                            r6, a.seconds)
-        rows.append(fd_floor)
-        rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
+        fd_floor = rg6 = None
+        if not a.no_fd:
+            r6, g6 = configs(tmp, bus, 6, None)
+            fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config",
+                                str(g6)], r6, a.seconds)
+            rows.append(fd_floor)
+            rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
     print()
     print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
           "command after the next SYNC or never (answers are matched to cycles in order by their 4-bit counter)")
@@ -337,17 +362,25 @@ def main() -> None:
     for r in rows:
         print(row(r))
     floor = rows[0]
-    for g in (gw, gwz):
+    for g in [r for r in rows if r["name"].startswith("gateway")]:
         bound_p99 = 1.2 * floor["p99"] + 50
         print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x floor p99 + 50 us = {bound_p99:.0f} us "
               f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal floor "
               f"+ 0.1 pp = {floor['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= floor['miss_pct'] + 0.1 else 'not met'})")
         print(f"  its own figures: {gateway_line(g['responder_log'])}")
-    print(f"6 joints, FD layout, robot process + gateway process, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} s: "
-          f"robot overruns {rg6['overruns']} ({100 * rg6['overruns'] / max(rg6['cycles'], 1):.2f} %), commands "
-          f"missed {rg6['missed']}; FD floor misses {fd_floor['misses']} ({fd_floor['miss_pct']:.2f} %); goal overruns "
-          f"<= floor misses: {'met' if rg6['overruns'] <= fd_floor['misses'] else 'not met'}; CPU steal {rg6['steal']:.1f} %")
-    print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
+    if rg6 is not None:
+        print(f"6 joints, FD layout, robot process + gateway process, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} "
+              f"s: robot overruns {rg6['overruns']} ({100 * rg6['overruns'] / max(rg6['cycles'], 1):.2f} %), commands "
+              f"missed {rg6['missed']}; FD floor misses {fd_floor['misses']} ({fd_floor['miss_pct']:.2f} %); goal "
+              f"overruns <= floor misses: {'met' if rg6['overruns'] <= fd_floor['misses'] else 'not met'}; CPU steal "
+              f"{rg6['steal']:.1f} %")
+        print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
+    print("where the gateway's cycle spends its time (run 'stages timed', ELASTIC_HIL_STAGES=1: wall time per cycle, "
+          "summed over the cycle's frames; receive: kernel timestamp -> recv() returned)")
+    print("| stage | p50 us | p99 us |")
+    print("|---|---|---|")
+    for ln in stage_table(stages["responder_log"]):
+        print(ln)
     hyg = [ln for ln in (gw["responder_log"] + gw["sender_log"]).splitlines() if " realtime: " in ln]
     print("hygiene, as each process reported it:")
     for ln in hyg:
