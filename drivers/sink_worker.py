@@ -4,6 +4,11 @@ The cycle only appends to a bounded deque: atomic under the GIL, no lock, no wak
 about a tenth of a microsecond (``queue.Queue.put`` takes a lock and notifies a condition on
 every item). The worker polls every ``poll_s``, drains in slices and yields the GIL after each
 slice, so a cycle that wakes while the sink is busy waits for at most one slice, not a burst.
+
+The cycle gate: while a cycle is open (its SYNC in, its command not yet out), the cycle thread sets
+``CYCLE_GATE.busy`` and every worker waits before its next item (at most ``HOLD_OFF_MAX_S`` at a time):
+otherwise a worker that took the GIL in a gap between two of the cycle's frames holds it when the next
+frame arrives, and the cycle waits for it. The work is the same; it moves to the idle part of the period.
 """
 
 from __future__ import annotations
@@ -14,6 +19,17 @@ from collections import deque
 from typing import Any, Callable
 
 SLICE = 16  # items between two voluntary GIL hand-overs
+HOLD_OFF_STEP_S = 1e-4  # a worker held off by the gate looks again after this
+HOLD_OFF_MAX_S = 2e-3  # and goes on after this at the latest (a cycle that never closes stops nothing)
+
+
+class CycleGate:
+    """Set by the gateway's cycle thread: True from a cycle's SYNC until its command is out."""
+
+    busy: bool = False
+
+
+CYCLE_GATE = CycleGate()
 
 
 class SinkWorker:
@@ -48,11 +64,19 @@ class SinkWorker:
         self._items.append(item)
         return True
 
+    def _hold_off(self) -> None:
+        """Wait while the cycle is open (bounded): the worker's GIL time goes to the idle part of the period."""
+        if CYCLE_GATE.busy and not self._closing:
+            until = time.monotonic() + HOLD_OFF_MAX_S
+            while CYCLE_GATE.busy and time.monotonic() < until:
+                time.sleep(HOLD_OFF_STEP_S)
+
     def _run(self) -> None:
         items = self._items
         while True:
             n = 0
             while items:
+                self._hold_off()
                 item = items.popleft()
                 try:
                     self._handle(item)
@@ -64,6 +88,7 @@ class SinkWorker:
                 if n % SLICE == 0:
                     time.sleep(0)  # let a waiting cycle thread take the GIL
             if self._on_idle is not None:
+                self._hold_off()
                 try:
                     self._on_idle()
                 except Exception as exc:

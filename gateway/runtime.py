@@ -33,6 +33,7 @@ from gateway.estimation import EstimationControl, mass_matrix
 from gateway.mcap_log import McapLog
 from gateway.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
 from gateway.sampled_loop import sampled_gain_refusal, state_rows
+from drivers.sink_worker import CYCLE_GATE
 from gateway import stage_times as stg
 
 HEARTBEAT_PHASE = 5
@@ -58,6 +59,40 @@ def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
                         "sample_timeout_s": repr(cfg.safety.sample_timeout_s), "engine": cfg.engine,
                         "resolved_config": json.dumps(cfg.resolved, sort_keys=True, default=str)}}
+
+
+# our own frames remembered to tell their echoes (udp_multicast loops them back) from a second master's:
+# about 1 s of them, so a gateway whose receive queue lags behind a stall (this host: tens of ms) does
+# not take its own echoes for another master (16 of them did, and each E-stop heartbeat it then sent
+# was one more echo to miss)
+RECENT_TX_FRAMES = 2048
+
+
+class RecentFrames:
+    """The last ``size`` (id, data) pairs sent, with O(1) membership (a deque's ``in`` is O(size))."""
+
+    def __init__(self, size: int) -> None:
+        self._order: deque[tuple[int, bytes]] = deque()
+        self._count: dict[tuple[int, bytes], int] = {}
+        self.size = size
+
+    def add(self, can_id: int, data: bytes) -> None:
+        key = (can_id, data)
+        self._order.append(key)
+        self._count[key] = self._count.get(key, 0) + 1
+        if len(self._order) > self.size:
+            old = self._order.popleft()
+            left = self._count[old] - 1
+            if left:
+                self._count[old] = left
+            else:
+                del self._count[old]
+
+    def seen(self, can_id: int, data: bytes) -> bool:
+        return (can_id, data) in self._count
+
+    def __contains__(self, key: tuple[int, bytes]) -> bool:
+        return key in self._count
 
 
 class State(enum.Enum):
@@ -171,7 +206,7 @@ class Gateway:
         self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s,
                                         config.safety.max_sync_gap)
         self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
-        self._recent_tx: deque[tuple[int, bytes]] = deque(maxlen=16)  # to tell our echoes from a second master
+        self._recent_tx = RecentFrames(RECENT_TX_FRAMES)  # to tell our echoes from a second master
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
@@ -277,6 +312,7 @@ class Gateway:
         try:
             self._run(should_stop, max_cycles, idle_timeout_s)
         finally:  # CPU time per cycle: what load disturbs less than wall time
+            CYCLE_GATE.busy = False
             self.stats.cpu_process_ns += time.process_time_ns() - cpu0
             self.stats.cpu_thread_ns += time.thread_time_ns() - thread0
             self.stats.cpu_cycles += self.stats.cycles - cycles0
@@ -321,7 +357,7 @@ class Gateway:
                 self._log_frame("/can/rx", msg)
                 if st is not None:
                     st.mark(stg.RX_SINK)
-                if msg.arbitration_id in self._own_ids and (msg.arbitration_id, bytes(msg.data)) not in self._recent_tx:
+                if msg.arbitration_id in self._own_ids and not self._recent_tx.seen(msg.arbitration_id, bytes(msg.data)):
                     self.assembler.errors.foreign += 1
                     self._second_master("frames with the gateway's own IDs that it did not send")
                 samples += self.assembler.feed(msg, now)
@@ -345,6 +381,9 @@ class Gateway:
                     self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
                     self._send_command(s.cycle, np.zeros(self.n), enable=False)
                     self.stats.cycles += 1
+            # the sinks' threads wait while a cycle is open (drivers.sink_worker): none holds the GIL when
+            # the cycle's next frame arrives; they run once its command is out
+            CYCLE_GATE.busy = self.assembler.current is not None
             if samples:
                 self._busy_until_s = self.clock()  # silence counts from the end of our own work
             if msg is None:
@@ -760,7 +799,7 @@ class Gateway:
         msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
                           bitrate_switch=codec.is_fd)
         t_s = self.clock()
-        self._recent_tx.append((cid, data))
+        self._recent_tx.add(cid, data)
         try:
             self.bus.send(msg)
         except can.CanError as exc:

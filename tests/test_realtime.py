@@ -296,3 +296,39 @@ def test_the_command_goes_out_before_the_periodic_heartbeat_and_after_an_event_o
             periodic_after += 1
     assert event_before >= 1  # auto-arm re-arms the robot once
     assert periodic_after >= 4  # cycles 5, 15, ..., 55 (one may carry the event instead)
+
+
+def test_own_frames_are_remembered_long_enough_to_tell_a_lagging_echo_from_a_second_master():
+    """udp_multicast loops our frames back; a gateway whose receive queue lags behind a host stall
+    sees its own frame again much later: remembered ~1 s (RECENT_TX_FRAMES), not 16 frames."""
+    from gateway.runtime import RECENT_TX_FRAMES, RecentFrames
+
+    r = RecentFrames(RECENT_TX_FRAMES)
+    r.add(0x0B0, b"first")
+    for i in range(RECENT_TX_FRAMES - 1):
+        r.add(0x0B0, i.to_bytes(4, "little"))
+    assert r.seen(0x0B0, b"first") and (0x0B0, b"first") in r
+    r.add(0x0B0, b"x")  # one more: the first one falls out
+    assert not r.seen(0x0B0, b"first") and r.seen(0x0B0, b"x")
+    r.add(0x0B0, b"x")  # a repeat counts twice: it stays while either copy is in the window
+    assert len(r._count) == RECENT_TX_FRAMES - 1 and RECENT_TX_FRAMES >= 1000
+
+
+def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
+    """A cycle that never closes stops no sink: the worker goes on after HOLD_OFF_MAX_S at the latest."""
+    import time as _time
+
+    from drivers import sink_worker as sw
+
+    got = []
+    sw.CYCLE_GATE.busy = True
+    try:
+        w = sw.SinkWorker(got.append, "gate-test", 10, 0.001)
+        w.put(1)
+        deadline = _time.monotonic() + 30.0  # generous: a loaded host
+        while not got and _time.monotonic() < deadline:
+            _time.sleep(0.01)
+        assert got == [1]
+    finally:
+        sw.CYCLE_GATE.busy = False
+    w.close(5.0)
