@@ -49,6 +49,7 @@ class SinkWorker:
         self.errors = 0
         self.last_error = ""
         self._closing = False
+        self._held_since: float | None = None  # when the gate began holding this worker off
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -65,11 +66,21 @@ class SinkWorker:
         return True
 
     def _hold_off(self) -> None:
-        """Wait while the cycle is open (bounded): the worker's GIL time goes to the idle part of the period."""
-        if CYCLE_GATE.busy and not self._closing:
-            until = time.monotonic() + HOLD_OFF_MAX_S
-            while CYCLE_GATE.busy and time.monotonic() < until:
-                time.sleep(HOLD_OFF_STEP_S)
+        """Wait while the cycle is open: the worker's GIL time goes to the idle part of the period. At
+        most HOLD_OFF_MAX_S per opening: a cycle held open long (a frame lost, a robot stalled) gets
+        one wait, then the worker runs on until the gate has been seen open again."""
+        if not CYCLE_GATE.busy or self._closing:
+            self._held_since = None
+            return
+        now = time.monotonic()
+        if self._held_since is None:
+            self._held_since = now
+        until = self._held_since + HOLD_OFF_MAX_S
+        while CYCLE_GATE.busy and now < until:
+            time.sleep(HOLD_OFF_STEP_S)
+            now = time.monotonic()
+        if not CYCLE_GATE.busy:
+            self._held_since = None
 
     def _run(self) -> None:
         items = self._items

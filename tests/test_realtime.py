@@ -323,12 +323,13 @@ def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
     got = []
     sw.CYCLE_GATE.busy = True
     try:
-        w = sw.SinkWorker(got.append, "gate-test", 10, 0.001)
-        w.put(1)
+        w = sw.SinkWorker(got.append, "gate-test", 1000, 0.001)
+        for i in range(500):
+            w.put(i)
         deadline = _time.monotonic() + 30.0  # generous: a loaded host
-        while not got and _time.monotonic() < deadline:
+        while len(got) < 500 and _time.monotonic() < deadline:
             _time.sleep(0.01)
-        assert got == [1]
+        assert got == list(range(500))  # all of them, in order, with the gate never reopened
     finally:
         sw.CYCLE_GATE.busy = False
     w.close(5.0)

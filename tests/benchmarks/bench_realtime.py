@@ -12,7 +12,11 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
   without sinks, then with the MCAP log and Zenoh on.
 - with --without-hygiene: the floor and the gateway (MCAP + Zenoh on) again, neither process with
   its hygiene (what a plain `python -m gateway` gets without it).
-- 6 joints, FD layout: the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
+- gateway, MCAP + Zenoh on, stages timed: the same with ELASTIC_HIL_STAGES=1 (gateway.stage_times): the
+  per-stage p50/p99 table of where the cycle spends its wall time (a few us of timer cost; its latency row
+  is not the goal's). Each gateway's own line adds its CPU time per cycle (whole process and cycle thread).
+- --switch-interval S (repeatable): the gateway with MCAP + Zenoh again at that GIL switch interval.
+- 6 joints, FD layout (left out with --no-fd): the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
   gateway; its overruns against the FD floor's misses (stand-in robot and echo on the FD layout).
 
 The stand-in robot times each cycle the same way for the echo and the gateway: from the SYNC's send to
