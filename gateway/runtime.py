@@ -242,6 +242,8 @@ class Gateway:
         self._robot_held = np.zeros(self.n)
         self._sent_tau = np.zeros(self.n)
         self._sent_cycle = -2
+        # alive counters of the zero commands answering rejected SYNCs since our last cycle's command
+        self._safe_alives: set[int] = set()
         self._stale = 0
         self._hold: dict[str, np.ndarray] = {}
         self._external_tau: np.ndarray | None = None
@@ -371,6 +373,7 @@ class Gateway:
                     self.assembler.last_rejected_alive = None
                     if self.state is State.FAULT:  # no cycle is served, but the robot gets the safe command
                         self._send(self._cmd_type(alive, (0.0,) * self.layout.joints, False))
+                        self._safe_alives.add(alive)  # ours: a robot that takes it is not a second master's
             for s in samples:
                 try:
                     self.process(s)
@@ -503,6 +506,10 @@ class Gateway:
         if s.prev_fresh:
             if self._sent_cycle == s.cycle - 1:
                 self._robot_held = self._sent_tau
+            elif (s.cycle - 1) % ALIVE_MODULO in self._safe_alives:
+                # our zero command answering a SYNC the assembler rejected (a counter jump after an
+                # outage): the robot holds zero
+                self._robot_held = np.zeros(self.n)
             else:  # the robot took a command for k-1 that we did not send: a second master on the bus
                 self.assembler.errors.foreign += 1
                 self._second_master("the robot took commands for cycles the gateway did not command")
@@ -817,6 +824,7 @@ class Gateway:
         full = tuple(tau.tolist() if tau_list is None else tau_list) + self._unobserved_zeros
         t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
         self._sent_tau, self._sent_cycle = tau, k
+        self._safe_alives.clear()
         self.stats.commands_sent += 1
         return t_s
 

@@ -127,3 +127,26 @@ def test_a_second_master_is_detected_reported_and_the_robot_stopped(tmp_path) ->
     assert g.state is State.FAULT and "second master" in g.fault_reason
     assert g.assembler.errors.foreign >= 1
     assert seen["mode"] is RobotMode.ESTOP and np.all(seen["tau"] == 0.0)
+
+
+def test_a_bus_outage_is_not_taken_for_a_second_master(tmp_path) -> None:
+    # the robot's bus is silent for 30 lock-step cycles while it keeps stepping: its SYNC counter jumps
+    # and the gateway (in FAULT) answers the rejected SYNCs with zero commands. A robot that takes
+    # those is not commanded by anybody else: no second-master fault, and a re-arm brings it back
+    from virtual_robot.faults import Fault
+    from tests.test_gateway_runtime import _read
+
+    rc = load_robot_config(CONFIGS / "robot.yaml")
+    rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=0.2),
+                 faults=(Fault("bus_silence", 100, 130, {}),))
+    gc = load_gateway_config(CONFIGS / "gateway.yaml")
+
+    def operator(k, robot, gateway, stop) -> None:
+        if k == 160:
+            gateway.request("arm")
+
+    run = run_in_process(rc, gc, 260, tmp_path / "o.mcap", channel=f"sb-{next(_ch)}", robot_hook=operator)
+    reasons = [e["payload"]["reason"] for e in _read(tmp_path / "o.mcap")["/events"] if e["kind"] == "fault"]
+    assert any("silent" in r for r in reasons) and any("SYNC" in r for r in reasons), reasons
+    assert not any("second master" in r for r in reasons), reasons
+    assert run.gateway.state is State.ACTIVE and run.gateway.assembler.errors.foreign == 0

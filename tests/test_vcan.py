@@ -186,7 +186,10 @@ def test_an_adapter_that_goes_down_faults_the_gateway_once_and_it_recovers_the_b
     assert run.robot.stats.tx_errors > 0 and run.robot.stats.watchdog_trips >= 1
     assert len([line for line in err.splitlines() if "vcan0" in line]) <= 2  # the outage, not a line per cycle
     events = _read(tmp_path / "down.mcap")["/events"]
-    assert 1 <= [e["kind"] for e in events].count("fault") <= 3
+    # one fault event per distinct cause of the one outage: the bus error, the robot's silence, its SYNC
+    # counter's jump, the motor positions lost until the next absolute frames (drivers.motor_wire)
+    assert 1 <= [e["kind"] for e in events].count("fault") <= 4
+    assert not any("second master" in e["payload"]["reason"] for e in events if e["kind"] == "fault")
     assert run.gateway.stats.cycles > 200
 
 
