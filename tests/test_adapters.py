@@ -36,6 +36,11 @@ def _recorded_robot_frames(tmp_path: Path, cycles: int) -> list[list[can.Message
     for m in can.LogReader(str(log)):
         if m.arbitration_id not in robot_ids:
             continue
+        if m.arbitration_id == sync:
+            # a recorded robot hears no command: its SYNC says so (PrevFresh/PrevApplied 0); with the
+            # recorded bits, a cycle the gateway missed under load read as a second master's command
+            frame = replace(db.decode(m.arbitration_id, m.data), prev_applied=False, prev_fresh=False)
+            m = can.Message(arbitration_id=m.arbitration_id, data=db.encode(frame)[1], is_extended_id=False)
         if m.arbitration_id == sync or not out:
             out.append([])
         out[-1].append(m)
