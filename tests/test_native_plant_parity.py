@@ -197,3 +197,24 @@ def test_engine_key_is_checked_and_a_missing_extension_falls_back_with_one_line(
     assert ElasticJointPlant(desc).engine == "python" and SensorModel(desc).engine == "python"
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not built" in err and "engine: python" in err
+
+
+def test_sensors_take_the_states_joint_torque_bit_for_bit() -> None:
+    """tau_j None (what the robot node passes): both engines sample tau_J = K (theta - q) + D (theta' - q')
+    of the state, De Luca (1), the same bits as joint_torque, also for a state changed in place; the
+    readings are those of an explicit tau_J."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml")
+    for engine in ("python", "native"):
+        plant = ElasticJointPlant(desc, engine=engine)
+        own, given = SensorModel(desc, seed=5, engine=engine), SensorModel(desc, seed=5, engine=engine)
+        for k in range(300):
+            s = plant.state
+            if k == 150:
+                s.theta += 0.003  # in place: the torque follows the state, not the last step
+            tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+            t1, r1 = own.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied)
+            t2, r2 = given.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+            assert np.array_equal(t1.tau_j, tj) and np.array_equal(r1.tau_j, r2.tau_j), (engine, k)
+            assert np.array_equal(r1.theta, r2.theta) and np.array_equal(r1.acc, r2.acc)
+            plant.step_cycle(desc.K * (s.theta - s.q) + 40.0 * np.sin(0.01 * k))
+        assert np.ptp(desc.K * (plant.state.theta - plant.state.q)) > 0  # a real, moving torque

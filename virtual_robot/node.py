@@ -28,7 +28,7 @@ from drivers.frames import (
 from drivers.motor_wire import abs_joint_for_cycle
 from drivers.robot_description import RobotDescription
 from virtual_robot.faults import FaultInjector
-from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import Readings, SensorModel, Truth
 
 COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
@@ -159,11 +159,11 @@ class RobotNode:
         """Ground truth and the (faulted) sensor readings of cycle k, from the plant's present state."""
         p = self.plant
         s = p.state
-        tau_j = joint_torque(self.desc.K, self.desc.D, s.q, s.theta, s.dq, s.dtheta)
         sat_range = None
         for f in self.faults.active(k, "accel_saturation"):
             sat_range = float(f.params["range_mps2"])
-        truth, r = self.sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, p.ddq, tau_j, p.tau_m_applied, sat_range)
+        # tau_j None: the sensors take the state's tau_J (1) (native: in the kernel's call, not in Python)
+        truth, r = self.sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, p.ddq, None, p.tau_m_applied, sat_range)
         theta, tau, acc = r.theta.copy(), r.tau_j.copy(), r.acc.copy()
         for f in self.faults.active(k, "encoder_glitch"):
             j = int(f.params["joint"]) - 1

@@ -18,10 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.robot_description import AccelerometerKinematics, AccelerometerSpec, RobotDescription
-from virtual_robot.plant import native_module, resolve_engine
+from virtual_robot.plant import joint_torque, native_module, resolve_engine
 
 
-@dataclass(frozen=True)
+# Truth and Readings are built once per cycle: slots=True, not frozen (frozen's __init__ goes through
+# object.__setattr__ field by field, about 5 times the cost). They are still values nobody writes
+# to after the sensors made them (no code in the project assigns a field; the node builds a new
+# Readings for its faults); slots also refuse a field that is not there.
+@dataclass(slots=True)
 class Truth:
     """Ground truth of one cycle (the HIL's optical tracker and gyroscopes), SI units."""
 
@@ -37,7 +41,7 @@ class Truth:
     acc_true: np.ndarray  # noiseless specific force in the sensor frame
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Readings:
     """What the sensors report in one cycle, before the wire's own quantization."""
 
@@ -101,17 +105,23 @@ class SensorModel:
         if self.engine == "native":
             self._kernel = native_module().SensorKernel(  # type: ignore[union-attr]
                 desc.model.saveToString(), int(desc.accel_frame_id), np.asarray(desc.gear_ratio, dtype=float),
-                np.asarray(desc.encoder_counts_per_rev, dtype=float), float(desc.accelerometer.lsb_mps2))
+                np.asarray(desc.encoder_counts_per_rev, dtype=float), float(desc.accelerometer.lsb_mps2),
+                np.asarray(desc.K, dtype=float), np.asarray(desc.D, dtype=float))
 
     def specific_force(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
         return self._accelerometer.specific_force(q, dq, ddq)
 
     def sample(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray, dtheta: np.ndarray,
-               ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray,
+               ddq: np.ndarray, tau_j: np.ndarray | None, tau_m: np.ndarray,
                acc_range_mps2: float | None = None) -> tuple[Truth, Readings]:
+        """Truth and readings of one cycle. ``tau_j`` None: the state's own tau_J = K (theta - q) +
+        D (theta' - q'), De Luca (1) (``plant.joint_torque``; native: computed in the kernel's call,
+        the same bits), which is what the robot node samples."""
         d = self.desc
         if self._kernel is not None:
             return self._sample_native(cycle, t_s, q, theta, dq, dtheta, ddq, tau_j, tau_m, acc_range_mps2)
+        if tau_j is None:
+            tau_j = joint_torque(d.K, d.D, q, theta, dq, dtheta)
         f = self.specific_force(q, dq, ddq)
         truth = Truth(cycle, t_s, theta.copy(), q.copy(), dtheta.copy(), dq.copy(), ddq.copy(), tau_j.copy(),
                       tau_m.copy(), f)
@@ -134,7 +144,7 @@ class SensorModel:
         return self._acc_noise[i], self._tau_noise[i]
 
     def _sample_native(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray,
-                       dtheta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray,
+                       dtheta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray | None, tau_m: np.ndarray,
                        acc_range_mps2: float | None) -> tuple[Truth, Readings]:
         n = self.desc.n
         acc_noise, tau_noise = self._noise()
@@ -146,7 +156,7 @@ class SensorModel:
         try:
             self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
         except TypeError:  # not contiguous float64 (a list, a strided view): convert, as the Python engine would
-            inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in inputs)
+            inputs = tuple(None if a is None else np.ascontiguousarray(a, dtype=float) for a in inputs)
             self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
         th, q_, dth, dq_, ddq_, tj, tm, f, acc, th_meas, tau_meas, sat = self._out_slices  # views: no copies
         truth = Truth(cycle, t_s, out[th], out[q_], out[dth], out[dq_], out[ddq_], out[tj], out[tm], out[f])

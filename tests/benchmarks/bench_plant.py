@@ -10,7 +10,11 @@ the plant's). KR15/2, a smooth torque about the gravity hold.
 "before" is main at 48c4e92: its Python glue around the native calls (the state concatenated into
 one array, six copies for the truth made one by one, two Generator calls per cycle for the noise)
 kept here verbatim as subclasses (MainGluePlant, MainGlueSensors) that call the kernels' entry
-points of that time, which the extension still has. "after" is the code as it is. Both run the
+points of that time, which the extension still has. "main" is main at 9cad2f8 (the row after the
+step above), also kept verbatim (MainPlant, MainSensors): tau_J computed in Python by the cycle,
+frozen Truth and Readings. "after" is the code as it is (tau_J computed in the sensor kernel's call,
+``SensorModel.sample(..., tau_j=None, ...)``, as the node does; Truth and Readings with slots, not
+frozen). All run the
 same C++ kernels, in the same process, in alternated chunks of cycles (``best_rtf``: the fastest
 chunk of each variant counts; this host is shared, and the fastest chunk is the least disturbed).
 The Python engine is timed too, before and after (its only change is the noise drawn in blocks).
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -76,11 +81,79 @@ class MainGlueSensors(SensorModel):
         return truth, Readings(out[6:6 + n], out[6 + n:6 + 2 * n], out[3:6], bool(out[6 + 2 * n]))
 
 
+@dataclass(frozen=True)
+class FrozenTruth:
+    """main 9cad2f8's Truth (frozen), verbatim."""
+
+    cycle: int
+    t_s: float
+    theta: np.ndarray
+    q: np.ndarray
+    dtheta: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    tau_j: np.ndarray
+    tau_m: np.ndarray
+    acc_true: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrozenReadings:
+    """main 9cad2f8's Readings (frozen), verbatim."""
+
+    theta: np.ndarray
+    tau_j: np.ndarray
+    acc: np.ndarray
+    acc_saturated: bool
+
+
+class MainPlant(ElasticJointPlant):
+    """ElasticJointPlant with main's (9cad2f8) Python around the native call (8n out, no tau_J), verbatim."""
+
+    def _step_cycle_native(self, tau_m_nm: np.ndarray) -> PlantState:
+        s = self.state
+        out = np.empty(8 * self.desc.n)
+        inputs = (s.q, s.theta, s.dq, s.dtheta, tau_m_nm)
+        try:
+            self._kernel.step_cycle(*inputs, out)
+        except TypeError:
+            self._kernel.step_cycle(*(np.ascontiguousarray(a, dtype=float) for a in inputs), out)
+        q, th, dq, dth, ddq, ddth, tf, tm = self._out_slices[:8]
+        s.q, s.theta, s.dq, s.dtheta = out[q], out[th], out[dq], out[dth]
+        self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out[ddq], out[ddth], out[tf], out[tm]
+        s.t_s += self._cycle_s
+        return s
+
+
+class MainSensors(SensorModel):
+    """SensorModel with main's (9cad2f8) frozen Truth and Readings, verbatim otherwise."""
+
+    def _sample_native(self, cycle, t_s, q, theta, dq, dtheta, ddq, tau_j, tau_m, acc_range_mps2):
+        n = self.desc.n
+        acc_noise, tau_noise = self._noise()
+        rng_limit = self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
+        out = np.empty(9 * n + 7)
+        inputs = (q, theta, dq, dtheta, ddq, tau_j, tau_m)
+        try:
+            self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
+        except TypeError:
+            inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in inputs)
+            self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
+        th, q_, dth, dq_, ddq_, tj, tm, f, acc, th_meas, tau_meas, sat = self._out_slices
+        truth = FrozenTruth(cycle, t_s, out[th], out[q_], out[dth], out[dq_], out[ddq_], out[tj], out[tm], out[f])
+        return truth, FrozenReadings(out[th_meas], out[tau_meas], out[acc], bool(out[sat]))
+
+
+GLUE = {"before": (MainGluePlant, MainGlueSensors), "main": (MainPlant, MainSensors),
+        "after": (ElasticJointPlant, SensorModel)}
+
+
 def plant_cycles(engine: str, joints: int, substeps: int, glue: str) -> Callable[[int], float]:
     """A plant + sensors at 1 kHz; the returned function runs it on for ``cycles`` cycles and returns
-    the wall seconds they took."""
+    the wall seconds they took. tau_J: computed in Python each cycle (before, main), taken from the
+    plant's step (after)."""
     desc = load_robot_description(ROBOT, joints)
-    plant_cls, sensor_cls = (MainGluePlant, MainGlueSensors) if glue == "before" else (ElasticJointPlant, SensorModel)
+    plant_cls, sensor_cls = GLUE[glue]
     plant = plant_cls(desc, substeps=substeps, engine=engine)
     sensors = sensor_cls(desc, seed=0, engine=engine)
     g = plant.state.theta - plant.state.q  # K^-1 g at rest
@@ -90,11 +163,17 @@ def plant_cycles(engine: str, joints: int, substeps: int, glue: str) -> Callable
     def run(cycles: int) -> float:
         nonlocal done
         t0 = time.perf_counter()
-        for k in range(done, done + cycles):
-            s = plant.state
-            tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
-            sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
-            plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
+        if glue == "after":
+            for k in range(done, done + cycles):
+                s = plant.state
+                sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied)
+                plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
+        else:
+            for k in range(done, done + cycles):
+                s = plant.state
+                tj = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+                sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+                plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
         done += cycles
         return time.perf_counter() - t0
 
@@ -117,7 +196,7 @@ def bare_native_us(joints: int, substeps: int, cycles: int) -> tuple[float, floa
     q, th = s.q.copy(), s.theta.copy()
     t0 = time.perf_counter()
     for _ in range(cycles):
-        sensors._kernel.sample(q, th, zn, zn, zn, zn, zn, z3, zn, z3, zn, 39.2, sout)
+        sensors._kernel.sample(q, th, zn, zn, zn, None, zn, z3, zn, z3, zn, 39.2, sout)
     return step, (time.perf_counter() - t0) / cycles * 1e6
 
 
@@ -137,20 +216,22 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=200, help="cycles per Python-engine chunk (native: 10 times)")
     a = ap.parse_args()
     print("plant + sensors at 1 kHz (tau_J, SensorModel.sample, ElasticJointPlant.step_cycle; no frames), "
-          f"real-time factor (x), KR15/2, fastest of {a.chunks} alternated chunks; before = main 48c4e92's glue")
-    print(f"{'joints':>6} {'substeps':>8} {'py before':>10} {'py after':>9} {'nat before':>11} {'nat after':>10}"
-          f" {'after/before':>13} {'goal':>6} {'step us':>8} {'sample us':>10}")
+          f"real-time factor (x), KR15/2, fastest of {a.chunks} alternated chunks; before = main 48c4e92, main = 9cad2f8")
+    print(f"{'joints':>6} {'substeps':>8} {'py before':>10} {'py after':>9} {'nat before':>11} {'nat main':>9}"
+          f" {'nat after':>10} {'after/before':>13} {'after/main':>11} {'goal':>6} {'step us':>8} {'sample us':>10}")
     for joints, substeps, goal in ((3, 2, 50), (6, 8, 20), (6, 2, None)):
         py_cycles = a.cycles // 4 if substeps > 2 else a.cycles
         r = best_rtf(a.chunks, {
             "pb": (plant_cycles("python", joints, substeps, "before"), py_cycles),
             "pa": (plant_cycles("python", joints, substeps, "after"), py_cycles),
             "nb": (plant_cycles("native", joints, substeps, "before"), 10 * a.cycles),
+            "nm": (plant_cycles("native", joints, substeps, "main"), 10 * a.cycles),
             "na": (plant_cycles("native", joints, substeps, "after"), 10 * a.cycles),
         })
         step, sample = bare_native_us(joints, substeps, 10 * a.cycles)
-        print(f"{joints:>6} {substeps:>8} {r['pb']:>9.2f}x {r['pa']:>8.2f}x {r['nb']:>10.1f}x {r['na']:>9.1f}x"
-              f" {r['na'] / r['nb']:>12.2f}x {('>=' + str(goal)) if goal else '':>6} {step:>8.2f} {sample:>10.2f}")
+        print(f"{joints:>6} {substeps:>8} {r['pb']:>9.2f}x {r['pa']:>8.2f}x {r['nb']:>10.1f}x {r['nm']:>8.1f}x"
+              f" {r['na']:>9.1f}x {r['na'] / r['nb']:>12.2f}x {r['na'] / r['nm']:>10.2f}x"
+              f" {('>=' + str(goal)) if goal else '':>6} {step:>8.2f} {sample:>10.2f}")
 
 
 if __name__ == "__main__":

@@ -88,8 +88,9 @@ NB_MODULE(_native, m) {
       .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);
 
   nb::class_<SensorKernel>(m, "SensorKernel", "SensorModel.sample's deterministic part in C++.")
-      .def(nb::init<const std::string&, int, const Vec&, const Vec&, double>(), "model_text"_a, "accel_frame_id"_a,
-           "gear_ratio"_a, "encoder_counts_per_rev"_a, "lsb_mps2"_a)
+      .def(nb::init<const std::string&, int, const Vec&, const Vec&, double, const Vec&, const Vec&>(),
+           "model_text"_a, "accel_frame_id"_a, "gear_ratio"_a, "encoder_counts_per_rev"_a, "lsb_mps2"_a, "K"_a,
+           "D"_a)
       .def("sample",
            [](SensorKernel& k, In q, In theta, In dq, In dtheta, In ddq, In tau_j, In tau_m, In acc_noise,
               In tau_noise, In acc_bias, In tau_offset, double range_mps2, Out out) {
@@ -99,7 +100,8 @@ NB_MODULE(_native, m) {
              const double* dqp = sized(dq, n, "dq").data();
              const double* dthp = sized(dtheta, n, "dtheta").data();
              const double* ap = sized(ddq, n, "ddq").data();
-             const double* tjp = sized(tau_j, n, "tau_j").data();
+             // None: the kernel computes the state's tau_J (1) itself
+             const double* tjp = tau_j.is_valid() ? sized(tau_j, n, "tau_j").data() : nullptr;
              const double* tmp = sized(tau_m, n, "tau_m").data();
              const double* anp = sized(acc_noise, 3, "acc_noise").data();
              const double* tnp = sized(tau_noise, n, "tau_noise").data();
@@ -109,10 +111,11 @@ NB_MODULE(_native, m) {
              nb::gil_scoped_release release;
              k.sample(qp, thp, dqp, dthp, ap, tjp, tmp, anp, tnp, abp, top, range_mps2, op);
            },
-           "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "ddq"_a, "tau_j"_a, "tau_m"_a, "acc_noise"_a, "tau_noise"_a,
+           "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "ddq"_a, "tau_j"_a.none(), "tau_m"_a, "acc_noise"_a, "tau_noise"_a,
            "acc_bias"_a, "tau_offset"_a, "range_mps2"_a, "out"_a,
            "Writes out = (theta, q, theta', q', q'', tau_J, tau_m (the truth's copies), f_true (3), acc (3), "
-           "theta_meas (n), tau_meas (n), saturated (1)), 9n + 7.")
+           "theta_meas (n), tau_meas (n), saturated (1)), 9n + 7. tau_j None: tau_J = K (theta - q) + "
+           "D (theta' - q') of the state, De Luca (1).")
       .def("sample",
            [](SensorKernel& k, In q, In theta, In dq, In ddq, In tau_j, In acc_noise, In tau_noise, In acc_bias,
               In tau_offset, double range_mps2, Out out) {

@@ -229,10 +229,12 @@ void PlantKernel::step_cycle(const double* q, const double* theta, const double*
 }
 
 SensorKernel::SensorKernel(const std::string& model_text, int accel_frame_id, const Vec& gear_ratio,
-                           const Vec& encoder_counts_per_rev, double lsb_mps2)
-    : model_(model_from_text(model_text)), lsb_(lsb_mps2) {
+                           const Vec& encoder_counts_per_rev, double lsb_mps2, const Vec& K, const Vec& D)
+    : model_(model_from_text(model_text)), K_(K), D_(D), lsb_(lsb_mps2) {
   n_ = model_.nv;
   check_size(gear_ratio, n_, "gear_ratio");
+  check_size(K, n_, "K");
+  check_size(D, n_, "D");
   check_size(encoder_counts_per_rev, n_, "encoder_counts_per_rev");
   if (accel_frame_id < 0 || accel_frame_id >= static_cast<int>(model_.nframes))
     throw std::invalid_argument("accel_frame_id: no such frame in the model");
@@ -250,9 +252,14 @@ void SensorKernel::sample(const double* q, const double* theta, const double* dq
                           const double* tau_noise, const double* acc_bias, const double* tau_offset,
                           double range_mps2, double* out) {
   const int n = n_;
+  double* tau_j_out = out + 5 * n;
+  if (tau_j == nullptr) {  // the state's tau_J, De Luca (1)
+    for (int i = 0; i < n; ++i) tau_j_out[i] = K_[i] * (theta[i] - q[i]) + D_[i] * (dtheta[i] - dq[i]);
+    tau_j = tau_j_out;
+  }
   // the truth's copies (sensors.Truth: theta, q, theta', q', q'', tau_J, tau_m)
   for (const double* a : {theta, q, dtheta, dq, ddq, tau_j, tau_m}) {
-    std::copy(a, a + n, out);
+    if (a != out) std::copy(a, a + n, out);  // tau_J computed above is in place already
     out += n;
   }
   measure(q, theta, dq, ddq, tau_j, acc_noise, tau_noise, acc_bias, tau_offset, range_mps2, out);

@@ -80,11 +80,13 @@ class PlantKernel {
 class SensorKernel {
  public:
   SensorKernel(const std::string& model_text, int accel_frame_id, const Vec& gear_ratio,
-               const Vec& encoder_counts_per_rev, double lsb_mps2);
+               const Vec& encoder_counts_per_rev, double lsb_mps2, const Vec& K, const Vec& D);
 
   // Writes out = (theta, q, theta', q', q'', tau_J, tau_m (n each: the truth's copies of the inputs),
   // f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)), 9n + 7: one buffer the
-  // caller slices, instead of seven copies made one by one in Python.
+  // caller slices, instead of seven copies made one by one in Python. tau_j == nullptr: tau_J is the
+  // state's, K (theta - q) + D (theta' - q') (De Luca (1)), computed here in numpy's order (no FMA:
+  // -O2 on baseline x86-64), the same bits as virtual_robot.plant.joint_torque.
   void sample(const double* q, const double* theta, const double* dq, const double* dtheta, const double* ddq,
               const double* tau_j, const double* tau_m, const double* acc_noise, const double* tau_noise,
               const double* acc_bias, const double* tau_offset, double range_mps2, double* out);
@@ -102,7 +104,7 @@ class SensorKernel {
   pinocchio::Model model_;
   pinocchio::Data data_;
   pinocchio::FrameIndex frame_;
-  Vec rad_per_count_, gravity_, q_, v_, a_;
+  Vec rad_per_count_, gravity_, q_, v_, a_, K_, D_;
   double lsb_;
 };
 
