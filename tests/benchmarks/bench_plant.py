@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import fields, make_dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -81,30 +81,14 @@ class MainGlueSensors(SensorModel):
         return truth, Readings(out[6:6 + n], out[6 + n:6 + 2 * n], out[3:6], bool(out[6 + 2 * n]))
 
 
-@dataclass(frozen=True)
-class FrozenTruth:
-    """main 9cad2f8's Truth (frozen), verbatim."""
-
-    cycle: int
-    t_s: float
-    theta: np.ndarray
-    q: np.ndarray
-    dtheta: np.ndarray
-    dq: np.ndarray
-    ddq: np.ndarray
-    tau_j: np.ndarray
-    tau_m: np.ndarray
-    acc_true: np.ndarray
+def _frozen_twin(cls: type) -> type:
+    """main 9cad2f8's frozen form of a (now slotted) value class: the same fields, built field by field
+    through object.__setattr__ as a frozen dataclass is (the cost the "main" rows time)."""
+    return make_dataclass(f"Frozen{cls.__name__}", [(f.name, f.type) for f in fields(cls)], frozen=True)
 
 
-@dataclass(frozen=True)
-class FrozenReadings:
-    """main 9cad2f8's Readings (frozen), verbatim."""
-
-    theta: np.ndarray
-    tau_j: np.ndarray
-    acc: np.ndarray
-    acc_saturated: bool
+FrozenTruth = _frozen_twin(Truth)
+FrozenReadings = _frozen_twin(Readings)
 
 
 class MainPlant(ElasticJointPlant):
