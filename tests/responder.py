@@ -14,10 +14,12 @@ class Responder(threading.Thread):
     """Answers SYNC(k) with TorqueCommand(alive=k mod 16); re-arms the robot first; stops on request."""
 
     def __init__(self, bus: can.BusABC, db: FrameDatabase, torque: Callable[[int], tuple[float, float, float]],
-                 answer_until: int | None = None, corrupt_cycles: set[int] | None = None) -> None:
+                 answer_until: int | None = None, corrupt_cycles: set[int] | None = None,
+                 answer_from: int = 0) -> None:
         super().__init__(daemon=True)
         self.bus, self.db, self.torque = bus, db, torque
         self.answer_until = answer_until
+        self.answer_from = answer_from  # a gateway still starting up: no commands before this cycle
         self.corrupt_cycles = corrupt_cycles or set()
         self.stop_flag = threading.Event()
         self.received: list[can.Message] = []
@@ -39,7 +41,7 @@ class Responder(threading.Thread):
                 cid, data = self.db.encode(Heartbeat(k, GatewayState.ACTIVE, True, False))
                 self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
                 self.rearm = False
-            if self.answer_until is not None and k >= self.answer_until:
+            if (self.answer_until is not None and k >= self.answer_until) or k < self.answer_from:
                 continue
             cid, data = self.db.encode(TorqueCommand(k % 16, self.torque(k), True))
             if k in self.corrupt_cycles:

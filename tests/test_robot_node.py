@@ -96,6 +96,21 @@ def test_watchdog_zeroes_torque_within_n_cycles_and_needs_a_rearm(kr15) -> None:
     assert last.mode is RobotMode.WATCHDOG_TRIPPED and RobotFault.CMD_TIMEOUT in last.faults
     assert last.watchdog is WatchdogState.TRIPPED
     assert node.stats.watchdog_trips == 1
+    # the misses of a running loop, none of them start-up
+    assert node.stats.commands_missed == 40 and node.stats.commands_missed_before_first == 0
+
+
+def test_cycles_before_the_first_command_are_counted_apart(kr15, monkeypatch) -> None:
+    """A gateway that answers only from cycle 6 (its start-up): those 6 misses are the start-up's, so a
+    real-time figure can count from the first command (bench_realtime's 6-joint run)."""
+    import virtual_robot.node as node_module
+
+    monkeypatch.setattr(node_module, "FIRST_COMMAND_TIMEOUT_S", 0.05)  # cycle 0 would wait 300 s for it
+    db = FrameDatabase()
+    node, _, _ = run_node(kr15, db, 20, {"answer_from": 6}, lockstep_timeout_s=0.05)
+    st = node.stats
+    assert (st.commands_fresh, st.commands_missed, st.commands_missed_before_first) == (14, 6, 6)
+    assert st.overruns == st.overruns_before_first_command == 0  # lock-step has no deadline
 
 
 def test_bad_crc_commands_are_rejected_and_counted(kr15) -> None:

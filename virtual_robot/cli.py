@@ -108,8 +108,8 @@ def run(args: argparse.Namespace) -> int:
             hygiene.exit_line()
         st = node.stats
         print(f"robot: {st.cycles} cycles in {time.monotonic() - t0:.1f} s; commands fresh {st.commands_fresh}, "
-              f"missed {st.commands_missed}, bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
-              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns}; bus errors rx {st.rx_errors} "
+              f"missed {st.commands_missed} ({st.commands_missed_before_first} before the first), bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
+              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns} ({st.overruns_before_first_command} before the first command); bus errors rx {st.rx_errors} "
               f"tx {st.tx_errors}", flush=True)
     finally:
         if publisher is not None:

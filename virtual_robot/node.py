@@ -54,6 +54,10 @@ class NodeStats:
     cycles: int = 0
     commands_fresh: int = 0
     commands_missed: int = 0  # cycles without a valid command for that cycle
+    # of those, the cycles before the first fresh command (the gateway's start-up: not arming yet is
+    # not a miss of a running loop), and the overruns in them: a real-time figure counts from there
+    commands_missed_before_first: int = 0
+    overruns_before_first_command: int = 0
     commands_bad_crc: int = 0
     commands_bad_length: int = 0
     commands_stale: int = 0  # counter not the current cycle's
@@ -345,6 +349,8 @@ class RobotNode:
             self._cycles_without_cmd = 0
             return
         self.stats.commands_missed += 1
+        if self.stats.commands_fresh == 0:
+            self.stats.commands_missed_before_first += 1
         self._cycles_without_cmd += 1
         if self.watchdog is WatchdogState.ARMED and self._cycles_without_cmd >= self.config.watchdog_cycles:
             self.watchdog = WatchdogState.TRIPPED
@@ -368,6 +374,8 @@ class RobotNode:
         now = time.monotonic()
         if now > self._next_deadline:
             self.stats.overruns += 1
+            if self.stats.commands_fresh == 0:
+                self.stats.overruns_before_first_command += 1
             self.fault_bits |= RobotFault.OVERRUN
             self._next_deadline = now  # skip ahead instead of bursting to catch up
             return
