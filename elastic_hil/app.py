@@ -17,6 +17,7 @@ from gateway.runtime import Gateway, gateway_metadata
 from virtual_robot.config import RobotConfig
 from virtual_robot.faults import FaultInjector
 from virtual_robot.node import RobotNode
+from virtual_robot.plant import resolve_engine as robot_engine
 
 
 @dataclass
@@ -44,7 +45,12 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     node_cfg = replace(robot_cfg.node, lockstep=lockstep)
     if lockstep:  # the robot waits for each command: the gateway may wait as long for a cycle's frames
         gw_cfg = replace(gw_cfg, safety=replace(gw_cfg.safety, sample_timeout_s=node_cfg.lockstep_timeout_s / 2))
-    mcap = McapLog(mcap_path, metadata=gateway_metadata(gw_cfg), lossless=lockstep,
+    # the in-process run records the robot's side too (its /truth is in this file): which plant engine
+    # produced that truth, and how it integrates
+    robot_meta = {"robot": {"description": robot_cfg.description.name, "engine": robot_engine(node_cfg.engine),
+                            "substeps": str(node_cfg.substeps), "seed": str(node_cfg.seed),
+                            "noise": str(node_cfg.noise), "friction": str(node_cfg.friction)}}
+    mcap = McapLog(mcap_path, metadata={**gateway_metadata(gw_cfg), **robot_meta}, lossless=lockstep,
                    attachments=run_files(gw_cfg.path, gw_cfg.nominal, DEFAULT_DBC)) if mcap_path else None
     fox = None
     if mcap is not None or (foxglove is not None and foxglove.live):

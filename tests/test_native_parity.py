@@ -199,6 +199,8 @@ def test_the_mcap_records_the_engine_and_replay_uses_it(tmp_path) -> None:
         path = tmp_path / f"{engine}.mcap"
         run_in_process(rc, replace(gc, engine=engine), 400, path, channel=f"parity-{engine}")
         assert mcap_metadata(path, "gateway")["engine"] == engine
+        # the robot's side of the in-process run too: its plant's engine made the /truth in this file
+        assert mcap_metadata(path, "robot")["engine"] == rc.node.engine == "native"
         runs[engine] = path
     for engine, path in runs.items():  # the config says native: the recording's engine wins
         res = replay(path, replace(gc, engine="native"))
