@@ -16,6 +16,12 @@ Figures, per joint, over the rest after the move (cycles 1100-1899 of 2000; the 
 RMS of q' error of (12), RMS of the true q' (its vibration), their correlation (1 = the estimate
 follows the link), the error's dominant frequency, and the fused estimator's (`fused`, shadow-run on
 the same recorded measurements; elastic_hil.report.fused_shadow_estimate) RMS q' error.
+
+Second table, the estimator in the loop: full-state (13) on the same move with the plant's friction on
+(the standard plant), the gateway's observer.kind deluca (12), fused or fused_link, sensor noise off and
+on (seed 1). One thing differs between rows of one noise setting: the estimator the controller uses.
+Figures per joint over the same rest window: the estimator's RMS q' error, the link's true q' RMS (the
+vibration the loop leaves), and the RMS tracking error q - q_d over the whole run (mrad).
 """
 
 from __future__ import annotations
@@ -64,6 +70,21 @@ def one_run(controller: str, friction: bool, tmp: Path) -> list[str]:
     return rows
 
 
+def loop_run(kind: str, noise: bool, tmp: Path) -> str:
+    from dataclasses import replace
+    sc = load_scenario("fused_30deg")
+    name = f"loop_{kind}_noise_{'on' if noise else 'off'}"
+    sc = replace(sc, name=name, gateway_mapping=deep_merge(sc.gateway_mapping, {"observer": {"kind": kind}}),
+                 robot_mapping=deep_merge(sc.robot_mapping, {"node": {"noise": noise}}))
+    res = run_scenario(sc, tmp / name, figures=False)
+    run = load_run(tmp / name / "run.mcap", sc.gateway_config().bus.cycle_hz)
+    err = run.est["dq"][REST] - run.truth["dq"][REST]
+    fmt = lambda v, f: " / ".join(f"{x:{f}}" for x in v)  # noqa: E731
+    return (f"| {kind} | {'on' if noise else 'off'} | {fmt(np.sqrt(np.mean(err ** 2, axis=0)), '.1e')} | "
+            f"{fmt(np.std(run.truth['dq'][REST], axis=0), '.1e')} | "
+            f"{fmt(1e3 * np.sqrt(np.mean((run.truth['q'] - run.q_d) ** 2, axis=0)), '.3f')} | {res['run']['state']} |")
+
+
 def main() -> None:
     argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args()
     print(__doc__.split("\n\n", 1)[1])
@@ -75,6 +96,13 @@ def main() -> None:
             for friction in (True, False):
                 for r in one_run(controller, friction, Path(d)):
                     print(r, flush=True)
+        print()
+        print("| estimator in the loop (13) | noise | RMS q' error at rest, joints 1 / 2 / 3 (rad/s) | true q' RMS at "
+              "rest | RMS tracking error q - q_d (mrad) | gateway state |")
+        print("|---|---|---|---|---|---|")
+        for noise in (False, True):
+            for kind in ("deluca", "fused", "fused_link"):
+                print(loop_run(kind, noise, Path(d)), flush=True)
 
 
 if __name__ == "__main__":
