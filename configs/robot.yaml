@@ -12,7 +12,7 @@ node:
   watchdog_cycles: 20            # no valid command for 20 cycles -> zero torque until re-armed
   lockstep: false                # true: advance a cycle when its command arrives (or the timeout passes)
   lockstep_timeout_s: 1.0
-  substeps: 2                    # RK4 substeps per cycle (6 joints: use 8; friction's stick band, not RK4, needs them: plant.py)
+  substeps: 2                    # RK4 substeps per cycle, 3 and 6 joints (friction (4) as events: plant.py, "Substeps")
   seed: 0                        # all sensor noise from this seed
   noise: true
   friction: true

@@ -52,10 +52,11 @@ def _encoder_mismatches(a: np.ndarray, b: np.ndarray, theta_true: np.ndarray, ra
     return int(np.sum(differ))
 
 
-def _motor_pd_run(engine: str, desc, substeps: int, seconds: float, seed: int = 3) -> dict[str, np.ndarray]:
+def _motor_pd_run(engine: str, desc, substeps: int, seconds: float, seed: int = 3,
+                  scheme: str = "events") -> dict[str, np.ndarray]:
     """Motor PD with gravity compensation (Albu-Schaeffer (7)) about a smooth moving reference, on the
     engine's own true motor state, friction and noise on: a bounded, exercised, reproducible run."""
-    plant = ElasticJointPlant(desc, substeps=substeps, engine=engine)
+    plant = ElasticJointPlant(desc, substeps=substeps, engine=engine, friction_scheme=scheme)
     sensors = SensorModel(desc, seed=seed, noise=True, engine=engine)
     assert plant.engine == engine and sensors.engine == engine
     n = desc.n
@@ -85,20 +86,21 @@ def _motor_pd_run(engine: str, desc, substeps: int, seconds: float, seed: int = 
     return {k: np.asarray(v) for k, v in rec.items()}
 
 
-CASES = {
-    "kr15_3": (ROBOTS / "kr15_2.yaml", 3, 2),
-    "kr15_6": (ROBOTS / "kr15_2.yaml", 6, 8),  # the wrist modes reach 650 rad/s: 8 substeps (configs/robot.yaml)
-    "lwr_axis2": (ROBOTS / "lwr_axis2.yaml", None, 2),
+CASES = {  # robot, joints, substeps, friction scheme
+    "kr15_3": (ROBOTS / "kr15_2.yaml", 3, 2, "events"),
+    "kr15_6": (ROBOTS / "kr15_2.yaml", 6, 2, "events"),  # the 6-joint default since the event scheme (plant.py)
+    "lwr_axis2": (ROBOTS / "lwr_axis2.yaml", None, 2, "events"),
+    "kr15_6_held": (ROBOTS / "kr15_2.yaml", 6, 8, "held"),  # main's scheme, kept for comparison
 }
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_native_and_python_agree_for_ten_seconds(case: str) -> None:
-    path, joints, substeps = CASES[case]
+    path, joints, substeps, scheme = CASES[case]
     desc = load_robot_description(path, joints)
-    py = _motor_pd_run("python", desc, substeps, 10.0)
-    nat = _motor_pd_run("native", desc, substeps, 10.0)
+    py = _motor_pd_run("python", desc, substeps, 10.0, scheme=scheme)
+    nat = _motor_pd_run("native", desc, substeps, 10.0, scheme=scheme)
     n = desc.n
     assert np.ptp(py["x"][:, :n], axis=0).min() > 0.1  # every joint really moved
     assert np.any(py["tau_f"] != 0.0)  # friction was on

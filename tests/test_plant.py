@@ -255,13 +255,69 @@ def test_stiction_holds_without_chattering_and_breaks_away(kr15, engine) -> None
     g = pin.computeGeneralizedGravity(plant.model, data, plant.state.q).copy()
     for _ in range(300):
         plant.step_cycle(g + 0.7 * fr.stiction_nm)
-    assert np.max(np.abs(plant.state.dtheta)) < 1e-9
+    assert np.all(plant.state.dtheta == 0.0)  # stuck: theta' = 0 held exactly (static equilibrium)
+    assert np.allclose(plant.tau_f, 0.7 * fr.stiction_nm, rtol=1e-9)  # friction is the holding torque
     # sliding: Coulomb + torque-dependent + viscous per Albu-Schaeffer (4)
     v = np.array([0.5, -0.5, 0.5])
     tau_j = np.array([100.0, -200.0, 50.0])
     f = friction_torque(fr, v, tau_j, np.zeros(3), B, h)
     assert np.allclose(f, (fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)) * np.sign(v) + fr.viscous_nms_per_rad * v,
                        rtol=1e-6)
+
+
+def test_a_stuck_motor_breaks_away_when_the_drive_passes_the_stiction_limit(kr15, engine) -> None:
+    """Albu-Schaeffer (4) at rest: a motor held by stiction starts to move in the cycle in which its
+    drive torque (tau_m - tau_J, ramped) first exceeds tau_S + mu |tau_J|, not a cycle earlier or later;
+    the other motors, driven below their limits, stay exactly still until then."""
+    fr = kr15.friction
+    plant = ElasticJointPlant(kr15, engine=engine)
+    data = plant.model.createData()
+    g = pin.computeGeneralizedGravity(plant.model, data, plant.state.q).copy()
+    tau_j0 = joint_torque(kr15.K, kr15.D, plant.state.q, plant.state.theta, plant.state.dq, plant.state.dtheta)
+    limit = fr.stiction_nm[0] + fr.torque_coeff[0] * abs(tau_j0[0])
+    ramp = 97.0  # N m/s on motor 1: the limit falls inside a cycle, never on its edge
+    first_moving = None
+    for k in range(600):
+        tau = g.copy()
+        tau[0] += ramp * k * 1e-3
+        plant.step_cycle(tau)
+        if first_moving is None and plant.state.dtheta[0] != 0.0:
+            first_moving = k
+            assert np.all(plant.state.dtheta[1:] == 0.0)
+    expected = int(np.floor(limit / (ramp * 1e-3))) + 1  # first k with tau_m - g > limit
+    assert first_moving == expected, (first_moving, expected)
+    assert plant.state.dtheta[0] > 0.0  # in the drive's direction
+
+
+def test_friction_only_takes_energy_and_the_balance_closes(kr15, engine) -> None:
+    """Energy balance of (2) with (4), D = 0: E(t) - E(0) = W_m - L, with W_m = sum_k tau_m,k .
+    (theta_k+1 - theta_k) the drive's work (tau_m held over a cycle) and L the friction loss. With
+    friction L >= 0 in every cycle and clearly > 0 over the move; without it L = 0 to RK4's error."""
+    desc = kr15.with_changes(D=np.zeros(3))
+    losses = {}
+    for friction in (True, False):
+        plant = ElasticJointPlant(desc, friction_enabled=friction, engine=engine)
+        data = plant.model.createData()
+        w = 30.0
+        kp, kd = desc.B * w**2, 2.0 * 0.7 * desc.B * w
+        e_prev, per_cycle, work = plant.energy(), [], 0.0
+        for k in range(2000):
+            s = plant.state
+            q_d = desc.q_initial_rad + np.array([0.3, 0.2, 0.15]) * np.sin(2 * np.pi * np.array([0.5, 0.7, 0.9]) * k * 1e-3)
+            gq = pin.computeGeneralizedGravity(desc.model, data, q_d)
+            theta0 = s.theta.copy()
+            plant.step_cycle(gq + kp * (q_d + gq / desc.K - s.theta) - kd * s.dtheta)
+            w_k = float(plant.tau_m_applied @ (plant.state.theta - theta0))
+            e = plant.energy()
+            per_cycle.append(w_k - (e - e_prev))
+            work += abs(w_k)
+            e_prev = e
+        losses[friction] = (np.asarray(per_cycle), work)
+    loss, work = losses[True]
+    rk4_scale = np.max(np.abs(losses[False][0]))  # what RK4 alone leaves in the balance per cycle
+    assert rk4_scale < 1e-6 * losses[False][1]
+    assert np.all(loss >= -10 * rk4_scale), loss.min()
+    assert loss.sum() > 0.05 * work  # friction took a real share of the drive's work
 
 
 def test_lowest_elastic_modes_lie_in_25_to_70_rad_per_s(kr15) -> None:
@@ -336,30 +392,64 @@ def test_six_joints_stiffest_modes_leave_rk4_far_inside_its_stability_limit() ->
     assert lam * 1e-3 < 2.78
 
 
-def test_rk4_error_is_far_below_the_sensor_resolution_the_friction_hold_is_not() -> None:
-    """Where the 6-joint substeps come from (plant.py, "Substeps"): over 1 s of a motor-PD move with a
-    torque step that rings the wrist modes, RK4 itself at 2 substeps stays within 1e-3 of an encoder
-    count of a 16-substep reference (friction off); with friction (4) on, its stick band and hold scale
-    with h, and 2 substeps differ from 16 by more than a count: that, not stability, asks for 8."""
+def test_rk4_error_is_far_below_the_sensor_resolution_the_held_friction_is_not() -> None:
+    """Why main's scheme needed 8 substeps for 6 joints (plant.py, "Substeps"): over 1 s of a motor-PD
+    move with a torque step that rings the wrist modes, RK4 itself at 2 substeps stays within 1e-3 of
+    an encoder count of a 16-substep reference (friction off); with friction (4) held over each substep
+    (``friction_scheme="held"``), its stick band and hold scale with h, and 2 substeps differ from 16 by
+    more than a count."""
     desc = load_robot_description(KR15, 6)
     rk4 = _integration_error(desc, 2, 16, friction=False)
     assert rk4[0] < 1e-3 and rk4[2] < 0.01, rk4
-    with_friction = _integration_error(desc, 2, 16, friction=True)
+    with_friction = _integration_error(desc, 2, 16, friction=True, scheme="held")
     assert with_friction[0] > 1.0, with_friction
 
 
-def _integration_error(desc, substeps: int, ref_substeps: int, friction: bool,
-                       seconds: float = 1.0) -> tuple[float, float, float]:
+def test_event_scheme_takes_one_to_three_substeps_within_a_fraction_of_a_count() -> None:
+    """The event scheme (friction (4) in every RK4 stage, substeps split at located reversals and
+    break-aways): over the same move 1, 2 and 3 substeps stay within 0.05 encoder counts, 0.02 of the
+    torque noise and 0.05 of the accelerometer noise of 32 substeps (measured 0.020 / 0.008 / 0.032 at
+    1 substep; plant.py, "Substeps": the error no longer scales with h the way the held scheme's does,
+    which is 19 counts off at 2 substeps on the same move)."""
+    desc = load_robot_description(KR15, 6)
+    for substeps in (1, 2, 3):
+        err = _integration_error(desc, substeps, 32, friction=True, scheme="events")
+        assert err[0] < 0.05 and err[1] < 0.02 and err[2] < 0.05, (substeps, err)
+    held = _integration_error(desc, 2, 32, friction=True, scheme="held")
+    assert held[0] > 5.0, held  # the same move, the same substeps, main's scheme
+
+
+@pytest.mark.slow
+def test_both_friction_schemes_converge_to_one_trajectory() -> None:
+    """The reference is not just self-consistent: the held scheme, first order in h, approaches the
+    event scheme's 32-substep trajectory as its substeps grow (1.2 counts off at 32, 0.13 at 128, under
+    0.1 at 512: tests/benchmarks/bench_plant_accuracy.py), so both discretize the same motion of (2)
+    with (4); and the event scheme itself does not move from 32 to 64 substeps."""
+    desc = load_robot_description(KR15, 6)
+    ref = _pd_move(desc, 32, 1.0, True, "events")
+    errs = [_trajectory_error(desc, _pd_move(desc, s, 1.0, True, "held"), ref)[0] for s in (32, 128, 512)]
+    assert errs[0] > errs[1] > errs[2], errs
+    assert errs[2] < 0.1 * errs[0] and errs[2] < 0.15, errs
+    assert _trajectory_error(desc, _pd_move(desc, 64, 1.0, True, "events"), ref)[0] < 1e-3
+
+
+def _integration_error(desc, substeps: int, ref_substeps: int, friction: bool, seconds: float = 1.0,
+                       scheme: str = "events") -> tuple[float, float, float]:
     """Worst (theta error / encoder count, tau_J error / tau noise, f error / accelerometer noise)."""
-    runs = [_pd_move(desc, s, seconds, friction) for s in (substeps, ref_substeps)]
-    (th, tj, f), (th_r, tj_r, f_r) = runs
+    return _trajectory_error(desc, *(_pd_move(desc, s, seconds, friction, scheme) for s in (substeps, ref_substeps)))
+
+
+def _trajectory_error(desc, run, ref) -> tuple[float, float, float]:
+    (th, tj, f), (th_r, tj_r, f_r) = run, ref
     count = 2 * np.pi / (desc.gear_ratio * desc.encoder_counts_per_rev)
     return (float(np.max(np.abs(th - th_r) / count)), float(np.max(np.abs(tj - tj_r) / desc.torque_noise_nm)),
             float(np.max(np.abs(f - f_r)) / desc.accelerometer.noise_rms_mps2))
 
 
-def _pd_move(desc, substeps: int, seconds: float, friction: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    plant = ElasticJointPlant(desc, substeps=substeps, friction_enabled=friction, engine="native")
+def _pd_move(desc, substeps: int, seconds: float, friction: bool,
+             scheme: str = "events") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    plant = ElasticJointPlant(desc, substeps=substeps, friction_enabled=friction, engine="native",
+                              friction_scheme=scheme)
     sensors = SensorModel(desc, noise=False, engine="native")
     data = desc.model.createData()
     n, w = desc.n, 30.0

@@ -6,24 +6,46 @@
 
 (De Luca writes D(q' - theta') + K(q - theta) on the link side: the same thing.) Link-side
 friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with a Stribeck term.
-Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep, with
-motor torque and friction held over each substep (zero-order hold, as a drive applies them).
+Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep with
+motor torque held over each cycle (zero-order hold, as a drive applies it) and friction (4) treated
+as events (below; ``friction_scheme="held"`` keeps main's friction held over each substep).
 
-Substeps (why 6 joints take 8, and why the integrator stays classical RK4). Stability is not what
-limits the step: the stiffest modes of (2) with its damping reach |lambda| = 127 rad/s for 3 joints
-and 650 rad/s for 6 (the wrist; ``stiffest_mode_rad_s`` over the workspace), and RK4 is stable up to
-|lambda| h = 2.78, so one substep at 1 kHz (0.65) would do. Nor is RK4's accuracy: over 1 s of a
-motor-PD move that also rings the wrist modes, 6 joints without friction, one substep stays within
-0.002 encoder counts and 0.03 accelerometer-noise RMS of a 32-substep reference (2 substeps: 1e-4
-counts). What sets the substeps is friction (4): its stick band and its hold over a substep scale
-with h (first order), so with friction on the same move differs from the reference by up to 18
-counts at 2 substeps, 3 at 4, 1 at 8 (tau_J: 0.8, 0.35, 0.06 of its noise; specific force: 1.5, 0.6,
-0.1 of its noise). An integrator that split the stiff springs off, or froze M over a substep, would
-save ABA calls where the error is already negligible and leave the friction error as it is (sliding
-friction evaluated in every RK4 stage instead of held, tried: 2 substeps then differ by 2.3 counts
-and 0.4 noise RMS in f, about what 4 held substeps give, still above a count). So the step stays,
-6 joints keep 8 substeps, and the speed comes from the cycle's glue (tests/benchmarks/bench_plant.py;
-tests/test_plant.py checks the RK4 and friction facts above).
+Substeps (why 6 joints now take 2, not 8). Stability never limited the step: the stiffest modes of
+(2) with its damping reach |lambda| = 127 rad/s for 3 joints and 650 rad/s for 6 (the wrist;
+``stiffest_mode_rad_s``), and RK4 is stable up to |lambda| h = 2.78, so one substep at 1 kHz (0.65)
+would do. Nor did RK4's accuracy: over 1 s of a motor-PD move that rings the wrist modes, 6 joints
+without friction, one substep stays within 0.002 encoder counts of a 32-substep reference. What set
+8 substeps was friction (4) as main discretized it: evaluated once per substep and held, with a
+stick band eps = tau_max h / B, both first order in h (18 / 3 / 1 counts off at 2 / 4 / 8 substeps).
+
+The event scheme (default) removes that first-order error instead of shrinking h:
+ * between velocity reversals the friction of each moving motor is (4) itself with its direction
+   held (``sliding_friction``): smooth in the state, so it is evaluated in every RK4 stage and RK4
+   keeps its order;
+ * a substep in which a moving motor's theta' changes sign is split at the reversal, located to
+   O(h^3) by the quadratic through theta'(0), theta''(0) (the first stage) and theta'(h)
+   (``first_zero_crossing``); there theta' = 0 and (4) decides: the motor sticks if the torque that
+   holds it, tau_m - tau_J - (S^T q'')_j, is within the stiction limit tau_S + mu |tau_J|, else it
+   slides on in the direction of that torque (``_contact``);
+ * a stuck motor is integrated with theta' = 0 and theta'' = 0 exactly (it leaves the motor
+   equation; with S the Schur complement loses its column, still diagonal for the KR15/2's single
+   (2,3) entry, so ABA with an adjusted armature solves it) until its holding torque reaches the
+   limit: that break-away is located (linear in the holding torque at the step's start and last
+   stage) and the substep split there too. A stuck motor under a torque below the limit therefore
+   holds exactly, with no stick band and no chatter.
+Over the move above with friction on, 1 / 2 / 3 substeps stay within 0.020 / 0.007 / 0.002
+encoder counts, 0.008 / 0.0005 / 0.0002 of the torque noise and 0.03 / 0.002 / 0.0004 of the
+accelerometer noise of 32 event substeps (held: 10 / 19 / 8 counts); the held scheme at 32 / 128 /
+512 / 1024 substeps approaches that same trajectory (1.2 / 0.13 / 0.08 / 0.02 counts), so both
+discretize the same motion (tests/test_plant.py, tests/benchmarks/bench_plant_accuracy.py). A located
+event costs two RK4 steps (the step that found it, and the step to it); the move has 8 a second over
+all six joints, so 2 substeps cost 2.016 RK4 steps a cycle. Candidates argued
+against: evaluating sliding friction in every stage without splitting at reversals (tried: 2.3
+counts at 2 substeps, the sign change inside a step is the error); a multirate split (motor side
+sub-stepped finely, links at 1-2 RK4 steps) would cut the 650 rad/s mode, which lives in both the
+motor and the link coordinates through K, into two integrators and leave the reversal unlocated.
+So 6 joints take 2 substeps (1 would do for the encoder; 2 leave margin for the stiff wrist modes
+under harder moves), and 3 joints keep 2.
 
 Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
 per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
@@ -161,6 +183,46 @@ def friction_torque(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, tau_dri
     return np.where(in_band, stick, sliding)
 
 
+def sliding_friction(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Sliding motor friction of Albu-Schaeffer (4) in a held direction of motion (+1 / -1):
+
+    tau_F = (tau_C + mu |tau_J| + (tau_S - tau_C) exp(-(theta'/v_s)^2)) direction + d_1 theta'.
+
+    With ``direction`` = sign(theta') this is (4) itself; held over a step between velocity reversals
+    it is smooth in the state (the event scheme's stages; at theta' = 0 it equals the stiction limit
+    tau_S + mu |tau_J| times the direction, so a break-away starts continuously).
+    """
+    vs = np.maximum(fr.stribeck_velocity_rad_s, 1e-9)
+    level = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j) + (fr.stiction_nm - fr.coulomb_nm) * np.exp(-(dtheta / vs) ** 2)
+    return level * direction + fr.viscous_nms_per_rad * dtheta
+
+
+def first_zero_crossing(v0: float, a0: float, v1: float, span: float) -> float:
+    """Time in (0, span] at which theta' of one motor crosses zero within an RK4 step (event scheme).
+
+    theta'(t) ~ v0 + a0 t + c t^2, the quadratic through the step's start value v0, start slope a0
+    (theta'' of the first RK4 stage) and end value v1 (v1 has the other sign than the motion): its
+    first root, located to O(h^3) (a secant on v0, v1 alone: O(h^2)). Falls back to the secant where
+    the quadratic has no root in the step (rounding).
+    """
+    c = (v1 - v0 - a0 * span) / (span * span)
+    best = span * v0 / (v0 - v1) if v0 != v1 else span
+    if c != 0.0:
+        disc = a0 * a0 - 4.0 * c * v0
+        if disc >= 0.0:
+            r = np.sqrt(disc)
+            for t in sorted(((-a0 - r) / (2.0 * c), (-a0 + r) / (2.0 * c))):
+                if 0.0 < t <= span:
+                    return float(t)
+    elif a0 != 0.0 and 0.0 < -v0 / a0 <= span:
+        return float(-v0 / a0)
+    return float(min(max(best, 0.0), span))
+
+
+FRICTION_SCHEMES = ("events", "held")
+MAX_EVENTS_PER_SUBSTEP_PER_JOINT = 2  # reversals + break-aways located per substep (then the step is taken whole)
+
+
 @dataclass
 class ElasticJointPlant:
     """Integrates the elastic-joint robot; ``desc`` holds the true parameters."""
@@ -171,12 +233,15 @@ class ElasticJointPlant:
     gravity: bool = True
     friction_enabled: bool = True
     engine: str = "native"  # "native" | "python"; native falls back to python where not built
+    friction_scheme: str = "events"  # "events" (see "Substeps") | "held" (friction held per substep, main's)
     state: PlantState = field(init=False)
     _data: pin.Data = field(init=False, repr=False)
     _aba_model: pin.Model | None = field(init=False, repr=False)
     _kernel: Any = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
+        if self.friction_scheme not in FRICTION_SCHEMES:
+            raise ValueError(f"friction_scheme: expected one of {FRICTION_SCHEMES}, got {self.friction_scheme!r}")
         self.engine = resolve_engine(self.engine)
         self.model = self.desc.model.copy()
         if not self.gravity:
@@ -200,6 +265,8 @@ class ElasticJointPlant:
             self._aba_data = self._aba_model.createData()
         else:
             self._aba_model = None
+        self._base_armature = self.model.armature.copy()
+        self._free_key = (True,) * self.desc.n  # the free motors the ABA model's armature is set for
         self.state = rest_state(self.desc, self.desc.q_initial_rad) if self.gravity else PlantState(
             self.desc.q_initial_rad.copy(), self.desc.q_initial_rad.copy(), np.zeros(self.desc.n), np.zeros(self.desc.n))
         self.tau_f = np.zeros(self.desc.n)
@@ -220,7 +287,7 @@ class ElasticJointPlant:
             d.model.saveToString(), f64(d.B), f64(d.K), f64(d.D), f64(d.S), f64(d.torque_limit_nm),
             f64(fr.coulomb_nm), f64(fr.torque_coeff), f64(fr.viscous_nms_per_rad), f64(fr.stiction_nm),
             f64(fr.stribeck_velocity_rad_s), float(self.cycle_hz), int(self.substeps), bool(self.gravity),
-            bool(self.friction_enabled))
+            bool(self.friction_enabled), self.friction_scheme == "events")
 
     @property
     def h_s(self) -> float:
@@ -237,6 +304,7 @@ class ElasticJointPlant:
             return ddq, r_m * self.Binv
         if self._aba_model is not None:
             # (M - S B^-1 S^T) q'' = tau_J - n(q, q') - S B^-1 r_m
+            self._set_armature(np.ones(d.n, dtype=bool))
             ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - self._SB @ r_m)
         else:
             M = mass_matrix(self.model, self._data, q)
@@ -255,6 +323,20 @@ class ElasticJointPlant:
         h = self.h_s
         n = d.n
         x = np.concatenate([s.q, s.theta, s.dq, s.dtheta])
+        if self.friction_scheme == "events":
+            breakaway = np.zeros(n)
+            for _ in range(self.substeps):
+                x = self._substep_events(x, h, tau_m, breakaway)
+            s.q, s.theta, s.dq, s.dtheta = x[:n].copy(), x[n:2 * n].copy(), x[2 * n:3 * n].copy(), x[3 * n:].copy()
+            s.t_s += 1.0 / self.cycle_hz
+            free, direction, k1, tau_c = self._contact(x, tau_m, np.zeros(n))
+            self.ddq, self.ddtheta = k1[2 * n:3 * n].copy(), k1[3 * n:].copy()
+            tau_j = self._Kx @ x
+            if self.friction_enabled:
+                self.tau_f = np.where(free, sliding_friction(d.friction, x[3 * n:], tau_j, direction), tau_c)
+            else:
+                self.tau_f = np.zeros(n)
+            return s
         for _ in range(self.substeps):
             if self.friction_enabled:
                 tau_j = self._Kx @ x
@@ -281,6 +363,125 @@ class ElasticJointPlant:
         self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out[ddq], out[ddth], out[tf], out[tm]
         s.t_s += self._cycle_s
         return s
+
+    # --- the event scheme (plant docstring, "Substeps") ---
+
+    def _derivative(self, x: np.ndarray, tau_m: np.ndarray, free: np.ndarray,
+                    direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x' of De Luca (2) ((1) when S = 0) with sliding friction (4) in ``direction`` on the free
+        motors and the stuck motors held (theta'' = 0), and the torque that holds each stuck motor.
+
+        A stuck motor j drops out of the motor equation: its column of S no longer carries theta_j'',
+        so the Schur complement is M - S_F B^-1 S_F^T (S_F: S with the stuck columns zeroed), still
+        diagonal for the KR15/2, so ABA with the armature of the free set solves it. The holding torque
+        is what friction must supply for theta_j'' = 0: tau_m - tau_J - (S^T q'')_j (the stiction test).
+        """
+        d, n = self.desc, self.desc.n
+        tau_j = self._Kx @ x
+        q, dq, dth = x[:n], x[2 * n:3 * n], x[3 * n:]
+        tau_f = sliding_friction(d.friction, dth, tau_j, direction) if self.friction_enabled else 0.0
+        r_m = np.where(free, tau_m - tau_f - tau_j, 0.0)  # B theta'' + S^T q'' of the free motors
+        k = np.empty(4 * n)
+        k[:2 * n] = x[2 * n:]
+        if not self._coupled:
+            ddq = pin.aba(self.model, self._data, q, dq, tau_j)
+            k[2 * n:3 * n] = ddq
+            k[3 * n:] = self.Binv * r_m
+            return k, tau_m - tau_j
+        SB_f = self._SB * free  # S B^-1 with the stuck motors' columns zeroed
+        if self._aba_model is not None:
+            self._set_armature(free)
+            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - SB_f @ r_m)
+        else:
+            M = mass_matrix(self.model, self._data, q)
+            nle = pin.nonLinearEffects(self.model, self._data, q, dq)
+            ddq = np.linalg.solve(M - SB_f @ d.S.T, tau_j - nle - SB_f @ r_m)
+        s_ddq = d.S.T @ ddq
+        k[2 * n:3 * n] = ddq
+        k[3 * n:] = np.where(free, self.Binv * (r_m - s_ddq), 0.0)
+        return k, tau_m - tau_j - s_ddq
+
+    def _set_armature(self, free: np.ndarray) -> None:
+        """The ABA model's armature for the free motors: M's minus diag(S_F B^-1 S_F^T)."""
+        key = tuple(bool(f) for f in free)
+        if key != self._free_key:
+            self._aba_model.armature = self._base_armature - np.sum(self._SB * free * self.desc.S, axis=1)
+            self._free_key = key
+
+    def _contact(self, x: np.ndarray, tau_m: np.ndarray,
+                 breakaway: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Stick/slip decision of (4) at x: (free mask, direction of sliding, x' there, holding torque).
+
+        A motor at rest (theta' = 0 exactly, which only a located reversal or a stuck phase produces)
+        sticks while its holding torque stays within the stiction limit tau_S + mu |tau_J|, else it
+        slides away in the direction of that torque; ``breakaway`` (+1 / -1, 0 = none) marks motors
+        whose break-away event was located in this cycle. Moving motors slide in sign(theta').
+        """
+        n = self.desc.n
+        dth = x[3 * n:]
+        direction = np.where(breakaway != 0.0, breakaway, np.sign(dth))
+        free = np.ones(n, dtype=bool)
+        if self.friction_enabled:
+            free = (dth != 0.0) | (breakaway != 0.0)
+        k, tau_c = self._derivative(x, tau_m, free, direction)
+        fr = self.desc.friction
+        for _ in range(n):  # release the stuck motors whose holding torque exceeds the limit
+            if free.all():
+                break
+            limit = fr.stiction_nm + fr.torque_coeff * np.abs(self._Kx @ x)
+            over = ~free & (np.abs(tau_c) > limit)
+            if not over.any():
+                break
+            free = free | over
+            direction = np.where(over, np.sign(tau_c), direction)
+            k, tau_c = self._derivative(x, tau_m, free, direction)
+        return free, direction, k, tau_c
+
+    def _rk4_stages(self, x: np.ndarray, h: float, k1: np.ndarray, tau_m: np.ndarray, free: np.ndarray,
+                    direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Classical RK4 of the event scheme from x' = k1 at x: (x after h, the last stage's point
+        x + h k3 and holding torque there: the end-of-step estimate the break-away test uses)."""
+        k2, _ = self._derivative(x + 0.5 * h * k1, tau_m, free, direction)
+        k3, _ = self._derivative(x + 0.5 * h * k2, tau_m, free, direction)
+        k4, tau_c4 = self._derivative(x + h * k3, tau_m, free, direction)
+        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), x + h * k3, tau_c4
+
+    def _substep_events(self, x: np.ndarray, h: float, tau_m: np.ndarray, breakaway: np.ndarray) -> np.ndarray:
+        """One substep of the event scheme: RK4 with sliding friction in every stage, split at the
+        first located event (a free motor's theta' reversing, a stuck motor's holding torque reaching
+        the stiction limit), the stick/slip decision of (4) taken at the event (``_contact``)."""
+        n, fr = self.desc.n, self.desc.friction
+        remaining = h
+        for _ in range(MAX_EVENTS_PER_SUBSTEP_PER_JOINT * n):
+            breakaway[x[3 * n:] != 0.0] = 0.0  # a break-away is over once the motor moves
+            free, direction, k1, tau_c0 = self._contact(x, tau_m, breakaway)
+            x_end, x4, tau_c4 = self._rk4_stages(x, remaining, k1, tau_m, free, direction)
+            if not self.friction_enabled:
+                return x_end
+            t_event, joint, kind = remaining, -1, 0
+            v0, v1 = x[3 * n:], x_end[3 * n:]
+            for j in np.nonzero(free & (direction * v1 < 0.0))[0]:  # reversal: theta' changed sign
+                t = first_zero_crossing(float(v0[j]), float(k1[3 * n + j]), float(v1[j]), remaining)
+                if t < t_event:
+                    t_event, joint, kind = t, int(j), 1
+            if not free.all():  # break-away: the holding torque at the last stage over the limit
+                e0 = np.abs(tau_c0) - (fr.stiction_nm + fr.torque_coeff * np.abs(self._Kx @ x))
+                e1 = np.abs(tau_c4) - (fr.stiction_nm + fr.torque_coeff * np.abs(self._Kx @ x4))
+                for j in np.nonzero(~free & (e1 > 0.0))[0]:
+                    t = remaining * float(-e0[j] / (e1[j] - e0[j]))  # linear in the holding torque
+                    if t < t_event:
+                        t_event, joint, kind = t, int(j), 2
+                        breakaway_sign = float(np.sign(tau_c4[j]))
+            if joint < 0 or not t_event < remaining:
+                return x_end
+            x, _, _ = self._rk4_stages(x, t_event, k1, tau_m, free, direction)
+            if kind == 1:
+                x[3 * n + joint] = 0.0  # at the reversal: theta' = 0, (4) decides at the next start
+            else:
+                breakaway[joint] = breakaway_sign
+            remaining -= t_event
+        free, direction, k1, _ = self._contact(x, tau_m, breakaway)
+        return self._rk4_stages(x, remaining, k1, tau_m, free, direction)[0]
 
     def _rk4(self, x: np.ndarray, h: float, tau_motor: np.ndarray) -> np.ndarray:
         """Classical RK4 on x = (q, theta, q', theta') with tau_motor held (zero-order hold)."""

@@ -5,7 +5,7 @@ controller: full_state
 bandwidth_rad_s: 30
 feedforward: elastic
 trajectory: {amplitude_deg: [5, 5, -5, 15, 15, 15], duration_s: 0.5, start_s: 0.1}
-robot: {joints_simulated: 6, node: {substeps: 8}}
+robot: {joints_simulated: 6, node: {substeps: 2}}
 gateway:
   joints_observed: 6
   observer: {kind: fused}

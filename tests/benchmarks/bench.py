@@ -261,7 +261,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="length of each real-time latency run")
     a = p.parse_args()
     n = 2000
-    for joints, sub in ((3, 2), (6, 8)):
+    for joints, sub in ((3, 2), (6, 2)):
         print(f"plant + sensors, {joints} joints, {sub} substeps: {bench_plant(joints, n, sub):.1f}x real time")
     bench_gateway_math(2000)
     bench_decode(100_000)

@@ -80,8 +80,6 @@ def configs(tmp: Path, bus: dict[str, Any], joints: int, zenoh_port: int | None)
         cfg["bus"] = {**cfg["bus"], **bus, **fd}
     robot["joints_simulated"] = joints
     gateway["joints_observed"] = joints
-    if joints > 3:
-        robot["node"]["substeps"] = 8  # the wrist modes reach 650 rad/s (configs/robot.yaml)
     robot["zenoh"] = {"enabled": False}
     gateway["zenoh"] = ({"enabled": False} if zenoh_port is None else
                         {"enabled": True, "prefix": "elastic-hil", "listen": [f"tcp/127.0.0.1:{zenoh_port}"],

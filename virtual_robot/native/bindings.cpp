@@ -41,7 +41,7 @@ NB_MODULE(_native, m) {
            [](PlantKernel* self, const std::string& model_text, const Vec& B, const Vec& K, const Vec& D, const Mat& S,
               const Vec& torque_limit_nm, const Vec& coulomb_nm, const Vec& torque_coeff,
               const Vec& viscous_nms_per_rad, const Vec& stiction_nm, const Vec& stribeck_velocity_rad_s,
-              double cycle_hz, int substeps, bool gravity, bool friction_enabled) {
+              double cycle_hz, int substeps, bool gravity, bool friction_enabled, bool friction_events) {
              PlantParams p;
              p.model_text = model_text;
              p.B = B; p.K = K; p.D = D; p.S = S;
@@ -51,11 +51,12 @@ NB_MODULE(_native, m) {
              p.substeps = substeps;
              p.gravity = gravity;
              p.friction_enabled = friction_enabled;
+             p.friction_events = friction_events;
              new (self) PlantKernel(p);
            },
            "model_text"_a, "B"_a, "K"_a, "D"_a, "S"_a, "torque_limit_nm"_a, "coulomb_nm"_a, "torque_coeff"_a,
            "viscous_nms_per_rad"_a, "stiction_nm"_a, "stribeck_velocity_rad_s"_a, "cycle_hz"_a, "substeps"_a,
-           "gravity"_a, "friction_enabled"_a)
+           "gravity"_a, "friction_enabled"_a, "friction_events"_a = true)
       .def("step_cycle",
            [](PlantKernel& k, In q, In theta, In dq, In dtheta, In tau_cmd_nm, Out out) {
              const size_t n = static_cast<size_t>(k.n());
@@ -71,18 +72,6 @@ NB_MODULE(_native, m) {
            "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "tau_cmd_nm"_a, "out"_a,
            "One control cycle from the state (q, theta, q', theta'); writes out = (q, theta, q', theta', q'', "
            "theta'', tau_F, tau_m applied). The state comes as four arrays: no concatenation in Python.")
-      .def("step_cycle",
-           [](PlantKernel& k, In x, In tau_cmd_nm, Out out) {
-             const size_t n = static_cast<size_t>(k.n());
-             const double* xp = sized(x, 4 * n, "x").data();
-             const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
-             double* op = sized(out, 8 * n, "out").data();
-             nb::gil_scoped_release release;
-             k.step_cycle(xp, xp + n, xp + 2 * n, xp + 3 * n, tp, op);
-           },
-           "x"_a, "tau_cmd_nm"_a, "out"_a,
-           "The same from x = (q, theta, q', theta') in one array (the call as it was; the benchmark's "
-           "\"before\" row).")
       .def_prop_ro("n", &PlantKernel::n)
       .def_prop_ro("coupled", &PlantKernel::coupled)
       .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);
@@ -116,26 +105,5 @@ NB_MODULE(_native, m) {
            "Writes out = (theta, q, theta', q', q'', tau_J, tau_m (the truth's copies), f_true (3), acc (3), "
            "theta_meas (n), tau_meas (n), saturated (1)), 9n + 7. tau_j None: tau_J = K (theta - q) + "
            "D (theta' - q') of the state, De Luca (1).")
-      .def("sample",
-           [](SensorKernel& k, In q, In theta, In dq, In ddq, In tau_j, In acc_noise, In tau_noise, In acc_bias,
-              In tau_offset, double range_mps2, Out out) {
-             const size_t n = static_cast<size_t>(k.n());
-             const double* qp = sized(q, n, "q").data();
-             const double* thp = sized(theta, n, "theta").data();
-             const double* dqp = sized(dq, n, "dq").data();
-             const double* ap = sized(ddq, n, "ddq").data();
-             const double* tjp = sized(tau_j, n, "tau_j").data();
-             const double* anp = sized(acc_noise, 3, "acc_noise").data();
-             const double* tnp = sized(tau_noise, n, "tau_noise").data();
-             const double* abp = sized(acc_bias, 3, "acc_bias").data();
-             const double* top = sized(tau_offset, n, "tau_offset").data();
-             double* op = sized(out, 2 * n + 7, "out").data();
-             nb::gil_scoped_release release;
-             k.measure(qp, thp, dqp, ap, tjp, anp, tnp, abp, top, range_mps2, op);
-           },
-           "q"_a, "theta"_a, "dq"_a, "ddq"_a, "tau_j"_a, "acc_noise"_a, "tau_noise"_a, "acc_bias"_a, "tau_offset"_a,
-           "range_mps2"_a, "out"_a,
-           "The deterministic part alone, out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)) "
-           "(the call as it was; the benchmark's \"before\" row).")
       .def_prop_ro("n", &SensorKernel::n);
 }

@@ -17,6 +17,8 @@ namespace elastic_hil::plant {
 
 namespace {
 
+constexpr int kMaxEventsPerSubstepPerJoint = 2;  // plant.MAX_EVENTS_PER_SUBSTEP_PER_JOINT
+
 double sign(double v) { return v > 0.0 ? 1.0 : (v < 0.0 ? -1.0 : 0.0); }  // np.sign (0 at 0)
 
 void check_size(const Vec& v, int n, const char* what) {
@@ -57,6 +59,10 @@ PlantKernel::PlantKernel(const PlantParams& p) : p_(p) {
   k_ = Vec::Zero(16 * n);
   M_ = A_ = Mat::Zero(n, n);
   lu_ = Eigen::PartialPivLU<Mat>(n);
+  free_ = armature_free_ = Eigen::Array<bool, Eigen::Dynamic, 1>::Constant(n, true);
+  direction_ = breakaway_ = SBf_col_ = tau_c0_ = tau_c4_ = tf_w_ = Vec::Zero(n);
+  base_armature_ = model_.armature;
+  k1_ = kw_ = k2_ = k3_ = xw_ = xe_ = x4_ = Vec::Zero(4 * n);
 }
 
 void PlantKernel::friction_torque(const double* dtheta, const double* tj, const double* tau_drive) {
@@ -201,6 +207,199 @@ void PlantKernel::rk4(double h) {
   for (int i = 0; i < m; ++i) x_[i] = x_[i] + w * (((k0[i] + 2.0 * k1[i]) + 2.0 * k2[i]) + k3[i]);
 }
 
+void PlantKernel::derivative_events(const double* x, double* k, double* tau_c) {
+  // plant._derivative: x' of (2) ((1) when S = 0), sliding friction (4) in direction_ on the free
+  // motors, the stuck ones held (theta'' = 0); tau_c = the torque that holds each motor still.
+  const int n = n_;
+  const Friction& fr = p_.friction;
+  const double* q = x;
+  const double* th = x + n;
+  const double* dq = x + 2 * n;
+  const double* dth = x + 3 * n;
+  for (int i = 0; i < n; ++i) {
+    tj_[i] = ((-p_.K[i] * q[i] + p_.K[i] * th[i]) + -p_.D[i] * dq[i]) + p_.D[i] * dth[i];
+    double tau_f = 0.0;
+    if (p_.friction_enabled) {  // plant.sliding_friction
+      const double vs = std::max(fr.stribeck_velocity_rad_s[i], 1e-9);
+      const double r = dth[i] / vs;
+      const double level = (fr.coulomb_nm[i] + fr.torque_coeff[i] * std::abs(tj_[i])) +
+                           (fr.stiction_nm[i] - fr.coulomb_nm[i]) * std::exp(-(r * r));
+      tau_f = level * direction_[i] + fr.viscous_nms_per_rad[i] * dth[i];
+    }
+    r_m_[i] = free_[i] ? (tau_m_[i] - tau_f) - tj_[i] : 0.0;
+    q_[i] = q[i];
+    v_[i] = dq[i];
+  }
+  std::copy(dq, dq + 2 * n, k);
+  if (!coupled_) {
+    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_);
+    for (int i = 0; i < n; ++i) {
+      k[2 * n + i] = a[i];
+      k[3 * n + i] = Binv_[i] * r_m_[i];
+      tau_c[i] = tau_m_[i] - tj_[i];
+    }
+    return;
+  }
+  // S B^-1 with the stuck motors' columns zeroed: S_F B^-1; the Schur complement M - S_F B^-1 S_F^T
+  if (diagonal_schur_) {
+    if (!armature_set_ || (armature_free_ != free_).any()) {
+      for (int i = 0; i < n; ++i) {
+        double s = 0.0;
+        for (int j = 0; j < n; ++j) s += (free_[j] ? SB_(i, j) : 0.0) * p_.S(i, j);
+        aba_model_.armature[i] = base_armature_[i] - s;
+      }
+      armature_free_ = free_;
+      armature_set_ = true;
+    }
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) s += (free_[j] ? SB_(i, j) : 0.0) * r_m_[j];
+      tau_[i] = tj_[i] - s;
+    }
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    for (int i = 0; i < n; ++i) ddq_w_[i] = a[i];
+  } else {
+    pinocchio::crba(model_, data_, q_);
+    M_ = data_.M.triangularView<Eigen::Upper>();
+    M_.triangularView<Eigen::StrictlyLower>() = M_.transpose();
+    const Vec& nle = pinocchio::nonLinearEffects(model_, data_, q_, v_);
+    for (int i = 0; i < n; ++i) {
+      double s = 0.0;
+      for (int j = 0; j < n; ++j) {
+        double sbs = 0.0;
+        for (int l = 0; l < n; ++l) sbs += (free_[l] ? SB_(i, l) : 0.0) * p_.S(j, l);
+        A_(i, j) = M_(i, j) - sbs;
+        s += (free_[j] ? SB_(i, j) : 0.0) * r_m_[j];
+      }
+      tau_[i] = (tj_[i] - nle[i]) - s;
+    }
+    lu_.compute(A_);
+    ddq_w_ = lu_.solve(tau_);
+  }
+  for (int i = 0; i < n; ++i) {
+    double s = 0.0;
+    for (int j = 0; j < n; ++j) s += ST_(i, j) * ddq_w_[j];
+    k[2 * n + i] = ddq_w_[i];
+    k[3 * n + i] = free_[i] ? Binv_[i] * (r_m_[i] - s) : 0.0;
+    tau_c[i] = (tau_m_[i] - tj_[i]) - s;
+  }
+}
+
+void PlantKernel::contact(const double* x) {
+  // plant._contact: the stick/slip decision of (4) at x into free_, direction_, k1_, tau_c0_.
+  const int n = n_;
+  const Friction& fr = p_.friction;
+  const double* dth = x + 3 * n;
+  for (int i = 0; i < n; ++i) {
+    direction_[i] = breakaway_[i] != 0.0 ? breakaway_[i] : sign(dth[i]);
+    free_[i] = !p_.friction_enabled || dth[i] != 0.0 || breakaway_[i] != 0.0;
+  }
+  derivative_events(x, k1_.data(), tau_c0_.data());
+  for (int it = 0; it < n; ++it) {  // release the stuck motors whose holding torque exceeds the limit
+    if (free_.all()) break;
+    bool any = false;
+    for (int i = 0; i < n; ++i) {
+      // tj_ still holds tau_J at x (derivative_events at x was the last call)
+      const double limit = fr.stiction_nm[i] + fr.torque_coeff[i] * std::abs(tj_[i]);
+      if (!free_[i] && std::abs(tau_c0_[i]) > limit) {
+        free_[i] = true;
+        direction_[i] = sign(tau_c0_[i]);
+        any = true;
+      }
+    }
+    if (!any) break;
+    derivative_events(x, k1_.data(), tau_c0_.data());
+  }
+}
+
+void PlantKernel::rk4_stages(const double* x, double h, double* x_end) {
+  // plant._rk4_stages: RK4 from k1_ (x' at x); x4_ = x + h k3 and tau_c4_ there (the break-away test).
+  const int m = 4 * n_;
+  for (int i = 0; i < m; ++i) xw_[i] = x[i] + (0.5 * h) * k1_[i];
+  derivative_events(xw_.data(), k2_.data(), tau_c4_.data());
+  for (int i = 0; i < m; ++i) xw_[i] = x[i] + (0.5 * h) * k2_[i];
+  derivative_events(xw_.data(), k3_.data(), tau_c4_.data());
+  for (int i = 0; i < m; ++i) x4_[i] = x[i] + h * k3_[i];
+  derivative_events(x4_.data(), kw_.data(), tau_c4_.data());
+  const double w = h / 6.0;
+  for (int i = 0; i < m; ++i) x_end[i] = x[i] + w * (((k1_[i] + 2.0 * k2_[i]) + 2.0 * k3_[i]) + kw_[i]);
+}
+
+namespace {
+
+double first_zero_crossing(double v0, double a0, double v1, double span) {
+  // plant.first_zero_crossing: first root in (0, span] of the quadratic through v0, a0 (slope) and v1
+  const double c = (v1 - v0 - a0 * span) / (span * span);
+  const double best = v0 != v1 ? span * v0 / (v0 - v1) : span;
+  if (c != 0.0) {
+    const double disc = a0 * a0 - 4.0 * c * v0;
+    if (disc >= 0.0) {
+      const double r = std::sqrt(disc);
+      double t0 = (-a0 - r) / (2.0 * c), t1 = (-a0 + r) / (2.0 * c);
+      if (t1 < t0) std::swap(t0, t1);
+      if (0.0 < t0 && t0 <= span) return t0;
+      if (0.0 < t1 && t1 <= span) return t1;
+    }
+  } else if (a0 != 0.0 && 0.0 < -v0 / a0 && -v0 / a0 <= span) {
+    return -v0 / a0;
+  }
+  return std::min(std::max(best, 0.0), span);
+}
+
+}  // namespace
+
+void PlantKernel::substep_events(double h) {
+  // plant._substep_events: RK4 with sliding friction in every stage, split at the first located event
+  const int n = n_;
+  const Friction& fr = p_.friction;
+  double remaining = h;
+  for (int ev = 0; ev < kMaxEventsPerSubstepPerJoint * n; ++ev) {
+    for (int i = 0; i < n; ++i)
+      if (x_[3 * n + i] != 0.0) breakaway_[i] = 0.0;  // a break-away is over once the motor moves
+    contact(x_.data());
+    rk4_stages(x_.data(), remaining, xe_.data());
+    if (!p_.friction_enabled) {
+      x_ = xe_;
+      return;
+    }
+    double t_event = remaining, breakaway_sign = 0.0;
+    int joint = -1, kind = 0;
+    for (int j = 0; j < n; ++j) {  // reversal: theta' changed sign
+      if (free_[j] && direction_[j] * xe_[3 * n + j] < 0.0) {
+        const double t = first_zero_crossing(x_[3 * n + j], k1_[3 * n + j], xe_[3 * n + j], remaining);
+        if (t < t_event) { t_event = t; joint = j; kind = 1; }
+      }
+    }
+    if (!free_.all()) {  // break-away: the holding torque at the last stage over the limit
+      for (int j = 0; j < n; ++j) {
+        if (free_[j]) continue;
+        const double tj0 = ((-p_.K[j] * x_[j] + p_.K[j] * x_[n + j]) + -p_.D[j] * x_[2 * n + j]) + p_.D[j] * x_[3 * n + j];
+        const double tj4 = ((-p_.K[j] * x4_[j] + p_.K[j] * x4_[n + j]) + -p_.D[j] * x4_[2 * n + j]) + p_.D[j] * x4_[3 * n + j];
+        const double e0 = std::abs(tau_c0_[j]) - (fr.stiction_nm[j] + fr.torque_coeff[j] * std::abs(tj0));
+        const double e1 = std::abs(tau_c4_[j]) - (fr.stiction_nm[j] + fr.torque_coeff[j] * std::abs(tj4));
+        if (e1 > 0.0) {
+          const double t = remaining * (-e0 / (e1 - e0));  // linear in the holding torque
+          if (t < t_event) { t_event = t; joint = j; kind = 2; breakaway_sign = sign(tau_c4_[j]); }
+        }
+      }
+    }
+    if (joint < 0 || !(t_event < remaining)) {
+      x_ = xe_;
+      return;
+    }
+    rk4_stages(x_.data(), t_event, xe_.data());
+    x_ = xe_;
+    if (kind == 1)
+      x_[3 * n + joint] = 0.0;  // at the reversal: theta' = 0, (4) decides at the next start
+    else
+      breakaway_[joint] = breakaway_sign;
+    remaining -= t_event;
+  }
+  contact(x_.data());
+  rk4_stages(x_.data(), remaining, xe_.data());
+  x_ = xe_;
+}
+
 void PlantKernel::step_cycle(const double* q, const double* theta, const double* dq, const double* dtheta,
                              const double* tau_cmd_nm, double* out) {
   const int n = n_;
@@ -210,6 +409,36 @@ void PlantKernel::step_cycle(const double* q, const double* theta, const double*
   std::copy(dtheta, dtheta + n, x_.data() + 3 * n);
   for (int i = 0; i < n; ++i)  // np.clip(tau, -limit, limit)
     tau_m_[i] = std::min(std::max(tau_cmd_nm[i], -p_.torque_limit_nm[i]), p_.torque_limit_nm[i]);
+  if (p_.friction_events) {
+    breakaway_.setZero();
+    for (int s = 0; s < p_.substeps; ++s) substep_events(h_);
+    std::copy(x_.data(), x_.data() + 4 * n, out);
+    breakaway_.setZero();
+    contact(x_.data());  // the accelerations and friction (4) at the new state
+    const Friction& fr = p_.friction;
+    for (int i = 0; i < n; ++i) {
+      out[4 * n + i] = k1_[2 * n + i];
+      out[5 * n + i] = k1_[3 * n + i];
+      double tau_f = 0.0;
+      if (p_.friction_enabled) {
+        if (free_[i]) {
+          const double dth = x_[3 * n + i];
+          const double tj = ((-p_.K[i] * x_[i] + p_.K[i] * x_[n + i]) + -p_.D[i] * x_[2 * n + i]) + p_.D[i] * dth;
+          const double vs = std::max(fr.stribeck_velocity_rad_s[i], 1e-9);
+          const double r = dth / vs;
+          const double level = (fr.coulomb_nm[i] + fr.torque_coeff[i] * std::abs(tj)) +
+                               (fr.stiction_nm[i] - fr.coulomb_nm[i]) * std::exp(-(r * r));
+          tau_f = level * direction_[i] + fr.viscous_nms_per_rad[i] * dth;
+        } else {
+          tau_f = tau_c0_[i];
+        }
+      }
+      tau_f_[i] = tau_f;
+      out[6 * n + i] = tau_f;
+    }
+    std::copy(tau_m_.data(), tau_m_.data() + n, out + 7 * n);
+    return;
+  }
   for (int s = 0; s < p_.substeps; ++s) {
     if (p_.friction_enabled) {
       const double* q = x_.data();

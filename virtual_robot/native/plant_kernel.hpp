@@ -33,6 +33,7 @@ struct PlantParams {
   int substeps = 2;
   bool gravity = true;
   bool friction_enabled = true;
+  bool friction_events = true;  // the event scheme of plant.py ("Substeps"); false: friction held per substep
 };
 
 // Loads a model saved by pin.Model.saveToString (exact: the archive keeps 17 digits).
@@ -46,7 +47,7 @@ class PlantKernel {
 
   // One control cycle from state (q, theta, q', theta') (n each) with command tau_cmd (n):
   // torque saturation, `substeps` RK4 substeps of De Luca (2) (of (1) when S = 0) with motor
-  // friction (4) held over each substep, the accelerations at the new state. Writes
+  // friction (4) (the event scheme, or held over each substep), the accelerations at the new state. Writes
   // out = (q, theta, q', theta', q'', theta'', tau_F, tau_m applied), 8n.
   void step_cycle(const double* q, const double* theta, const double* dq, const double* dtheta,
                   const double* tau_cmd_nm, double* out);
@@ -60,6 +61,11 @@ class PlantKernel {
   void derivative(const Vec& xs, double* k);  // one RK4 stage, ABA path
   void accelerations(const Vec& xs, const double* tau_motor, double* ddq_out, double* ddth_out);
   void rk4(double h);
+  // the event scheme (plant.py: _derivative, _contact, _rk4_stages, _substep_events)
+  void derivative_events(const double* x, double* k, double* tau_c);
+  void contact(const double* x);
+  void rk4_stages(const double* x, double h, double* x_end);
+  void substep_events(double h);
 
   int n_;
   PlantParams p_;
@@ -72,6 +78,11 @@ class PlantKernel {
   // state and work buffers
   Vec x_, tau_f_, tau_m_, tau_motor_, b_m_, c_, xs_, k_, q_, v_, tau_, ddq_w_, tj_, r_m_;
   Mat M_, A_;
+  // event scheme: free mask and sliding direction per motor, located break-aways, the stuck set the
+  // ABA armature is set for, stage buffers (k1 at the step start, k2..k4), step points, holding torques
+  Eigen::Array<bool, Eigen::Dynamic, 1> free_, armature_free_;
+  bool armature_set_ = false;
+  Vec direction_, breakaway_, base_armature_, SBf_col_, k1_, kw_, k2_, k3_, xw_, xe_, x4_, tau_c0_, tau_c4_, tf_w_;
   Eigen::PartialPivLU<Mat> lu_;
 };
 
@@ -91,8 +102,8 @@ class SensorKernel {
               const double* tau_j, const double* tau_m, const double* acc_noise, const double* tau_noise,
               const double* acc_bias, const double* tau_offset, double range_mps2, double* out);
 
-  // The deterministic part alone: out = (f_true (3), acc (3), theta_meas (n), tau_meas (n), saturated (1)),
-  // 2n + 7 (the call as it was before the truth's copies moved in; the benchmark's "before" row uses it).
+  // The deterministic part alone (sample's second half): out = (f_true (3), acc (3), theta_meas (n),
+  // tau_meas (n), saturated (1)), 2n + 7.
   void measure(const double* q, const double* theta, const double* dq, const double* ddq, const double* tau_j,
                const double* acc_noise, const double* tau_noise, const double* acc_bias, const double* tau_offset,
                double range_mps2, double* out);
