@@ -14,8 +14,8 @@ from scipy.linalg import expm
 from drivers.robot_description import load_robot_description, mass_matrix
 from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
 from drivers.engines import ENGINES
-from virtual_robot.plant import ElasticJointPlant, PlantState, friction_torque, joint_torque, rest_state, \
-    static_link_position
+from virtual_robot.plant import ElasticJointPlant, PlantState, first_zero_crossing, friction_torque, joint_torque, \
+    rest_state, static_link_position
 from virtual_robot.sensors import SensorModel
 
 ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
@@ -287,6 +287,43 @@ def test_a_stuck_motor_breaks_away_when_the_drive_passes_the_stiction_limit(kr15
     expected = int(np.floor(limit / (ramp * 1e-3))) + 1  # first k with tau_m - g > limit
     assert first_moving == expected, (first_moving, expected)
     assert plant.state.dtheta[0] > 0.0  # in the drive's direction
+
+
+def test_a_reversal_is_located_exactly_where_theta_dot_is_quadratic() -> None:
+    """The event scheme's reversal time: for theta'(t) = v0 + a0 t + c t^2 (the quadratic the locator
+    assumes) it is the first root in the step, also when the motor first speeds up; a secant on the
+    end values alone would be off by O(h^2)."""
+    for v0, a0, c, span in ((0.02, -30.0, 5e3, 1e-3), (-0.01, 40.0, -2e4, 5e-4), (0.0, 5.0, -2e4, 1e-3)):
+        v1 = v0 + a0 * span + c * span**2
+        t = first_zero_crossing(v0, a0, v1, span)
+        roots = [r.real for r in np.roots([c, a0, v0]) if abs(r.imag) < 1e-12 and 1e-15 < r.real <= span]
+        assert t == pytest.approx(min(roots), rel=1e-12, abs=1e-15), (v0, a0, c)
+        assert abs(v0 + a0 * t + c * t**2) < 1e-12
+    assert first_zero_crossing(0.02, -30.0, -0.01, 1e-3) < 1e-3
+
+
+def test_a_stuck_coupled_motor_obeys_the_motor_equation_with_its_holding_torque(kr15, engine) -> None:
+    """S != 0 (motor 3 on link 2, exaggerated): the motor equation of (2), S^T q'' + B theta'' + tau_J =
+    tau_m - tau_F, holds at the end of every cycle for moving and stuck motors alike (a stuck motor's
+    tau_F is its holding torque, with the S^T q'' of the link it rides on), and motor 3 does get stuck."""
+    S = np.zeros((3, 3))
+    S[1, 2] = 3.0
+    desc = kr15.with_changes(S=S)
+    plant = ElasticJointPlant(desc, engine=engine)
+    data = plant.model.createData()
+    stuck_cycles = 0
+    for k in range(1500):
+        s = plant.state
+        g = pin.computeGeneralizedGravity(desc.model, data, s.q)
+        plant.step_cycle(g + np.array([0.0, 400.0, 10.0]) * np.sin(2 * np.pi * 1.5 * k * 1e-3))
+        s = plant.state
+        tau_j = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
+        residual = S.T @ plant.ddq + desc.B * plant.ddtheta + tau_j - (plant.tau_m_applied - plant.tau_f)
+        assert np.max(np.abs(residual)) < 1e-9 * np.max(np.abs(tau_j)), (k, residual)
+        if s.dtheta[2] == 0.0 and abs(plant.ddq[1]) > 1e-3:
+            stuck_cycles += 1
+            assert plant.ddtheta[2] == 0.0
+    assert stuck_cycles > 20  # motor 3 stuck while link 2 accelerates: S^T q'' was in its holding torque
 
 
 def test_friction_only_takes_energy_and_the_balance_closes(kr15, engine) -> None:

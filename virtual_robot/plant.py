@@ -458,7 +458,7 @@ class ElasticJointPlant:
             x_end, x4, tau_c4 = self._rk4_stages(x, remaining, k1, tau_m, free, direction)
             if not self.friction_enabled:
                 return x_end
-            t_event, joint, kind = remaining, -1, 0
+            t_event, joint, kind, breakaway_sign = remaining, -1, 0, 0.0
             v0, v1 = x[3 * n:], x_end[3 * n:]
             for j in np.nonzero(free & (direction * v1 < 0.0))[0]:  # reversal: theta' changed sign
                 t = first_zero_crossing(float(v0[j]), float(k1[3 * n + j]), float(v1[j]), remaining)
