@@ -8,9 +8,10 @@ on, truth and readings) and ElasticJointPlant.step_cycle. No CAN frames are buil
 packing is the node's, not the plant's). KR15/2, a smooth torque about the gravity hold (the motors
 move and reverse, so the event scheme's reversals and stuck phases are in the figures).
 
-Rows: 3 joints with the event scheme at 2 substeps; 6 joints with main's friction held per substep at
-8 substeps (what 6 joints needed before); 6 joints with the event scheme at 2 substeps (the new
-default: virtual_robot/plant.py, "Substeps") and at 1. All run in the same process, in alternated
+Rows: 3 joints with main's friction held per substep and with the event scheme, 2 substeps each (what
+the event scheme itself costs); 6 joints held at 8 substeps (what 6 joints needed before) and at 2
+(the same substeps as the new default, for the scheme's own cost there), 6 joints with the event
+scheme at 2 substeps (the new default: virtual_robot/plant.py, "Substeps") and at 1. All run in the same process, in alternated
 chunks of cycles (``best_rtf``: the fastest chunk of each variant counts; this host is shared, and
 the fastest chunk is the least disturbed); "vs 6/held/8" is the native row's ratio to that row, in
 this one run. The Python engine (the reference) is timed too, with fewer cycles per chunk.
@@ -89,7 +90,8 @@ def best_rtf(chunks: int, runs: dict[str, tuple[Callable[[int], float], int]]) -
     return {k: 1e-3 / v for k, v in best.items()}
 
 
-ROWS = ((3, "events", 2, 50), (6, "held", 8, None), (6, "events", 2, 20), (6, "events", 1, None))
+ROWS = ((3, "held", 2, None), (3, "events", 2, 50), (6, "held", 8, None), (6, "held", 2, None), (6, "events", 2, 20),
+        (6, "events", 1, None))
 
 
 def main() -> None:
