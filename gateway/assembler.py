@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
+from drivers.fast_frames import FastFrames
 from drivers.frames import (
     ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorAbsolute, MotorPosition, RobotFault,
     RobotStatus, Sync,
@@ -91,8 +92,15 @@ class CycleAssembler:
     max_sync_gap: int = 1  # a SYNC counter may advance by 1..max_sync_gap (above 1: flagged CYCLE_JUMP)
     errors: FrameErrorCounts = field(default_factory=FrameErrorCounts)
     robot_status: RobotStatus | None = None
+    # decode with the per-ID generated decoders (drivers.fast_frames: the reference's frames and errors,
+    # tests/test_fast_frames.py); False: FrameDatabase.decode itself (the benchmark's comparison)
+    fast_decode: bool = True
 
     def __post_init__(self) -> None:
+        self._decode = FastFrames.of(self.db).decode if self.fast_decode else (
+            lambda cid, data: self.db.decode(cid, bytes(data)))
+        # (extended, FD) of each ID as the DBC says: a frame flagged otherwise is not ours
+        self._frame_kinds = {cid: (c.is_extended, c.is_fd) for cid, c in self.db.codecs_by_id.items()}
         self._sync_id = self.db.frame_id(Sync)
         self._status_id = self.db.frame_id(RobotStatus)
         sensor_types = [FdSensors] if self.layout.fd else [MotorPosition, JointTorque, Accel]
@@ -120,14 +128,13 @@ class CycleAssembler:
         cid = msg.arbitration_id
         if cid in self._own_ids:
             return []  # our own IDs: the runtime tells its own echoes from a second master's frames
-        codec = self.db.codecs_by_id.get(cid)
-        if codec is not None and (msg.is_remote_frame or bool(msg.is_extended_id) != codec.is_extended
-                                  or bool(msg.is_fd) != codec.is_fd):
+        kind = self._frame_kinds.get(cid)
+        if kind is not None and (msg.is_remote_frame or (bool(msg.is_extended_id), bool(msg.is_fd)) != kind):
             self.errors.bad_flags += 1  # e.g. an extended 0x080 is not our SYNC
             self._flag(SampleFlag.BAD_FRAME)
             return []
         try:
-            frame = self.db.decode(cid, bytes(msg.data))
+            frame = self._decode(cid, msg.data)
         except CrcError:
             self.errors.bad_crc += 1
             self._flag(SampleFlag.BAD_FRAME)

@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from drivers.can_errors import ControllerState, decode_error_frame
+from drivers.fast_frames import FastFrames
 from drivers.frames import (
     ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, TorqueCommand,
 )
@@ -78,15 +79,16 @@ class RecentFrames:
 
     def add(self, can_id: int, data: bytes) -> None:
         key = (can_id, data)
-        self._order.append(key)
-        self._count[key] = self._count.get(key, 0) + 1
-        if len(self._order) > self.size:
-            old = self._order.popleft()
-            left = self._count[old] - 1
+        order, count = self._order, self._count
+        order.append(key)
+        count[key] = count.get(key, 0) + 1
+        if len(order) > self.size:
+            old = order.popleft()
+            left = count[old] - 1
             if left:
-                self._count[old] = left
+                count[old] = left
             else:
-                del self._count[old]
+                del count[old]
 
     def seen(self, can_id: int, data: bytes) -> bool:
         return (can_id, data) in self._count
@@ -99,6 +101,20 @@ class State(enum.Enum):
     INACTIVE = "INACTIVE"
     ACTIVE = "ACTIVE"
     FAULT = "FAULT"
+
+
+# python-can buses whose send() keeps nothing of the Message once it returns (socketcan and udp_multicast
+# pack it into bytes, virtual deep-copies it): for them one Message per frame ID is reused, its data
+# replaced per send. Any other bus (a TappedBus queues it for its log) and the MCAP log (whose thread
+# formats it later) get a fresh Message each time
+_SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
+                                 "can.interfaces.udp_multicast.bus.UdpMulticastBus",
+                                 "can.interfaces.virtual.VirtualBus"})
+
+
+def _send_keeps_nothing(bus: object) -> bool:
+    t = type(bus)
+    return f"{t.__module__}.{t.__qualname__}" in _SEND_KEEPS_NOTHING
 
 
 _WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState.ACTIVE, State.FAULT: GatewayState.FAULT}
@@ -207,6 +223,11 @@ class Gateway:
                                         config.safety.max_sync_gap)
         self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
         self._recent_tx = RecentFrames(RECENT_TX_FRAMES)  # to tell our echoes from a second master
+        # the frame path's generated codec (drivers.fast_frames: the reference's bytes, tests/test_fast_frames.py)
+        self._frames = FastFrames.of(self.db)
+        self._fd_ids = frozenset(cid for cid, c in self.db.codecs_by_id.items() if c.is_fd)
+        self._tx_msgs: dict[int, can.Message] = {}  # the reused Message per ID (_send_keeps_nothing)
+        self._tx_reuse_for: tuple[object, bool] = (None, False)  # (bus, whether its send keeps nothing)
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
@@ -228,6 +249,7 @@ class Gateway:
         # where queue.Queue takes a lock and raises Empty on every cycle
         self.requests: deque[Request] = deque()
         self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
+        self._pack_command = self._frames.packers[self._cmd_type]  # (alive, tau_m, enable) -> (id, data)
         self._unobserved_zeros = (0.0,) * (self.layout.joints - self.n)
         self._last_tau = np.zeros(self.n)
         self._last_tau_list = [0.0] * self.n  # the same, as floats (the rate limit's operand)
@@ -356,7 +378,8 @@ class Gateway:
                 self._last_rx_s = now
                 if st is not None:
                     st.mark(stg.DECODE)
-                self._log_frame("/can/rx", msg)
+                if self.mcap is not None:
+                    self._log_frame("/can/rx", msg)
                 if st is not None:
                     st.mark(stg.RX_SINK)
                 if msg.arbitration_id in self._own_ids and not self._recent_tx.seen(msg.arbitration_id, bytes(msg.data)):
@@ -805,24 +828,41 @@ class Gateway:
         """Encode and send ``frame``; returns the clock when it was handed to the bus."""
         if self.listen_only:
             return self.clock()
-        cid, data = self.db.encode(frame)
-        codec = self.db.codecs_by_id[cid]
-        msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
-                          bitrate_switch=codec.is_fd)
+        return self._send_data(*self._frames.encode(frame))
+
+    def _send_data(self, cid: int, data: bytes) -> float:
+        """Send one encoded frame; returns the clock when it was handed to the bus."""
+        fd = cid in self._fd_ids
+        bus = self.bus
+        if self._tx_reuse_for[0] is not bus:  # a new bus (a reopen): is its send one that keeps nothing?
+            self._tx_reuse_for = (bus, _send_keeps_nothing(bus))
+        if self.mcap is None and self._tx_reuse_for[1]:
+            msg = self._tx_msgs.get(cid)
+            if msg is None:
+                msg = self._tx_msgs[cid] = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd,
+                                                       bitrate_switch=fd)
+            else:
+                msg.data = bytearray(data)  # the ID's length: dlc stays
+        else:
+            msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
         t_s = self.clock()
         self._recent_tx.add(cid, data)
         try:
-            self.bus.send(msg)
+            bus.send(msg)
         except can.CanError as exc:
             self._bus_error("send", exc)
             return t_s
-        self._log_frame("/can/tx", msg)
+        if self.mcap is not None:
+            self._log_frame("/can/tx", msg)
         return t_s
 
     def _send_command(self, k: int, tau: np.ndarray, enable: bool, tau_list: list[float] | None = None) -> float:
         # joints beyond the observed ones get 0
         full = tuple(tau.tolist() if tau_list is None else tau_list) + self._unobserved_zeros
-        t_s = self._send(self._cmd_type(k % ALIVE_MODULO, full, enable))
+        if self.listen_only:
+            t_s = self.clock()
+        else:
+            t_s = self._send_data(*self._pack_command(k % ALIVE_MODULO, full, enable))
         self._sent_tau, self._sent_cycle = tau, k
         self._safe_alives.clear()
         self.stats.commands_sent += 1
