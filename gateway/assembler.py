@@ -45,6 +45,9 @@ class SampleFlag(enum.IntFlag):
     POSITION_UNREFERENCED = 1024  # classical layout: no absolute frame has referenced every joint yet
 
 
+# the flags the per-frame path tests as plain ints: an IntFlag operation is a Python-level call (~1 us)
+_FAULT_BITS_ACCEL = int(RobotFault.ACCEL_SATURATED)
+_UNREFERENCED = int(SampleFlag.POSITION_UNREFERENCED)
 RESYNC_RUN = 20  # rejected SYNCs counting up by 1 among themselves: the robot restarted, follow it
 MISSING = SampleFlag.MISSING_POSITION | SampleFlag.MISSING_TORQUE | SampleFlag.MISSING_ACCEL
 
@@ -122,6 +125,8 @@ class CycleAssembler:
         self.last_sync_rejection = ""
         self.last_rejected_alive: int | None = None  # the runtime answers it with the safe command in FAULT
         self._rejected_run: tuple[int, int] | None = None  # (last rejected counter, consistent run length)
+        # int(robot_status.faults) of the last ROBOT_STATUS (0: none yet)
+        self._robot_fault_bits = int(self.robot_status.faults) if self.robot_status is not None else 0
 
     def feed(self, msg: can.Message, t_s: float) -> list[Sample]:
         """One received frame; returns the samples it closed (0, 1 or 2)."""
@@ -161,6 +166,7 @@ class CycleAssembler:
             return out
         if cid == self._status_id:
             self.robot_status = frame  # type: ignore[assignment]
+            self._robot_fault_bits = int(frame.faults)  # type: ignore[union-attr]
             return out
         if cid == self._abs_id:
             self._absolute(frame)  # type: ignore[arg-type]
@@ -228,8 +234,9 @@ class CycleAssembler:
                 flags |= SampleFlag.CYCLE_JUMP
             self._cycle += step
         self._last_cycle16 = c16
-        self.current = Sample(self._cycle, t_s, flags=flags | self._pending_flags, prev_applied=sync.prev_applied,
-                              prev_fresh=sync.prev_fresh)
+        pending = self._pending_flags
+        self.current = Sample(self._cycle, t_s, flags=flags | pending if pending is not SampleFlag.OK else flags,
+                              prev_applied=sync.prev_applied, prev_fresh=sync.prev_fresh)
         self._pending_flags = SampleFlag.OK
         self._got = set()
 
@@ -264,7 +271,7 @@ class CycleAssembler:
             if self.unwrapper is None:
                 s.theta = np.asarray(frame.theta_rad[:n])
                 return
-            lows = tuple(int(round(t / THETA_LSB_RAD)) for t in frame.theta_rad[:n])
+            lows = [round(t / THETA_LSB_RAD) for t in frame.theta_rad[:n]]  # round() of a float is an int
             if not self.unwrapper.feed_low(s.cycle, lows):
                 self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
                                            f"{self.unwrapper.bridge_cycles} cycles")
@@ -291,20 +298,21 @@ class CycleAssembler:
         s = self.current
         assert s is not None
         s.t_complete_s = t_s
-        # a position frame that came before any absolute one: no estimate, no arm, but not a lost frame
-        unreferenced = bool(s.flags & SampleFlag.POSITION_UNREFERENCED)
-        for missing, flag in ((s.theta is None and not unreferenced, SampleFlag.MISSING_POSITION), (s.tau_j is None, SampleFlag.MISSING_TORQUE),
-                              (s.acc is None, SampleFlag.MISSING_ACCEL)):
-            if missing:
-                s.flags |= flag
-                self.errors.missing += 1
+        if s.theta is None or s.tau_j is None or s.acc is None:
+            # a position frame that came before any absolute one: no estimate, no arm, but not a lost frame
+            unreferenced = bool(s.flags._value_ & _UNREFERENCED)
+            for missing, flag in ((s.theta is None and not unreferenced, SampleFlag.MISSING_POSITION),
+                                  (s.tau_j is None, SampleFlag.MISSING_TORQUE), (s.acc is None, SampleFlag.MISSING_ACCEL)):
+                if missing:
+                    s.flags |= flag
+                    self.errors.missing += 1
         # the robot latches a fault bit until its next ROBOT_STATUS (every STATUS_PERIOD_CYCLES):
         # every sample from a status with the bit until one without it is flagged
-        faults = self.robot_status.faults if self.robot_status is not None else RobotFault.NONE
+        faults = self._robot_fault_bits
         if faults:
             s.flags |= SampleFlag.ROBOT_FAULT
-        if faults & RobotFault.ACCEL_SATURATED:
-            s.flags |= SampleFlag.ACCEL_SATURATED
+            if faults & _FAULT_BITS_ACCEL:
+                s.flags |= SampleFlag.ACCEL_SATURATED
         self.current = None
         return s
 
