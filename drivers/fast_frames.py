@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import weakref
 from typing import Any, Callable
 
 from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
@@ -40,7 +39,6 @@ from drivers.frames import (
 # enum fields: their members by raw value (None where the value is not a member: the reference raises)
 _ENUM_FIELDS: dict[str, type] = {"mode": RobotMode, "faults": RobotFault, "watchdog": WatchdogState,
                                  "state": GatewayState}
-_BY_DB: "weakref.WeakKeyDictionary[FrameDatabase, FastFrames]" = weakref.WeakKeyDictionary()
 _BOOL_FIELDS = frozenset(f for f, c in _CONVERTERS.items() if c is bool)
 
 
@@ -138,9 +136,11 @@ class FastFrames:
     @classmethod
     def of(cls, db: FrameDatabase) -> "FastFrames":
         """The one FastFrames of ``db`` (generated on first use; the assembler and the gateway share it)."""
-        fast = _BY_DB.get(db)
+        # kept on the database itself: a cycle (db -> codec -> db) the collector frees with the database,
+        # where a cache keyed by it would keep every database ever made (its values refer to their keys)
+        fast = db.__dict__.get("_fast_frames")
         if fast is None:
-            fast = _BY_DB[db] = cls(db)
+            fast = db.__dict__["_fast_frames"] = cls(db)
         return fast
 
     def encode(self, frame: TypedFrame) -> tuple[int, bytes]:

@@ -185,3 +185,16 @@ def test_the_torque_command_at_the_limits_and_numpy_floats_encode_identically() 
                 for enable in (True, False, np.bool_(True), 1):
                     frame = cls(7, tau, enable)
                     assert FAST.encode(frame) == DB.encode(frame), (cls.NAME, v, enable)
+
+
+def test_one_codec_per_database_freed_with_it() -> None:
+    import gc
+    import weakref
+
+    db = FrameDatabase()
+    fast = FastFrames.of(db)
+    assert FastFrames.of(db) is fast and FastFrames.of(DB) is not fast
+    ref = weakref.ref(db)
+    del db, fast
+    gc.collect()
+    assert ref() is None  # a gateway made and dropped (tests make thousands) leaves nothing behind
