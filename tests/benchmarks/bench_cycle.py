@@ -47,8 +47,9 @@ def per_cycle_us(ec: EstimationControl, r, cycles: int, repeats: int) -> float:
     return best
 
 
-def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None) -> float:
-    """CPU time of the cycle thread per cycle of ``Gateway.run`` on frames queued beforehand."""
+def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None, stages: bool = False) -> float:
+    """CPU time of the cycle thread per cycle of ``Gateway.run`` on frames queued beforehand; ``stages``:
+    also print the run's per-stage table (gateway.stage_times; its timer costs are in the figure then)."""
     import can
     import yaml
 
@@ -74,12 +75,17 @@ def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None) -> float:
             robot_bus.send(m)
     mcap = McapLog(mcap_path) if mcap_path is not None else None
     fox = FoxgloveBridge(gc.nominal, gc.bus.cycle_hz, FoxgloveSettings(), mcap) if mcap is not None else None
-    gw = Gateway(gc, gw_bus, db, mcap, fox.publish if fox else None)
+    from gateway.stage_times import StageTimes
+
+    gw = Gateway(gc, gw_bus, db, mcap, fox.publish if fox else None, stage_times=StageTimes() if stages else None)
     try:
         gw.run(lambda: False, 1, 1.0)  # cycle 0 (its first-cycle work) outside the figure
         t0 = time.thread_time_ns()
         gw.run(lambda: False, cycles + 1, 1.0)
-        return (time.thread_time_ns() - t0) / 1e3 / cycles
+        cpu_us = (time.thread_time_ns() - t0) / 1e3 / cycles
+        if stages:  # "receive" here is the wait of frames queued beforehand: not a figure
+            print(f"frames queued beforehand, {'MCAP' if mcap is not None else 'no sinks'}: {gw.stages.summary_line()}")
+        return cpu_us
     finally:
         if fox is not None:
             fox.close()
@@ -89,9 +95,11 @@ def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None) -> float:
         robot_bus.shutdown()
 
 
-def gateway_table(cycles: int, repeats: int) -> None:
+def gateway_table(cycles: int, repeats: int, stages: bool = False) -> None:
     import tempfile
 
+    if stages:
+        gateway_cycle_cpu_us(cycles, None, stages=True)
     with tempfile.TemporaryDirectory() as d:
         no_sinks = min(gateway_cycle_cpu_us(cycles, None) for _ in range(repeats))
         with_mcap = min(gateway_cycle_cpu_us(cycles, Path(d) / f"c{i}.mcap") for i in range(repeats))
@@ -108,9 +116,10 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--gateway-only", action="store_true", help="only the second table (Gateway.run)")
+    ap.add_argument("--stages", action="store_true", help="with --gateway-only: first one run's per-stage table")
     args = ap.parse_args()
     if args.gateway_only:
-        return gateway_table(args.cycles, args.repeats)
+        return gateway_table(args.cycles, args.repeats, args.stages)
     desc = load_robot_description(ROBOT, 3)
     plant = ElasticJointPlant(desc)
     s = plant.state
