@@ -22,6 +22,7 @@ import can
 import numpy as np
 
 from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
+from drivers.fast_frames import FastFrames
 from drivers.frames import (
     ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorAbsolute, MotorPosition, RobotFault,
     RobotStatus, Sync,
@@ -44,6 +45,9 @@ class SampleFlag(enum.IntFlag):
     POSITION_UNREFERENCED = 1024  # classical layout: no absolute frame has referenced every joint yet
 
 
+# the flags the per-frame path tests as plain ints: an IntFlag operation is a Python-level call (~1 us)
+_FAULT_BITS_ACCEL = int(RobotFault.ACCEL_SATURATED)
+_UNREFERENCED = int(SampleFlag.POSITION_UNREFERENCED)
 RESYNC_RUN = 20  # rejected SYNCs counting up by 1 among themselves: the robot restarted, follow it
 MISSING = SampleFlag.MISSING_POSITION | SampleFlag.MISSING_TORQUE | SampleFlag.MISSING_ACCEL
 
@@ -91,8 +95,15 @@ class CycleAssembler:
     max_sync_gap: int = 1  # a SYNC counter may advance by 1..max_sync_gap (above 1: flagged CYCLE_JUMP)
     errors: FrameErrorCounts = field(default_factory=FrameErrorCounts)
     robot_status: RobotStatus | None = None
+    # decode with the per-ID generated decoders (drivers.fast_frames: the reference's frames and errors,
+    # tests/test_fast_frames.py); False: FrameDatabase.decode itself (the benchmark's comparison)
+    fast_decode: bool = True
 
     def __post_init__(self) -> None:
+        self._decode = FastFrames.of(self.db).decode if self.fast_decode else (
+            lambda cid, data: self.db.decode(cid, bytes(data)))
+        # (extended, FD) of each ID as the DBC says: a frame flagged otherwise is not ours
+        self._frame_kinds = {cid: (c.is_extended, c.is_fd) for cid, c in self.db.codecs_by_id.items()}
         self._sync_id = self.db.frame_id(Sync)
         self._status_id = self.db.frame_id(RobotStatus)
         sensor_types = [FdSensors] if self.layout.fd else [MotorPosition, JointTorque, Accel]
@@ -114,20 +125,21 @@ class CycleAssembler:
         self.last_sync_rejection = ""
         self.last_rejected_alive: int | None = None  # the runtime answers it with the safe command in FAULT
         self._rejected_run: tuple[int, int] | None = None  # (last rejected counter, consistent run length)
+        # int(robot_status.faults) of the last ROBOT_STATUS (0: none yet)
+        self._robot_fault_bits = int(self.robot_status.faults) if self.robot_status is not None else 0
 
     def feed(self, msg: can.Message, t_s: float) -> list[Sample]:
         """One received frame; returns the samples it closed (0, 1 or 2)."""
         cid = msg.arbitration_id
         if cid in self._own_ids:
             return []  # our own IDs: the runtime tells its own echoes from a second master's frames
-        codec = self.db.codecs_by_id.get(cid)
-        if codec is not None and (msg.is_remote_frame or bool(msg.is_extended_id) != codec.is_extended
-                                  or bool(msg.is_fd) != codec.is_fd):
+        kind = self._frame_kinds.get(cid)
+        if kind is not None and (msg.is_remote_frame or (bool(msg.is_extended_id), bool(msg.is_fd)) != kind):
             self.errors.bad_flags += 1  # e.g. an extended 0x080 is not our SYNC
             self._flag(SampleFlag.BAD_FRAME)
             return []
         try:
-            frame = self.db.decode(cid, bytes(msg.data))
+            frame = self._decode(cid, msg.data)
         except CrcError:
             self.errors.bad_crc += 1
             self._flag(SampleFlag.BAD_FRAME)
@@ -154,6 +166,7 @@ class CycleAssembler:
             return out
         if cid == self._status_id:
             self.robot_status = frame  # type: ignore[assignment]
+            self._robot_fault_bits = int(frame.faults)  # type: ignore[union-attr]
             return out
         if cid == self._abs_id:
             self._absolute(frame)  # type: ignore[arg-type]
@@ -221,8 +234,9 @@ class CycleAssembler:
                 flags |= SampleFlag.CYCLE_JUMP
             self._cycle += step
         self._last_cycle16 = c16
-        self.current = Sample(self._cycle, t_s, flags=flags | self._pending_flags, prev_applied=sync.prev_applied,
-                              prev_fresh=sync.prev_fresh)
+        pending = self._pending_flags
+        self.current = Sample(self._cycle, t_s, flags=flags | pending if pending is not SampleFlag.OK else flags,
+                              prev_applied=sync.prev_applied, prev_fresh=sync.prev_fresh)
         self._pending_flags = SampleFlag.OK
         self._got = set()
 
@@ -257,7 +271,7 @@ class CycleAssembler:
             if self.unwrapper is None:
                 s.theta = np.asarray(frame.theta_rad[:n])
                 return
-            lows = tuple(int(round(t / THETA_LSB_RAD)) for t in frame.theta_rad[:n])
+            lows = [round(t / THETA_LSB_RAD) for t in frame.theta_rad[:n]]  # round() of a float is an int
             if not self.unwrapper.feed_low(s.cycle, lows):
                 self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
                                            f"{self.unwrapper.bridge_cycles} cycles")
@@ -284,20 +298,21 @@ class CycleAssembler:
         s = self.current
         assert s is not None
         s.t_complete_s = t_s
-        # a position frame that came before any absolute one: no estimate, no arm, but not a lost frame
-        unreferenced = bool(s.flags & SampleFlag.POSITION_UNREFERENCED)
-        for missing, flag in ((s.theta is None and not unreferenced, SampleFlag.MISSING_POSITION), (s.tau_j is None, SampleFlag.MISSING_TORQUE),
-                              (s.acc is None, SampleFlag.MISSING_ACCEL)):
-            if missing:
-                s.flags |= flag
-                self.errors.missing += 1
+        if s.theta is None or s.tau_j is None or s.acc is None:
+            # a position frame that came before any absolute one: no estimate, no arm, but not a lost frame
+            unreferenced = bool(s.flags._value_ & _UNREFERENCED)
+            for missing, flag in ((s.theta is None and not unreferenced, SampleFlag.MISSING_POSITION),
+                                  (s.tau_j is None, SampleFlag.MISSING_TORQUE), (s.acc is None, SampleFlag.MISSING_ACCEL)):
+                if missing:
+                    s.flags |= flag
+                    self.errors.missing += 1
         # the robot latches a fault bit until its next ROBOT_STATUS (every STATUS_PERIOD_CYCLES):
         # every sample from a status with the bit until one without it is flagged
-        faults = self.robot_status.faults if self.robot_status is not None else RobotFault.NONE
+        faults = self._robot_fault_bits
         if faults:
             s.flags |= SampleFlag.ROBOT_FAULT
-        if faults & RobotFault.ACCEL_SATURATED:
-            s.flags |= SampleFlag.ACCEL_SATURATED
+            if faults & _FAULT_BITS_ACCEL:
+                s.flags |= SampleFlag.ACCEL_SATURATED
         self.current = None
         return s
 
