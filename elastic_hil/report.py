@@ -157,12 +157,15 @@ def torsion_floor_from_k(run: RunData, nominal: RobotDescription, truth: RobotDe
 
 
 def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: float, layout: str | None,
-                          friction_compensation: bool = True, link: bool = False) -> dict[str, np.ndarray]:
+                          friction_compensation: bool = True, link: bool = False,
+                          stiffness: bool = False) -> dict[str, np.ndarray]:
     """The fused estimator (issue 12) on a recorded run, beside the loop: the same measurements
     (theta, tau_J, accelerometer, sample flags) and the same torque input the loop's observer (12)
     had (the applied command of the last cycle minus the friction compensation the loop computed
     from its own estimate). The loop itself ran on (12): a comparison from one run, not two.
-    ``link``: observer.kind fused_link (the torque-offset state on the link row, rest calibration)."""
+    ``link``: observer.kind fused_link (the torque-offset state on the link row, rest calibration);
+    ``stiffness``: observer.kind fused_k (fused_link with the online K estimate; the result also holds
+    K_hat, excitation E / N and re-designs at the end of the run)."""
     from gateway.control import FrictionCompensation
     from gateway.estimation import accelerometer_at_full_scale
     from gateway.fused_observer import estimator_for_layout
@@ -170,7 +173,11 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
     from gateway.assembler import SampleFlag
 
     n = nominal.n
-    est = estimator_for_layout(nominal, period_s, layout, offset_state=link, rest_calibration=link)
+    if stiffness:
+        from gateway.stiffness import stiffness_estimator_for_layout
+        est = stiffness_estimator_for_layout(nominal, period_s, layout)
+    else:
+        est = estimator_for_layout(nominal, period_s, layout, offset_state=link, rest_calibration=link)
     friction = FrictionCompensation(nominal.friction, nominal.K)
     spec = nominal.accelerometer
     out = np.empty((len(run.cycle), 4 * n))
@@ -187,12 +194,16 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
         out[i] = est.update(theta, u, tau_j, acc=acc, acc_usable=usable).xi
         tau_f_prev = friction(run.est["dtheta"][i].tolist(), run.est["theta"][i].tolist(),
                               run.est["q"][i].tolist()) if friction_compensation else np.zeros(n)
-    return {"theta": out[:, :n], "q": out[:, n:2 * n], "dtheta": out[:, 2 * n:3 * n], "dq": out[:, 3 * n:]}
+    res = {"theta": out[:, :n], "q": out[:, n:2 * n], "dtheta": out[:, 2 * n:3 * n], "dq": out[:, 3 * n:]}
+    if stiffness:
+        res.update(K_hat=est.K_hat.copy(), excitation=est.stiffness.excitation.copy(),
+                   redesigns=np.array([est.redesigns]))
+    return res
 
 
 def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: RobotDescription, step: bool,
             period_s: float = 1e-3, fused: dict[str, np.ndarray] | None = None,
-            fused_link: dict[str, np.ndarray] | None = None) -> dict:
+            fused_link: dict[str, np.ndarray] | None = None, fused_k: dict[str, np.ndarray] | None = None) -> dict:
     """Everything the report states about one run, from cycle 0 on, for every observed joint.
 
     ``move``: the configured move (its largest joint is the one whose response is measured);
@@ -207,6 +218,11 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
         out["estimation"]["fused"] = estimation_errors(fused, run.truth)
     if fused_link is not None:  # the same with observer.kind fused_link
         out["estimation"]["fused_link"] = estimation_errors(fused_link, run.truth)
+    if fused_k is not None:  # the same with observer.kind fused_k: K_hat at the end against the plant's K
+        out["estimation"]["fused_k"] = estimation_errors(fused_k, run.truth)
+        out["stiffness"] = {"K_hat": fused_k["K_hat"].tolist(), "K_true": np.asarray(truth.K, float)[:nominal.n].tolist(),
+                            "K_nom": np.asarray(nominal.K, float).tolist(),
+                            "excitation": fused_k["excitation"].tolist(), "redesigns": int(fused_k["redesigns"][0])}
     out["torsion_floor_k"] = torsion_floor_from_k(run, nominal, truth).tolist()
     first = run.t_s < 0.2
     out["startup_peak_err_dq"] = np.max(np.abs(run.est["dq"] - run.truth["dq"])[first], axis=0).tolist()

@@ -82,7 +82,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     period = 1.0 / gc.bus.cycle_hz
     fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation)
     fused_link = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation, link=True)
-    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused, fused_link)
+    fused_k = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation, stiffness=True)
+    m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused, fused_link, fused_k)
     result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller,
               "feedforward": _feedforward(gc), "step": sc.is_step(), "metrics": m, "run": stats}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
@@ -310,7 +311,7 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
             continue
         k_text = mismatch_text({"K": m["mismatch"]["K"]})
         for j in range(len(m["peak_dq"])):
-            for kind in ("fused", "fused_link"):
+            for kind in ("fused", "fused_link", "fused_k"):
                 if kind not in e:
                     continue
                 row = {}

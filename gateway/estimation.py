@@ -24,6 +24,7 @@ from gateway.control import (
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
 from gateway.fused_observer import estimator_for_layout
+from gateway.stiffness import stiffness_estimator_for_layout
 from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
 from gateway.trajectory import (
     JointLimits, ReferenceTable, elastic_inverse_dynamics, gravity_reference, move_kinematic_violations,
@@ -43,8 +44,9 @@ class _PlannedMove:
 
 
 # (12), the fused estimator of issue 12, or it with the torque-offset state on the link row of (1)
-# (fused_link: needs the link model right, gateway/fused_observer.py)
-OBSERVER_KINDS = ("deluca", "fused", "fused_link")
+# (fused_link: needs the link model right, gateway/fused_observer.py), or that with the online
+# stiffness estimate as its spring model (fused_k, gateway/stiffness.py)
+OBSERVER_KINDS = ("deluca", "fused", "fused_link", "fused_k")
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
 
@@ -226,7 +228,9 @@ class EstimationControl:
         if observer_kind not in OBSERVER_KINDS:
             raise ValueError(f"observer kind {observer_kind!r}: expected one of {OBSERVER_KINDS}")
         self.observer_kind = observer_kind
-        if observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
+        if observer_kind == "fused_k":  # fused_link with the online stiffness estimate (gateway/stiffness.py)
+            self.observer = stiffness_estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold)
+        elif observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
             link = observer_kind == "fused_link"
             self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold, link, link)
         else:

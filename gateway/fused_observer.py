@@ -282,22 +282,37 @@ class FusedEstimator:
         self.M0 = mass_matrix(desc.model, desc.model.createData(), desc.q_initial_rad)
         # the link row y3 is measured in "accel" mode for the accelerometer's joints (offset_state)
         self.link_rows = {"accel": tuple(range(m)) if offset_state else (), "model": ()}
-        A, Gu, Ga, H = fused_matrices(desc.B, desc.K, desc.D, S)
+        self.period_s = period_s
+        self._design_for(np.asarray(desc.K, dtype=float))
+        self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
+        self._data = desc.model.createData()
+        self.sigma_min_threshold = sigma_min_threshold
+        self.state = np.zeros(STATES * n)
+        self._a_prev: np.ndarray | None = None
+        self.singular_cycles = 0
+        self.model_cycles = 0  # cycles the accelerometer joints ran on encoder and torque alone
+
+    def _design_for(self, K: np.ndarray) -> None:
+        """The model, its discretization and both gain sets for the stiffness K (at construction, and
+        again for kind fused_k when its online estimate K_hat has moved): everything that depends on K."""
+        n, m, S, noise = self.n, self.accel_joints, self.S, self.noise
+        self.K = K
+        A, Gu, Ga, H = fused_matrices(self.B, K, self.D, S)
         self.A = A
-        disc = discretize(A, Gu, Ga, period_s)
+        disc = discretize(A, Gu, Ga, self.period_s)
         self.Phi = disc.Phi
         self._transition = np.hstack([disc.Phi, disc.Gu, disc.G0, disc.G1])  # z, u_prev, a_prev, a_prev
         self._G1 = disc.G1.copy()
         Ga_d = disc.G0 + disc.G1
-        with_acc = self.noise.ddq_model_rad_s2.copy()
-        with_acc[:m] = self.noise.ddq_accel_rad_s2[:m]
-        o_step = self.noise.o_step_nm if self.noise.o_step_nm is not None else np.full(n, OFFSET_STEP_NM)
+        with_acc = noise.ddq_model_rad_s2.copy()
+        with_acc[:m] = noise.ddq_accel_rad_s2[:m]
+        o_step = noise.o_step_nm if noise.o_step_nm is not None else np.full(n, OFFSET_STEP_NM)
         self.design: dict[str, GainSet] = {}
-        for mode, sigma in (("accel", with_acc), ("model", self.noise.ddq_model_rad_s2)):
+        for mode, sigma in (("accel", with_acc), ("model", noise.ddq_model_rad_s2)):
             rows = self.link_rows[mode]
-            Hm = fused_matrices(desc.B, desc.K, desc.D, S, self.M0, rows)[3]
-            Rm = measurement_noise(self.noise, self.M0, sigma, rows)
-            Qm = process_noise(Ga_d, sigma, self.noise.d_step_nm, self.noise.b_step_rad_s2, o_step)
+            Hm = fused_matrices(self.B, K, self.D, S, self.M0, rows)[3]
+            Rm = measurement_noise(noise, self.M0, sigma, rows)
+            Qm = process_noise(Ga_d, sigma, noise.d_step_nm, noise.b_step_rad_s2, o_step)
             gs = design_gains(self.Phi, Hm, Qm, Rm, n, rows)
             inside = np.abs(gs.eigenvalues)
             held = n - len(rows)
@@ -319,13 +334,6 @@ class FusedEstimator:
                                             (np.eye(ns) - gs.L @ gs.H) @ self._G1, gs.L])
                            for mode, gs in self.design.items()}
         self._fast = {mode: self._folded(mode) for mode in self.design}
-        self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
-        self._data = desc.model.createData()
-        self.sigma_min_threshold = sigma_min_threshold
-        self.state = np.zeros(STATES * n)
-        self._a_prev: np.ndarray | None = None
-        self.singular_cycles = 0
-        self.model_cycles = 0  # cycles the accelerometer joints ran on encoder and torque alone
 
     @property
     def xi(self) -> np.ndarray:

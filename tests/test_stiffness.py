@@ -1,0 +1,178 @@
+"""The online stiffness estimate (gateway/stiffness.py, observer.kind fused_k).
+
+On a noise-free plant whose K is 1.1 K_nom the estimate converges to the plant's K during a move;
+at rest (no excitation, with the sensors' noise) K_hat stays at K_nom exactly; a constant
+accelerometer bias does not bias it with the band-pass regressors of (K3), and does with the
+low-pass ones; after a re-design for K_hat the error dynamics are the designed ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.robot_description import load_robot_description
+from gateway.estimation import EstimationControl, MoveSpec
+from gateway.fused_observer import designed_eigenvalues, error_map, STATES
+from gateway.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
+from virtual_robot.plant import ElasticJointPlant, joint_torque
+from virtual_robot.sensors import SensorModel
+
+ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
+K_SCALE = np.array([1.1, 1.1, 1.1])  # the plant's K over the gateway's
+
+
+@pytest.fixture(scope="module")
+def kr15():
+    return load_robot_description(ROBOTS / "kr15_2.yaml")
+
+
+def _closed_loop(nominal, plant_desc, move: MoveSpec, cycles: int, noise: bool, acc_bias=None, seed: int = 1):
+    """Lock-step loop on observer.kind fused_k (full-state control on its estimate); returns the
+    EstimationControl and the stream (theta, q'' the estimator used, tau_J, the plant's true q'')."""
+    plant = ElasticJointPlant(plant_desc, substeps=2)
+    sensors = SensorModel(plant_desc, seed=seed, noise=noise)
+    if acc_bias is not None:
+        sensors.acc_bias = np.ascontiguousarray(acc_bias, dtype=float)
+    ec = EstimationControl(nominal, 1e-3, "full_state", move=move, observer_kind="fused_k", wire_layout="classical")
+    stream = []
+    for k in range(cycles):
+        s = plant.state
+        tj = joint_torque(plant_desc.K, plant_desc.D, s.q, s.theta, s.dq, s.dtheta)
+        _, r = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        res = ec.step(k, r.theta, r.tau_j, r.acc)
+        stream.append((r.theta.copy(), res.estimate.ddq.copy(), r.tau_j.copy(), np.array(plant.ddq, dtype=float)))
+        plant.step_cycle(res.tau_cmd)
+    return ec, stream
+
+
+THREE_JOINT = MoveSpec(3, float(np.deg2rad(25.0)), 0.8, 0.2, 1.5, tuple(np.deg2rad([20.0, -15.0, 25.0])))
+
+
+def _sin4(t: np.ndarray, w: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """sin(w t)^4 and its first two derivatives: a signal that starts at rest (up to its third derivative)."""
+    s, c = np.sin(w * t), np.cos(w * t)
+    return s**4, 4.0 * w * s**3 * c, w**2 * (12.0 * s**2 * c**2 - 4.0 * s**4)
+
+
+def test_regressors_satisfy_the_filtered_transmission_row_exactly() -> None:
+    """(K3) on a synthetic torsion delta(t) (9 and 23 rad/s, starting at rest as the filters assume,
+    ZOH-sampled at 1 kHz): with tau_J = K delta + D delta' plus a constant offset and q'' = theta'' -
+    delta'' plus a constant bias, the least squares of (K4) give K to 1e-3 (the ZOH of theta and of
+    theta'' differ by O((omega T)^2), the bias's transient b t^4 e^(-a t) / 24 is not quite gone)."""
+    T = 1e-3
+    t = np.arange(3000) * T
+    d1, d2 = _sin4(t, 9.0), _sin4(t, 23.0)
+    delta, ddelta, dd_delta = (1e-3 * (x + 0.5 * y) for x, y in zip(d1, d2))
+    theta, _, dd_theta = (0.3 * x for x in _sin4(t, 2.0))
+    K, D = 1.1e5, 120.0
+    tau = K * delta + D * ddelta + 3.0
+    ddq = dd_theta - dd_delta + 0.05
+    est = StiffnessEstimator(np.array([1e5]), np.array([D]), T, np.array([1e-9]), np.array([1e-9]))
+    for k in range(len(t)):
+        est.update(theta[k:k + 1], ddq[k:k + 1], tau[k:k + 1])
+    print(f"\nsynthetic: K_hat / K - 1 = {est.K_hat[0] / K - 1.0:.2e}, E / N = {est.excitation[0]:.3g}")
+    assert est.excited[0]
+    assert abs(est.K_hat[0] / K - 1.0) < 1e-3
+
+
+def test_noise_free_plant_with_K_times_1_1_the_estimate_converges_during_the_move(kr15) -> None:
+    """The plant's K is 1.1 K_nom on every joint, the gateway runs fused_k; three-joint move, noise
+    free (the encoder's counts remain). During the move every joint is excited (E / N >= 1000,
+    R^2 >= 0.98, K_ls steady) and K_hat moves from 9.1 % below the plant's K to within 1 % on every
+    joint (the tolerance: the ZOH of theta and of theta'' differ by O((a T)^2), 0.4 % at a = 60
+    rad/s, plus the error of (11)'s q'' at the estimated q, q'). Fed the plant's true q'' instead
+    (same theta, tau_J) (K4) gives K within 1 % as well."""
+    true = kr15.with_changes(K=kr15.K * K_SCALE)
+    ec, stream = _closed_loop(kr15, true, THREE_JOINT, 1200, noise=False)
+    est = ec.observer
+    err = est.K_hat / true.K - 1.0
+    nf = est.noise
+    exact = StiffnessEstimator(kr15.K, kr15.D, 1e-3, nf.theta_rad, nf.ddq_accel_rad_s2)
+    for theta, _, tau, ddq_true in stream:
+        exact.update(theta, ddq_true, tau)
+    err_exact = exact.K_hat / true.K - 1.0
+    print(f"\nK_hat / K_true - 1 = {err} (with the true q'' {err_exact}), E / N = {est.stiffness.excitation}, "
+          f"R^2 {est.stiffness.fit}, re-designs {est.redesigns}")
+    assert np.all(est.stiffness.ever_excited)
+    assert np.all(np.abs(err) < 0.01)
+    assert np.all(np.abs(err_exact) < 0.01)
+    assert est.redesigns >= 1
+    assert np.allclose(est.K, est.K_hat, rtol=0.011)  # the spring model in use is K_hat
+
+
+def test_at_rest_the_estimate_stays_at_the_nominal_K_exactly(kr15) -> None:
+    """No move, the sensors' noise on, 2 s at rest: the regressor is noise alone (E / N about 1,
+    far below the threshold of 1000), so K_hat is K_nom bit for bit and the design was never re-derived."""
+    true = kr15.with_changes(K=kr15.K * K_SCALE)
+    ec, _ = _closed_loop(kr15, true, MoveSpec(amplitude_rad=0.0), 2000, noise=True)
+    est = ec.observer
+    print(f"\nat rest: E / N = {est.stiffness.excitation}")
+    assert np.array_equal(est.K_hat, kr15.K)
+    assert np.array_equal(est.K, kr15.K)
+    assert est.redesigns == 0
+    assert np.all(est.stiffness.excitation < 10.0)
+
+
+ONE_JOINT = MoveSpec(1, float(np.deg2rad(30.0)), 0.6, 0.2, 1.5)
+
+
+def test_a_constant_accelerometer_bias_does_not_bias_the_estimate(kr15) -> None:
+    """Noise free, K = 1.1 K_nom, the 30 deg joint-1 move (T_A in the sensor's frame does not change
+    with q1, so a constant sensor bias is a constant q'' bias), with and without a large constant
+    accelerometer bias (0.2, -0.15, 0.3 m/s^2, ten times the config's): joint 1's K_hat is the same
+    to 1e-3 and within 1 % of the plant's K. The low-pass regressors (p = 0: the bias stays as
+    b / a^5 in phi_K) on the same streams move by more than 3 % with the bias (30 times the
+    band-pass's tolerance): the test fails with an unfiltered regressor. (Joints 2 and 3, barely excited by this move, are not asserted.)"""
+    true = kr15.with_changes(K=kr15.K * K_SCALE)
+    result = {}
+    for label, bias in (("none", None), ("bias", 10.0 * np.asarray(kr15.accelerometer.bias_mps2))):
+        ec, stream = _closed_loop(kr15, true, ONE_JOINT, 1200, noise=False, acc_bias=bias)
+        nf = ec.observer.noise
+        low = StiffnessEstimator(kr15.K, kr15.D, 1e-3, nf.theta_rad, nf.ddq_accel_rad_s2, band_pass=False)
+        for theta, ddq, tau, _ in stream:
+            low.update(theta, ddq, tau)
+        k_ls_low = low.r / low.E  # ungated: what the low-pass least squares say
+        result[label] = (ec.observer.K_hat.copy(), k_ls_low, ec.observer.stiffness.fit.copy())
+    (k0, low0, fit0), (k1, low1, fit1) = result["none"], result["bias"]
+    print(f"\nband-pass K_hat / K - 1: {k0 / true.K - 1} without, {k1 / true.K - 1} with the bias; low-pass "
+          f"{low0 / true.K - 1} / {low1 / true.K - 1}; R^2 {fit0} / {fit1}")
+    assert abs(k1[0] / k0[0] - 1.0) < 1e-3
+    assert abs(k1[0] / true.K[0] - 1.0) < 0.01
+    assert abs(low1[0] / low0[0] - 1.0) > 0.03
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_after_a_redesign_the_error_dynamics_are_the_designed_ones(kr15, seed: int) -> None:
+    """redesign(K_new) for K_new in the clamp band: the implemented linear step is (I - L H) Phi of
+    the new model, and its eigenvalues equal the Kalman design's closed loop (to 1e-9), stable."""
+    rng = np.random.default_rng(seed)
+    n = kr15.n
+    est = StiffnessAdaptiveEstimator(kr15, 1e-3)
+    K_new = kr15.K * rng.uniform(0.5, 2.0, n)
+    est.redesign(K_new)
+    assert np.array_equal(est.K, K_new) and est.redesigns == 1
+    m = STATES * n
+    for mode in ("accel", "model"):
+        gs = est.design[mode]
+        cols = [est.linear_step(mode, np.concatenate([np.eye(m)[i], np.zeros(3 * n)]), np.zeros(n),
+                                np.zeros(gs.H.shape[0])) for i in range(m)]
+        implemented = np.column_stack(cols)
+        assert np.allclose(implemented, error_map(est.Phi, gs.H, gs.L), atol=1e-9)
+        assert np.allclose(gs.H[n:2 * n, :n], np.diag(K_new))  # y2 = K_new delta + ...
+        k = gs.keep
+        designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
+        held = np.ones(m - len(k))
+        got = np.sort_complex(np.linalg.eigvals(implemented))
+        want = np.sort_complex(np.concatenate([designed, held]))
+        assert np.max(np.abs(got - want)) < 1e-9
+        assert np.max(np.abs(designed)) < 1.0
+
+
+def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
+    """F(s) = 1 / (s + a)^5: DC gain 1 / a^5 of the discrete form, its poles at exp(-a T)."""
+    f = regressor_filter(20.0, 1e-3)
+    assert np.allclose(np.linalg.eigvals(f.Ad), np.exp(-20.0 * 1e-3), atol=2e-3)  # a quintuple pole
+    x_inf = np.linalg.solve(np.eye(5) - f.Ad, f.Bd)
+    assert abs(x_inf[0] * 20.0 ** 5 - 1.0) < 1e-9 and np.allclose(x_inf[1:], 0.0, atol=1e-12)
