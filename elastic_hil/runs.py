@@ -296,9 +296,10 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
              "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion). "
              "K floor: the RMS torsion error |K / K_nom - 1| RMS(delta) of any estimate that reads the torsion "
              "as tau_J / K_nom, over the same better one: where it exceeds 0.7 the torsion goal is out of reach "
-             "for an estimator with the nominal K (an online stiffness estimate would be needed).", "",
+             "for an estimator with the nominal K (fused_k estimates K online).", "",
              "fused_link: the same with the torque sensor's offset estimated on the link row of (1) and a rest "
-             "calibration at start-up (it needs the link model right: a link-mass error is read as offset).", "",
+             "calibration at start-up (it needs the link model right: a link-mass error is read as offset). "
+             "fused_k: fused_link with the online stiffness estimate (gateway/stiffness.py) as its spring model.", "",
              "| scenario | K mismatch | joint | estimator | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
              "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | K floor | goals met |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -324,6 +325,18 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
                 lines.append(f"| {name} | {k_text} | {j + 1} | {kind} | {_f(dq[0])} / {_f(dq[1])} / {_f(dq[2])} | "
                              f"{_f(dq[3], 1, '.2f')} | {_f(tors[0], 1e3)} / {_f(tors[1], 1e3)} / {_f(tors[2], 1e3)} | "
                              f"{_f(tors[3], 1, '.2f')} | {_f(floor, 1, '.2f')} | {'yes' if ok else 'no'} |")
+    stiff = [(name, by[name]["metrics"]["stiffness"]) for name in names
+             if name in by and "stiffness" in by[name]["metrics"]]
+    if stiff:  # fused_k's online K (gateway/stiffness.py) at the end of each run against the plant's
+        lines += ["", "fused_k: the online stiffness estimate at the end of the run, K_hat / K of the plant per joint "
+                  "(K_nom / K where it was never excited or stayed within the 5 % dead band), the excitation "
+                  "E / N (threshold 1000) and the re-designs of the gains:", ""]
+        for name, st in stiff:
+            ratio = ", ".join(f"{h / t:.4f}" for h, t in zip(st["K_hat"], st["K_true"]))
+            nom = ", ".join(f"{k / t:.3f}" for k, t in zip(st["K_nom"], st["K_true"]))
+            exc = ", ".join(f"{x:.3g}" for x in st["excitation"])
+            lines.append(f"- {name}: K_hat / K [{ratio}] (K_nom / K [{nom}]), E / N [{exc}], "
+                         f"{st['redesigns']} re-designs")
     return lines
 
 

@@ -8,25 +8,31 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from elastic_hil.app import run_in_process
 from elastic_hil.report import fused_shadow_estimate, load_run
 from elastic_hil.scenario import FUSED_SET, STANDARD_SET, load_scenario
 
 
-def test_the_replayed_fused_estimate_equals_the_one_the_gateway_ran(tmp_path: Path) -> None:
-    """A real in-process run (virtual robot, python-can bus, MCAP) with observer.kind fused in the
-    loop; fused_shadow_estimate on its MCAP gives the recorded /estimate again (JSON round trip)."""
-    sc = load_scenario("fused_3joint")
+@pytest.mark.parametrize("kind, scenario", [("fused", "fused_3joint"), ("fused_k", "fused_3joint_k10")])
+def test_the_replayed_fused_estimate_equals_the_one_the_gateway_ran(tmp_path: Path, kind: str, scenario: str) -> None:
+    """A real in-process run (virtual robot, python-can bus, MCAP) with observer.kind fused (or
+    fused_k, with the online stiffness, K off by 10 %) in the loop; fused_shadow_estimate on its
+    MCAP gives the recorded /estimate again (JSON round trip)."""
+    sc = load_scenario(scenario)
     gm = copy.deepcopy(sc.gateway_mapping)
-    gm.setdefault("observer", {})["kind"] = "fused"
+    gm.setdefault("observer", {})["kind"] = kind
     sc = replace(sc, gateway_mapping=gm, run_s=0.5)
     gc, rc = sc.gateway_config(), sc.robot_config()
-    assert gc.observer_kind == "fused"
+    assert gc.observer_kind == kind
     run_in_process(rc, gc, 500, tmp_path / "run.mcap", lockstep=True)
     run = load_run(tmp_path / "run.mcap")
     assert len(run.cycle) > 400
-    shadow = fused_shadow_estimate(run, gc.nominal, 1e-3, gc.bus.layout, gc.friction_compensation)
+    shadow = fused_shadow_estimate(run, gc.nominal, 1e-3, gc.bus.layout, gc.friction_compensation,
+                                   stiffness=kind == "fused_k")
+    if kind == "fused_k":  # it did re-design on the way (K_hat moved), and the replay followed it
+        assert shadow["redesigns"][0] >= 1
     for k in ("theta", "q", "dtheta", "dq"):
         assert np.max(np.abs(shadow[k] - run.est[k])) < 1e-9, k
     err = np.abs(run.est["dq"] - run.truth["dq"])
@@ -47,5 +53,7 @@ def test_a_run_report_has_the_fused_section(tmp_path: Path) -> None:
     result = run_scenario(sc, tmp_path)
     e = result["metrics"]["estimation"]
     assert len(e["fused"]["rms_err_dq"]) == 3 and len(e["fused_link"]["rms_err_torsion"]) == 3
+    assert len(e["fused_k"]["rms_err_torsion"]) == 3 and len(result["metrics"]["stiffness"]["K_hat"]) == 3
     text = (tmp_path / "report.md").read_text()
     assert "## Fused estimator" in text and "| fused_30deg |" in text
+    assert "| fused_k |" in text and "- fused_30deg: K_hat / K [" in text
