@@ -35,8 +35,8 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
   nothing corrects it, nothing moves it), the rest of the state is designed as before.
 - a wrong nominal K is not observable here either: y2 fixes K delta + D delta' + o, and only an
   absolute q (or an online stiffness estimate from delta'' = theta'' - q'' against tau_J'') would
-  separate K from delta. With K_nom = (1 + e) K an estimate that reads the torsion through
-  tau_J / K_nom (naive, and this one: its y2 row is K_nom delta + D delta' + o) is off by
+  separate K from delta (observer.kind fused_k, gateway/stiffness.py). With K_nom = (1 + e) K an
+  estimate that reads the torsion through tau_J / K_nom (naive, and this one: its y2 row is K_nom delta + D delta' + o) is off by
   -delta e / (1 + e), an RMS torsion error of |e| / (1 + e) RMS(delta) (0.091 RMS(delta) at +10 %,
   0.111 at -10 %) whatever the noise: the report's "K floor". Observer (12) reads the torsion from
   the motor row, (u - B theta'' + friction error) / K_nom: the same K error plus its friction bias,
@@ -334,6 +334,22 @@ class FusedEstimator:
                                             (np.eye(ns) - gs.L @ gs.H) @ self._G1, gs.L])
                            for mode, gs in self.design.items()}
         self._fast = {mode: self._folded(mode) for mode in self.design}
+        # the same products over one preallocated input w = (z, u_{k-1}, a_{k-1}, a_k, theta, tau_J, y3_nl)
+        # (no concatenation per cycle): a_{k-1}'s two columns and -da's summed, da's moved to a_k; the
+        # model mode's y3 columns zero (its slot is zeroed too)
+        r = len(self.link_rows["accel"])
+        ns = STATES * n
+        self._w = np.zeros(ns + 5 * n + r)
+        self._ones = np.ones(ns)  # the state's finiteness in one dot product (a NaN or inf anywhere makes it non-finite)
+        self._prior_w = np.hstack([self._prior[:, :ns + n], self._prior[:, ns + n:ns + 2 * n]
+                                   + self._prior[:, ns + 2 * n:ns + 3 * n]])
+        self._fast_w = {}
+        for mode, F in self._fast.items():
+            cz, cu = F[:, :ns], F[:, ns:ns + n]
+            c0, c1, cda = F[:, ns + n:ns + 2 * n], F[:, ns + 2 * n:ns + 3 * n], F[:, ns + 3 * n:ns + 4 * n]
+            rest = F[:, ns + 4 * n:]
+            pad = np.zeros((ns, r - (rest.shape[1] - 2 * n)))
+            self._fast_w[mode] = np.ascontiguousarray(np.hstack([cz, cu, c0 + c1 - cda, cda, rest, pad]))
 
     @property
     def xi(self) -> np.ndarray:
@@ -367,7 +383,8 @@ class FusedEstimator:
         m = self.accel_joints
         T, W = self._accelerometer.jacobians(q, dq)
         rhs = acc - W if self.n == m else acc - W - T[:, m:] @ ddq_model[m:]
-        x, smin, singular = damped_least_squares(T[:, :m].tolist(), rhs.tolist(), self.sigma_min_threshold)
+        x, smin, singular = damped_least_squares((T if self.n == m else T[:, :m]).tolist(), rhs.tolist(),
+                                                 self.sigma_min_threshold)
         if not (math.isfinite(smin) and math.isfinite(sum(x))):
             return ddq_model, 0.0, True
         if self.n == m:
@@ -385,7 +402,6 @@ class FusedEstimator:
         a_prev = self._a_prev
         z = self.state
         if a_prev is None:
-            v = None
             q, dq = z[n:2 * n], z[3 * n:4 * n]
             if self.rest_calibration:
                 # at rest (the start-up's premise): q'' = 0 and tau_J = g(q), so the first sample gives
@@ -394,38 +410,47 @@ class FusedEstimator:
                 z[6 * n:] = tau_j - np.asarray(pin.computeGeneralizedGravity(self.desc.model, self._data, q))
             dbo = z[4 * n:].copy()
         else:
-            v = np.concatenate((z, u_prev, a_prev, a_prev))
-            prior = self._prior @ v
+            w = self._w
+            ns = STATES * n
+            w[:ns] = z
+            w[ns:ns + n] = u_prev
+            w[ns + n:ns + 2 * n] = a_prev
+            prior = self._prior_w @ w[:ns + 2 * n]
             q, dq, dbo = prior[:n], prior[n:2 * n], prior[2 * n:]
         o = dbo[2 * n:]
-        tau_link = tau_j - o  # the measured torque less the offset estimate: the model's q'' input
         smin, singular, mode = float("inf"), False, "accel"
         if ddq is None:
-            a = self.model_ddq(q, dq, tau_link) if (n > self.accel_joints or acc is None or not acc_usable) else None
+            # the model's q'' input: the measured torque less the offset estimate
+            a = self.model_ddq(q, dq, tau_j - o) if (n > self.accel_joints or acc is None or not acc_usable) else None
             if acc is not None and acc_usable:
                 a, smin, singular = self.accel_ddq(acc, q, dq, a if a is not None else np.zeros(n))
                 if singular:
                     self.singular_cycles += 1
-                    a = self.model_ddq(q, dq, tau_link)
+                    a = self.model_ddq(q, dq, tau_j - o)
             if acc is None or not acc_usable or singular:
                 mode = "model"
                 self.model_cycles += 1
         else:
             a = np.asarray(ddq, dtype=float).copy()
-        if v is None and self.rest_calibration:
+        if a_prev is None and self.rest_calibration:
             z[5 * n:6 * n] = dbo[n:2 * n] = a
         gs = self.design[mode]
         rows = len(gs.link_rows)  # the link rows are the first joints
-        if v is None:
+        if a_prev is None:
             y = np.concatenate((theta, tau_j, self.link_row_residual(q, dq, a, tau_j, u_prev, dbo[:n], o,
                                                                      dbo[n:2 * n])[:rows]))
             self.state = z + gs.L @ (y - gs.H @ z)
-        elif rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
-            y3_nl = tau_j[:rows] - pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])[:rows]
-            self.state = self._fast[mode] @ np.concatenate((v, a - a_prev, theta, tau_j, y3_nl))
         else:
-            self.state = self._fast[mode] @ np.concatenate((v, a - a_prev, theta, tau_j))
-        if not math.isfinite(float(self.state.sum())):
+            ns = STATES * n
+            w[ns + 2 * n:ns + 3 * n] = a
+            w[ns + 3 * n:ns + 4 * n] = theta
+            w[ns + 4 * n:ns + 5 * n] = tau_j
+            if rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
+                w[ns + 5 * n:] = tau_j[:rows] - pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])[:rows]
+            else:
+                w[ns + 5 * n:] = 0.0
+            self.state = self._fast_w[mode] @ w
+        if not math.isfinite(float(self._ones @ self.state)):
             singular, smin = True, 0.0  # a NaN reading: flagged, the gateway faults on it
         self._a_prev = a
         return ObserverOutput(self.xi, a, smin, singular)

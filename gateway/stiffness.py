@@ -56,6 +56,12 @@ The band: a = 60 rad/s puts the filters' pass band (s^3 F peaks near 0.6 a) on t
 (9-11 Hz), where the torsion moves most against the rigid motion; a = 20 rad/s (the moves' own
 band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the three-joint move, noise free.
 
+Cost: per cycle the three signals are stored (one copy from the fused update's input buffer); every
+10 cycles one product (block_maps) runs the filters over the block, exactly as per sample, and the
+sums and the gate follow. A re-design (two DAREs, a few ms) happens only when K_hat moved by more
+than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
+late: a known limit of fused_k, python engine only).
+
 Identifiability: E / N and R^2 are the figures that decide (the report lists E / N per joint at the
 end of each run). Joints that a move barely excites (2 and 3 on the 30 deg joint-1 move) do get
 their K where the joint mode rings enough; where not, K_nom stays and the K floor with it.
@@ -70,7 +76,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from drivers.robot_description import RobotDescription
-from gateway.fused_observer import WIRE_LSB, FusedEstimator, NoiseFigures, noise_figures
+from gateway.fused_observer import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, noise_figures
 from gateway.observer import ObserverOutput
 
 FILTER_ORDER = 5  # all outputs needed (up to s^4 F theta) are states: strictly proper, no feed-through
@@ -126,110 +132,192 @@ def stationary_variance(f: RegressorFilter, j: int, sigma: float, period_s: floa
     return sigma**2 * total
 
 
+BLOCK_CYCLES = 10  # (K4) and the gate run once per block of samples (the filters' math is per sample, exact)
+
+
+def block_maps(f: RegressorFilter, rows: np.ndarray, cols: int, block: int) -> np.ndarray:
+    """The filter over a block of ``block`` samples of ``cols`` signals as one matrix: from
+    (x_0 flattened, u_0 .. u_(block-1)) to (x_block, and ``rows`` @ x_i for each sample i), where
+    x_(i+1) = Ad x_i + Bd u_i per signal column and each readout row picks filter states (rows: r x
+    (FILTER_ORDER * cols), over x flattened row-major). Built by running unit inputs through it."""
+    nx = FILTER_ORDER * cols
+    n_in = nx + block * cols
+    out = np.zeros((nx + block * rows.shape[0], n_in))
+    for c in range(n_in):
+        e = np.zeros(n_in)
+        e[c] = 1.0
+        x = e[:nx].reshape(FILTER_ORDER, cols)
+        reads = []
+        for i in range(block):
+            reads.append(rows @ x.ravel())
+            x = f.Ad @ x + np.outer(f.Bd, e[nx + i * cols:nx + (i + 1) * cols])
+        out[:, c] = np.concatenate([x.ravel()] + reads)
+    return out
+
+
 class StiffnessEstimator:
-    """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``."""
+    """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``.
+
+    Per cycle the samples are only stored; every BLOCK_CYCLES cycles one product runs the regressor
+    filters over the block (block_maps: the same per-sample recursion, exactly), the sums of (K4) take
+    the block with the forgetting weights lambda^(B-1-i), and the gate is checked once: K_hat may
+    change every 10 ms (``update`` returns True then)."""
 
     def __init__(self, K_nom: np.ndarray, D_nom: np.ndarray, period_s: float, theta_sigma_rad: np.ndarray,
                  ddq_sigma_rad_s2: np.ndarray, joints: int | None = None, a_rad_s: float = FILTER_POLE_RAD_S,
                  forgetting: float = FORGETTING, excitation_ratio: float = EXCITATION_RATIO,
                  band: tuple[float, float] = K_BAND, band_pass: bool = True, fit_min: float = FIT_MIN,
                  deadband: float = DEADBAND, steady_s: float = STEADY_S,
-                 steady_tolerance: float = STEADY_TOLERANCE) -> None:
+                 steady_tolerance: float = STEADY_TOLERANCE, block: int = BLOCK_CYCLES) -> None:
         self.K_nom = np.asarray(K_nom, dtype=float).copy()
         self.D_nom = np.asarray(D_nom, dtype=float).copy()
         n = len(self.K_nom)
         self.n = n
-        self.joints = n if joints is None else joints  # the first ``joints`` are identified (accelerometer's)
-        self.p = 1 if band_pass else 0
+        self.joints = m = n if joints is None else joints  # the first ``joints`` are identified (accelerometer's)
+        self.p = p = 1 if band_pass else 0
         self.filter = f = regressor_filter(a_rad_s, period_s)
         self.forgetting = forgetting
         self.excitation_ratio = excitation_ratio
         self.fit_min = fit_min
         self.deadband = deadband
-        self.rejected = np.zeros(n, dtype=bool)  # K_nom rejected by the data: K_hat follows K_ls from then on
+        self.steady_tolerance = steady_tolerance
         self.lo, self.hi = band[0] * self.K_nom, band[1] * self.K_nom
-        # readout rows over the stacked filter state (5 x 3n: theta, q'', tau_J columns), per joint
-        p = self.p
-        self._rows = np.vstack([f.output_row(j)[0] for j in (p + 2, p, p + 3, p + 1)])  # theta: phi_K, phi_D
-        self._ff = np.array([f.output_row(j)[1] for j in (p + 2, p, p + 3, p + 1)])
-        self._y_row, self._y_ff = f.output_row(p + 2)
+        # signals: q'', theta, tau_J of the identified joints (3 m columns, the order of the fused
+        # estimator's input buffer); readouts per sample:
+        # phi_K = s^(p+2) F theta - s^p F q'' and y - D phi_D = s^(p+2) F tau - D (s^(p+3) F theta - s^(p+1) F q'')
+        cols = 3 * m
+        rows = np.zeros((2 * m, FILTER_ORDER * cols))
+        dd, th, tq = 0, m, 2 * m  # column offsets
+        for j in range(m):
+            rows[j, (p + 2) * cols + th + j], rows[j, p * cols + dd + j] = 1.0, -1.0
+            rows[m + j, (p + 2) * cols + tq + j] = 1.0
+            rows[m + j, (p + 3) * cols + th + j] = -self.D_nom[j]
+            rows[m + j, (p + 1) * cols + dd + j] = self.D_nom[j]
+        self.block = block
+        self._map = block_maps(f, rows, cols, block)
+        self._nx = FILTER_ORDER * cols
+        self._buf = np.zeros(self._nx + block * cols)  # (x_0, u_0 .. u_(B-1)) of the running block
+        self._u = self._buf[self._nx:].reshape(block, cols)
+        self._i = 0
+        self._block_measured = True
+        self._weights = forgetting ** np.arange(block - 1, -1, -1.0)
+        self._lam_block = forgetting**block
         th = np.broadcast_to(np.asarray(theta_sigma_rad, float), (n,))
         dd = np.broadcast_to(np.asarray(ddq_sigma_rad_s2, float), (n,))
-        # phi_K's noise: theta's through s^(p+2) F and q'''s through s^p F (independent)
+        # the noise of phi_K: the encoder's through s^(p+2) F and that of q'' through s^p F (independent)
         self.noise_var = np.array([stationary_variance(f, p + 2, th[j], period_s)
-                                   + stationary_variance(f, p, dd[j], period_s)
-                                   for j in range(n)])
-        self._x: np.ndarray | None = None
-        self.E = np.zeros(n)
-        self.r = np.zeros(n)
-        self.Y = np.zeros(n)  # sum of the regressand's squares: the fit's R^2 = r^2 / (E Y)
-        self.N = np.zeros(n)
+                                   + stationary_variance(f, p, dd[j], period_s) for j in range(n)])
+        self._started = False
+        # the sums of (K4) per joint: E (phi_K^2), r (phi_K y), Y (y^2, for the fit's R^2 = r^2 / (E Y)) and
+        # N (the noise's share of E); the identified joints' in one array (views), the others zero
+        self._sums = np.zeros(4 * m)
+        self._left = np.r_[0:m, 0:m, m:2 * m]  # products phi phi, phi y, y y of the block's readouts
+        self._right = np.r_[0:m, m:2 * m, m:2 * m]
+        self._noise_block = self.noise_var[:m] * self._weights.sum()
         self.K_hat = self.K_nom.copy()
         self.excited = np.zeros(n, dtype=bool)
-        self._cycle = 0
         self.ever_excited = np.zeros(n, dtype=bool)
-        self._settle = int(math.ceil(SETTLE_AFTER_MODEL_CYCLES_A / a_rad_s / period_s))
-        # cycles since the last one on the model's q''; the start counts as one: the fused estimator's own
-        # start-up transient (q, q' converging) makes (11)'s q'' wrong there (K_ls 6 % off on a matched run)
-        self._quiet = np.zeros(n, dtype=int)
-        self._steady = int(math.ceil(steady_s / period_s))
-        self.steady_tolerance = steady_tolerance
-        self._k_ls_ring = np.zeros((self._steady, n))  # K_ls of the last STEADY_S (while the gate held)
-        self._streak = np.zeros(n, dtype=int)  # consecutive cycles the gate held
+        self.rejected = np.zeros(n, dtype=bool)  # K_nom rejected by the data: K_hat follows K_ls from then on
+        # blocks since the last one with a cycle on the model's q''; the start counts as one: the fused
+        # estimator's own start-up transient (q, q' converging) makes (11)'s q'' wrong there (K_ls 6 % off
+        # on a matched run)
+        self._settle = int(math.ceil(SETTLE_AFTER_MODEL_CYCLES_A / a_rad_s / period_s / block))
+        self._quiet = 0
+        self._steady = max(1, int(math.ceil(steady_s / period_s / block)))
+        self._k_ls_ring = np.zeros((self._steady, n))  # K_ls of the last steady_s (while the gate held)
+        self._streak = np.zeros(n, dtype=int)  # consecutive blocks the gate held
+        self._blocks = 0
+
+    def _sum(self, i: int) -> np.ndarray:
+        m = self.joints
+        return np.concatenate((self._sums[i * m:(i + 1) * m], np.zeros(self.n - m)))
+
+    E = property(lambda self: self._sum(0), doc="sum of phi_K^2 per joint (forgetting weights)")
+    r = property(lambda self: self._sum(1), doc="sum of phi_K (y - D phi_D) per joint")
+    Y = property(lambda self: self._sum(2), doc="sum of (y - D phi_D)^2 per joint")
+    N = property(lambda self: self._sum(3), doc="what the sensors' noise alone would give for E")
 
     @property
     def excitation(self) -> np.ndarray:
         """E / N per joint: the regressor's energy over what the sensors' noise alone gives."""
-        return np.divide(self.E, self.N, out=np.zeros(self.n), where=self.N > 0)
+        E, N = self.E, self.N
+        return np.divide(E, N, out=np.zeros(self.n), where=N > 0)
 
     @property
     def fit(self) -> np.ndarray:
         """R^2 = r^2 / (E Y) per joint: the share of the filtered torque that K phi_K explains."""
-        den = self.E * self.Y
-        return np.divide(self.r * self.r, den, out=np.zeros(self.n), where=den > 0)
+        E, r, Y = self.E, self.r, self.Y
+        den = E * Y
+        return np.divide(r * r, den, out=np.zeros(self.n), where=den > 0)
 
-    def update(self, theta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray, measured: np.ndarray | bool = True
-               ) -> np.ndarray:
-        """One cycle. ``measured``: per joint, whether q'' came from the accelerometer. Returns K_hat."""
-        n = self.n
-        u = np.concatenate((theta, ddq, tau_j))
-        if self._x is None:  # the filters start at rest on the first sample (no start-up transient)
-            x = np.zeros((FILTER_ORDER, 3 * n))
-            x[0] = u / self.filter.c[0]
-            self._x = x
-        x = self._x
-        # outputs at time kT (the state x_k and the input u_k), then the state's step
-        th, dd, tq = x[:, :n], x[:, n:2 * n], x[:, 2 * n:]
-        r, ff, p = self._rows, self._ff, self.p
-        phi_k = r[0] @ th + ff[0] * theta - (r[1] @ dd + ff[1] * ddq)
-        phi_d = r[2] @ th + ff[2] * theta - (r[3] @ dd + ff[3] * ddq)
-        y = self._y_row @ tq + self._y_ff * tau_j
-        self._x = self.filter.Ad @ x + np.outer(self.filter.Bd, u)
-        meas = np.broadcast_to(np.asarray(measured, dtype=bool), (n,)).copy()
-        meas[self.joints:] = False
-        self._quiet = np.where(meas, self._quiet + 1, 0)
-        use = self._quiet > self._settle
-        lam = self.forgetting
-        self.E = np.where(use, lam * self.E + phi_k * phi_k, self.E)
-        yk = y - self.D_nom * phi_d
-        self.r = np.where(use, lam * self.r + phi_k * yk, self.r)
-        self.Y = np.where(use, lam * self.Y + yk * yk, self.Y)
-        self.N = np.where(use, lam * self.N + self.noise_var, self.N)
-        gate = use & (self.E >= self.excitation_ratio * self.N) & (self.E > 0) & (self.fit >= self.fit_min)
-        self._streak = np.where(gate, self._streak + 1, 0)
-        self.excited[:] = False
-        if np.any(gate):
-            k_ls = np.divide(self.r, self.E, out=self.K_hat.copy(), where=self.E > 0)
-            slot = self._cycle % self._steady
-            old = self._k_ls_ring[slot].copy()  # K_ls STEADY_S ago (valid where the streak is that long)
-            self._k_ls_ring[slot] = k_ls
-            self.excited = (gate & (self._streak > self._steady)
-                            & (np.abs(k_ls - old) <= self.steady_tolerance * self.K_nom))
-            self.rejected |= self.excited & (np.abs(k_ls / self.K_nom - 1.0) > self.deadband)
-            self.K_hat = np.where(self.excited & self.rejected, np.clip(k_ls, self.lo, self.hi), self.K_hat)
-            self.ever_excited |= self.excited
-        self._cycle += 1
-        return self.K_hat
+    def update(self, theta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray, measured: bool = True) -> bool:
+        """One cycle. ``measured``: whether q'' came from the accelerometer (or was given) this cycle.
+        Returns True when K_hat changed (at most once per block)."""
+        m = self.joints
+        return self.update_stacked(np.concatenate((ddq[:m], theta[:m], tau_j[:m])), measured)
+
+    def update_stacked(self, signals: np.ndarray, measured: bool = True) -> bool:
+        """``update`` with (q'', theta, tau_J) of the identified joints in one array (copied)."""
+        if not self._started:  # the filters start at rest on the first sample (no start-up transient)
+            self._started = True
+            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = signals / self.filter.c[0]
+        self._u[self._i] = signals
+        self._block_measured &= bool(measured)
+        self._i += 1
+        if self._i < self.block:
+            return False
+        self._i = 0
+        return self._end_of_block()
+
+    def _end_of_block(self) -> bool:
+        """The block's product, the sums of (K4) with their forgetting weights (E, r, Y, N as views of
+        one array, in place), then the gate per joint in plain floats (three joints: cheaper than
+        a dozen small numpy calls)."""
+        m, nx = self.joints, self._nx
+        out = self._map @ self._buf
+        self._buf[:nx] = out[:nx]  # the filters' state at the block's end starts the next one
+        measured, self._block_measured = self._block_measured, True
+        self._quiet = self._quiet + 1 if measured else 0
+        if self._quiet <= self._settle:
+            self.excited = np.zeros(self.n, dtype=bool)
+            self._streak[:] = 0
+            return False
+        reads = out[nx:].reshape(self.block, 2 * m)
+        S = self._sums  # (E, r, Y, N) of the identified joints, 4 m
+        S *= self._lam_block
+        S[:3 * m] += self._weights @ (reads[:, self._left] * reads[:, self._right])
+        S[3 * m:] += self._noise_block
+        E, r, Y, N = (S[i * m:(i + 1) * m].tolist() for i in range(4))
+        kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
+        slot = self._blocks % self._steady
+        self._blocks += 1
+        excited = [False] * self.n
+        K_hat = self.K_hat.tolist()
+        changed = False
+        for j in range(m):
+            gate = E[j] > 0.0 and E[j] >= kappa * N[j] and r[j] * r[j] >= fit_min * E[j] * Y[j]
+            if not gate:
+                self._streak[j] = 0
+                continue
+            self._streak[j] += 1
+            k_ls = r[j] / E[j]
+            old = self._k_ls_ring[slot, j]  # K_ls steady_s ago (valid where the streak is that long)
+            self._k_ls_ring[slot, j] = k_ls
+            k_nom = self.K_nom[j]
+            if self._streak[j] <= self._steady or abs(k_ls - old) > tol * k_nom:
+                continue
+            excited[j] = True
+            self.ever_excited[j] = True
+            if abs(k_ls / k_nom - 1.0) > band:
+                self.rejected[j] = True
+            if self.rejected[j]:
+                k_new = min(max(k_ls, self.lo[j]), self.hi[j])
+                changed |= k_new != K_hat[j]
+                K_hat[j] = k_new
+        self.excited = np.array(excited)
+        if changed:
+            self.K_hat = np.array(K_hat)
+        return changed
 
 
 K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat moved by more than 1 %
@@ -262,21 +350,24 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
     def K_hat(self) -> np.ndarray:
         return self.stiffness.K_hat
 
-    @property
-    def fit(self) -> np.ndarray:
-        """R^2 = r^2 / (E Y) per joint: the share of the filtered torque that K phi_K explains."""
-        den = self.E * self.Y
-        return np.divide(self.r * self.r, den, out=np.zeros(self.n), where=den > 0)
-
     def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None, acc_usable: bool = True) -> ObserverOutput:
         model_before = self.model_cycles
+        fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
         out = super().update(theta, u_prev, tau_j, acc, ddq, acc_usable)
         measured = self.model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
-        K_hat = self.stiffness.update(theta, out.ddq, tau_j, measured)
-        if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
-                and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
-            self.redesign(K_hat.copy())
+        st, n = self.stiffness, self.n
+        if fast and st.joints == n:
+            # the fused update's input buffer holds (a_k, theta_k, tau_J,k) contiguous: one copy
+            ns = STATES * n
+            moved = st.update_stacked(self._w[ns + 2 * n:ns + 5 * n], measured)
+        else:
+            moved = st.update(theta, out.ddq, tau_j, measured)
+        if moved:  # K_hat moved (checked once per block)
+            K_hat = self.stiffness.K_hat
+            if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
+                    and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
+                self.redesign(K_hat.copy())
         return out
 
     def redesign(self, K_new: np.ndarray) -> None:
