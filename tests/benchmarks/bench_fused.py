@@ -3,7 +3,9 @@
 Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
 wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and fused_link
-(with the link row y3: one RNEA more per cycle). They run interleaved in blocks, so a stall of the shared
+(with the link row y3: one RNEA more per cycle) and fused_k (fused_link with the online stiffness
+estimate, gateway/stiffness.py: samples stored per cycle, its filters and (K4) once per 10-cycle
+block; a re-design of the gains, when K_hat moves, is a cycle of its own, a few ms). They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
 host: the robust one there) and of the medians (goal: fused <= 1.3x (12))."""
 
@@ -19,6 +21,7 @@ from drivers.robot_description import load_robot_description
 from gateway.estimation import EstimationControl, MoveSpec
 from gateway.fused_observer import estimator_for_layout
 from gateway.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
+from gateway.stiffness import stiffness_estimator_for_layout
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -51,21 +54,23 @@ def time_block(step, stream, start: int, size: int) -> float:
     return (time.perf_counter() - t0) / size
 
 
-def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], list[float], list[float]]:
+def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], ...]:
     desc, stream = record(joints, cycles)
     xi0 = initial_state_from_rest(stream[0][0], desc.K, desc.model)
     d12 = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, default_observer_eigenvalues(250.0), desc.S, desc.model,
                                desc.accel_frame_id)
     fu = estimator_for_layout(desc, 1e-3, layout, offset_state=True, rest_calibration=True)  # fused_link
     f0 = estimator_for_layout(desc, 1e-3, layout)  # fused: without the link row y3
-    for e in (d12, fu, f0):
+    fk = stiffness_estimator_for_layout(desc, 1e-3, layout)  # fused_k (K matched here: no re-design)
+    for e in (d12, fu, f0, fk):
         e.reset(xi0)
-    t12, tfu, tf0 = [], [], []
+    t12, tfu, tf0, tfk = [], [], [], []
     for start in range(0, cycles - block + 1, block):  # interleaved: all see the same host
         t12.append(time_block(lambda r: d12.update(r[0], r[3], acc=r[2]), stream, start, block))
         tfu.append(time_block(lambda r: fu.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
         tf0.append(time_block(lambda r: f0.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
-    return t12, tfu, tf0
+        tfk.append(time_block(lambda r: fk.update(r[0], r[3], r[1], acc=r[2]), stream, start, block))
+    return t12, tfu, tf0, tfk
 
 
 def main() -> None:
@@ -73,11 +78,12 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=2000)
     a = ap.parse_args()
     for joints, layout in ((3, "classical"), (6, "fd")):
-        t12, tfu, tf0 = bench(joints, a.cycles, layout)
+        t12, tfu, tf0, tfk = bench(joints, a.cycles, layout)
         for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
             print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle; fused "
                   f"{f(tf0) * 1e6:.1f} us/cycle, ratio to (12) {f(tf0) / f(t12):.2f}; fused_link "
-                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f} (goal <= 1.3)")
+                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f}; fused_k {f(tfk) * 1e6:.1f} us/cycle, "
+                  f"ratio {f(tfk) / f(t12):.2f} (goal <= 1.3)")
 
 
 if __name__ == "__main__":
