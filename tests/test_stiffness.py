@@ -176,3 +176,22 @@ def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
     assert np.allclose(np.linalg.eigvals(f.Ad), np.exp(-20.0 * 1e-3), atol=2e-3)  # a quintuple pole
     x_inf = np.linalg.solve(np.eye(5) - f.Ad, f.Bd)
     assert abs(x_inf[0] * 20.0 ** 5 - 1.0) < 1e-9 and np.allclose(x_inf[1:], 0.0, atol=1e-12)
+
+
+def test_a_nan_sample_never_reaches_K_hat() -> None:
+    """Safety: a NaN reading (theta, q'' or tau_J) makes the sums NaN; every gate comparison is then
+    false, so K_hat keeps its last value (finite, inside the clamp band) and is never set from it."""
+    T = 1e-3
+    t = np.arange(1500) * T
+    d1, d2 = _sin4(t, 9.0), _sin4(t, 23.0)
+    delta, ddelta, dd_delta = (1e-3 * (x + 0.5 * y) for x, y in zip(d1, d2))
+    K, D = 1.2e5, 120.0
+    tau = K * delta + D * ddelta
+    est = StiffnessEstimator(np.array([1e5]), np.array([D]), T, np.array([1e-9]), np.array([1e-9]))
+    for k in range(len(t)):
+        est.update(np.zeros(1), -dd_delta[k:k + 1], tau[k:k + 1])
+    before = est.K_hat.copy()
+    assert abs(before[0] / K - 1.0) < 1e-3
+    for k in range(200):
+        est.update(np.zeros(1), np.array([np.nan if k == 3 else 0.0]), tau[-1:])
+    assert np.array_equal(est.K_hat, before) and np.all(np.isfinite(est.K_hat))
