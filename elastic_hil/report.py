@@ -220,7 +220,8 @@ def metrics(run: RunData, move: MoveSpec, nominal: RobotDescription, truth: Robo
         out["estimation"]["fused_link"] = estimation_errors(fused_link, run.truth)
     if fused_k is not None:  # the same with observer.kind fused_k: K_hat at the end against the plant's K
         out["estimation"]["fused_k"] = estimation_errors(fused_k, run.truth)
-        out["stiffness"] = {"K_hat": fused_k["K_hat"].tolist(), "K_true": np.asarray(truth.K, float)[:nominal.n].tolist(),
+        out["stiffness"] = {"K_hat": fused_k["K_hat"].tolist(),
+                            "K_true": np.asarray(truth.K, float)[:nominal.n].tolist(),
                             "K_nom": np.asarray(nominal.K, float).tolist(),
                             "excitation": fused_k["excitation"].tolist(), "redesigns": int(fused_k["redesigns"][0])}
     out["torsion_floor_k"] = torsion_floor_from_k(run, nominal, truth).tolist()

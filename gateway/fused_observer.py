@@ -35,14 +35,14 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
   nothing corrects it, nothing moves it), the rest of the state is designed as before.
 - a wrong nominal K is not observable here either: y2 fixes K delta + D delta' + o, and only an
   absolute q (or an online stiffness estimate from delta'' = theta'' - q'' against tau_J'') would
-  separate K from delta (observer.kind fused_k, gateway/stiffness.py). With K_nom = (1 + e) K an
-  estimate that reads the torsion through tau_J / K_nom (naive, and this one: its y2 row is K_nom delta + D delta' + o) is off by
+  separate K from delta. With K_nom = (1 + e) K an estimate that reads the torsion through
+  tau_J / K_nom (naive, and this one: its y2 row is K_nom delta + D delta' + o) is off by
   -delta e / (1 + e), an RMS torsion error of |e| / (1 + e) RMS(delta) (0.091 RMS(delta) at +10 %,
   0.111 at -10 %) whatever the noise: the report's "K floor". Observer (12) reads the torsion from
   the motor row, (u - B theta'' + friction error) / K_nom: the same K error plus its friction bias,
   which can partly cancel it (it does on joint 2 of the 30 deg move at -10 %). 0.7x the better of
   the two is then out of reach wherever the floor exceeds 0.7x of it (it does on every joint of
-  the K +-10 % scenarios).
+  the K +-10 % scenarios). observer.kind fused_k estimates K online (gateway/stiffness.py).
 
 Two kinds (observer.kind): ``fused``, the previous design (offset_state and rest_calibration
 False: o held at zero, the outputs y1, y2 only), and ``fused_link``, with both: better wherever the
@@ -340,7 +340,7 @@ class FusedEstimator:
         r = len(self.link_rows["accel"])
         ns = STATES * n
         self._w = np.zeros(ns + 5 * n + r)
-        self._ones = np.ones(ns)  # the state's finiteness in one dot product (a NaN or inf anywhere makes it non-finite)
+        self._ones = np.ones(ns)  # the state's finiteness in one dot product (any NaN or inf makes it non-finite)
         self._prior_w = np.hstack([self._prior[:, :ns + n], self._prior[:, ns + n:ns + 2 * n]
                                    + self._prior[:, ns + 2 * n:ns + 3 * n]])
         self._fast_w = {}

@@ -20,13 +20,15 @@ Band-pass regressors. Each signal goes through the same stable filter F(s) = 1 /
     phi_D = s^(p+1) F (s^2 theta - q'')
     y - D_nom phi_D = K phi_K                                                                 (K3)
 
-exact for the filtered signals: all transfer functions are strictly proper (s^(p+3) F theta too), so
-every regressor is a state of one filter per signal, read at the same instant (a biproper output
-would add the ZOH's jump u_k - u_(k-1) to the sample: 1 % error in K in the synthetic test). With p = 0 (``low_pass``,
-for the test that shows why p = 1) a constant q'' bias b leaves b / a^5 in phi_K for ever: it is
-uncorrelated with y, so it only adds to sum phi_K^2 and biases K_hat towards zero. With p = 1 it
-decays as b t^4 e^(-a t) / 24 and its share in the sums vanishes. tau_J's offset and g(q) in
-the accelerometer's model need no care: p + 2 >= 2 derivatives remove constants and ramps.
+exact for the filtered signals up to the ZOH (that of theta and that of theta'' differ by
+O((a T)^2), 0.4 % at a = 60 rad/s): all transfer functions are strictly proper (s^(p+3) F theta
+too), so every regressor is a state of one filter per signal, read at the same instant (a biproper
+output would add the ZOH's jump u_k - u_(k-1) to the sample: 1 % error in K in the synthetic test).
+With p = 0 (``band_pass=False``, for the test that shows why p = 1) a constant q'' bias b leaves
+b / a^5 in phi_K for ever: it is uncorrelated with y, so it only adds to sum phi_K^2 and biases
+K_hat towards zero. With p = 1 it decays as b t^4 e^(-a t) / 24 and its share in the sums vanishes.
+tau_J's offset and g(q) in the accelerometer's model need no care: p + 2 >= 2 derivatives remove
+constants and ramps.
 
 Least squares (K4): per joint, with forgetting factor lambda (memory 1 / (1 - lambda) cycles),
     E_k = lambda E_{k-1} + phi_K^2,   r_k = lambda r_{k-1} + phi_K (y - D_nom phi_D),   K_ls = r_k / E_k.
@@ -52,9 +54,10 @@ accelerometer (flagged, T_A singular, joints 4-6), the first 10 / a after them a
 (the fused estimator's own start-up transient, which makes (11)'s q'' wrong) are not accumulated:
 the model's q'' is computed from tau_J and would make (K3) circular.
 
-The band: a = 60 rad/s puts the filters' pass band (s^3 F peaks near 0.6 a) on the joint modes
-(9-11 Hz), where the torsion moves most against the rigid motion; a = 20 rad/s (the moves' own
-band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the three-joint move, noise free.
+The band: a = 60 rad/s puts the filters' pass band (|s^3 F| peaks at sqrt(3/2) a = 73 rad/s,
+11.7 Hz) on the joint modes (9-11 Hz), where the torsion moves most against the rigid motion;
+a = 20 rad/s (the moves' own band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the
+three-joint move, noise free.
 
 Cost: per cycle the three signals are stored (one copy from the fused update's input buffer); every
 10 cycles one product (block_maps) runs the filters over the block, exactly as per sample, and the

@@ -124,7 +124,8 @@ def test_a_constant_accelerometer_bias_does_not_bias_the_estimate(kr15) -> None:
     accelerometer bias (0.2, -0.15, 0.3 m/s^2, ten times the config's): joint 1's K_hat is the same
     to 1e-3 and within 1 % of the plant's K. The low-pass regressors (p = 0: the bias stays as
     b / a^5 in phi_K) on the same streams move by more than 3 % with the bias (30 times the
-    band-pass's tolerance): the test fails with an unfiltered regressor. (Joints 2 and 3, barely excited by this move, are not asserted.)"""
+    band-pass's tolerance): the test fails with an unfiltered regressor. (Joints 2 and 3, barely
+    excited by this move, are not asserted.)"""
     true = kr15.with_changes(K=kr15.K * K_SCALE)
     result = {}
     for label, bias in (("none", None), ("bias", 10.0 * np.asarray(kr15.accelerometer.bias_mps2))):
