@@ -204,6 +204,7 @@ class StiffnessEstimator:
         self._i = 0
         self._block_measured = True
         self._weights = forgetting ** np.arange(block - 1, -1, -1.0)
+        self._wcol = self._weights[:, None].copy()
         self._lam_block = forgetting**block
         th = np.broadcast_to(np.asarray(theta_sigma_rad, float), (n,))
         dd = np.broadcast_to(np.asarray(ddq_sigma_rad_s2, float), (n,))
@@ -214,21 +215,25 @@ class StiffnessEstimator:
         # the sums of (K4) per joint: E (phi_K^2), r (phi_K y), Y (y^2, for the fit's R^2 = r^2 / (E Y)) and
         # N (the noise's share of E); the identified joints' in one array (views), the others zero
         self._sums = np.zeros(4 * m)
-        self._left = np.r_[0:m, 0:m, m:2 * m]  # products phi phi, phi y, y y of the block's readouts
-        self._right = np.r_[0:m, m:2 * m, m:2 * m]
+        # E, r, Y from the block's weighted Gram matrix G = reads^T diag(w) reads (2 m x 2 m, flattened):
+        # G[j, j], G[j, m + j], G[m + j, m + j]
+        self._gram = np.r_[[j * 2 * m + j for j in range(m)], [j * 2 * m + m + j for j in range(m)],
+                           [(m + j) * 2 * m + m + j for j in range(m)]]
         self._noise_block = self.noise_var[:m] * self._weights.sum()
         self.K_hat = self.K_nom.copy()
-        self.excited = np.zeros(n, dtype=bool)
-        self.ever_excited = np.zeros(n, dtype=bool)
-        self.rejected = np.zeros(n, dtype=bool)  # K_nom rejected by the data: K_hat follows K_ls from then on
+        # per-joint gate state as Python lists (the gate runs in plain floats); excited, ever_excited and
+        # rejected (K_nom rejected by the data: K_hat follows K_ls from then on) are read as arrays
+        self._excited, self._ever, self._rejected = [False] * n, [False] * n, [False] * n
+        self._K_hat_list, self._K_nom_list = self.K_nom.tolist(), self.K_nom.tolist()
+        self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         # blocks since the last one with a cycle on the model's q''; the start counts as one: the fused
         # estimator's own start-up transient (q, q' converging) makes (11)'s q'' wrong there (K_ls 6 % off
         # on a matched run)
         self._settle = int(math.ceil(SETTLE_AFTER_MODEL_CYCLES_A / a_rad_s / period_s / block))
         self._quiet = 0
         self._steady = max(1, int(math.ceil(steady_s / period_s / block)))
-        self._k_ls_ring = np.zeros((self._steady, n))  # K_ls of the last steady_s (while the gate held)
-        self._streak = np.zeros(n, dtype=int)  # consecutive blocks the gate held
+        self._k_ls_ring = [[0.0] * m for _ in range(self._steady)]  # K_ls of the last steady_s (gate held)
+        self._streak = [0] * m  # consecutive blocks the gate held
         self._blocks = 0
 
     def _sum(self, i: int) -> np.ndarray:
@@ -272,55 +277,82 @@ class StiffnessEstimator:
         self._i = 0
         return self._end_of_block()
 
+    def attach(self, sources: list[np.ndarray]) -> None:
+        """Read sample i of each block from ``sources[i]`` ((q'', theta, tau_J) of the identified
+        joints, 3 m values; the caller writes them there) instead of copying it per cycle."""
+        if len(sources) != self.block:
+            raise ValueError(f"stiffness estimate: {len(sources)} sources for a block of {self.block}")
+        self._sources = sources
+
+    def update_attached(self, measured: bool = True) -> bool:
+        """``update`` for a sample the caller wrote into the attached source of this slot (``slot``)."""
+        if not self._started:  # the filters start at rest on the first sample (no start-up transient)
+            self._started = True
+            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = self._sources[self._i] / self.filter.c[0]
+        self._block_measured &= bool(measured)
+        self._i += 1
+        if self._i < self.block:
+            return False
+        self._i = 0
+        np.concatenate(self._sources, out=self._buf[self._nx:])
+        return self._end_of_block()
+
+    @property
+    def slot(self) -> int:
+        """The sample's index in the running block."""
+        return self._i
+
     def _end_of_block(self) -> bool:
-        """The block's product, the sums of (K4) with their forgetting weights (E, r, Y, N as views of
-        one array, in place), then the gate per joint in plain floats (three joints: cheaper than
-        a dozen small numpy calls)."""
+        """The block's product, the sums of (K4) with their forgetting weights (from the weighted Gram
+        matrix of the block's readouts: E = sum w phi^2, r = sum w phi y, Y = sum w y^2), then the
+        gate per joint in plain Python floats and lists (three joints: cheaper than a dozen small
+        numpy calls)."""
         m, nx = self.joints, self._nx
         out = self._map @ self._buf
         self._buf[:nx] = out[:nx]  # the filters' state at the block's end starts the next one
         measured, self._block_measured = self._block_measured, True
         self._quiet = self._quiet + 1 if measured else 0
         if self._quiet <= self._settle:
-            self.excited = np.zeros(self.n, dtype=bool)
-            self._streak[:] = 0
+            self._excited = [False] * self.n
+            self._streak = [0] * m
             return False
         reads = out[nx:].reshape(self.block, 2 * m)
         S = self._sums  # (E, r, Y, N) of the identified joints, 4 m
         S *= self._lam_block
-        S[:3 * m] += self._weights @ (reads[:, self._left] * reads[:, self._right])
-        S[3 * m:] += self._noise_block
-        E, r, Y, N = (S[i * m:(i + 1) * m].tolist() for i in range(4))
+        S += np.append((reads.T @ (self._wcol * reads)).ravel()[self._gram], self._noise_block)
+        sums = S.tolist()
+        E, r, Y, N = sums[:m], sums[m:2 * m], sums[2 * m:3 * m], sums[3 * m:]
         kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
-        slot = self._blocks % self._steady
+        ring = self._k_ls_ring[self._blocks % self._steady]  # K_ls steady_s ago (where the streak is that long)
         self._blocks += 1
         excited = [False] * self.n
-        K_hat = self.K_hat.tolist()
+        K_hat = self._K_hat_list
         changed = False
         for j in range(m):
-            gate = E[j] > 0.0 and E[j] >= kappa * N[j] and r[j] * r[j] >= fit_min * E[j] * Y[j]
-            if not gate:
+            if not (E[j] > 0.0 and E[j] >= kappa * N[j] and r[j] * r[j] >= fit_min * E[j] * Y[j]):
                 self._streak[j] = 0
                 continue
             self._streak[j] += 1
             k_ls = r[j] / E[j]
-            old = self._k_ls_ring[slot, j]  # K_ls steady_s ago (valid where the streak is that long)
-            self._k_ls_ring[slot, j] = k_ls
-            k_nom = self.K_nom[j]
+            old, ring[j] = ring[j], k_ls
+            k_nom = self._K_nom_list[j]
             if self._streak[j] <= self._steady or abs(k_ls - old) > tol * k_nom:
                 continue
-            excited[j] = True
-            self.ever_excited[j] = True
+            excited[j] = self._ever[j] = True
             if abs(k_ls / k_nom - 1.0) > band:
-                self.rejected[j] = True
-            if self.rejected[j]:
-                k_new = min(max(k_ls, self.lo[j]), self.hi[j])
+                self._rejected[j] = True
+            if self._rejected[j]:
+                k_new = min(max(k_ls, self._lo_list[j]), self._hi_list[j])
                 changed |= k_new != K_hat[j]
                 K_hat[j] = k_new
-        self.excited = np.array(excited)
+        self._excited = excited
         if changed:
             self.K_hat = np.array(K_hat)
         return changed
+
+    excited = property(lambda self: np.array(self._excited), doc="per joint: the gate held at the last block")
+    ever_excited = property(lambda self: np.array(self._ever), doc="per joint: the gate held at some block")
+    rejected = property(lambda self: np.array(self._rejected), doc="per joint: K_nom rejected, K_hat follows K_ls")
 
 
 K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat moved by more than 1 %
@@ -348,6 +380,14 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self.redesigns = 0
         self.redesigns_refused = 0
         self._K_refused = np.full(self.n, np.inf)  # the last K_hat whose design was refused
+        # one input buffer of the fused update per slot of the stiffness estimate's block: the update
+        # writes (a_k, theta_k, tau_J,k) into it anyway, so (K4) reads its samples from there (no copy)
+        n, m, ns = self.n, self.accel_joints, STATES * self.n
+        self._ring = [np.zeros_like(self._w) for _ in range(self.stiffness.block)]
+        self._direct = m == n  # the buffer's (a, theta, tau_J) are the 3 m signals in order
+        self._sources = ([w[ns + 2 * n:ns + 5 * n] for w in self._ring] if self._direct
+                         else [np.zeros(3 * m) for _ in self._ring])
+        self.stiffness.attach(self._sources)
 
     @property
     def K_hat(self) -> np.ndarray:
@@ -355,19 +395,19 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
 
     def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None, acc_usable: bool = True) -> ObserverOutput:
+        st = self.stiffness
+        slot = st.slot
+        self._w = self._ring[slot]  # the fused update's input buffer of this cycle
         model_before = self.model_cycles
         fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
         out = super().update(theta, u_prev, tau_j, acc, ddq, acc_usable)
         measured = self.model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
-        st, n = self.stiffness, self.n
-        if fast and st.joints == n:
-            # the fused update's input buffer holds (a_k, theta_k, tau_J,k) contiguous: one copy
-            ns = STATES * n
-            moved = st.update_stacked(self._w[ns + 2 * n:ns + 5 * n], measured)
-        else:
-            moved = st.update(theta, out.ddq, tau_j, measured)
-        if moved:  # K_hat moved (checked once per block)
-            K_hat = self.stiffness.K_hat
+        if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
+            m = st.joints
+            src = self._sources[slot]
+            src[:m], src[m:2 * m], src[2 * m:] = out.ddq[:m], theta[:m], tau_j[:m]
+        if st.update_attached(measured):  # K_hat moved (checked once per block)
+            K_hat = st.K_hat
             if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
                     and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
                 self.redesign(K_hat.copy())
