@@ -126,7 +126,7 @@ def regressor_filter(a_rad_s: float, period_s: float) -> RegressorFilter:
 def stationary_variance(f: RegressorFilter, j: int, sigma: float, period_s: float) -> float:
     """Variance of s^j F u for white u of variance sigma^2 per sample: sigma^2 times the sum of the
     squared impulse response (to 40 / a, where it is below 1e-12 of its peak; the discrete Lyapunov
-    equation is ill conditioned here, the states' scales span a^4)."""
+    equation is ill conditioned here: the states' scales span a^4)."""
     row, ff = f.output_row(j)
     x, total = f.Bd.copy(), ff**2
     for _ in range(int(math.ceil(40.0 / f.a_rad_s / period_s))):
@@ -213,7 +213,7 @@ class StiffnessEstimator:
                                    + stationary_variance(f, p, dd[j], period_s) for j in range(n)])
         self._started = False
         # the sums of (K4) per joint: E (phi_K^2), r (phi_K y), Y (y^2, for the fit's R^2 = r^2 / (E Y)) and
-        # N (the noise's share of E); the identified joints' in one array (views), the others zero
+        # N (the noise's share of E): the identified joints' in one array (E, r, Y, N give all n, zero beyond)
         self._sums = np.zeros(4 * m)
         # E, r, Y from the block's weighted Gram matrix G = reads^T diag(w) reads (2 m x 2 m, flattened):
         # G[j, j], G[j, m + j], G[m + j, m + j]
