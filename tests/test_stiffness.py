@@ -196,3 +196,30 @@ def test_a_nan_sample_never_reaches_K_hat() -> None:
     for k in range(200):
         est.update(np.zeros(1), np.array([np.nan if k == 3 else 0.0]), tau[-1:])
     assert np.array_equal(est.K_hat, before) and np.all(np.isfinite(est.K_hat))
+
+
+def test_six_joint_fd_fused_k_identifies_joints_1_to_3_and_keeps_K_nom_on_4_to_6() -> None:
+    """FD layout, 6 elastic joints, K 10 % above K_nom on joints 1-3: fused_k estimates all six
+    joints (bounded, as fused_link does); only the accelerometer's joints 1-3 have a q'' from (11),
+    so only they are identified (within 2 % here, noise free); joints 4-6 (q'' from the model,
+    circular for (K3)) keep K_nom bit for bit."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml", 6)
+    true = desc.with_changes(K=desc.K * np.array([1.1, 1.1, 1.1, 1.0, 1.0, 1.0]))
+    move = MoveSpec(amplitudes_rad=(0.2, -0.15, 0.25, 0.3, 0.3, 0.3), duration_s=0.6, start_s=0.2, total_s=1.0)
+    plant = ElasticJointPlant(true, substeps=8)
+    sensors = SensorModel(true, seed=3, noise=False)
+    ec = EstimationControl(desc, 1e-3, "full_state", move=move, observer_kind="fused_k", wire_layout="fd")
+    err = []
+    for k in range(1000):
+        s = plant.state
+        tj = joint_torque(true.K, true.D, s.q, s.theta, s.dq, s.dtheta)
+        _, r = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tj, plant.tau_m_applied)
+        res = ec.step(k, r.theta, r.tau_j, r.acc)
+        err.append(res.estimate.xi - np.concatenate([s.theta, s.q, s.dtheta, s.dq]))
+        plant.step_cycle(res.tau_cmd)
+    est = ec.observer
+    print(f"\n6 joints FD fused_k: K_hat / K_true {est.K_hat / true.K}, E / N {est.stiffness.excitation}")
+    assert np.all(np.isfinite(err)) and np.max(np.abs(np.asarray(err)[:, 18:])) < 0.1  # q' errors bounded
+    assert np.array_equal(est.K_hat[3:], desc.K[3:])
+    assert np.all(est.stiffness.ever_excited[:3])
+    assert np.all(np.abs(est.K_hat[:3] / true.K[:3] - 1.0) < 0.02)  # from 9.1 % off
