@@ -1,0 +1,435 @@
+"""Online joint-stiffness estimate for the fused estimator (issue 12, observer.kind ``fused_k``).
+
+Beyond the seeds. Why: with the nominal K off by a factor 1 + e, every estimate that reads the
+torsion through tau_J / K_nom (naive, fused, fused_link) is off by -delta e / (1 + e) (the report's
+"K floor"); only a K identified from the dynamics removes it. What identifies K: the transmission row
+of De Luca's plant (1),
+
+    tau_J = K delta + D delta',    delta = theta - q                                      (1), row tau_J   (K1)
+
+differentiated twice, with delta'' = theta'' - q'' from the encoder and the link acceleration of (11)
+(the accelerometer): a relation between measured signals and K alone (D at its nominal value):
+
+    tau_J'' = K delta'' + D delta'''                                                          (K2)
+
+Band-pass regressors. Each signal goes through the same stable filter F(s) = 1 / (s + a)^5 and
+(K2) is multiplied by s^p / s^2 (p = 1 here):
+
+    y     = s^(p+2) F tau_J            (the torque, p + 2 derivatives: its constant offset o is gone)
+    phi_K = s^p F (s^2 theta - q'')    (delta'', p derivatives: q'''s constant bias b is gone)
+    phi_D = s^(p+1) F (s^2 theta - q'')
+    y - D_nom phi_D = K phi_K                                                                 (K3)
+
+exact for the filtered signals up to the ZOH (that of theta and that of theta'' differ by
+O((a T)^2), 0.4 % at a = 60 rad/s): all transfer functions are strictly proper (s^(p+3) F theta
+too), so every regressor is a state of one filter per signal, read at the same instant (a biproper
+output would add the ZOH's jump u_k - u_(k-1) to the sample: 1 % error in K in the synthetic test).
+With p = 0 (``band_pass=False``, for the test that shows why p = 1) a constant q'' bias b leaves
+b / a^5 in phi_K for ever: it is uncorrelated with y, so it only adds to sum phi_K^2 and biases
+K_hat towards zero. With p = 1 it decays as b t^4 e^(-a t) / 24 and its share in the sums vanishes.
+tau_J's offset and g(q) in the accelerometer's model need no care: p + 2 >= 2 derivatives remove
+constants and ramps.
+
+Least squares (K4): per joint, with forgetting factor lambda (memory 1 / (1 - lambda) cycles),
+    E_k = lambda E_{k-1} + phi_K^2,   r_k = lambda r_{k-1} + phi_K (y - D_nom phi_D),   K_ls = r_k / E_k.
+
+Persistent excitation, and when K_nom is given up (all per joint):
+- energy: E_k against the sum N_k = sigma_phi^2 (1 - lambda^k) / (1 - lambda) the sensors' noise
+  alone would give (sigma_phi^2: the stationary variance of phi_K from the encoder's and the
+  accelerometer's noise figures through the discrete filter, from its impulse response). Noise in
+  phi_K biases K_ls by E_true / (E_true + N) (errors in variables): E_k >= kappa N_k, kappa = 1000
+  (bias under 0.1 %; kappa = 100 let the first 50 ms of a move through, K_ls 5 % off there).
+- fit: R^2 = r^2 / (E Y) >= 0.98 (Y the sum of the squared regressand). N counts white noise
+  only; what the energy test cannot see is (11)'s q'' error at the *estimated* q, q' (W_A's
+  velocity terms, g(q_hat)), systematic and move-shaped. Where it dominates phi_K the fit is poor:
+  joints 2 and 3 on a joint-1 move reach E / N of thousands with R^2 0.8 and 0.4 (a = 20 rad/s).
+- steady: both held for 50 ms and K_ls moved by at most 2 % of K_nom over them.
+- dead band: K_nom stands until an excited K_ls differs from it by more than 5 % (K_ls's own
+  systematic error, from (11)'s q'', is 0.3-1.5 % on the report's runs: a K_hat moved by less would
+  only add that error to a right K_nom); from then on K_hat follows every excited K_ls, clamped to
+  [0.5, 2] K_nom.
+Before a joint was ever excited K_hat is K_nom exactly; after, the last excited estimate is held (K
+is constant; rest carries no information on it). Cycles whose q'' did not come from the
+accelerometer (flagged, T_A singular, joints 4-6), the first 10 / a after them and after the start
+(the fused estimator's own start-up transient, which makes (11)'s q'' wrong) are not accumulated:
+the model's q'' is computed from tau_J and would make (K3) circular.
+
+The band: a = 60 rad/s puts the filters' pass band (|s^3 F| peaks at sqrt(3/2) a = 73 rad/s,
+11.7 Hz) on the joint modes (9-11 Hz), where the torsion moves most against the rigid motion;
+a = 20 rad/s (the moves' own band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the
+three-joint move, noise free.
+
+Cost: per cycle the three signals are stored (one copy from the fused update's input buffer); every
+10 cycles one product (block_maps) runs the filters over the block, exactly as per sample, and the
+sums and the gate follow. A re-design (two DAREs, a few ms) happens only when K_hat moved by more
+than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
+late: a known limit of fused_k, python engine only).
+
+Identifiability: E / N and R^2 are the figures that decide (the report lists E / N per joint at the
+end of each run). Joints that a move barely excites (2 and 3 on the 30 deg joint-1 move) do get
+their K where the joint mode rings enough; where not, K_nom stays and the K floor with it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from drivers.robot_description import RobotDescription
+from gateway.fused_observer import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, noise_figures
+from gateway.observer import ObserverOutput
+
+FILTER_ORDER = 5  # all outputs needed (up to s^4 F theta) are states: strictly proper, no feed-through
+FILTER_POLE_RAD_S = 60.0  # a: the band (peak of s^3 F near 2 a / 3 ... a) around the joint modes (9-11 Hz)
+FORGETTING = 0.9995  # memory 2 s: K is a constant, forgetting only bounds the weight of old data
+EXCITATION_RATIO = 1000.0  # kappa: E >= kappa N (errors-in-variables bias of K_hat below 0.1 %)
+FIT_MIN = 0.98  # R^2 of (K3): below it phi_K is not the torsion's acceleration (q'' errors dominate)
+STEADY_S = 0.05  # the gate must hold this long, with K_ls steady, before K_ls is taken
+STEADY_TOLERANCE = 0.02  # K_ls may move by at most 2 % of K_nom over STEADY_S
+DEADBAND = 0.05  # K_nom stands until K_ls differs from it by more than this (K_ls's systematic error: (11)'s q'')
+K_BAND = (0.5, 2.0)  # K_hat within this band around K_nom
+SETTLE_AFTER_MODEL_CYCLES_A = 10.0  # after a cycle on the model's q'', 10 / a s until the filters forget it
+
+
+@dataclass(frozen=True)
+class RegressorFilter:
+    """The discrete (ZOH) form of F(s) = 1 / (s + a)^5 in companion form x' = A x + e_5 u: x_(j+1) is
+    s^j F u (j = 0..4) and s^5 F u = u - c x. One state per signal column."""
+
+    Ad: np.ndarray  # 5 x 5
+    Bd: np.ndarray  # 5
+    c: np.ndarray  # the characteristic polynomial's coefficients binom(5, k) a^(5 - k), k = 0..4
+    a_rad_s: float
+
+    def output_row(self, j: int) -> tuple[np.ndarray, float]:
+        """(row, feed-through) of s^j F: the state row and the input's direct gain."""
+        if j < FILTER_ORDER:
+            return np.eye(FILTER_ORDER)[j], 0.0
+        return -self.c, 1.0
+
+
+def regressor_filter(a_rad_s: float, period_s: float) -> RegressorFilter:
+    c = np.array([math.comb(FILTER_ORDER, k) * a_rad_s ** (FILTER_ORDER - k) for k in range(FILTER_ORDER)])
+    A = np.zeros((FILTER_ORDER, FILTER_ORDER))
+    A[:-1, 1:] = np.eye(FILTER_ORDER - 1)
+    A[-1] = -c
+    M = np.zeros((FILTER_ORDER + 1, FILTER_ORDER + 1))
+    M[:FILTER_ORDER, :FILTER_ORDER] = A
+    M[FILTER_ORDER - 1, FILTER_ORDER] = 1.0
+    E = expm(M * period_s)
+    return RegressorFilter(E[:FILTER_ORDER, :FILTER_ORDER], E[:FILTER_ORDER, FILTER_ORDER].copy(), c, a_rad_s)
+
+
+def stationary_variance(f: RegressorFilter, j: int, sigma: float, period_s: float) -> float:
+    """Variance of s^j F u for white u of variance sigma^2 per sample: sigma^2 times the sum of the
+    squared impulse response (to 40 / a, where it is below 1e-12 of its peak; the discrete Lyapunov
+    equation is ill conditioned here: the states' scales span a^4)."""
+    row, ff = f.output_row(j)
+    x, total = f.Bd.copy(), ff**2
+    for _ in range(int(math.ceil(40.0 / f.a_rad_s / period_s))):
+        total += float(row @ x) ** 2
+        x = f.Ad @ x
+    return sigma**2 * total
+
+
+BLOCK_CYCLES = 10  # (K4) and the gate run once per block of samples (the filters' math is per sample, exact)
+
+
+def block_maps(f: RegressorFilter, rows: np.ndarray, cols: int, block: int) -> np.ndarray:
+    """The filter over a block of ``block`` samples of ``cols`` signals as one matrix: from
+    (x_0 flattened, u_0 .. u_(block-1)) to (x_block, and ``rows`` @ x_i for each sample i), where
+    x_(i+1) = Ad x_i + Bd u_i per signal column and each readout row picks filter states (rows: r x
+    (FILTER_ORDER * cols), over x flattened row-major). Built by running unit inputs through it."""
+    nx = FILTER_ORDER * cols
+    n_in = nx + block * cols
+    out = np.zeros((nx + block * rows.shape[0], n_in))
+    for c in range(n_in):
+        e = np.zeros(n_in)
+        e[c] = 1.0
+        x = e[:nx].reshape(FILTER_ORDER, cols)
+        reads = []
+        for i in range(block):
+            reads.append(rows @ x.ravel())
+            x = f.Ad @ x + np.outer(f.Bd, e[nx + i * cols:nx + (i + 1) * cols])
+        out[:, c] = np.concatenate([x.ravel()] + reads)
+    return out
+
+
+class StiffnessEstimator:
+    """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``.
+
+    Per cycle the samples are only stored; every BLOCK_CYCLES cycles one product runs the regressor
+    filters over the block (block_maps: the same per-sample recursion, exactly), the sums of (K4) take
+    the block with the forgetting weights lambda^(B-1-i), and the gate is checked once: K_hat may
+    change every 10 ms (``update`` returns True then)."""
+
+    def __init__(self, K_nom: np.ndarray, D_nom: np.ndarray, period_s: float, theta_sigma_rad: np.ndarray,
+                 ddq_sigma_rad_s2: np.ndarray, joints: int | None = None, a_rad_s: float = FILTER_POLE_RAD_S,
+                 forgetting: float = FORGETTING, excitation_ratio: float = EXCITATION_RATIO,
+                 band: tuple[float, float] = K_BAND, band_pass: bool = True, fit_min: float = FIT_MIN,
+                 deadband: float = DEADBAND, steady_s: float = STEADY_S,
+                 steady_tolerance: float = STEADY_TOLERANCE, block: int = BLOCK_CYCLES) -> None:
+        self.K_nom = np.asarray(K_nom, dtype=float).copy()
+        self.D_nom = np.asarray(D_nom, dtype=float).copy()
+        n = len(self.K_nom)
+        self.n = n
+        self.joints = m = n if joints is None else joints  # the first ``joints`` are identified (accelerometer's)
+        self.p = p = 1 if band_pass else 0
+        self.filter = f = regressor_filter(a_rad_s, period_s)
+        self.forgetting = forgetting
+        self.excitation_ratio = excitation_ratio
+        self.fit_min = fit_min
+        self.deadband = deadband
+        self.steady_tolerance = steady_tolerance
+        self.lo, self.hi = band[0] * self.K_nom, band[1] * self.K_nom
+        # signals: q'', theta, tau_J of the identified joints (3 m columns, the order of the fused
+        # estimator's input buffer); readouts per sample:
+        # phi_K = s^(p+2) F theta - s^p F q'' and y - D phi_D = s^(p+2) F tau - D (s^(p+3) F theta - s^(p+1) F q'')
+        cols = 3 * m
+        rows = np.zeros((2 * m, FILTER_ORDER * cols))
+        dd, th, tq = 0, m, 2 * m  # column offsets
+        for j in range(m):
+            rows[j, (p + 2) * cols + th + j], rows[j, p * cols + dd + j] = 1.0, -1.0
+            rows[m + j, (p + 2) * cols + tq + j] = 1.0
+            rows[m + j, (p + 3) * cols + th + j] = -self.D_nom[j]
+            rows[m + j, (p + 1) * cols + dd + j] = self.D_nom[j]
+        self.block = block
+        self._map = block_maps(f, rows, cols, block)
+        self._nx = FILTER_ORDER * cols
+        self._buf = np.zeros(self._nx + block * cols)  # (x_0, u_0 .. u_(B-1)) of the running block
+        self._u = self._buf[self._nx:].reshape(block, cols)
+        self._i = 0
+        self._block_measured = True
+        self._weights = forgetting ** np.arange(block - 1, -1, -1.0)
+        self._wcol = self._weights[:, None].copy()
+        self._lam_block = forgetting**block
+        th = np.broadcast_to(np.asarray(theta_sigma_rad, float), (n,))
+        dd = np.broadcast_to(np.asarray(ddq_sigma_rad_s2, float), (n,))
+        # the noise of phi_K: the encoder's through s^(p+2) F and that of q'' through s^p F (independent)
+        self.noise_var = np.array([stationary_variance(f, p + 2, th[j], period_s)
+                                   + stationary_variance(f, p, dd[j], period_s) for j in range(n)])
+        self._started = False
+        # the sums of (K4) per joint: E (phi_K^2), r (phi_K y), Y (y^2, for the fit's R^2 = r^2 / (E Y)) and
+        # N (the noise's share of E): the identified joints' in one array (E, r, Y, N give all n, zero beyond)
+        self._sums = np.zeros(4 * m)
+        # E, r, Y from the block's weighted Gram matrix G = reads^T diag(w) reads (2 m x 2 m, flattened):
+        # G[j, j], G[j, m + j], G[m + j, m + j]
+        self._gram = np.r_[[j * 2 * m + j for j in range(m)], [j * 2 * m + m + j for j in range(m)],
+                           [(m + j) * 2 * m + m + j for j in range(m)]]
+        self._noise_block = self.noise_var[:m] * self._weights.sum()
+        self.K_hat = self.K_nom.copy()
+        # per-joint gate state as Python lists (the gate runs in plain floats); excited, ever_excited and
+        # rejected (K_nom rejected by the data: K_hat follows K_ls from then on) are read as arrays
+        self._excited, self._ever, self._rejected = [False] * n, [False] * n, [False] * n
+        self._K_hat_list, self._K_nom_list = self.K_nom.tolist(), self.K_nom.tolist()
+        self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
+        # blocks since the last one with a cycle on the model's q''; the start counts as one: the fused
+        # estimator's own start-up transient (q, q' converging) makes (11)'s q'' wrong there (K_ls 6 % off
+        # on a matched run)
+        self._settle = int(math.ceil(SETTLE_AFTER_MODEL_CYCLES_A / a_rad_s / period_s / block))
+        self._quiet = 0
+        self._steady = max(1, int(math.ceil(steady_s / period_s / block)))
+        self._k_ls_ring = [[0.0] * m for _ in range(self._steady)]  # K_ls of the last steady_s (gate held)
+        self._streak = [0] * m  # consecutive blocks the gate held
+        self._blocks = 0
+
+    def _sum(self, i: int) -> np.ndarray:
+        m = self.joints
+        return np.concatenate((self._sums[i * m:(i + 1) * m], np.zeros(self.n - m)))
+
+    E = property(lambda self: self._sum(0), doc="sum of phi_K^2 per joint (forgetting weights)")
+    r = property(lambda self: self._sum(1), doc="sum of phi_K (y - D phi_D) per joint")
+    Y = property(lambda self: self._sum(2), doc="sum of (y - D phi_D)^2 per joint")
+    N = property(lambda self: self._sum(3), doc="what the sensors' noise alone would give for E")
+
+    @property
+    def excitation(self) -> np.ndarray:
+        """E / N per joint: the regressor's energy over what the sensors' noise alone gives."""
+        E, N = self.E, self.N
+        return np.divide(E, N, out=np.zeros(self.n), where=N > 0)
+
+    @property
+    def fit(self) -> np.ndarray:
+        """R^2 = r^2 / (E Y) per joint: the share of the filtered torque that K phi_K explains."""
+        E, r, Y = self.E, self.r, self.Y
+        den = E * Y
+        return np.divide(r * r, den, out=np.zeros(self.n), where=den > 0)
+
+    def update(self, theta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray, measured: bool = True) -> bool:
+        """One cycle. ``measured``: whether q'' came from the accelerometer (or was given) this cycle.
+        Returns True when K_hat changed (at most once per block)."""
+        m = self.joints
+        return self.update_stacked(np.concatenate((ddq[:m], theta[:m], tau_j[:m])), measured)
+
+    def update_stacked(self, signals: np.ndarray, measured: bool = True) -> bool:
+        """``update`` with (q'', theta, tau_J) of the identified joints in one array (copied)."""
+        if not self._started:  # the filters start at rest on the first sample (no start-up transient)
+            self._started = True
+            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = signals / self.filter.c[0]
+        self._u[self._i] = signals
+        self._block_measured &= bool(measured)
+        self._i += 1
+        if self._i < self.block:
+            return False
+        self._i = 0
+        return self._end_of_block()
+
+    def attach(self, sources: list[np.ndarray]) -> None:
+        """Read sample i of each block from ``sources[i]`` ((q'', theta, tau_J) of the identified
+        joints, 3 m values; the caller writes them there) instead of copying it per cycle."""
+        if len(sources) != self.block:
+            raise ValueError(f"stiffness estimate: {len(sources)} sources for a block of {self.block}")
+        self._sources = sources
+
+    def update_attached(self, measured: bool = True) -> bool:
+        """``update`` for a sample the caller wrote into the attached source of this slot (``slot``)."""
+        if not self._started:  # the filters start at rest on the first sample (no start-up transient)
+            self._started = True
+            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = self._sources[self._i] / self.filter.c[0]
+        self._block_measured &= bool(measured)
+        self._i += 1
+        if self._i < self.block:
+            return False
+        self._i = 0
+        np.concatenate(self._sources, out=self._buf[self._nx:])
+        return self._end_of_block()
+
+    @property
+    def slot(self) -> int:
+        """The sample's index in the running block."""
+        return self._i
+
+    def _end_of_block(self) -> bool:
+        """The block's product, the sums of (K4) with their forgetting weights (from the weighted Gram
+        matrix of the block's readouts: E = sum w phi^2, r = sum w phi y, Y = sum w y^2), then the
+        gate per joint in plain Python floats and lists (three joints: cheaper than a dozen small
+        numpy calls)."""
+        m, nx = self.joints, self._nx
+        out = self._map @ self._buf
+        self._buf[:nx] = out[:nx]  # the filters' state at the block's end starts the next one
+        measured, self._block_measured = self._block_measured, True
+        self._quiet = self._quiet + 1 if measured else 0
+        if self._quiet <= self._settle:
+            self._excited = [False] * self.n
+            self._streak = [0] * m
+            return False
+        reads = out[nx:].reshape(self.block, 2 * m)
+        S = self._sums  # (E, r, Y, N) of the identified joints, 4 m
+        S *= self._lam_block
+        S += np.append((reads.T @ (self._wcol * reads)).ravel()[self._gram], self._noise_block)
+        sums = S.tolist()
+        E, r, Y, N = sums[:m], sums[m:2 * m], sums[2 * m:3 * m], sums[3 * m:]
+        kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
+        ring = self._k_ls_ring[self._blocks % self._steady]  # K_ls steady_s ago (where the streak is that long)
+        self._blocks += 1
+        excited = [False] * self.n
+        K_hat = self._K_hat_list
+        changed = False
+        for j in range(m):
+            if not (E[j] > 0.0 and E[j] >= kappa * N[j] and r[j] * r[j] >= fit_min * E[j] * Y[j]):
+                self._streak[j] = 0
+                continue
+            self._streak[j] += 1
+            k_ls = r[j] / E[j]
+            old, ring[j] = ring[j], k_ls
+            k_nom = self._K_nom_list[j]
+            if self._streak[j] <= self._steady or abs(k_ls - old) > tol * k_nom:
+                continue
+            excited[j] = self._ever[j] = True
+            if abs(k_ls / k_nom - 1.0) > band:
+                self._rejected[j] = True
+            if self._rejected[j]:
+                k_new = min(max(k_ls, self._lo_list[j]), self._hi_list[j])
+                changed |= k_new != K_hat[j]
+                K_hat[j] = k_new
+        self._excited = excited
+        if changed:
+            self.K_hat = np.array(K_hat)
+        return changed
+
+    excited = property(lambda self: np.array(self._excited), doc="per joint: the gate held at the last block")
+    ever_excited = property(lambda self: np.array(self._ever), doc="per joint: the gate held at some block")
+    rejected = property(lambda self: np.array(self._rejected), doc="per joint: K_nom rejected, K_hat follows K_ls")
+
+
+K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat moved by more than 1 %
+
+
+class StiffnessAdaptiveEstimator(FusedEstimator):
+    """observer.kind ``fused_k``: fused_link (offset state on the link row, rest calibration) whose
+    spring model is the online estimate K_hat (StiffnessEstimator, (K3)/(K4)) rather than K_nom.
+
+    Each cycle: the fused update with the current design, then (K4) on that cycle's theta, tau_J and
+    the q'' the update used (from (11) where the accelerometer served it). When K_hat differs from the
+    design's K by more than K_REDESIGN_TOLERANCE on some joint, the model, its discretization and the
+    Kalman gains are derived again for K_hat (FusedEstimator._design_for, with the same stability
+    check on the error map's eigenvalues as the first design: a ValueError keeps the old design), and
+    the state's torsion is rescaled so that the transmitted torque K delta it stands for is kept:
+    delta_new = delta K_old / K_new (q = theta - delta_new). A re-design costs a few ms (two DAREs):
+    it happens a few times per run, never per cycle."""
+
+    def __init__(self, desc: RobotDescription, period_s: float, noise: NoiseFigures | None = None,
+                 sigma_min_threshold: float = 0.05, **stiffness_kw) -> None:
+        super().__init__(desc, period_s, noise, sigma_min_threshold, offset_state=True, rest_calibration=True)
+        nf = self.noise
+        self.stiffness = StiffnessEstimator(desc.K, desc.D, period_s, nf.theta_rad, nf.ddq_accel_rad_s2,
+                                            self.accel_joints, **stiffness_kw)
+        self.redesigns = 0
+        self.redesigns_refused = 0
+        self._K_refused = np.full(self.n, np.inf)  # the last K_hat whose design was refused
+        # one input buffer of the fused update per slot of the stiffness estimate's block: the update
+        # writes (a_k, theta_k, tau_J,k) into it anyway, so (K4) reads its samples from there (no copy)
+        n, m, ns = self.n, self.accel_joints, STATES * self.n
+        self._ring = [np.zeros_like(self._w) for _ in range(self.stiffness.block)]
+        self._direct = m == n  # the buffer's (a, theta, tau_J) are the 3 m signals in order
+        self._sources = ([w[ns + 2 * n:ns + 5 * n] for w in self._ring] if self._direct
+                         else [np.zeros(3 * m) for _ in self._ring])
+        self.stiffness.attach(self._sources)
+
+    @property
+    def K_hat(self) -> np.ndarray:
+        return self.stiffness.K_hat
+
+    def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
+               ddq: np.ndarray | None = None, acc_usable: bool = True) -> ObserverOutput:
+        st = self.stiffness
+        slot = st.slot
+        self._w = self._ring[slot]  # the fused update's input buffer of this cycle
+        model_before = self.model_cycles
+        fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
+        out = super().update(theta, u_prev, tau_j, acc, ddq, acc_usable)
+        measured = self.model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
+        if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
+            m = st.joints
+            src = self._sources[slot]
+            src[:m], src[m:2 * m], src[2 * m:] = out.ddq[:m], theta[:m], tau_j[:m]
+        if st.update_attached(measured):  # K_hat moved (checked once per block)
+            K_hat = st.K_hat
+            if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
+                    and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
+                self.redesign(K_hat.copy())
+        return out
+
+    def redesign(self, K_new: np.ndarray) -> None:
+        n, K_old = self.n, self.K
+        try:
+            self._design_for(K_new)
+        except (ValueError, np.linalg.LinAlgError):
+            self.redesigns_refused += 1
+            self._K_refused = K_new
+            self._design_for(K_old)
+            return
+        self.redesigns += 1
+        z = self.state
+        delta = z[:n] - z[n:2 * n]
+        z[n:2 * n] = z[:n] - delta * K_old / K_new
+
+
+def stiffness_estimator_for_layout(desc: RobotDescription, period_s: float, layout: str | None,
+                                   sigma_min_threshold: float = 0.05, **stiffness_kw) -> StiffnessAdaptiveEstimator:
+    """observer.kind fused_k with the noise figures of ``layout``'s wire (None: the sensors' own)."""
+    lsb = WIRE_LSB.get(layout or "", (0.0, 0.0, 0.0))
+    return StiffnessAdaptiveEstimator(desc, period_s, noise_figures(desc, *lsb), sigma_min_threshold, **stiffness_kw)
