@@ -247,3 +247,17 @@ def missing_piece(interface: str | None, exc: Exception) -> str:
     absent = isinstance(exc, (ImportError, NameError, AttributeError, NotImplementedError, OSError)) or \
         "not installed" in str(exc) or "library" in str(exc).lower()
     return f"; it needs {hint}" if hint and absent else ""
+
+
+# python-can buses whose send() keeps nothing of the Message once it returns (socketcan and udp_multicast
+# pack it into bytes, virtual deep-copies it): for them a sender may reuse one Message per frame ID,
+# replacing its data per send. Any other bus (a TappedBus queues it for its log) gets a fresh Message.
+# (gateway/runtime.py holds the same list for the gateway's send path.)
+SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
+                                "can.interfaces.udp_multicast.bus.UdpMulticastBus",
+                                "can.interfaces.virtual.VirtualBus"})
+
+
+def send_keeps_nothing(bus: object) -> bool:
+    t = type(bus)
+    return f"{t.__module__}.{t.__qualname__}" in SEND_KEEPS_NOTHING

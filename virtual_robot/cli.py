@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.zenoh_session import NonBlockingPublisher, open_session
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector
-    from virtual_robot.node import RobotNode
+    from virtual_robot.node import RobotNode, stages_from_environment
     from virtual_robot.truth import TruthPublisher
 
     cfg = load_robot_config(args.config)
@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
             publisher = NonBlockingPublisher(session, cfg.zenoh.queue_size)
             sink = TruthPublisher(publisher, cfg.zenoh.prefix, cfg.description.name)
         injector = FaultInjector(list(cfg.faults))
-        node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, injector, sink)
+        node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, injector, sink,
+                         stage_times=None if node_cfg.lockstep else stages_from_environment())
         if session is not None:
             session.declare_subscriber(faults_key(cfg.zenoh.prefix, cfg.description.name),
                                        lambda sample: _inject(sample, injector, node))
@@ -111,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
               f"missed {st.commands_missed} ({st.commands_missed_before_first} before the first), bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
               f"watchdog trips {st.watchdog_trips}; overruns {st.overruns} ({st.overruns_before_first_command} before the first command); bus errors rx {st.rx_errors} "
               f"tx {st.tx_errors}", flush=True)
+        if node.stage_times is not None:
+            for line in node.stage_summary():
+                print(line, flush=True)
     finally:
         if publisher is not None:
             publisher.close()

@@ -17,7 +17,7 @@ from virtual_robot.node import NodeConfig
 
 TOP_KEYS = frozenset({"robot", "joints_simulated", "bus", "node", "zenoh", "faults"})
 NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction",
-                       "engine"})
+                       "engine", "spin_us"})
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,7 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
         substeps=get_int(block, "substeps", where, d.substeps, minimum=1, maximum=64),
         seed=get_int(block, "seed", where, d.seed, minimum=0),
         noise=block.get("noise", d.noise), friction=block.get("friction", d.friction), engine=engine,
+        spin_us=get_number(block, "spin_us", where, d.spin_us, minimum=0.0, maximum=500.0),
     )
 
 

@@ -14,19 +14,22 @@ flows again only after an explicit re-arm (GW_HEARTBEAT with Rearm = 1).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import can
 import numpy as np
 
+from drivers.bus import send_keeps_nothing
 from drivers.errors import CrcError, FrameError
+from drivers.fast_frames import FastFrames
 from drivers.frames import (
     ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorAbsolute,
     MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
 )
 from drivers.motor_wire import abs_joint_for_cycle
 from drivers.robot_description import RobotDescription
+from drivers.stage_times import StageTable
 from virtual_robot.faults import FaultInjector
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import Readings, SensorModel, Truth
@@ -34,6 +37,22 @@ from virtual_robot.sensors import Readings, SensorModel, Truth
 COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
 FIRST_COMMAND_TIMEOUT_S = 300.0  # a lock-step robot waits this long for its gateway to come up
 STOP_POLL_S = 0.05  # a waiting robot looks at its stop request this often (Ctrl-C within 0.5 s)
+
+# the real-time cycle's stages (ELASTIC_HIL_ROBOT_STAGES=1, drivers/stage_times.py): "command wait" is the
+# time in recv() for the command (the gateway's), "wake-up lateness" how late the sleep to the next
+# cycle returned; the rest is the robot's own work
+ROBOT_STAGES = ("sensors + faults", "truth hand-off", "frame encode", "send", "command wait", "command decode",
+                "watchdog + mode", "plant step", "stats + sleep setup", "wake-up lateness")
+(ST_SENSORS, ST_TRUTH, ST_ENCODE, ST_SEND, ST_WAIT, ST_DECODE, ST_WATCHDOG, ST_PLANT, ST_STATS,
+ ST_LATE) = range(len(ROBOT_STAGES))
+ROBOT_OWN_STAGES = tuple(i for i in range(len(ROBOT_STAGES)) if i not in (ST_WAIT, ST_LATE))
+STAGES_ENV = "ELASTIC_HIL_ROBOT_STAGES"
+
+
+def stages_from_environment() -> StageTable | None:
+    import os
+
+    return StageTable(ROBOT_STAGES) if os.environ.get(STAGES_ENV, "") not in ("", "0") else None
 
 
 @dataclass(frozen=True)
@@ -47,6 +66,9 @@ class NodeConfig:
     noise: bool = True
     friction: bool = True
     engine: str = "native"  # plant + sensors: "native" (C++, virtual_robot/native) or "python" (the reference)
+    # real time: sleep to this long before the next cycle, then spin on the clock (0: sleep all the way);
+    # a spin costs its CPU time, worth it only on a core of its own
+    spin_us: float = 0.0
 
 
 @dataclass
@@ -79,6 +101,10 @@ class RobotNode:
     config: NodeConfig = field(default_factory=NodeConfig)
     faults: FaultInjector = field(default_factory=FaultInjector)
     truth_sink: Callable[[Truth], None] | None = None
+    # the frame codec: the generated per-ID one (drivers/fast_frames.py, the reference's bytes) or the
+    # reference FrameDatabase (tests compare the two over runs with faults)
+    reference_codec: bool = False
+    stage_times: StageTable | None = None  # per-stage timing of the real-time cycle (off: None)
 
     def __post_init__(self) -> None:
         if self.desc.n > self.layout.joints:
@@ -109,6 +135,13 @@ class RobotNode:
         # what cycle k-1 did, reported in cycle k's SYNC: the gateway's observer needs the applied torque
         self._prev_applied = False
         self._prev_fresh = False
+        self._frames = FastFrames.of(self.db)
+        self._zero_tau = np.zeros(self.desc.n)  # read only: the plant copies what it applies
+        self._pad_zeros = (0.0,) * (self.layout.joints - self.desc.n)
+        self._fd_ids = frozenset(c.frame_id for c in self.db.codecs_by_id.values() if c.is_fd)
+        self._tx_msgs: dict[int, can.Message] = {}  # one reused Message per ID where the bus's send keeps nothing
+        self._tx_reuse_for: tuple[object, bool] = (None, False)
+        self.first_fresh_cycle: int | None = None  # the stage table's running part starts there
 
     # ---- one cycle -------------------------------------------------------------------------
     def wait_for_gateway(self, timeout_s: float = FIRST_COMMAND_TIMEOUT_S) -> bool:
@@ -130,24 +163,41 @@ class RobotNode:
         if k == 0 and self.config.lockstep and not self._started:
             self._started = True
             self.wait_for_gateway()
+        st = self.stage_times
+        if st is not None:
+            st.restart()
         truth, readings = self.sample(k)
         self.last_truth = truth
+        if st is not None:
+            st.mark(ST_SENSORS)
         if self.truth_sink is not None:
             self.truth_sink(truth)
+            if st is not None:
+                st.mark(ST_TRUTH)
         if k == 0:
             self._send_start_reference(readings)
+            if st is not None:
+                st.restart()
         self._send_cycle_frames(k, readings)
         got_fresh = self._receive_commands(k)
+        if got_fresh and self.first_fresh_cycle is None:
+            self.first_fresh_cycle = k
         self._update_watchdog(got_fresh)
         applies = self.watchdog is WatchdogState.ARMED and self._enable and not self.estop
-        tau = self._tau_cmd if applies else np.zeros(self.desc.n)
+        tau = self._tau_cmd if applies else self._zero_tau
         self._prev_applied, self._prev_fresh = applies, got_fresh
         self.mode = self._mode()
+        if st is not None:
+            st.mark(ST_WATCHDOG)
         self.plant.step_cycle(tau)
+        if st is not None:
+            st.mark(ST_PLANT)
         self.cycle += 1
         self.stats.cycles += 1
         if not self.config.lockstep:
             self._wait_real_time()
+        if st is not None:
+            st.end_cycle()
 
     def run(self, cycles: int, should_stop: Callable[[], bool] | None = None) -> None:
         """Run ``cycles`` cycles, or until ``should_stop()``: checked between cycles and, at least every
@@ -158,16 +208,35 @@ class RobotNode:
                 break
             self.step()
 
+    def stage_summary(self) -> list[str]:
+        """The stage table's lines (ELASTIC_HIL_ROBOT_STAGES=1): p50/p99 per stage over the running part
+        (from the first fresh command on), and the wake-up lateness's p50/p99/max."""
+        st = self.stage_times
+        if st is None:
+            return []
+        skip = self.first_fresh_cycle or 0
+        lines = [st.summary_line("robot", ROBOT_OWN_STAGES, skip)]
+        late = st.table(skip)[:, ST_LATE]
+        if len(late):
+            lines.append(f"robot: wake-up lateness us over {len(late)} cycles (spin {self.config.spin_us:g} us): "
+                         f"p50 {np.percentile(late, 50):.1f}, p99 {np.percentile(late, 99):.1f}, max {late.max():.1f}")
+        return lines
+
     # ---- pieces -----------------------------------------------------------------------------
     def sample(self, k: int) -> tuple[Truth, Readings]:
         """Ground truth and the (faulted) sensor readings of cycle k, from the plant's present state."""
         p = self.plant
         s = p.state
         sat_range = None
-        for f in self.faults.active(k, "accel_saturation"):
-            sat_range = float(f.params["range_mps2"])
+        if self.faults.faults:
+            for f in self.faults.active(k, "accel_saturation"):
+                sat_range = float(f.params["range_mps2"])
         # tau_j None: the sensors take the state's tau_J (1) (native: in the kernel's call, not in Python)
         truth, r = self.sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, p.ddq, None, p.tau_m_applied, sat_range)
+        if not self.faults.faults and not self._stuck:  # no fault at all: the readings as sampled (fresh arrays)
+            if r.acc_saturated:
+                self.fault_bits |= RobotFault.ACCEL_SATURATED
+            return truth, r
         theta, tau, acc = r.theta.copy(), r.tau_j.copy(), r.acc.copy()
         for f in self.faults.active(k, "encoder_glitch"):
             j = int(f.params["joint"]) - 1
@@ -189,22 +258,38 @@ class RobotNode:
         out[: self.desc.n] = v
         return tuple(float(x) for x in out)
 
-    def _frames_for(self, k: int, r: Readings) -> list[object]:
+    def _fast_pad(self, v: np.ndarray) -> tuple[float, ...]:
+        """= ``_pad``: the same floats (tolist gives each float64 as it is), without a numpy array per call."""
+        return tuple(v.tolist()) + self._pad_zeros
+
+    def _frame_args(self, k: int, r: Readings) -> list[tuple[type, tuple]]:
+        """Cycle k's frames as (frame type, its fields from alive on), SYNC first: what the frame objects
+        hold, for the packers (drivers/fast_frames.py) that encode without building one."""
         a = k % ALIVE_MODULO
-        frames: list[object] = [Sync(a, k % 65536, self._prev_applied, self._prev_fresh)]
-        acc = tuple(float(x) for x in r.acc)
+        frames: list[tuple[type, tuple]] = [(Sync, (a, k % 65536, self._prev_applied, self._prev_fresh))]
+        acc = tuple(r.acc.tolist())
+        theta = self._fast_pad(r.theta)
         if self.layout.fd:
-            frames.append(FdSensors(a, self._pad(r.theta), self._pad(r.tau_j), acc))  # type: ignore[arg-type]
+            frames.append((FdSensors, (a, theta, self._fast_pad(r.tau_j), acc)))
         else:
-            frames += [MotorPosition(a, self._pad(r.theta)), JointTorque(a, self._pad(r.tau_j)), Accel(a, acc)]  # type: ignore[arg-type]
+            frames += [(MotorPosition, (a, theta)), (JointTorque, (a, self._fast_pad(r.tau_j))), (Accel, (a, acc))]
         for name, period, phase in self.layout.periodic_frames:
             if name == RobotStatus.NAME and k % period == phase:
-                frames.append(RobotStatus(a, self._mode(), self.fault_bits, self.watchdog))
+                frames.append((RobotStatus, (a, self._mode(), self.fault_bits, self.watchdog)))
                 self.fault_bits &= RobotFault.CMD_TIMEOUT | RobotFault.ESTOP  # latched ones stay
             elif name == MotorAbsolute.NAME and k % period == phase:  # one joint in turn (drivers/motor_wire.py)
                 j = abs_joint_for_cycle(k)
-                frames.append(MotorAbsolute.of(a, j, self._pad(r.theta)[j - 1]))
+                m = MotorAbsolute.of(a, j, theta[j - 1])
+                frames.append((MotorAbsolute, (m.alive, m.joint, m.theta_coarse_rad)))
         return frames
+
+    def _frames_for(self, k: int, r: Readings) -> list[object]:
+        return [cls(*args) for cls, args in self._frame_args(k, r)]
+
+    def _encode(self, cls: type, args: tuple) -> tuple[int, bytes]:
+        if self.reference_codec:
+            return self.db.encode(cls(*args))
+        return self._frames.packers[cls](*args)
 
     def _send_start_reference(self, r: Readings) -> None:
         """Classical layout: every joint's ROBOT_MOTOR_ABS of cycle 0 before its SYNC, so a gateway that
@@ -226,31 +311,57 @@ class RobotNode:
 
     def _message(self, frame) -> can.Message:
         cid, data = self.db.encode(frame)
-        codec = self.db.codecs_by_id[cid]
-        return can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=codec.is_fd,
-                           bitrate_switch=codec.is_fd)
+        return self._new_message(cid, data)
+
+    def _new_message(self, cid: int, data: bytes) -> can.Message:
+        fd = cid in self._fd_ids
+        return can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+
+    def _cycle_message(self, cid: int, data: bytes) -> can.Message:
+        """A Message sent this cycle and kept by nobody: the ID's reused one where the bus's send keeps
+        nothing of it (drivers.bus.send_keeps_nothing), else a fresh one."""
+        bus = self.bus
+        if self._tx_reuse_for[0] is not bus:
+            self._tx_reuse_for = (bus, send_keeps_nothing(bus))
+        if not self._tx_reuse_for[1]:
+            return self._new_message(cid, data)
+        msg = self._tx_msgs.get(cid)
+        if msg is None:
+            msg = self._tx_msgs[cid] = self._new_message(cid, data)
+        else:
+            msg.data = bytearray(data)  # the ID's length: dlc stays
+        return msg
 
     def cycle_messages(self, k: int, r: Readings) -> list[can.Message]:
         """Cycle k's frames (SYNC first) as CAN messages, before any injected fault."""
         return [self._message(f) for f in self._frames_for(k, r)]
 
     def _send_cycle_frames(self, k: int, r: Readings) -> None:
+        st = self.stage_times
         out: list[can.Message] = []
-        for frame in self._frames_for(k, r):
-            name = frame.NAME  # type: ignore[attr-defined]
-            if self.faults.drops(k, name):
+        faults = self.faults
+        if not faults.faults and not self._delayed:  # no fault: encode and send, nothing else to ask
+            for cls, args in self._frame_args(k, r):
+                out.append(self._cycle_message(*self._encode(cls, args)))
+            if st is not None:
+                st.mark(ST_ENCODE)
+            self._send_all(out)
+            return
+        for cls, args in self._frame_args(k, r):
+            name = cls.NAME  # type: ignore[attr-defined]
+            if faults.drops(k, name):
                 continue
-            offset = self.faults.counter_offset(k, name)
+            offset = faults.counter_offset(k, name)
             if offset:  # encoded with the wrong counter: the CRC is valid, only the counter is off
-                frame = replace(frame, alive=(frame.alive + offset) % ALIVE_MODULO)  # type: ignore[attr-defined]
-            msg = self._message(frame)
-            if self.faults.corrupts_crc(k, name):
-                msg.data = bytearray([msg.data[0] ^ 0xFF]) + msg.data[1:]
-            delay = self.faults.delay_cycles(k, name)
-            if delay:
-                self._delayed.append((k + delay, msg))
+                args = ((args[0] + offset) % ALIVE_MODULO, *args[1:])
+            cid, data = self._encode(cls, args)
+            if faults.corrupts_crc(k, name):
+                data = bytes([data[0] ^ 0xFF]) + data[1:]
+            delay = faults.delay_cycles(k, name)
+            if delay:  # kept for later: a Message of its own
+                self._delayed.append((k + delay, self._new_message(cid, data)))
                 continue
-            out.append(msg)
+            out.append(self._cycle_message(cid, data))
         due = [m for c, m in self._delayed if c <= k]
         if due:
             self._delayed = [(c, m) for c, m in self._delayed if c > k]
@@ -258,14 +369,21 @@ class RobotNode:
             # arbitration: it lands inside the open cycle, where only its alive counter betrays it
             at = 1 if out and out[0].arbitration_id == self._sync_id else 0
             out[at:at] = due
-        if self.faults.silent(k):
+        if st is not None:
+            st.mark(ST_ENCODE)
+        if faults.silent(k):
             return
+        self._send_all(out)
+
+    def _send_all(self, out: list[can.Message]) -> None:
         for msg in out:
             try:
                 self.bus.send(msg)
                 self.stats.frames_sent += 1
             except can.CanError:
                 self.stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
+        if self.stage_times is not None:
+            self.stage_times.mark(ST_SEND)
 
     def _receive_commands(self, k: int) -> bool:
         """Drain the bus until the command for cycle k arrives or the window closes.
@@ -283,13 +401,19 @@ class RobotNode:
             if self._next_deadline is None:
                 self._next_deadline = time.monotonic()
             deadline = self._next_deadline + COMMAND_WINDOW / self.config.cycle_hz
+        st = self.stage_times
         while True:
             msg = self._recv(min(max(deadline - time.monotonic(), 0.0), STOP_POLL_S))
+            if st is not None:
+                st.mark(ST_WAIT)
             if msg is None:
                 if time.monotonic() < deadline and not self._stop_requested():
                     continue  # a failed receive or a poll for Ctrl-C, not the end of the window
                 break
-            if self._handle(msg, k):
+            handled = self._handle(msg, k)
+            if st is not None:
+                st.mark(ST_DECODE)
+            if handled:
                 return True
         if self.config.lockstep:
             self.stats.lockstep_timeouts += 1
@@ -311,7 +435,7 @@ class RobotNode:
         cid = msg.arbitration_id
         if cid == self._cmd_id:
             try:
-                cmd = self.db.decode(cid, bytes(msg.data))
+                cmd = self._decode(cid, msg.data)
             except FrameError as exc:
                 if isinstance(exc, CrcError):
                     self.stats.commands_bad_crc += 1
@@ -329,7 +453,7 @@ class RobotNode:
             return True
         if cid == self._hb_id:
             try:
-                hb = self.db.decode(cid, bytes(msg.data))
+                hb = self._decode(cid, msg.data)
             except FrameError:
                 return False
             if hb.estop:  # type: ignore[attr-defined]
@@ -343,6 +467,12 @@ class RobotNode:
             return False
         self.stats.frames_unknown += int(cid not in self.db.codecs_by_id)
         return False
+
+    def _decode(self, cid: int, data: bytes | bytearray):
+        """= ``db.decode(cid, bytes(data))`` (strict: the same frame or the same FrameError), generated per ID."""
+        if self.reference_codec:
+            return self.db.decode(cid, bytes(data))
+        return self._frames.decode(cid, data)
 
     def _update_watchdog(self, got_fresh: bool) -> None:
         if got_fresh:
@@ -372,11 +502,25 @@ class RobotNode:
         assert self._next_deadline is not None
         self._next_deadline += 1.0 / self.config.cycle_hz
         now = time.monotonic()
+        st = self.stage_times
         if now > self._next_deadline:
             self.stats.overruns += 1
             if self.stats.commands_fresh == 0:
                 self.stats.overruns_before_first_command += 1
             self.fault_bits |= RobotFault.OVERRUN
             self._next_deadline = now  # skip ahead instead of bursting to catch up
+            if st is not None:
+                st.mark(ST_STATS)
             return
-        time.sleep(self._next_deadline - now)
+        if st is not None:
+            st.mark(ST_STATS)
+        spin_s = self.config.spin_us * 1e-6
+        if spin_s > 0.0:
+            if self._next_deadline - now > spin_s:
+                time.sleep(self._next_deadline - now - spin_s)
+            while time.monotonic() < self._next_deadline:
+                pass
+        else:
+            time.sleep(self._next_deadline - now)
+        if st is not None:
+            st.add(ST_LATE, max(0, int((time.monotonic() - self._next_deadline) * 1e9)))

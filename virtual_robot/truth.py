@@ -17,9 +17,13 @@ def truth_key(prefix: str, robot: str) -> str:
     return f"{prefix}/{robot}/truth"
 
 
+def truth_fields(t: Truth) -> dict[str, object]:
+    return {"cycle": t.cycle, "t_s": t.t_s, "theta": t.theta, "q": t.q, "dtheta": t.dtheta, "dq": t.dq,
+            "ddq": t.ddq, "tau_j": t.tau_j, "tau_m": t.tau_m, "acc_true": t.acc_true}
+
+
 def truth_payload(t: Truth) -> bytes:
-    return dumps({"cycle": t.cycle, "t_s": t.t_s, "theta": t.theta, "q": t.q, "dtheta": t.dtheta, "dq": t.dq,
-                  "ddq": t.ddq, "tau_j": t.tau_j, "tau_m": t.tau_m, "acc_true": t.acc_true})
+    return dumps(truth_fields(t))
 
 
 class TruthPublisher:
@@ -28,4 +32,6 @@ class TruthPublisher:
         self.key = truth_key(prefix, robot)
 
     def __call__(self, t: Truth) -> None:
-        self.publisher.put(self.key, truth_payload(t))
+        # the JSON is made in the publisher's thread, off the cycle: the truth's arrays are the cycle's
+        # own fresh ones (nobody writes to them later), so the dict can wait in the queue as it is
+        self.publisher.put(self.key, truth_fields(t))

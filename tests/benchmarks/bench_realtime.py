@@ -18,6 +18,9 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
 - --switch-interval S (repeatable): the gateway with MCAP + Zenoh again at that GIL switch interval.
 - 6 joints, FD layout (left out with --no-fd): the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
   gateway; its overruns against the FD floor's misses (stand-in robot and echo on the FD layout).
+  --fd-only runs just these two; --robot-stages adds the robot's per-stage table and its wake-up lateness
+  (ELASTIC_HIL_ROBOT_STAGES=1); --robot-spin-us US runs the robot + gateway pair once more with the robot's
+  sleep-then-spin for the last US microseconds of each cycle (node.spin_us).
 
 The stand-in robot times each cycle the same way for the echo and the gateway: from the SYNC's send to
 the command's kernel receive timestamp. A deadline miss is a command that arrives after the next SYNC
@@ -248,7 +251,8 @@ def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, second
     return {"name": name, **figures(result), "steal": steal, "responder_log": r_out, "sender_log": s_out}
 
 
-def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: float) -> dict[str, Any]:
+def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: float,
+                      robot_env: dict[str, str] | None = None) -> dict[str, Any]:
     """The real robot process against the real gateway process."""
     gw = subprocess.Popen([sys.executable, "-m", "gateway", "--config", str(gateway_cfg), "--cycles",
                            str(int(seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)], stdout=subprocess.PIPE,
@@ -257,7 +261,8 @@ def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: fl
         steal0 = cpu_times()
         rb = subprocess.run([sys.executable, "-m", "virtual_robot", "--config", str(robot_cfg), "--cycles",
                              str(int(seconds * 1000)), "--wait-for-gateway", str(HELLO_TIMEOUT_S)],
-                            capture_output=True, text=True, cwd=ROOT, timeout=HELLO_TIMEOUT_S + 10 * seconds + 120)
+                            capture_output=True, text=True, cwd=ROOT, timeout=HELLO_TIMEOUT_S + 10 * seconds + 120,
+                            env=dict(os.environ, **(robot_env or {})))
         steal = steal_since(steal0)
     finally:
         g_out = _stop(gw)
@@ -271,7 +276,8 @@ def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: fl
     # that the goal is about; the figures count from the robot's first fresh command
     return {"cycles": cycles, "wall_s": wall, "fresh": fresh, "missed": missed, "missed_before_first": missed0,
             "overruns": overruns, "overruns_before_first": overruns0, "running_cycles": cycles - missed0,
-            "running_overruns": overruns - overruns0, "steal": steal, "robot_log": rb.stdout + rb.stderr,
+            "running_overruns": overruns - overruns0, "steal": steal,
+            "loadavg": " ".join(Path("/proc/loadavg").read_text().split()[:3]), "robot_log": rb.stdout + rb.stderr,
             "gateway_log": g_out}
 
 
@@ -308,6 +314,11 @@ def main() -> None:
     p.add_argument("--without-hygiene", action="store_true",
                    help="also the floor and the gateway (MCAP + Zenoh on) with no real-time hygiene in either process")
     p.add_argument("--no-fd", action="store_true", help="leave out the 6-joint FD runs (a quicker look)")
+    p.add_argument("--fd-only", action="store_true", help="only the FD floor and the FD robot + gateway pair")
+    p.add_argument("--robot-stages", action="store_true",
+                   help="time the FD robot's cycle per stage (ELASTIC_HIL_ROBOT_STAGES=1) and print its table")
+    p.add_argument("--robot-spin-us", type=float, default=None, metavar="US",
+                   help="also the FD robot + gateway pair with the robot's sleep-then-spin (node.spin_us)")
     p.add_argument("--switch-interval", type=float, action="append", default=[],
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     a = p.parse_args()
@@ -328,41 +339,88 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rows = []
-        r3, g3 = configs(tmp, bus, 3, None)
-        rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
-                             r3, a.seconds))
-        n = ["--cycles", str(int(a.seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)]  # ends on its own
-        gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
-                      r3, a.seconds)
-        rows.append(gw)
-        _, gz = configs(tmp, bus, 3, _free_port())
-        gwz = run_pair(tmp, "gateway, MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
-                                                         str(tmp / "bench.mcap"), *n],
-                       r3, a.seconds)
-        rows.append(gwz)
-        stages = run_pair(tmp, "gateway, MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
-                          str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
-                          env={"ELASTIC_HIL_STAGES": "1"})
-        rows.append(stages)
-        for si in a.switch_interval:
-            rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, switch interval {si * 1e6:g} us",
-                                 [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
-                                  str(tmp / f"bench-si{si}.mcap"), *n], r3, a.seconds,
-                                 env={"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}))
-        if a.without_hygiene:
-            rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
-                                 a.seconds, hygiene=False))
-            rows.append(run_pair(tmp, "gateway, MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
-                                 "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
-                                 hygiene=False))
-        fd_floor = rg6 = None
+        gw = stages = None
+        if not a.fd_only:
+            gw, stages = three_joint_rows(a, tmp, bus, me, rows)
+        fd_floor = rg6 = rg6_spin = None
         if not a.no_fd:
             r6, g6 = configs(tmp, bus, 6, None)
             fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config",
                                 str(g6)], r6, a.seconds)
             rows.append(fd_floor)
-            rg6 = run_robot_gateway(tmp, r6, g6, a.seconds)
+            robot_env = {"ELASTIC_HIL_ROBOT_STAGES": "1"} if a.robot_stages else None
+            rg6 = run_robot_gateway(tmp, r6, g6, a.seconds, robot_env)
+            if a.robot_spin_us is not None:
+                spin_cfg = yaml.safe_load(r6.read_text())
+                spin_cfg["node"] = {**(spin_cfg.get("node") or {}), "spin_us": a.robot_spin_us}
+                r6s = tmp / "robot6-spin.yaml"
+                r6s.write_text(yaml.safe_dump(spin_cfg))
+                rg6_spin = run_robot_gateway(tmp, r6s, g6, a.seconds, robot_env)
     print()
+    print_table(a, rows, gw, stages, fd_floor, rg6, rg6_spin)
+
+
+def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: list[str],
+                     rows: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The 3-joint floor and gateway runs (appended to ``rows``); the plain gateway's and the staged one's."""
+    r3, g3 = configs(tmp, bus, 3, None)
+    rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
+                         r3, a.seconds))
+    n = ["--cycles", str(int(a.seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)]  # ends on its own
+    gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
+                  r3, a.seconds)
+    rows.append(gw)
+    _, gz = configs(tmp, bus, 3, _free_port())
+    gwz = run_pair(tmp, "gateway, MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
+                                                     str(tmp / "bench.mcap"), *n],
+                   r3, a.seconds)
+    rows.append(gwz)
+    stages = run_pair(tmp, "gateway, MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
+                      str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
+                      env={"ELASTIC_HIL_STAGES": "1"})
+    rows.append(stages)
+    for si in a.switch_interval:
+        rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, switch interval {si * 1e6:g} us",
+                             [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
+                              str(tmp / f"bench-si{si}.mcap"), *n], r3, a.seconds,
+                             env={"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}))
+    if a.without_hygiene:
+        rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
+                             a.seconds, hygiene=False))
+        rows.append(run_pair(tmp, "gateway, MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
+                             "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
+                             hygiene=False))
+    return gw, stages
+
+
+def fd_robot_line(label: str, rg6: dict[str, Any], fd_floor: dict[str, Any]) -> None:
+    run_pct = 100 * rg6['running_overruns'] / max(rg6['running_cycles'], 1)
+    print(f"6 joints, FD layout, robot process + gateway process{label}, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} "
+          f"s, {rg6['missed_before_first']} of them before the gateway's first command (start-up, "
+          f"{rg6['overruns_before_first']} overruns there); from the first command on, {rg6['running_cycles']} "
+          f"cycles: robot overruns {rg6['running_overruns']} ({run_pct:.2f} %), commands missed "
+          f"{rg6['missed'] - rg6['missed_before_first']}; FD floor misses {fd_floor['misses']} "
+          f"({fd_floor['miss_pct']:.2f} %); goal overruns <= floor misses (as shares): "
+          f"{'met' if run_pct <= fd_floor['miss_pct'] else 'not met'}; CPU steal {rg6['steal']:.1f} %; "
+          f"load average {rg6['loadavg']}")
+    print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
+    st = [ln for ln in rg6["robot_log"].splitlines() if ln.startswith("robot: stages")]
+    if st:
+        from drivers.stage_times import parse_summary
+
+        print("  the robot's cycle per stage (ELASTIC_HIL_ROBOT_STAGES=1), from the first command on:")
+        print("  | stage | p50 us | p99 us |")
+        print("  |---|---|---|")
+        for name, (p50, p99) in parse_summary(st[-1]).items():
+            print(f"  | {name} | {p50:.1f} | {p99:.1f} |")
+    for ln in rg6["robot_log"].splitlines():
+        if ln.startswith("robot: wake-up lateness") or " realtime: " in ln:
+            print(f"  {ln}")
+
+
+def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str, Any] | None,
+                stages: dict[str, Any] | None, fd_floor: dict[str, Any] | None, rg6: dict[str, Any] | None,
+                rg6_spin: dict[str, Any] | None) -> None:
     print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
           "command after the next SYNC or never (answers are matched to cycles in order by their 4-bit counter)")
     print("| run | p50 | p99 | max | deadline misses | never answered | stand-in late | CPU steal |")
@@ -376,16 +434,12 @@ def main() -> None:
               f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal floor "
               f"+ 0.1 pp = {floor['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= floor['miss_pct'] + 0.1 else 'not met'})")
         print(f"  its own figures: {gateway_line(g['responder_log'])}")
-    if rg6 is not None:
-        run_pct = 100 * rg6['running_overruns'] / max(rg6['running_cycles'], 1)
-        print(f"6 joints, FD layout, robot process + gateway process, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} "
-              f"s, {rg6['missed_before_first']} of them before the gateway's first command (start-up, "
-              f"{rg6['overruns_before_first']} overruns there); from the first command on, {rg6['running_cycles']} "
-              f"cycles: robot overruns {rg6['running_overruns']} ({run_pct:.2f} %), commands missed "
-              f"{rg6['missed'] - rg6['missed_before_first']}; FD floor misses {fd_floor['misses']} "
-              f"({fd_floor['miss_pct']:.2f} %); goal overruns <= floor misses (as shares): "
-              f"{'met' if run_pct <= fd_floor['miss_pct'] else 'not met'}; CPU steal {rg6['steal']:.1f} %")
-        print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
+    if rg6 is not None and fd_floor is not None:
+        fd_robot_line("", rg6, fd_floor)
+    if rg6_spin is not None and fd_floor is not None:
+        fd_robot_line(f", robot sleep-then-spin {a.robot_spin_us:g} us", rg6_spin, fd_floor)
+    if stages is None or gw is None:
+        return
     print("where the gateway's cycle spends its time (run 'stages timed', ELASTIC_HIL_STAGES=1: wall time per cycle, "
           "summed over the cycle's frames; receive: kernel timestamp -> recv() returned)")
     print("| stage | p50 us | p99 us |")
