@@ -6,6 +6,7 @@ send keeps nothing of it."""
 from __future__ import annotations
 
 import itertools
+import time
 from pathlib import Path
 
 import can
@@ -192,3 +193,26 @@ def test_the_stage_table_times_a_real_time_cycle_and_names_every_stage() -> None
     assert fig["command wait"][0] > 0.5 * 0.6 * 5000  # the 3 ms window at 200 Hz (generous: a loaded host)
     assert 0 < fig["plant step"][0] < fig["own work"][0]
     assert "wake-up lateness" in lines[1] and node.mode is RobotMode.READY
+
+
+def test_spin_us_is_range_checked_by_name_and_a_spinning_robot_keeps_its_cycles() -> None:
+    from drivers.config import ConfigError
+    from virtual_robot.config import node_config_from_mapping
+
+    assert node_config_from_mapping({"spin_us": 80}, 1000.0, "node").spin_us == 80.0
+    for bad in (-1, 501, float("nan"), "fast"):
+        with pytest.raises(ConfigError, match=r"node\.spin_us"):
+            node_config_from_mapping({"spin_us": bad}, 1000.0, "node")
+    desc = load_robot_description(KR15)
+    st = StageTable(ROBOT_STAGES)
+    bus = can.Bus(interface="virtual", channel=f"robot-spin-{next(_ch)}")
+    try:
+        node = RobotNode(desc, bus, DB, CLASSICAL, NodeConfig(cycle_hz=200.0, spin_us=200.0), stage_times=st)
+        t0 = time.monotonic()
+        node.run(30)
+        wall = time.monotonic() - t0
+    finally:
+        bus.shutdown()
+    # a spin ends at the deadline, never before it: 30 cycles of 5 ms take at least 29 periods
+    assert node.stats.cycles == 30 and wall >= 29 * 0.005
+    assert "spin 200 us" in node.stage_summary()[1]
