@@ -75,6 +75,10 @@ class SinkWorker:
         self._items.append(item)
         return True
 
+    def hold_off(self) -> None:
+        """The gate's wait, for a handler between the parts of one item (several samples of one hand-off)."""
+        self._hold_off()
+
     def _hold_off(self) -> None:
         """Wait while the cycle is open: the worker's GIL time goes to the idle part of the period. At
         most HOLD_OFF_MAX_S per opening: a cycle held open long (a frame lost, a robot stalled) gets

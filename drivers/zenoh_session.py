@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from drivers.config import ConfigError, as_block, check_keys, get_bool, get_int, get_str
 from drivers.jsonenc import dumps
@@ -117,7 +117,7 @@ def open_session(settings: ZenohSettings, max_message_bytes: int | None = None):
 @dataclass
 class SinkStats:
     published: int = 0
-    dropped: int = 0  # queue full: the oldest data is dropped, the cycle never waits
+    dropped: int = 0  # hand-offs (a cycle's four samples are one): the oldest is dropped, the cycle never waits
     errors: int = 0
     last_error: str = ""
 
@@ -129,25 +129,38 @@ class NonBlockingPublisher:
     def __init__(self, session: Any, queue_size: int = 4096, poll_s: float = 0.001) -> None:
         self.session = session
         self._pubs: dict[str, Any] = {}
+        self.published = 0  # samples put (a hand-off of put_expanded is several)
         self._worker = SinkWorker(self._publish, "zenoh-publisher", queue_size, poll_s, drop_oldest=True)
 
     @property
     def stats(self) -> SinkStats:
         w = self._worker
-        return SinkStats(w.handled, w.dropped, w.errors, w.last_error)
+        return SinkStats(self.published, w.dropped, w.errors, w.last_error)
 
     def put(self, key: str, payload: Any) -> None:
         """Hand over bytes, or any JSON-able object (numpy arrays allowed): serialized in the worker."""
         self._worker.put((key, payload))
 
-    def _publish(self, item: tuple[str, Any]) -> None:
+    def put_expanded(self, expand: Callable[[Any], Iterable[tuple[str, Any]]], obj: Any) -> None:
+        """Hand over ``obj`` whole; the worker publishes each (key, payload) of ``expand(obj)``: the
+        cycle thread hands one item where there are several samples (gateway.sink_records)."""
+        self._worker.put((expand, obj))
+
+    def _publish(self, item: tuple[Any, Any]) -> None:
         key, payload = item
+        if callable(key):
+            for i, (k, p) in enumerate(key(payload)):
+                if i:
+                    self._worker.hold_off()  # a cycle opened meanwhile: the rest waits for its command
+                self._publish((k, p))
+            return
         if not isinstance(payload, (bytes, bytearray)):
             payload = dumps(payload)
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(payload)
+        self.published += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
         self._worker.close(timeout_s)

@@ -39,6 +39,7 @@ import pinocchio as pin
 from drivers.robot_description import ACCEL_FRAME, RobotDescription
 from drivers.sink_worker import SinkWorker
 from gateway.foxglove_schemas import FOXGLOVE_SCHEMAS, schema_for, stamp
+from gateway.sink_records import cycle_publisher, cycle_records
 
 TREES = {"truth": "true/", "estimate": "est/"}
 EST_BASE_OFFSET_M = (0.0, 1.5, 0.0)  # the two arms side by side, not one inside the other
@@ -173,6 +174,11 @@ class FoxgloveBridge:
         elif rec.get("cycle", 0) % self.every == 0 and (name in ("estimate", "measurement") or self.settings.live):
             self._put((name, time.time_ns(), rec))
 
+    def publish_cycle(self, cycle: tuple) -> None:
+        """One cycle's records (gateway.sink_records) as one hand-off, made into dicts in the bridge's thread."""
+        if cycle[0] % self.every == 0:
+            self._put(("<cycle>", time.time_ns(), cycle))
+
     def truth(self, rec: dict[str, Any]) -> None:
         if rec.get("cycle", 0) % self.every == 0:
             self._put(("truth", time.time_ns(), rec))
@@ -183,6 +189,15 @@ class FoxgloveBridge:
     # ---- the bridge's thread --------------------------------------------------------------------
     def _handle(self, item: tuple[str, int | None, dict[str, Any]]) -> None:
         name, t_ns, rec = item
+        if name == "<cycle>":
+            first = True
+            for name, r in cycle_records(rec):
+                if name in ("estimate", "measurement") or self.settings.live:
+                    if not first:
+                        self._worker.hold_off()  # a cycle opened meanwhile: the rest waits for its command
+                    first = False
+                    self._handle((name, t_ns, r))
+            return
         t_ns = t_ns if t_ns is not None else time.time_ns()
         if name == "/robot_description":
             self._out("/robot_description", t_ns, rec)
@@ -269,6 +284,12 @@ def fan_out(*publishers: Callable[[str, Any], None] | None) -> Callable[[str, An
     def publish(name: str, rec: Any) -> None:
         for p in sinks:
             p(name, rec)
+    cycle_sinks = [cycle_publisher(p) for p in sinks]
+
+    def publish_cycle(cycle: tuple) -> None:  # gateway.sink_records: each sink makes its dicts itself
+        for p in cycle_sinks:
+            p(cycle)
+    publish.publish_cycle = publish_cycle  # type: ignore[attr-defined]
     return publish
 
 

@@ -45,6 +45,9 @@ from mcap.writer import CompressionType, Writer
 from drivers.jsonenc import dumps
 from drivers.sink_worker import SinkWorker
 from gateway.foxglove_schemas import schema_for
+from gateway.sink_records import cycle_records
+
+_CYCLE = "<cycle>"  # the topic of a hand-off that is one cycle's four records (McapLog.log_cycle)
 
 _NUM = {"type": "number"}
 _ARR = {"type": "array", "items": _NUM}
@@ -170,11 +173,22 @@ class McapLog:
     def log(self, topic: str, t_ns: int, obj: Any) -> None:
         self._worker.put((topic, t_ns, obj))
 
+    def log_cycle(self, t_ns: int, cycle: tuple) -> None:
+        """One cycle's /measurement, /estimate, /command and /diagnostics as one hand-off: the tuple of
+        gateway.sink_records, made into the four records by this log's thread (one item of the queue)."""
+        self._worker.put((_CYCLE, t_ns, cycle))
+
     def _pack(self, item: tuple[str, int, Any]) -> None:
         if self.failure is not None:
             self.lost_records += 1  # the file is closed for good (see failure)
             return
         topic, t_ns, obj = item
+        if topic is _CYCLE:
+            for name, rec in cycle_records(obj):
+                topic = f"/{name}"
+                self._batch.append((topic, t_ns, rec))
+                self.count[topic] = self.count.get(topic, 0) + 1
+            return
         if not isinstance(obj, dict):
             obj = frame_record(obj)  # a raw CAN frame: formatted here, off the cycle thread
         self._batch.append((topic, t_ns, obj))
@@ -542,6 +556,10 @@ def _media_type(path: Path) -> str:
 
 
 def frame_record(msg) -> dict[str, Any]:
+    """A CAN frame's record: from a Message (received) or (id, data, fd) (sent: standard IDs only)."""
+    if type(msg) is tuple:
+        cid, data, fd = msg
+        return {"id": cid, "extended": False, "fd": bool(fd), "dlc": len(data), "data": bytes(data).hex()}
     return {"id": msg.arbitration_id, "extended": bool(msg.is_extended_id), "fd": bool(msg.is_fd),
             "dlc": len(msg.data), "data": bytes(msg.data).hex()}
 

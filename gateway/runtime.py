@@ -33,6 +33,7 @@ from gateway.control import UnsafeGainError
 from gateway.estimation import EstimationControl, mass_matrix
 from gateway.mcap_log import McapLog
 from gateway.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
+from gateway.sink_records import cycle_publisher
 from gateway.sampled_loop import sampled_gain_refusal, state_rows
 from drivers.sink_worker import CYCLE_GATE
 from gateway import stage_times as stg
@@ -105,8 +106,8 @@ class State(enum.Enum):
 
 # python-can buses whose send() keeps nothing of the Message once it returns (socketcan and udp_multicast
 # pack it into bytes, virtual deep-copies it): for them one Message per frame ID is reused, its data
-# replaced per send. Any other bus (a TappedBus queues it for its log) and the MCAP log (whose thread
-# formats it later) get a fresh Message each time
+# replaced per send. Any other bus (a TappedBus queues it for its log) gets a fresh Message each time;
+# the MCAP log gets (id, data, fd), formatted in its thread
 _SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
                                  "can.interfaces.udp_multicast.bus.UdpMulticastBus",
                                  "can.interfaces.virtual.VirtualBus"})
@@ -218,6 +219,8 @@ class Gateway:
         self.n = config.nominal.n
         self.mcap = mcap
         self.publish = publish
+        self._publish_for: Any = None  # the publish that _publish_cycle serves (publish may be replaced)
+        self._publish_cycle: Callable[[tuple], None] | None = None
         self.clock = clock
         self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s,
                                         config.safety.max_sync_gap)
@@ -836,7 +839,7 @@ class Gateway:
         bus = self.bus
         if self._tx_reuse_for[0] is not bus:  # a new bus (a reopen): is its send one that keeps nothing?
             self._tx_reuse_for = (bus, _send_keeps_nothing(bus))
-        if self.mcap is None and self._tx_reuse_for[1]:
+        if self._tx_reuse_for[1]:  # the MCAP log gets (id, data, fd), not the Message
             msg = self._tx_msgs.get(cid)
             if msg is None:
                 msg = self._tx_msgs[cid] = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd,
@@ -853,7 +856,7 @@ class Gateway:
             self._bus_error("send", exc)
             return t_s
         if self.mcap is not None:
-            self._log_frame("/can/tx", msg)
+            self.mcap.log("/can/tx", self._t_ns(), (cid, data, fd))  # formatted by the log's thread (frame_record)
         return t_s
 
     def _send_command(self, k: int, tau: np.ndarray, enable: bool, tau_list: list[float] | None = None) -> float:
@@ -890,26 +893,18 @@ class Gateway:
             self.publish("events", {"cycle": k, "kind": kind, "payload": payload})
 
     def _emit(self, k, s, theta, tau_j, acc, res, tau, latency, compute) -> None:
-        if self.mcap is None and self.publish is None:
+        """One tuple of the cycle's own objects to each sink: the dicts and JSON are made in the sinks'
+        threads (gateway.sink_records), not on the cycle."""
+        if self.publish is not self._publish_for:
+            self._publish_for = self.publish
+            self._publish_cycle = cycle_publisher(self.publish) if self.publish is not None else None
+        if self.mcap is None and self._publish_cycle is None:
             return
-        n = self.n
-        xi = res.estimate.xi
-        sig = res.estimate.sigma_min
-        recs = {
-            "measurement": {"cycle": k, "theta": theta, "tau_j": tau_j if tau_j is not None else np.zeros(n),
-                            "acc": acc if acc is not None else np.zeros(3), "flags": int(s.flags)},
-            "estimate": {"cycle": k, "theta": xi[:n], "q": xi[n:2 * n], "dtheta": xi[2 * n:3 * n], "dq": xi[3 * n:],
-                         "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0,
-                         "acc_flagged": res.acc_flagged},
-            "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": self.state.value,
-                        "controller": self.cfg.controller,
-                        "tau_applied": self._applied_prev},  # applied in cycle k-1 (the robot's report): this step's input
-            "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": self.stats.overruns,
-                            "frame_errors": self.assembler.errors.total(), "state": self.state.value},
-        }
-        t = self._t_ns()
-        for name, rec in recs.items():
-            if self.mcap is not None:
-                self.mcap.log(f"/{name}", t, rec)
-            if self.publish is not None:
-                self.publish(name, rec)
+        est = res.estimate
+        c = (k, theta, tau_j, acc, int(s.flags), est.xi, est.ddq, est.sigma_min, res.acc_flagged, tau, res.q_d,
+             self.state.value, self.cfg.controller, self._applied_prev, latency, compute, self.stats.overruns,
+             self.assembler.errors.total(), self.n)
+        if self.mcap is not None:
+            self.mcap.log_cycle(self._t_ns(), c)
+        if self._publish_cycle is not None:
+            self._publish_cycle(c)

@@ -41,6 +41,7 @@ from typing import Any
 from drivers.jsonenc import dumps
 from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
 from gateway.requests import MAX_PAYLOAD_BYTES, from_key, parse_payload
+from gateway.sink_records import cycle_records
 
 MAX_MESSAGE_BYTES = 16 * MAX_PAYLOAD_BYTES  # 64 KiB: the truth record of 6 joints is ~1 kB, a request <= 4 KiB
 
@@ -74,6 +75,13 @@ class GatewayZenoh:
 
     def publish(self, name: str, rec: dict[str, Any]) -> None:
         self.publisher.put(f"{self.prefix}/{name}", rec)
+
+    def publish_cycle(self, cycle: tuple) -> None:
+        """One cycle's four keys as one hand-off; the records are made in the publisher's thread."""
+        self.publisher.put_expanded(self._cycle_samples, cycle)
+
+    def _cycle_samples(self, cycle: tuple) -> list[tuple[str, dict[str, Any]]]:
+        return [(f"{self.prefix}/{name}", rec) for name, rec in cycle_records(cycle)]
 
     def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only validate and enqueue
         if self.gateway is None:
