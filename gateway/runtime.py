@@ -502,7 +502,6 @@ class Gateway:
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
         t_command_s = self._send_command(k, cmd_tau, enable=send, tau_list=cmd_list) if commands else None
-        CYCLE_GATE.busy = False  # the command is out: the sinks may run (drivers.sink_worker)
         if st is not None:
             st.mark(stg.SEND)
         self._last_tau, self._last_tau_list = cmd_tau, cmd_list
@@ -522,6 +521,9 @@ class Gateway:
             self._send_heartbeat(k)
             if st is not None:
                 st.mark(stg.PERIODIC_HB)
+        # the command is out and the cycle's own work done: the sinks may run (drivers.sink_worker). Not
+        # at the send: a sink thread woken then takes the GIL from the hand-off, for a switch interval
+        CYCLE_GATE.busy = False
         if st is not None:
             st.end_cycle()
 
