@@ -252,7 +252,7 @@ def missing_piece(interface: str | None, exc: Exception) -> str:
 # python-can buses whose send() keeps nothing of the Message once it returns (socketcan and udp_multicast
 # pack it into bytes, virtual deep-copies it): for them a sender may reuse one Message per frame ID,
 # replacing its data per send. Any other bus (a TappedBus queues it for its log) gets a fresh Message.
-# (gateway/runtime.py holds the same list for the gateway's send path.)
+# Both senders use it (the gateway's and the robot's send paths); the MCAP log gets (id, data, fd).
 SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
                                 "can.interfaces.udp_multicast.bus.UdpMulticastBus",
                                 "can.interfaces.virtual.VirtualBus"})

@@ -21,6 +21,7 @@ from typing import Any, Callable
 import can
 import numpy as np
 
+from drivers.bus import send_keeps_nothing  # reuse one Message per ID only where send() keeps nothing
 from drivers.can_errors import ControllerState, decode_error_frame
 from drivers.fast_frames import FastFrames
 from drivers.frames import (
@@ -102,20 +103,6 @@ class State(enum.Enum):
     INACTIVE = "INACTIVE"
     ACTIVE = "ACTIVE"
     FAULT = "FAULT"
-
-
-# python-can buses whose send() keeps nothing of the Message once it returns (socketcan and udp_multicast
-# pack it into bytes, virtual deep-copies it): for them one Message per frame ID is reused, its data
-# replaced per send. Any other bus (a TappedBus queues it for its log) gets a fresh Message each time;
-# the MCAP log gets (id, data, fd), formatted in its thread
-_SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
-                                 "can.interfaces.udp_multicast.bus.UdpMulticastBus",
-                                 "can.interfaces.virtual.VirtualBus"})
-
-
-def _send_keeps_nothing(bus: object) -> bool:
-    t = type(bus)
-    return f"{t.__module__}.{t.__qualname__}" in _SEND_KEEPS_NOTHING
 
 
 _WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState.ACTIVE, State.FAULT: GatewayState.FAULT}
@@ -229,7 +216,7 @@ class Gateway:
         # the frame path's generated codec (drivers.fast_frames: the reference's bytes, tests/test_fast_frames.py)
         self._frames = FastFrames.of(self.db)
         self._fd_ids = frozenset(cid for cid, c in self.db.codecs_by_id.items() if c.is_fd)
-        self._tx_msgs: dict[int, can.Message] = {}  # the reused Message per ID (_send_keeps_nothing)
+        self._tx_msgs: dict[int, can.Message] = {}  # the reused Message per ID (drivers.bus.send_keeps_nothing)
         self._tx_reuse_for: tuple[object, bool] = (None, False)  # (bus, whether its send keeps nothing)
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
@@ -840,7 +827,7 @@ class Gateway:
         fd = cid in self._fd_ids
         bus = self.bus
         if self._tx_reuse_for[0] is not bus:  # a new bus (a reopen): is its send one that keeps nothing?
-            self._tx_reuse_for = (bus, _send_keeps_nothing(bus))
+            self._tx_reuse_for = (bus, send_keeps_nothing(bus))
         if self._tx_reuse_for[1]:  # the MCAP log gets (id, data, fd), not the Message
             msg = self._tx_msgs.get(cid)
             if msg is None:

@@ -12,7 +12,8 @@ import numpy as np
 from drivers.can_log import TappedBus
 from drivers.frames import FrameDatabase, TorqueCommand
 from gateway.config import load_gateway_config
-from gateway.runtime import Gateway, _send_keeps_nothing
+from drivers.bus import send_keeps_nothing
+from gateway.runtime import Gateway
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DB = FrameDatabase()
@@ -46,7 +47,7 @@ def test_commands_go_out_as_the_reference_s_bytes_through_one_reused_message_on_
     tx = can.Bus(interface="virtual", channel=ch)
     rx = can.Bus(interface="virtual", channel=ch)
     try:
-        assert _send_keeps_nothing(tx)  # python-can's VirtualBus deep-copies in send()
+        assert send_keeps_nothing(tx)  # python-can's VirtualBus deep-copies in send()
         gw = Gateway(gc, tx)
         n = gw.n
         for k, tau, enable in _commands():
@@ -65,10 +66,10 @@ def test_commands_go_out_as_the_reference_s_bytes_through_one_reused_message_on_
 def test_a_bus_that_keeps_what_it_is_sent_gets_a_fresh_message_each_time() -> None:
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
     bus = _KeepingBus()
-    assert not _send_keeps_nothing(bus)
+    assert not send_keeps_nothing(bus)
     inner = can.Bus(interface="virtual", channel=f"frame-path-{next(_ch)}")
     try:
-        assert not _send_keeps_nothing(TappedBus(inner, None))  # type: ignore[arg-type]  (its log queue keeps it)
+        assert not send_keeps_nothing(TappedBus(inner, None))  # type: ignore[arg-type]  (its log queue keeps it)
     finally:
         inner.shutdown()
     gw = Gateway(gc, bus)
