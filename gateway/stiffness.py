@@ -201,6 +201,7 @@ class StiffnessEstimator:
         self._nx = FILTER_ORDER * cols
         self._buf = np.zeros(self._nx + block * cols)  # (x_0, u_0 .. u_(B-1)) of the running block
         self._u = self._buf[self._nx:].reshape(block, cols)
+        self._u_flat = self._buf[self._nx:]  # the block's samples, flat (a view made once, not per block)
         self._i = 0
         self._block_measured = True
         self._weights = forgetting ** np.arange(block - 1, -1, -1.0)
@@ -294,7 +295,7 @@ class StiffnessEstimator:
         if self._i < self.block:
             return False
         self._i = 0
-        np.concatenate(self._sources, out=self._buf[self._nx:])
+        np.concatenate(self._sources, out=self._u_flat)
         return self._end_of_block()
 
     @property
@@ -319,7 +320,10 @@ class StiffnessEstimator:
         reads = out[nx:].reshape(self.block, 2 * m)
         S = self._sums  # (E, r, Y, N) of the identified joints, 4 m
         S *= self._lam_block
-        S += np.append((reads.T @ (self._wcol * reads)).ravel()[self._gram], self._noise_block)
+        # the same element-wise sums as adding (Gram entries, noise) in one array: bit for bit, without
+        # np.append's Python-level concatenation per block
+        S[:3 * m] += (reads.T @ (self._wcol * reads)).ravel()[self._gram]
+        S[3 * m:] += self._noise_block
         sums = S.tolist()
         E, r, Y, N = sums[:m], sums[m:2 * m], sums[2 * m:3 * m], sums[3 * m:]
         kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
@@ -396,12 +400,19 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
     def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None, acc_usable: bool = True) -> ObserverOutput:
         st = self.stiffness
-        slot = st.slot
+        slot = st._i  # the sample's slot in the running block (StiffnessEstimator.slot)
         self._w = self._ring[slot]  # the fused update's input buffer of this cycle
         model_before = self.model_cycles
         fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
-        out = super().update(theta, u_prev, tau_j, acc, ddq, acc_usable)
+        out = FusedEstimator.update(self, theta, u_prev, tau_j, acc, ddq, acc_usable)
         measured = self.model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
+        if fast and self._direct and slot + 1 < st.block:
+            # the 9 of 10 cycles that only store their sample (it is in the ring already): update_attached's
+            # bookkeeping inline, the same state changes without its call
+            if not measured:
+                st._block_measured = False
+            st._i = slot + 1
+            return out
         if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
             m = st.joints
             src = self._sources[slot]
