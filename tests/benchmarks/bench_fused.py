@@ -7,11 +7,13 @@ wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and
 estimate, gateway/stiffness.py: samples stored per cycle, its filters and (K4) once per 10-cycle
 block; a re-design of the gains, when K_hat moves, is a cycle of its own, a few ms). They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
-host: the robust one there) and of the medians (goal: fused <= 1.3x (12))."""
+host: the robust one there) and of the medians (goal: each kind <= 1.3x (12); ``--runs`` repeats the whole comparison, the summary gives the
+best run's fastest-block ratio, the median of the runs' medians and the load average)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -73,17 +75,34 @@ def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[
     return t12, tfu, tf0, tfk
 
 
+GOAL = 1.3  # issue 12: the fused estimator's cost per cycle within 1.3x of (12)'s on the same engine
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--runs", type=int, default=3, help="independent runs (>= 3: the spread on a shared host)")
     a = ap.parse_args()
     for joints, layout in ((3, "classical"), (6, "fd")):
-        t12, tfu, tf0, tfk = bench(joints, a.cycles, layout)
-        for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
-            print(f"{joints} joints ({layout}), {label}: observer (12) {f(t12) * 1e6:.1f} us/cycle; fused "
-                  f"{f(tf0) * 1e6:.1f} us/cycle, ratio to (12) {f(tf0) / f(t12):.2f}; fused_link "
-                  f"{f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f}; fused_k {f(tfk) * 1e6:.1f} us/cycle, "
-                  f"ratio {f(tfk) / f(t12):.2f} (goal <= 1.3)")
+        ratios: dict[str, list[tuple[float, float]]] = {"fused": [], "fused_link": [], "fused_k": []}
+        for run in range(a.runs):
+            t12, tfu, tf0, tfk = bench(joints, a.cycles, layout)
+            load = os.getloadavg()[0]
+            for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
+                print(f"{joints} joints ({layout}), run {run + 1}, {label}, load {load:.2f}: observer (12) "
+                      f"{f(t12) * 1e6:.1f} us/cycle; fused {f(tf0) * 1e6:.1f} us/cycle, ratio to (12) "
+                      f"{f(tf0) / f(t12):.2f}; fused_link {f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f}; "
+                      f"fused_k {f(tfk) * 1e6:.1f} us/cycle, ratio {f(tfk) / f(t12):.2f}")
+            med = lambda x: float(np.median(x))
+            for name, t in (("fused", tf0), ("fused_link", tfu), ("fused_k", tfk)):
+                ratios[name].append((min(t) / min(t12), med(t) / med(t12)))
+        # over the runs: the best run's fastest-block ratio and the median of the runs' median ratios
+        for name, r in ratios.items():
+            fastest, median = min(x[0] for x in r), float(np.median([x[1] for x in r]))
+            verdict = "goal met" if max(fastest, median) <= GOAL else "goal not met"
+            print(f"{joints} joints ({layout}), {name} over {a.runs} runs (1-min load average now "
+                  f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f} "
+                  f"(goal <= {GOAL}): {verdict}")
 
 
 if __name__ == "__main__":
