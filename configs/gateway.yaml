@@ -17,6 +17,7 @@ bus:
   layout: classical
   cycle_hz: 1000
 observer:
+  kind: deluca                     # deluca (12) | fused | fused_link | fused_k (README, "Observers")
   omega_rad_s: 250                 # |lambda| of the four observer eigenvalues per joint (De Luca et al. Sec. V.A)
   sigma_min_threshold: 0.05        # below: T_A near singular, damped inverse and a flag
 controller:
