@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import os
 import time
-from array import array
 
-import numpy as np
+from drivers.stage_times import StageTable
 
 STAGES = ("receive", "decode + assembly", "rx frame hand-off", "requests + hold", "estimation glue",
           "native call", "limits + safety", "event heartbeat", "command encode + send", "stats + sink hand-off",
@@ -29,14 +28,12 @@ def from_environment() -> "StageTimes | None":
     return StageTimes() if os.environ.get(ENV, "") not in ("", "0") else None
 
 
-class StageTimes:
+class StageTimes(StageTable):
+    """drivers.stage_times.StageTable with the gateway's stages, its receive latency and the native
+    call split out of the glue."""
+
     def __init__(self, capacity: int = 200_000) -> None:
-        self.n = len(STAGES)
-        self.capacity = capacity
-        self._rows = array("q", bytes(8 * self.n * capacity))  # ns, row-major; zeroed, preallocated
-        self._acc = array("q", bytes(8 * self.n))  # the cycle being timed
-        self.cycles = 0  # rows written (the last ``capacity`` kept)
-        self._last = time.perf_counter_ns()
+        super().__init__(STAGES, capacity)
         self.native_ns = 0  # set by the engine around its native call (gateway.estimation)
 
     def frame(self, kernel_timestamp_s: float | None) -> None:
@@ -46,54 +43,12 @@ class StageTimes:
             self._acc[RECEIVE] += max(0, time.time_ns() - int(kernel_timestamp_s * 1e9))
         self._last = now
 
-    def restart(self) -> None:
-        self._last = time.perf_counter_ns()
-
-    def mark(self, stage: int) -> None:
-        """The stage ``stage`` ended now."""
-        now = time.perf_counter_ns()
-        self._acc[stage] += now - self._last
-        self._last = now
-
     def split_native(self) -> None:
         """The engine's native call out of the glue stage just marked."""
         ns, self.native_ns = self.native_ns, 0
         self._acc[GLUE] -= ns
         self._acc[NATIVE] += ns
 
-    def end_cycle(self) -> None:
-        o = (self.cycles % self.capacity) * self.n
-        self._rows[o:o + self.n] = self._acc
-        for i in range(self.n):
-            self._acc[i] = 0
-        self.cycles += 1
-
-    def table(self) -> np.ndarray:
-        """(cycles kept, stages) in microseconds."""
-        rows = np.frombuffer(self._rows, dtype=np.int64).reshape(self.capacity, self.n)
-        return rows[:min(self.cycles, self.capacity)] / 1000.0
-
-    def summary_line(self) -> str:
+    def summary_line(self) -> str:  # type: ignore[override]
         """One line: p50/p99 of each stage (us per cycle), then of their sum without receive."""
-        t = self.table()
-        if len(t) == 0:
-            return "gateway: stages: no cycle timed"
-        parts = [f"{name} {np.percentile(t[:, i], 50):.1f}/{np.percentile(t[:, i], 99):.1f}"
-                 for i, name in enumerate(STAGES)]
-        own = t[:, 1:].sum(axis=1)
-        parts.append(f"own work {np.percentile(own, 50):.1f}/{np.percentile(own, 99):.1f}")
-        return f"gateway: stages p50/p99 us per cycle over {len(t)} cycles: " + "; ".join(parts)
-
-
-def parse_summary(line: str) -> dict[str, tuple[float, float]]:
-    """The stage figures of ``summary_line`` back: name -> (p50, p99)."""
-    body = line.split(": ", 2)[-1]
-    out = {}
-    for part in body.split("; "):
-        name, _, fig = part.rpartition(" ")
-        p50, _, p99 = fig.partition("/")
-        try:
-            out[name] = (float(p50), float(p99))
-        except ValueError:
-            continue
-    return out
+        return super().summary_line("gateway", own=range(1, self.n))

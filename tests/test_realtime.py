@@ -259,7 +259,9 @@ def test_stage_times_cover_every_cycle_and_add_up_to_no_more_than_the_cycle(tmp_
     # the periodic heartbeat is timed in its cycles only (k % 10 == 5, no event heartbeat in them)
     periodic = np.nonzero(t[:, stg.PERIODIC_HB])[0]
     assert len(periodic) and all(k % 10 == 5 for k in periodic)
-    figures = stg.parse_summary(st.summary_line())
+    from drivers.stage_times import parse_summary
+
+    figures = parse_summary(st.summary_line())
     assert set(figures) == set(stg.STAGES) | {"own work"}
     s = run.gateway.stats.summary()
     assert s["cpu_us_per_cycle"] > 0 and 0 < s["cycle_thread_cpu_us_per_cycle"] <= s["cpu_us_per_cycle"] + 1e-9

@@ -288,7 +288,7 @@ def gateway_line(log: str) -> str:
 
 def stage_table(log: str) -> list[str]:
     """The gateway's per-stage p50/p99 (gateway.stage_times) as table rows."""
-    from gateway.stage_times import parse_summary
+    from drivers.stage_times import parse_summary
 
     lines = [ln for ln in log.splitlines() if ln.startswith("gateway: stages")]
     if not lines:
