@@ -15,45 +15,28 @@ substeps against that same reference (both converge to it).
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 
-from drivers.robot_description import RobotDescription, load_robot_description
-from virtual_robot.plant import ElasticJointPlant, joint_torque
-from virtual_robot.sensors import SensorModel
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from drivers.robot_description import RobotDescription, load_robot_description  # noqa: E402
+from tests.test_plant import _pd_move, _trajectory_error  # noqa: E402  (the tests' move and error measure)
 
 ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
 
 
 def pd_move(desc: RobotDescription, substeps: int, scheme: str,
             seconds: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(theta, tau_J, specific force) per cycle of the move above."""
-    plant = ElasticJointPlant(desc, substeps=substeps, engine="native", friction_scheme=scheme)
-    sensors = SensorModel(desc, noise=False, engine="native")
-    data = desc.model.createData()
-    n, w = desc.n, 30.0
-    kp, kd = desc.B * w**2, 2.0 * 0.7 * desc.B * w
-    amp, freq = np.linspace(0.3, 0.15, n), np.linspace(0.4, 0.9, n)
-    th, tj, f = [], [], []
-    for k in range(int(seconds * 1000)):
-        s = plant.state
-        tau_j = joint_torque(desc.K, desc.D, s.q, s.theta, s.dq, s.dtheta)
-        truth, _ = sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, tau_j, plant.tau_m_applied)
-        th.append(s.theta.copy()), tj.append(tau_j), f.append(truth.acc_true.copy())
-        q_d = desc.q_initial_rad + amp * np.sin(2 * np.pi * freq * k * 1e-3)
-        g = pin.computeGeneralizedGravity(desc.model, data, q_d)
-        step = 5.0 if 200 <= k < 260 else 0.0
-        plant.step_cycle(g + kp * (q_d + g / desc.K - s.theta) - kd * s.dtheta + step)
-    return np.asarray(th), np.asarray(tj), np.asarray(f)
+    """(theta, tau_J, specific force) per cycle of the move above (the tests' own move, friction on)."""
+    return _pd_move(desc, substeps, seconds, True, scheme)
 
 
 def errors(desc: RobotDescription, run, ref) -> tuple[float, float, float]:
     """Worst (counts, tau_J / its noise, f / its noise) of ``run`` against ``ref``."""
-    count = 2 * np.pi / (desc.gear_ratio * desc.encoder_counts_per_rev)
-    return (float(np.max(np.abs(run[0] - ref[0]) / count)), float(np.max(np.abs(run[1] - ref[1]) / desc.torque_noise_nm)),
-            float(np.max(np.abs(run[2] - ref[2])) / desc.accelerometer.noise_rms_mps2))
+    return _trajectory_error(desc, run, ref)
 
 
 def main() -> None:
