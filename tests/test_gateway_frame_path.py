@@ -9,29 +9,16 @@ from pathlib import Path
 import can
 import numpy as np
 
+from drivers.bus import send_keeps_nothing
 from drivers.can_log import TappedBus
 from drivers.frames import FrameDatabase, TorqueCommand
 from gateway.config import load_gateway_config
-from drivers.bus import send_keeps_nothing
 from gateway.runtime import Gateway
+from tests.keeping_bus import KeepingBus
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DB = FrameDatabase()
 _ch = itertools.count()
-
-
-class _KeepingBus(can.BusABC):
-    """A bus whose send keeps the Message it was given (as a TappedBus's log queue does)."""
-
-    def __init__(self) -> None:
-        super().__init__(channel="keeping")
-        self.sent: list[can.Message] = []
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout: float | None):
-        return None, False
 
 
 def _commands() -> list[tuple[int, tuple[float, float, float], bool]]:
@@ -65,7 +52,7 @@ def test_commands_go_out_as_the_reference_s_bytes_through_one_reused_message_on_
 
 def test_a_bus_that_keeps_what_it_is_sent_gets_a_fresh_message_each_time() -> None:
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    bus = _KeepingBus()
+    bus = KeepingBus()
     assert not send_keeps_nothing(bus)
     inner = can.Bus(interface="virtual", channel=f"frame-path-{next(_ch)}")
     try:

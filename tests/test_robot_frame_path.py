@@ -22,25 +22,12 @@ from drivers.robot_description import load_robot_description
 from drivers.stage_times import StageTable, parse_summary
 from virtual_robot.faults import FaultInjector, fault_from_mapping
 from virtual_robot.node import ROBOT_STAGES, NodeConfig, RobotNode
+from tests.keeping_bus import KeepingBus
 from tests.test_robot_node import _gravity, run_node
 
 KR15 = Path(__file__).resolve().parents[1] / "configs" / "robots" / "kr15_2.yaml"
 DB = FrameDatabase()
 _ch = itertools.count()
-
-
-class _KeepingBus(can.BusABC):
-    """A bus whose send keeps the Message it was given (as a TappedBus's log queue does)."""
-
-    def __init__(self) -> None:
-        super().__init__(channel="keeping")
-        self.sent: list[can.Message] = []
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout: float | None):
-        return None, False
 
 
 def _faults(names: tuple[str, ...]) -> list:
@@ -72,7 +59,7 @@ def test_sent_frames_are_the_reference_s_bytes_through_frame_faults(layout, join
     desc = load_robot_description(KR15, joints)
     sent = {}
     for reference in (False, True):
-        bus = _KeepingBus()
+        bus = KeepingBus()
         node = RobotNode(desc, bus, DB, layout, NodeConfig(lockstep=True, noise=True, seed=5),
                          FaultInjector(_faults(layout.robot_cycle_frames)), reference_codec=reference)
         for k in range(60):  # the send half of step(): sample, the cycle's frames, the plant
@@ -119,7 +106,7 @@ def test_a_lockstep_run_with_faults_and_bad_commands_is_the_same_with_either_cod
 
 
 def _fd_node(reference: bool) -> RobotNode:
-    return RobotNode(load_robot_description(KR15, 6), _KeepingBus(), DB, FD, NodeConfig(lockstep=True),
+    return RobotNode(load_robot_description(KR15, 6), KeepingBus(), DB, FD, NodeConfig(lockstep=True),
                      reference_codec=reference)
 
 
@@ -158,7 +145,7 @@ def test_one_reused_message_per_id_on_a_bus_whose_send_keeps_nothing() -> None:
         assert send_keeps_nothing(tx) and not send_keeps_nothing(TappedBus(tx, None))  # type: ignore[arg-type]
         desc = load_robot_description(KR15, 6)
         node = RobotNode(desc, tx, DB, FD, NodeConfig(lockstep=True, noise=True))
-        ref = RobotNode(desc, _KeepingBus(), DB, FD, NodeConfig(lockstep=True, noise=True), reference_codec=True)
+        ref = RobotNode(desc, KeepingBus(), DB, FD, NodeConfig(lockstep=True, noise=True), reference_codec=True)
         for k in range(25):
             for n in (node, ref):
                 n.cycle = k
