@@ -167,3 +167,54 @@ def test_unknown_fault_kind_is_named() -> None:
     from drivers.config import ConfigError
     with pytest.raises(ConfigError, match="unknown fault 'explode'"):
         fault_from_mapping({"kind": "explode"})
+
+
+def test_a_fault_missing_what_its_cycle_reads_is_refused_by_name(kr15) -> None:
+    """accel_saturation without its range, a glitch without joint or counts, a bias without its value, a
+    joint the robot does not simulate, a per-joint bias of the wrong length: refused when loaded (or
+    injected), not found missing in the middle of a run (the robot's cycle read them unchecked)."""
+    from drivers.config import ConfigError
+    cases = [({"kind": "accel_saturation"}, "accel_saturation needs range_mps2"),
+             ({"kind": "encoder_glitch", "joint": 2}, "encoder_glitch needs counts"),
+             ({"kind": "encoder_glitch", "counts": 5}, "encoder_glitch needs joint"),
+             ({"kind": "bias_sensor", "sensor": "torque"}, "bias_sensor needs value"),
+             ({"kind": "encoder_glitch", "joint": 4, "counts": 5}, "joint: 4, but the robot simulates 3 joints"),
+             ({"kind": "bias_sensor", "sensor": "torque", "value": [1.0, 2.0]}, "expected a list of 3 numbers"),
+             ({"kind": "bias_sensor", "sensor": "accel", "value": [1.0, 2.0, 3.0, 4.0]}, "expected a list of 3")]
+    for m, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            fault_from_mapping(m, "fault", kr15.n)
+
+
+def test_a_zenoh_fault_request_is_checked_before_it_reaches_the_cycle(kr15, capsys) -> None:
+    """The run-time path (virtual_robot.cli._inject, what a put on elastic-hil/<robot>/faults calls): a
+    request the cycle could not carry out is one stderr line and is not injected; the robot runs on."""
+    from virtual_robot.cli import _inject
+
+    class Sample:  # the one attribute of a zenoh.Sample that _inject reads
+        def __init__(self, text: str) -> None:
+            self.payload = type("Payload", (), {"to_bytes": lambda _self: text.encode()})()
+
+    db = FrameDatabase()
+    robot_bus, gw_bus = _buses()
+    node = RobotNode(kr15, robot_bus, db, CLASSICAL, NodeConfig(lockstep=True, lockstep_timeout_s=0.05),
+                     FaultInjector([]))
+    resp = Responder(gw_bus, db, _gravity(kr15))
+    resp.start()
+    try:
+        for text in ('{"kind": "accel_saturation", "start": 0, "end": 5}', '[1, 2]',
+                     '{"kind": "encoder_glitch", "joint": 9, "counts": 3}'):
+            _inject(Sample(text), node.faults, node)
+        assert node.faults.faults == []
+        err = capsys.readouterr().err
+        assert err.count("robot: ignored fault request") == 3 and "needs range_mps2" in err and "JSON object" in err
+        _inject(Sample('{"kind": "accel_saturation", "range_mps2": 5.0, "start": 0, "end": 3}'), node.faults, node)
+        assert len(node.faults.faults) == 1
+        for _ in range(6):
+            node.step()  # the injected one applies, and nothing missing is read
+        assert node.stats.cycles == 6
+    finally:
+        resp.stop_flag.set()
+        resp.join(2)
+        robot_bus.shutdown()
+        gw_bus.shutdown()

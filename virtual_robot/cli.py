@@ -40,12 +40,14 @@ def _inject(sample, injector, node) -> None:
 
     try:
         m = json.loads(sample.payload.to_bytes())
+        if not isinstance(m, dict):
+            raise ValueError(f"expected a JSON object, got {type(m).__name__}")
         if m.get("kind") == "clear":
             injector.clear()
             return
         start = node.cycle + int(m.get("start", 0))
         end = None if m.get("end") is None else node.cycle + int(m["end"])
-        injector.inject(fault_from_mapping({**m, "start": start, "end": end}, "zenoh fault"))
+        injector.inject(fault_from_mapping({**m, "start": start, "end": end}, "zenoh fault", node.desc.n))
     except (ValueError, KeyError) as exc:
         print(f"robot: ignored fault request: {exc}", file=sys.stderr, flush=True)
 

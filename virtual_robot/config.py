@@ -67,7 +67,7 @@ def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -
     faults_list = data.get("faults") or []
     if not isinstance(faults_list, list):
         raise ConfigError(f"{where}.faults: expected a list of faults, got {faults_list!r}")
-    faults = tuple(fault_from_mapping(f, f"{where}: faults[{i}]") for i, f in enumerate(faults_list))
+    faults = tuple(fault_from_mapping(f, f"{where}: faults[{i}]", desc.n) for i, f in enumerate(faults_list))
     return RobotConfig(Path(where), desc, bus, node, zen, faults)
 
 

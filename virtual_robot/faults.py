@@ -36,6 +36,9 @@ FAULT_KINDS = {
     "bad_counter": {"frame", "offset"},
 }
 FRAME_FAULTS = {"drop_frame", "delay_frame", "corrupt_crc", "bad_counter"}
+# the parameters a kind cannot do without (the cycle reads them: a fault missing one is refused at load or
+# at injection, not found missing in the middle of a run)
+REQUIRED = {"accel_saturation": {"range_mps2"}, "encoder_glitch": {"joint", "counts"}, "bias_sensor": {"value"}}
 SENSORS = {"encoder", "torque", "accel"}
 
 
@@ -50,7 +53,9 @@ class Fault:
         return cycle >= self.start and (self.end is None or cycle < self.end)
 
 
-def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
+def fault_from_mapping(m: Mapping[str, Any], where: str = "fault", joints: int | None = None) -> Fault:
+    """A checked Fault; ``joints`` (the robot's simulated joints, where known) bounds ``joint`` and the
+    length of a per-joint ``value``."""
     if not isinstance(m, Mapping) or "kind" not in m:
         raise ConfigError(f"{where}: a fault needs a 'kind', one of {sorted(FAULT_KINDS)}")
     kind = m["kind"]
@@ -58,6 +63,9 @@ def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
         raise ConfigError(f"{where}.kind: unknown fault {kind!r}; expected one of {sorted(FAULT_KINDS)}")
     check_keys(m, {"kind", "start", "end"} | FAULT_KINDS[kind], where)
     params = {k: v for k, v in m.items() if k not in ("kind", "start", "end")}
+    missing = sorted(REQUIRED.get(kind, set()) - set(params))
+    if missing:
+        raise ConfigError(f"{where}: {kind} needs {', '.join(missing)}")
     if kind in ("stuck_sensor", "bias_sensor") and (not isinstance(params.get("sensor"), str)
                                                     or params["sensor"] not in SENSORS):
         raise ConfigError(f"{where}.sensor: expected one of {sorted(SENSORS)}, got {params.get('sensor')!r}")
@@ -77,8 +85,11 @@ def fault_from_mapping(m: Mapping[str, Any], where: str = "fault") -> Fault:
         params["counts"] = get_int(params, "counts", where)
     if "range_mps2" in params:
         params["range_mps2"] = get_number(params, "range_mps2", where, positive=True)
+    if joints is not None and params.get("joint", 1) > joints:
+        raise ConfigError(f"{where}.joint: {params['joint']}, but the robot simulates {joints} joints")
     if isinstance(params.get("value"), list):
-        params["value"] = get_vector(params, "value", where, len(params["value"]))
+        size = 3 if params.get("sensor") == "accel" else joints  # per axis, or per joint
+        params["value"] = get_vector(params, "value", where, size if size is not None else len(params["value"]))
     elif "value" in params:
         params["value"] = get_number(params, "value", where)
     start = get_int(m, "start", where, 0, minimum=0)
