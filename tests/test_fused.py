@@ -47,6 +47,21 @@ def _match(a: np.ndarray, b: np.ndarray) -> float:
     return worst
 
 
+def implemented_error_map(est, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the error map the update implements, column by column from linear_step, the Kalman design's
+    closed-loop eigenvalues, the held states' eigenvalues 1) for one mode; checks the map equals
+    error_map(Phi, H, L) on the way (test_stiffness uses it after a re-design too)."""
+    n, gs = est.n, est.design[mode]
+    m = STATES * n
+    cols = [est.linear_step(mode, np.concatenate([np.eye(m)[i], np.zeros(3 * n)]), np.zeros(n),
+                            np.zeros(gs.H.shape[0])) for i in range(m)]
+    implemented = np.column_stack(cols)
+    assert np.allclose(implemented, error_map(est.Phi, gs.H, gs.L), atol=1e-9)
+    k = gs.keep
+    designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
+    return implemented, designed, np.ones(m - len(k))
+
+
 @pytest.mark.parametrize("seed, link", [(0, True), (1, True), (2, True), (3, False)])
 def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int, link: bool) -> None:
     """The implemented linear step, applied to an error alone (true state, inputs and outputs zero),
@@ -58,16 +73,8 @@ def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int
     n = kr15.n
     desc = kr15.with_changes(B=rng.uniform(0.5, 60.0, n), K=rng.uniform(2e3, 2e5, n), D=rng.uniform(1.0, 150.0, n))
     est = FusedEstimator(desc, 1e-3, offset_state=link)
-    m = STATES * n
     for mode in ("accel", "model"):
-        gs = est.design[mode]
-        cols = [est.linear_step(mode, np.concatenate([np.eye(m)[i], np.zeros(3 * n)]), np.zeros(n),
-                                np.zeros(gs.H.shape[0])) for i in range(m)]
-        implemented = np.column_stack(cols)
-        assert np.allclose(implemented, error_map(est.Phi, gs.H, gs.L), atol=1e-9)
-        k = gs.keep
-        designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
-        held = np.ones(m - len(k))
+        implemented, designed, held = implemented_error_map(est, mode)
         assert len(held) == (0 if mode == "accel" and link else n)
         assert _match(np.linalg.eigvals(implemented), np.concatenate([designed, held])) < 1e-9
         assert np.max(np.abs(designed)) < 1.0

@@ -14,8 +14,8 @@ import pytest
 
 from drivers.robot_description import load_robot_description
 from gateway.estimation import EstimationControl, MoveSpec
-from gateway.fused_observer import designed_eigenvalues, error_map, STATES
 from gateway.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
+from tests.test_fused import implemented_error_map
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -154,17 +154,9 @@ def test_after_a_redesign_the_error_dynamics_are_the_designed_ones(kr15, seed: i
     K_new = kr15.K * rng.uniform(0.5, 2.0, n)
     est.redesign(K_new)
     assert np.array_equal(est.K, K_new) and est.redesigns == 1
-    m = STATES * n
     for mode in ("accel", "model"):
-        gs = est.design[mode]
-        cols = [est.linear_step(mode, np.concatenate([np.eye(m)[i], np.zeros(3 * n)]), np.zeros(n),
-                                np.zeros(gs.H.shape[0])) for i in range(m)]
-        implemented = np.column_stack(cols)
-        assert np.allclose(implemented, error_map(est.Phi, gs.H, gs.L), atol=1e-9)
-        assert np.allclose(gs.H[n:2 * n, :n], np.diag(K_new))  # y2 = K_new delta + ...
-        k = gs.keep
-        designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
-        held = np.ones(m - len(k))
+        implemented, designed, held = implemented_error_map(est, mode)  # checks it against error_map too
+        assert np.allclose(est.design[mode].H[n:2 * n, :n], np.diag(K_new))  # y2 = K_new delta + ...
         got = np.sort_complex(np.linalg.eigvals(implemented))
         want = np.sort_complex(np.concatenate([designed, held]))
         assert np.max(np.abs(got - want)) < 1e-9
