@@ -261,3 +261,31 @@ SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus
 def send_keeps_nothing(bus: object) -> bool:
     t = type(bus)
     return f"{t.__module__}.{t.__qualname__}" in SEND_KEEPS_NOTHING
+
+
+class TxMessages:
+    """The Messages a sender hands to ``bus.send``: one reused per frame ID where that bus's send keeps
+    nothing of it (its data replaced per send), else a fresh one each time. The gateway's and the
+    robot's send paths both take theirs from here."""
+
+    def __init__(self, fd_ids: Iterable[int]) -> None:
+        self.fd_ids = frozenset(fd_ids)  # the frame IDs sent as CAN FD (with bit-rate switch)
+        self.reused: dict[int, can.Message] = {}
+        self._reuse_for: tuple[object, bool] = (None, False)  # (bus, whether its send keeps nothing)
+
+    def fresh(self, cid: int, data: bytes) -> can.Message:
+        fd = cid in self.fd_ids
+        return can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+
+    def for_send(self, bus: object, cid: int, data: bytes) -> can.Message:
+        """The Message to send ``data`` on ``bus`` with now (a new bus, after a reopen, is looked at anew)."""
+        if self._reuse_for[0] is not bus:
+            self._reuse_for = (bus, send_keeps_nothing(bus))
+        if not self._reuse_for[1]:
+            return self.fresh(cid, data)
+        msg = self.reused.get(cid)
+        if msg is None:
+            msg = self.reused[cid] = self.fresh(cid, data)
+        else:
+            msg.data = bytearray(data)  # the ID's length: dlc stays
+        return msg

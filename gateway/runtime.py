@@ -21,7 +21,7 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from drivers.bus import send_keeps_nothing  # reuse one Message per ID only where send() keeps nothing
+from drivers.bus import TxMessages  # one Message per ID reused only where send() keeps nothing
 from drivers.can_errors import ControllerState, decode_error_frame
 from drivers.fast_frames import FastFrames
 from drivers.frames import (
@@ -216,8 +216,7 @@ class Gateway:
         # the frame path's generated codec (drivers.fast_frames: the reference's bytes, tests/test_fast_frames.py)
         self._frames = FastFrames.of(self.db)
         self._fd_ids = frozenset(cid for cid, c in self.db.codecs_by_id.items() if c.is_fd)
-        self._tx_msgs: dict[int, can.Message] = {}  # the reused Message per ID (drivers.bus.send_keeps_nothing)
-        self._tx_reuse_for: tuple[object, bool] = (None, False)  # (bus, whether its send keeps nothing)
+        self._tx = TxMessages(self._fd_ids)
         kind = config.controller if config.controller != "external" else "none"
         self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
                                       config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
@@ -826,17 +825,7 @@ class Gateway:
         """Send one encoded frame; returns the clock when it was handed to the bus."""
         fd = cid in self._fd_ids
         bus = self.bus
-        if self._tx_reuse_for[0] is not bus:  # a new bus (a reopen): is its send one that keeps nothing?
-            self._tx_reuse_for = (bus, send_keeps_nothing(bus))
-        if self._tx_reuse_for[1]:  # the MCAP log gets (id, data, fd), not the Message
-            msg = self._tx_msgs.get(cid)
-            if msg is None:
-                msg = self._tx_msgs[cid] = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd,
-                                                       bitrate_switch=fd)
-            else:
-                msg.data = bytearray(data)  # the ID's length: dlc stays
-        else:
-            msg = can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+        msg = self._tx.for_send(bus, cid, data)  # the MCAP log gets (id, data, fd), not the Message
         t_s = self.clock()
         self._recent_tx.add(cid, data)
         try:

@@ -44,7 +44,7 @@ def test_commands_go_out_as_the_reference_s_bytes_through_one_reused_message_on_
             cid, data = DB.encode(TorqueCommand(k % 16, tau[:n] + (0.0,) * (3 - n), enable))
             assert (msg.arbitration_id, bytes(msg.data), msg.dlc, msg.is_fd) == (cid, data, len(data), False)
             assert (cid, data) in gw._recent_tx  # its echo is known as ours
-        assert list(gw._tx_msgs) == [cid]  # one Message for the command ID, its data replaced per send
+        assert list(gw._tx.reused) == [cid]  # one Message for the command ID, its data replaced per send
     finally:
         tx.shutdown()
         rx.shutdown()
@@ -64,6 +64,6 @@ def test_a_bus_that_keeps_what_it_is_sent_gets_a_fresh_message_each_time() -> No
     cmds = _commands()
     for k, tau, enable in cmds:
         gw._send_command(k, np.array(tau[:n]), enable)
-    assert len({id(m) for m in bus.sent}) == len(cmds) and not gw._tx_msgs
+    assert len({id(m) for m in bus.sent}) == len(cmds) and not gw._tx.reused
     for msg, (k, tau, enable) in zip(bus.sent, cmds):  # every kept Message still holds its own frame
         assert bytes(msg.data) == DB.encode(TorqueCommand(k % 16, tau[:n] + (0.0,) * (3 - n), enable))[1]

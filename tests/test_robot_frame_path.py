@@ -68,7 +68,7 @@ def test_sent_frames_are_the_reference_s_bytes_through_frame_faults(layout, join
             node._send_cycle_frames(k, r)
             node.plant.step_cycle(np.full(joints, 3.0 * np.sin(0.1 * k)))
         sent[reference] = _wire(bus.sent)
-        assert not node._tx_msgs  # a bus that keeps what it is sent: a fresh Message each time
+        assert not node._tx.reused  # a bus that keeps what it is sent: a fresh Message each time
     assert sent[False] == sent[True]
     assert len(sent[False]) > 100
     # the faults did reach the wire: a CRC the reference refuses, a counter off by its offset
@@ -156,7 +156,7 @@ def test_one_reused_message_per_id_on_a_bus_whose_send_keeps_nothing() -> None:
         while (m := rx.recv(0.5)) is not None:
             got.append(m)
         assert _wire(got) == _wire(ref.bus.sent)  # type: ignore[attr-defined]
-        assert sorted(node._tx_msgs) == sorted({m.arbitration_id for m in got})  # one Message per ID
+        assert sorted(node._tx.reused) == sorted({m.arbitration_id for m in got})  # one Message per ID
     finally:
         tx.shutdown()
         rx.shutdown()

@@ -20,7 +20,7 @@ from typing import Callable
 import can
 import numpy as np
 
-from drivers.bus import send_keeps_nothing
+from drivers.bus import TxMessages
 from drivers.errors import CrcError, FrameError
 from drivers.fast_frames import FastFrames
 from drivers.frames import (
@@ -138,9 +138,8 @@ class RobotNode:
         self._frames = FastFrames.of(self.db)
         self._zero_tau = np.zeros(self.desc.n)  # read only: the plant copies what it applies
         self._pad_zeros = (0.0,) * (self.layout.joints - self.desc.n)
-        self._fd_ids = frozenset(c.frame_id for c in self.db.codecs_by_id.values() if c.is_fd)
-        self._tx_msgs: dict[int, can.Message] = {}  # one reused Message per ID where the bus's send keeps nothing
-        self._tx_reuse_for: tuple[object, bool] = (None, False)
+        # one reused Message per ID where the bus's send keeps nothing (drivers.bus.TxMessages)
+        self._tx = TxMessages(c.frame_id for c in self.db.codecs_by_id.values() if c.is_fd)
         self.first_fresh_cycle: int | None = None  # the stage table's running part starts there
 
     # ---- one cycle -------------------------------------------------------------------------
@@ -314,23 +313,11 @@ class RobotNode:
         return self._new_message(cid, data)
 
     def _new_message(self, cid: int, data: bytes) -> can.Message:
-        fd = cid in self._fd_ids
-        return can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+        return self._tx.fresh(cid, data)
 
     def _cycle_message(self, cid: int, data: bytes) -> can.Message:
-        """A Message sent this cycle and kept by nobody: the ID's reused one where the bus's send keeps
-        nothing of it (drivers.bus.send_keeps_nothing), else a fresh one."""
-        bus = self.bus
-        if self._tx_reuse_for[0] is not bus:
-            self._tx_reuse_for = (bus, send_keeps_nothing(bus))
-        if not self._tx_reuse_for[1]:
-            return self._new_message(cid, data)
-        msg = self._tx_msgs.get(cid)
-        if msg is None:
-            msg = self._tx_msgs[cid] = self._new_message(cid, data)
-        else:
-            msg.data = bytearray(data)  # the ID's length: dlc stays
-        return msg
+        """A Message sent this cycle and kept by nobody (drivers.bus.TxMessages)."""
+        return self._tx.for_send(self.bus, cid, data)
 
     def cycle_messages(self, k: int, r: Readings) -> list[can.Message]:
         """Cycle k's frames (SYNC first) as CAN messages, before any injected fault."""
