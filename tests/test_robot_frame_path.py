@@ -182,6 +182,38 @@ def test_the_stage_table_times_a_real_time_cycle_and_names_every_stage() -> None
     assert "wake-up lateness" in lines[1] and node.mode is RobotMode.READY
 
 
+def test_the_command_window_is_range_checked_by_name_and_sets_how_long_a_cycle_waits() -> None:
+    """node.command_window_us: checked against the period at load; a robot with no gateway waits out its
+    window every cycle, so the wait stage follows the setting (1 ms vs the default 60 % = 3 ms at 200 Hz)."""
+    from drivers.config import ConfigError
+    from virtual_robot.config import node_config_from_mapping
+
+    assert node_config_from_mapping({"command_window_us": 850}, 1000.0, "node").command_window_us == 850.0
+    assert node_config_from_mapping({}, 1000.0, "node").command_window_us is None
+    for bad in (0, 49, 901, float("nan"), "late"):
+        with pytest.raises(ConfigError, match=r"node\.command_window_us"):
+            node_config_from_mapping({"command_window_us": bad}, 1000.0, "node")
+    desc = load_robot_description(KR15)
+    with pytest.raises(ValueError, match="command_window_us"):
+        RobotNode(desc, can.Bus(interface="virtual", channel="unused-window"), DB, CLASSICAL,
+                  NodeConfig(cycle_hz=1000.0, command_window_us=1000.0))
+    waits = {}
+    for window_us in (None, 1000.0):
+        st = StageTable(ROBOT_STAGES)
+        bus = can.Bus(interface="virtual", channel=f"robot-window-{next(_ch)}")
+        try:
+            node = RobotNode(desc, bus, DB, CLASSICAL, NodeConfig(cycle_hz=200.0, command_window_us=window_us),
+                             stage_times=st)
+            node.run(30)
+        finally:
+            bus.shutdown()
+        waits[window_us] = parse_summary(node.stage_summary()[0])["command wait"][0]
+        assert node.stats.commands_missed == 30
+    # the wait runs from the frames' send to the window's end (window less the cycle's own work before it);
+    # a loaded host may stretch it (a late wake-up of recv), so only the order and a generous floor
+    assert 0.5 * 1000.0 <= waits[1000.0] < 0.5 * waits[None] and waits[None] >= 0.5 * 3000.0
+
+
 def test_spin_us_is_range_checked_by_name_and_a_spinning_robot_keeps_its_cycles() -> None:
     from drivers.config import ConfigError
     from virtual_robot.config import node_config_from_mapping

@@ -17,7 +17,7 @@ from virtual_robot.node import NodeConfig
 
 TOP_KEYS = frozenset({"robot", "joints_simulated", "bus", "node", "zenoh", "faults"})
 NODE_KEYS = frozenset({"watchdog_cycles", "lockstep", "lockstep_timeout_s", "substeps", "seed", "noise", "friction",
-                       "engine", "spin_us"})
+                       "engine", "spin_us", "command_window_us"})
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,17 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
         seed=get_int(block, "seed", where, d.seed, minimum=0),
         noise=block.get("noise", d.noise), friction=block.get("friction", d.friction), engine=engine,
         spin_us=get_number(block, "spin_us", where, d.spin_us, minimum=0.0, maximum=500.0),
+        command_window_us=command_window_us(block, cycle_hz, where),
     )
+
+
+def command_window_us(block: Mapping[str, Any], cycle_hz: float, where: str) -> float | None:
+    """node.command_window_us: 50 us up to the period less 100 us (the plant's step and the sleep need
+    that much of the cycle); absent or null: 60 % of the period."""
+    if block.get("command_window_us") is None:
+        return None
+    period_us = 1e6 / cycle_hz
+    return get_number(block, "command_window_us", where, None, minimum=50.0, maximum=period_us - 100.0)
 
 
 def robot_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> RobotConfig:

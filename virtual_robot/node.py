@@ -34,7 +34,9 @@ from virtual_robot.faults import FaultInjector
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import Readings, SensorModel, Truth
 
-COMMAND_WINDOW = 0.6  # share of the cycle in which the real-time robot waits for its command
+# the real-time robot waits for its command until this long after the cycle's start (node.command_window_us;
+# the rest of the cycle is the plant's step and the sleep); None: COMMAND_WINDOW of the period
+COMMAND_WINDOW = 0.6
 FIRST_COMMAND_TIMEOUT_S = 300.0  # a lock-step robot waits this long for its gateway to come up
 STOP_POLL_S = 0.05  # a waiting robot looks at its stop request this often (Ctrl-C within 0.5 s)
 
@@ -69,6 +71,9 @@ class NodeConfig:
     # real time: sleep to this long before the next cycle, then spin on the clock (0: sleep all the way);
     # a spin costs its CPU time, worth it only on a core of its own
     spin_us: float = 0.0
+    # real time: how long after the cycle's start the command for it is still taken (None: 60 % of the
+    # period); later takes more of a slow gateway's commands, and leaves the plant's step less room
+    command_window_us: float | None = None
 
 
 @dataclass
@@ -114,6 +119,12 @@ class RobotNode:
                                        friction_enabled=self.config.friction, engine=self.config.engine)
         self.sensors = SensorModel(self.desc, self.config.seed, self.config.noise, engine=self.plant.engine)
         self.cycle = 0
+        period_s = 1.0 / self.config.cycle_hz
+        window_us = self.config.command_window_us
+        self._window_s = COMMAND_WINDOW * period_s if window_us is None else window_us * 1e-6
+        if not 0.0 < self._window_s < period_s:
+            raise ValueError(f"node.command_window_us {window_us}: expected more than 0 and less than the "
+                             f"period ({period_s * 1e6:g} us)")
         self.stats = NodeStats()
         self.watchdog = WatchdogState.WAITING
         self.mode = RobotMode.INIT
@@ -376,7 +387,8 @@ class RobotNode:
         """Drain the bus until the command for cycle k arrives or the window closes.
 
         Lock-step: the window is ``lockstep_timeout_s``. Real time: the command must arrive within
-        ``COMMAND_WINDOW`` of the cycle (the rest is the plant's compute time), else the last
+        ``command_window_us`` of the cycle's start (default ``COMMAND_WINDOW`` of the period; the rest
+        is the plant's compute time), else the last
         torque is reused and the cycle counts as missed.
         """
         if self.config.lockstep:
@@ -387,7 +399,7 @@ class RobotNode:
         else:
             if self._next_deadline is None:
                 self._next_deadline = time.monotonic()
-            deadline = self._next_deadline + COMMAND_WINDOW / self.config.cycle_hz
+            deadline = self._next_deadline + self._window_s
         st = self.stage_times
         while True:
             msg = self._recv(min(max(deadline - time.monotonic(), 0.0), STOP_POLL_S))

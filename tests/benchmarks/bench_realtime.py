@@ -319,6 +319,9 @@ def main() -> None:
                    help="time the FD robot's cycle per stage (ELASTIC_HIL_ROBOT_STAGES=1) and print its table")
     p.add_argument("--robot-spin-us", type=float, default=None, metavar="US",
                    help="also the FD robot + gateway pair with the robot's sleep-then-spin (node.spin_us)")
+    p.add_argument("--robot-node", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
+                   help="also the FD robot + gateway pair with these robot node settings (repeatable: one pair "
+                        "each), e.g. command_window_us=850")
     p.add_argument("--switch-interval", type=float, action="append", default=[],
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     a = p.parse_args()
@@ -343,6 +346,7 @@ def main() -> None:
         if not a.fd_only:
             gw, stages = three_joint_rows(a, tmp, bus, me, rows)
         fd_floor = rg6 = rg6_spin = None
+        node_pairs: list[tuple[str, dict[str, Any]]] = []
         if not a.no_fd:
             r6, g6 = configs(tmp, bus, 6, None)
             fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config",
@@ -356,8 +360,27 @@ def main() -> None:
                 r6s = tmp / "robot6-spin.yaml"
                 r6s.write_text(yaml.safe_dump(spin_cfg))
                 rg6_spin = run_robot_gateway(tmp, r6s, g6, a.seconds, robot_env)
+            for i, spec in enumerate(a.robot_node):
+                node_cfg = yaml.safe_load(r6.read_text())
+                node_cfg["node"] = {**(node_cfg.get("node") or {}), **node_settings(spec)}
+                r6n = tmp / f"robot6-node{i}.yaml"
+                r6n.write_text(yaml.safe_dump(node_cfg))
+                node_pairs.append((spec, run_robot_gateway(tmp, r6n, g6, a.seconds, robot_env)))
     print()
     print_table(a, rows, gw, stages, fd_floor, rg6, rg6_spin)
+    for spec, pair in node_pairs:
+        fd_robot_line(f", robot node {spec}", pair, fd_floor)
+
+
+def node_settings(spec: str) -> dict[str, Any]:
+    """``key=value,key=value`` of --robot-node, the values read as YAML (numbers, true/false)."""
+    out = {}
+    for item in spec.split(","):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--robot-node {spec!r}: expected KEY=VALUE[,KEY=VALUE]")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
 
 
 def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: list[str],
