@@ -220,3 +220,27 @@ def test_sensors_take_the_states_joint_torque_bit_for_bit() -> None:
             assert np.array_equal(r1.theta, r2.theta) and np.array_equal(r1.acc, r2.acc)
             plant.step_cycle(desc.K * (s.theta - s.q) + 40.0 * np.sin(0.01 * k))
         assert np.ptp(desc.K * (plant.state.theta - plant.state.q)) > 0  # a real, moving torque
+
+
+@pytest.mark.parametrize("engine", ["python", "native"])
+def test_a_non_finite_torque_command_is_refused_by_both_engines_and_leaves_the_state(engine: str) -> None:
+    """NaN never passes the stiction comparison of (4): unchecked it would hold a stuck motor for ever, or
+    turn a moving one's state NaN. Both engines refuse it by joint, before any substep, state unchanged;
+    the next finite command steps as if the bad one had never come."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml")
+    plant = ElasticJointPlant(desc, substeps=2, engine=engine)
+    twin = ElasticJointPlant(desc, substeps=2, engine=engine)
+    tau = np.array([40.0, -300.0, 120.0])
+    for _ in range(20):  # moving, some motors stuck, some sliding
+        plant.step_cycle(tau)
+        twin.step_cycle(tau)
+    before = [a.copy() for a in (plant.state.q, plant.state.theta, plant.state.dq, plant.state.dtheta)]
+    for bad, joint in ((np.array([np.nan, 0.0, 0.0]), 1), (np.array([0.0, 0.0, np.inf]), 3),
+                       (np.array([0.0, -np.inf, np.nan]), 2)):
+        with pytest.raises(ValueError, match=rf"joint {joint} is not finite"):
+            plant.step_cycle(bad)
+    after = (plant.state.q, plant.state.theta, plant.state.dq, plant.state.dtheta)
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+    plant.step_cycle(tau)
+    twin.step_cycle(tau)
+    assert np.array_equal(plant.state.q, twin.state.q) and np.array_equal(plant.state.dtheta, twin.state.dtheta)

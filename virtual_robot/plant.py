@@ -54,6 +54,7 @@ native engine is tested against: tests/test_native_plant_parity.py).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
@@ -313,10 +314,16 @@ class ElasticJointPlant:
         return ddq, self.Binv * (r_m - d.S.T @ ddq)
 
     def step_cycle(self, tau_m_nm: np.ndarray) -> PlantState:
-        """Advance one control cycle with motor torque tau_m (saturated at the torque limit)."""
+        """Advance one control cycle with motor torque tau_m (saturated at the torque limit). A torque
+        that is not finite is refused (ValueError, state unchanged): NaN never passes the stiction
+        comparison of (4), so it would hold a stuck motor for ever and turn a moving one's state NaN."""
         if self._kernel is not None:
             return self._step_cycle_native(tau_m_nm)
         d = self.desc
+        bad = [i + 1 for i, v in enumerate(np.asarray(tau_m_nm, dtype=float).tolist()) if not math.isfinite(v)]
+        if bad:
+            raise ValueError(f"plant: motor torque command of joint {bad[0]} is not finite; the plant refuses it "
+                             f"(state unchanged)")
         tau_m = np.clip(tau_m_nm, -d.torque_limit_nm, d.torque_limit_nm)
         self.tau_m_applied = tau_m
         s = self.state

@@ -1,6 +1,7 @@
 // nanobind module virtual_robot._native: the plant's cycle and the sensors' deterministic part,
 // one call each per cycle, with the GIL released while they run. The caller passes every buffer
 // (inputs and a preallocated output), so nothing is allocated on the native side of a cycle.
+#include <cmath>
 #include <nanobind/eigen/dense.h>
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
@@ -66,6 +67,10 @@ NB_MODULE(_native, m) {
              const double* dthp = sized(dtheta, n, "dtheta").data();
              const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
              double* op = sized(out, 8 * n, "out").data();
+             for (size_t i = 0; i < n; ++i)  // as the Python engine: a NaN would stick a motor or poison the state
+               if (!std::isfinite(tp[i]))
+                 throw nb::value_error(("plant: motor torque command of joint " + std::to_string(i + 1) +
+                                        " is not finite; the plant refuses it (state unchanged)").c_str());
              nb::gil_scoped_release release;
              k.step_cycle(qp, thp, dqp, dthp, tp, op);
            },
