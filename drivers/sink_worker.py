@@ -9,6 +9,9 @@ The cycle gate: while a cycle is open (its SYNC in, its command not yet out), th
 ``CYCLE_GATE.busy`` and every worker waits before its next item (at most ``HOLD_OFF_MAX_S`` at a time):
 otherwise a worker that took the GIL in a gap between two of the cycle's frames holds it when the next
 frame arrives, and the cycle waits for it. The work is the same; it moves to the idle part of the period.
+A held-off worker blocks on an event that the gate's opening sets (no GIL while it waits), where a poll
+every 100 us woke it, and had it ask for the GIL, three times in a typical open cycle; the cycle thread
+pays for a transition only (setting ``busy`` to what it already is costs one comparison).
 """
 
 from __future__ import annotations
@@ -19,14 +22,35 @@ from collections import deque
 from typing import Any, Callable
 
 SLICE = 16  # items between two voluntary GIL hand-overs
-HOLD_OFF_STEP_S = 1e-4  # a worker held off by the gate looks again after this
-HOLD_OFF_MAX_S = 2e-3  # and goes on after this at the latest (a cycle that never closes stops nothing)
+HOLD_OFF_MAX_S = 2e-3  # a worker held off by the gate goes on after this at the latest (a cycle that never closes stops nothing)
 
 
 class CycleGate:
-    """Set by the gateway's cycle thread: True from a cycle's SYNC until its command is out."""
+    """Set by the gateway's cycle thread: True from a cycle's SYNC until its command is out. Workers
+    wait for it to open with ``wait_open`` (an event: woken by the opening, not by a poll)."""
 
-    busy: bool = False
+    def __init__(self) -> None:
+        self._busy = False
+        self._opened = threading.Event()
+        self._opened.set()
+
+    @property
+    def busy(self) -> bool:
+        return self._busy
+
+    @busy.setter
+    def busy(self, busy: bool) -> None:
+        if busy == self._busy:
+            return  # most frames: no transition, nothing to signal
+        self._busy = bool(busy)
+        if self._busy:
+            self._opened.clear()
+        else:
+            self._opened.set()
+
+    def wait_open(self, timeout_s: float) -> bool:
+        """Block (GIL released) until the gate is open or ``timeout_s`` passed; True if open."""
+        return self._opened.wait(timeout_s)
 
 
 CYCLE_GATE = CycleGate()
@@ -89,10 +113,9 @@ class SinkWorker:
         now = time.monotonic()
         if self._held_since is None:
             self._held_since = now
-        until = self._held_since + HOLD_OFF_MAX_S
-        while CYCLE_GATE.busy and now < until:
-            time.sleep(HOLD_OFF_STEP_S)
-            now = time.monotonic()
+        left = self._held_since + HOLD_OFF_MAX_S - now
+        if left > 0:
+            CYCLE_GATE.wait_open(left)
         if not CYCLE_GATE.busy:
             self._held_since = None
 

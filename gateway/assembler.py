@@ -102,12 +102,19 @@ class CycleAssembler:
     def __post_init__(self) -> None:
         self._decode = FastFrames.of(self.db).decode if self.fast_decode else (
             lambda cid, data: self.db.decode(cid, bytes(data)))
+        # the per-ID generated decoders themselves (FastFrames.decode's own look-up, without its call);
+        # an ID without one, and every ID with fast_decode off, goes to _decode
+        self._decoders = FastFrames.of(self.db).decoders if self.fast_decode else {}
         # (extended, FD) of each ID as the DBC says: a frame flagged otherwise is not ours
         self._frame_kinds = {cid: (c.is_extended, c.is_fd) for cid, c in self.db.codecs_by_id.items()}
         self._sync_id = self.db.frame_id(Sync)
         self._status_id = self.db.frame_id(RobotStatus)
         sensor_types = [FdSensors] if self.layout.fd else [MotorPosition, JointTorque, Accel]
         self._sensor_ids = {self.db.frame_id(t): t for t in sensor_types}
+        # each sensor frame's store, by ID (the frame's type follows from its ID: no isinstance chain per frame)
+        store_of = {MotorPosition: self._store_position, JointTorque: self._store_torque, Accel: self._store_accel,
+                    FdSensors: self._store_fd}
+        self._stores = {cid: store_of[t] for cid, t in self._sensor_ids.items()}
         self._own_ids = {self.db.codecs_by_name[n].frame_id for n in self.layout.gateway_cycle_frames}
         self._own_ids.add(self.db.codecs_by_name["GW_HEARTBEAT"].frame_id)
         # classical: positions arrive modulo a wrap and are unwrapped; FD: absolute 32-bit positions
@@ -139,7 +146,8 @@ class CycleAssembler:
             self._flag(SampleFlag.BAD_FRAME)
             return []
         try:
-            frame = self._decode(cid, msg.data)
+            dec = self._decoders.get(cid)
+            frame = dec(msg.data) if dec is not None else self._decode(cid, msg.data)
         except CrcError:
             self.errors.bad_crc += 1
             self._flag(SampleFlag.BAD_FRAME)
@@ -154,6 +162,25 @@ class CycleAssembler:
         except FrameError:
             self.errors.invalid += 1
             self._flag(SampleFlag.BAD_FRAME)
+            return []
+        # the IDs of SYNC, STATUS, ABS and the sensor frames are distinct: the sensor frames, the most
+        # of a cycle's frames, are looked at first
+        store = self._stores.get(cid)
+        if store is not None:
+            cur = self.current
+            if cur is None or frame.alive != cur.cycle % ALIVE_MODULO:  # type: ignore[union-attr]
+                self.errors.late += 1
+                self._flag(SampleFlag.LATE_FRAME)
+                return []
+            got = self._got
+            if cid in got:
+                self.errors.repeated += 1
+                cur.flags |= SampleFlag.REPEATED_FRAME
+                return []
+            got.add(cid)
+            store(cur, frame)
+            if len(got) == len(self._stores):
+                return [self._close(t_s)]
             return []
         out: list[Sample] = []
         if cid == self._sync_id:
@@ -170,21 +197,6 @@ class CycleAssembler:
             return out
         if cid == self._abs_id:
             self._absolute(frame)  # type: ignore[arg-type]
-            return out
-        if cid in self._sensor_ids:
-            cur = self.current
-            if cur is None or frame.alive != cur.cycle % ALIVE_MODULO:
-                self.errors.late += 1
-                self._flag(SampleFlag.LATE_FRAME)
-                return out
-            if cid in self._got:
-                self.errors.repeated += 1
-                cur.flags |= SampleFlag.REPEATED_FRAME
-                return out
-            self._got.add(cid)
-            self._store(cur, frame)
-            if len(self._got) == len(self._sensor_ids):
-                out.append(self._close(t_s))
         return out
 
     def poll(self, t_s: float) -> list[Sample]:
@@ -266,33 +278,47 @@ class CycleAssembler:
                 self._pending_flags |= SampleFlag.BAD_FRAME
 
     def _store(self, s: Sample, frame: object) -> None:
-        n = self.joints
+        """One sensor frame's values into ``s`` (by its type; feed takes the store of its ID directly)."""
         if isinstance(frame, MotorPosition):
-            if self.unwrapper is None:
-                s.theta = np.asarray(frame.theta_rad[:n])
-                return
-            lows = [round(t / THETA_LSB_RAD) for t in frame.theta_rad[:n]]  # round() of a float is an int
-            if not self.unwrapper.feed_low(s.cycle, lows):
-                self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
-                                           f"{self.unwrapper.bridge_cycles} cycles")
-            pending, self._pending_abs = self._pending_abs, {}
-            for ab in pending.values():
-                if ab.alive == s.cycle % ALIVE_MODULO:
-                    self._check_absolute(s.cycle, ab)
-                else:
-                    self.errors.late += 1  # no position frame of its cycle came to compare it with
-                    s.flags |= SampleFlag.LATE_FRAME
-            s.theta = self.unwrapper.theta_rad()
-            if s.theta is None and not self.unwrapper.ever_referenced:
-                s.flags |= SampleFlag.POSITION_UNREFERENCED
+            self._store_position(s, frame)
         elif isinstance(frame, JointTorque):
-            s.tau_j = np.asarray(frame.tau_j_nm[:n])
+            self._store_torque(s, frame)
         elif isinstance(frame, Accel):
-            s.acc = np.asarray(frame.acc_mps2)
+            self._store_accel(s, frame)
         elif isinstance(frame, FdSensors):
+            self._store_fd(s, frame)
+
+    def _store_position(self, s: Sample, frame: MotorPosition) -> None:
+        n = self.joints
+        if self.unwrapper is None:
             s.theta = np.asarray(frame.theta_rad[:n])
-            s.tau_j = np.asarray(frame.tau_j_nm[:n])
-            s.acc = np.asarray(frame.acc_mps2)
+            return
+        lows = [round(t / THETA_LSB_RAD) for t in frame.theta_rad[:n]]  # round() of a float is an int
+        if not self.unwrapper.feed_low(s.cycle, lows):
+            self.last_position_loss = (f"cycle {s.cycle}: ROBOT_MOTOR_POS gap past the unwrap bridge of "
+                                       f"{self.unwrapper.bridge_cycles} cycles")
+        pending, self._pending_abs = self._pending_abs, {}
+        for ab in pending.values():
+            if ab.alive == s.cycle % ALIVE_MODULO:
+                self._check_absolute(s.cycle, ab)
+            else:
+                self.errors.late += 1  # no position frame of its cycle came to compare it with
+                s.flags |= SampleFlag.LATE_FRAME
+        s.theta = self.unwrapper.theta_rad()
+        if s.theta is None and not self.unwrapper.ever_referenced:
+            s.flags |= SampleFlag.POSITION_UNREFERENCED
+
+    def _store_torque(self, s: Sample, frame: JointTorque) -> None:
+        s.tau_j = np.asarray(frame.tau_j_nm[:self.joints])
+
+    def _store_accel(self, s: Sample, frame: Accel) -> None:
+        s.acc = np.asarray(frame.acc_mps2)
+
+    def _store_fd(self, s: Sample, frame: FdSensors) -> None:
+        n = self.joints
+        s.theta = np.asarray(frame.theta_rad[:n])
+        s.tau_j = np.asarray(frame.tau_j_nm[:n])
+        s.acc = np.asarray(frame.acc_mps2)
 
     def _close(self, t_s: float) -> Sample:
         s = self.current

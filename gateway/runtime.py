@@ -110,22 +110,28 @@ _WIRE_STATE = {State.INACTIVE: GatewayState.INACTIVE, State.ACTIVE: GatewayState
 
 class LogHistogram:
     """Counts in geometric bins (1 % wide, 0.1 us .. 100 s): percentiles of a run of any length within
-    1 % in a fixed 17 kB, where a window of raw samples grew to 46 MB over 600 s."""
+    1 % in fixed memory (2085 counts, under 80 kB), where a window of raw samples grew to 46 MB over 600 s."""
 
     LO, RATIO, BINS = 0.1, 1.01, 2084
 
     def __init__(self) -> None:
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)  # the last bin: everything below LO
+        # a list of Python ints, counted into by add (a numpy element's get and set cost ~0.2 us each,
+        # twice a cycle); ``counts`` is the same as an array
+        self._counts = [0] * (self.BINS + 1)  # the last bin: everything below LO
         self.n = 0
         self.max = 0.0
         self._log_ratio = math.log(self.RATIO)
+
+    @property
+    def counts(self) -> np.ndarray:
+        return np.array(self._counts, dtype=np.int64)
 
     def add(self, v: float) -> None:
         if v > self.LO:
             i = min(int(math.log(v / self.LO) / self._log_ratio), self.BINS - 1)
         else:
             i = self.BINS
-        self.counts[i] += 1
+        self._counts[i] += 1
         self.n += 1
         if v > self.max:
             self.max = v
@@ -340,11 +346,19 @@ class Gateway:
         # re-arms the robot with it: cycle 0 carries STATUS, so its own re-arm heartbeat would wait a cycle
         self._send_heartbeat(None, rearm=self._rearm_pending)
         self._last_rx_s = self._last_hello_s = self.clock()
+        # what every frame reads, looked up once per run (none of it changes while the loop runs; the bus
+        # does, after a reopen, so it is read from self): the per-frame path is most of the cycle's frames
+        assembler, stats, clock = self.assembler, self.stats, self.clock
+        own_ids, sent_by_us = self._own_ids, self._recent_tx.seen
+        stale_cycles = self.cfg.safety.stale_cycles
+        timeout_open_s = self.cfg.safety.sample_timeout_s / 4
+        gated = not self.lockstep
+        no_samples: list[Sample] = []  # never appended to: a frame that closes nothing shares it
         while not should_stop():
-            if max_cycles is not None and self.stats.cycles >= max_cycles:
+            if max_cycles is not None and stats.cycles >= max_cycles:
                 return
             try:
-                msg = self.bus.recv(0.002 if self.assembler.current is None else self.cfg.safety.sample_timeout_s / 4)
+                msg = self.bus.recv(0.002 if assembler.current is None else timeout_open_s)
             except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
                 self._bus_error("receive", exc)
                 if self._reopen_bus is not None:
@@ -352,17 +366,21 @@ class Gateway:
                 else:
                     time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
                 msg = None
-            if st is not None and msg is not None:
-                st.frame(msg.timestamp)
-            if msg is not None and msg.is_error_frame:  # the controller's report, not a frame of the contract
-                self._controller_report(msg)
-                msg = None
+            if msg is not None:
+                if st is not None:
+                    st.frame(msg.timestamp)
+                if msg.is_error_frame:  # the controller's report, not a frame of the contract
+                    self._controller_report(msg)
+                    msg = None
             # frames are timed by their arrival (the kernel's timestamp on SocketCAN), not by when this
             # loop got to them: a loop held up for a moment does not turn complete cycles into timeouts
-            now = (msg.timestamp or self.clock()) if msg is not None else self.clock()
+            now = (msg.timestamp or clock()) if msg is not None else clock()
             # the deadline rule first, then the frame: a frame that arrives after its cycle's
-            # timeout finds the cycle closed (replay applies the same rule to the recorded times)
-            samples: list[Sample] = self.assembler.poll(now)
+            # timeout finds the cycle closed (replay applies the same rule to the recorded times).
+            # CycleAssembler.poll's own test, here: most frames find the cycle within its timeout
+            cur = assembler.current
+            samples = (assembler.poll(now) if cur is not None and now - cur.t_sync_s > assembler.timeout_s
+                       else no_samples)
             if msg is not None:
                 self._last_rx_s = now
                 if st is not None:
@@ -371,40 +389,43 @@ class Gateway:
                     self._log_frame("/can/rx", msg)
                 if st is not None:
                     st.mark(stg.RX_SINK)
-                if msg.arbitration_id in self._own_ids and not self._recent_tx.seen(msg.arbitration_id, bytes(msg.data)):
-                    self.assembler.errors.foreign += 1
+                cid = msg.arbitration_id
+                if cid in own_ids and not sent_by_us(cid, bytes(msg.data)):
+                    assembler.errors.foreign += 1
                     self._second_master("frames with the gateway's own IDs that it did not send")
-                samples += self.assembler.feed(msg, now)
+                closed = assembler.feed(msg, now)
+                if closed:
+                    samples = samples + closed if samples else closed
                 if st is not None:
                     st.mark(stg.DECODE)
-                if self.assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
-                    self._fault(f"{self.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
-                                f"{self.assembler.last_sync_rejection}")
-                alive = self.assembler.last_rejected_alive
+                if assembler.sync_rejects_in_row == stale_cycles:  # persists: FAULT, once
+                    self._fault(f"{assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
+                                f"{assembler.last_sync_rejection}")
+                alive = assembler.last_rejected_alive
                 if alive is not None:
-                    self.assembler.last_rejected_alive = None
+                    assembler.last_rejected_alive = None
                     if self.state is State.FAULT:  # no cycle is served, but the robot gets the safe command
                         self._send(self._cmd_type(alive, (0.0,) * self.layout.joints, False))
                         self._safe_alives.add(alive)  # ours: a robot that takes it is not a second master's
-            for s in samples:
-                try:
-                    self.process(s)
-                except Exception as exc:  # never die silently with the robot waiting: fault, safe command
-                    if self.state is not State.FAULT:
-                        print(f"gateway: internal error in cycle {s.cycle}: {exc!r}; FAULT, safe command",
-                              file=sys.stderr, flush=True)
-                    self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
-                    self._send_command(s.cycle, np.zeros(self.n), enable=False)
-                    self.stats.cycles += 1
+            if samples:
+                for s in samples:
+                    try:
+                        self.process(s)
+                    except Exception as exc:  # never die silently with the robot waiting: fault, safe command
+                        if self.state is not State.FAULT:
+                            print(f"gateway: internal error in cycle {s.cycle}: {exc!r}; FAULT, safe command",
+                                  file=sys.stderr, flush=True)
+                        self._fault(f"internal error in cycle {s.cycle}: {exc!r}")
+                        self._send_command(s.cycle, np.zeros(self.n), enable=False)
+                        stats.cycles += 1
+                self._busy_until_s = clock()  # silence counts from the end of our own work
             # the sinks' threads wait while a cycle is open (drivers.sink_worker): none holds the GIL when
             # the cycle's next frame arrives; they run once its command is out. Real time only: lock-step
             # has no deadline, and its lossless MCAP hand-off waits for the sinks
-            CYCLE_GATE.busy = not self.lockstep and self.assembler.current is not None
-            if samples:
-                self._busy_until_s = self.clock()  # silence counts from the end of our own work
+            CYCLE_GATE.busy = gated and assembler.current is not None
             if msg is None:
                 self._check_silence(now)
-                if self.stats.cycles == 0 and now - self._last_hello_s > 0.5:
+                if stats.cycles == 0 and now - self._last_hello_s > 0.5:
                     self._send_heartbeat(None, rearm=self._rearm_pending)  # repeat until the robot's first cycle
                     self._last_hello_s = now
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
@@ -550,9 +571,10 @@ class Gateway:
     def _limit(self, tau: list[float]) -> list[float]:
         """The torque limit, then (while ACTIVE) the rate limit against the last command sent (N m)."""
         rate = self.cfg.safety.torque_rate_limit_nm_per_cycle
-        out = [min(max(t, -lim), lim) for t, lim in zip(tau, self._torque_limit)]
-        # always: the last command is zero after INACTIVE or FAULT, so an (re)arm ramps from zero
-        return [min(max(t, last - rate), last + rate) for t, last in zip(out, self._last_tau_list)]
+        # the torque limit inside, the rate limit outside; always: the last command is zero after
+        # INACTIVE or FAULT, so an (re)arm ramps from zero
+        return [min(max(min(max(t, -lim), lim), last - rate), last + rate)
+                for t, lim, last in zip(tau, self._torque_limit, self._last_tau_list)]
 
     def _external_torque(self) -> np.ndarray:
         self._external_age += 1
@@ -652,6 +674,13 @@ class Gateway:
         self._event(self._open_cycle(), "bus_reopened", {"bus": where})
 
     def _apply_requests(self, k: int) -> None:
+        if not (self.requests or self._estop_overflow or self._disarm_overflow or self._refused_full):
+            # the common cycle: nothing queued, nothing overflowed (what the loop below does with none)
+            if self.authority is not None:
+                for kind, payload in self.authority.expire(k):
+                    self._event(k, kind, payload)
+            self._move_decisions(k)
+            return
         if self._estop_overflow:
             self._estop_overflow = False
             self._do_estop(k)
@@ -823,7 +852,6 @@ class Gateway:
 
     def _send_data(self, cid: int, data: bytes) -> float:
         """Send one encoded frame; returns the clock when it was handed to the bus."""
-        fd = cid in self._fd_ids
         bus = self.bus
         msg = self._tx.for_send(bus, cid, data)  # the MCAP log gets (id, data, fd), not the Message
         t_s = self.clock()
@@ -834,7 +862,7 @@ class Gateway:
             self._bus_error("send", exc)
             return t_s
         if self.mcap is not None:
-            self.mcap.log("/can/tx", self._t_ns(), (cid, data, fd))  # formatted by the log's thread (frame_record)
+            self.mcap.log("/can/tx", self._t_ns(), (cid, data, cid in self._fd_ids))  # formatted by the log's thread (frame_record)
         return t_s
 
     def _send_command(self, k: int, tau: np.ndarray, enable: bool, tau_list: list[float] | None = None) -> float:

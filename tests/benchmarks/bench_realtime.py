@@ -187,6 +187,10 @@ def role_echo(a: argparse.Namespace) -> None:
     alive = None
     t_hello = 0.0
     seen = False
+    answered = 0
+    # CPU time per cycle as the gateway measures its own (Gateway.run): process and loop thread, the
+    # whole loop (its waits for the first cycle too) over the cycles answered
+    cpu0, thread0 = time.process_time_ns(), time.thread_time_ns()
     while not stop["flag"]:
         m = bus.recv(0.1)
         if m is None:
@@ -199,7 +203,11 @@ def role_echo(a: argparse.Namespace) -> None:
             alive = m.data[1] & 0x0F
         elif m.arbitration_id == last_sensor and alive is not None:
             bus.send(answers[alive])
+            answered += 1
             alive = None
+    cpu_ns, thread_ns = time.process_time_ns() - cpu0, time.thread_time_ns() - thread0
+    print(f"echo: {answered} cycles answered; CPU per cycle {cpu_ns / 1e3 / max(answered, 1):.0f} us "
+          f"(loop thread {thread_ns / 1e3 / max(answered, 1):.0f} us)", flush=True)
     bus.shutdown()
 
 
@@ -282,7 +290,7 @@ def run_robot_gateway(tmp: Path, robot_cfg: Path, gateway_cfg: Path, seconds: fl
 
 
 def gateway_line(log: str) -> str:
-    lines = [ln for ln in log.splitlines() if re.match(r"gateway: \d+ cycles", ln)]
+    lines = [ln for ln in log.splitlines() if re.match(r"(gateway: \d+ cycles|echo: \d+ cycles answered)", ln)]
     return lines[-1] if lines else "(no summary line)"
 
 
@@ -428,6 +436,8 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
     for r in rows:
         print(row(r))
     floor = rows[0]
+    for f in [r for r in rows if r["name"].startswith("floor")]:
+        print(f"{f['name']}: its own figures: {gateway_line(f['responder_log'])}")
     for g in [r for r in rows if r["name"].startswith("gateway")]:
         bound_p99 = 1.2 * floor["p99"] + 50
         print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x floor p99 + 50 us = {bound_p99:.0f} us "
