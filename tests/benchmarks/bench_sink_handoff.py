@@ -11,6 +11,14 @@ p50 over the calls), and the sinks' CPU per cycle (the process's CPU less the cy
 the run, drains included).
 
     .venv/bin/python tests/benchmarks/bench_sink_handoff.py [--cycles N]
+
+``--periodic``: instead, the cycle gate as a real cycle holds it, at 1 kHz for N cycles (the one-tuple
+hand-off only): per period the gate closes (a SYNC), the cycle thread waits for four frames (a sleep of
+GAP_S each, the GIL released, as in recv) with WORK_S of work after each (a spin, the GIL held), hands
+the cycle's records off, opens the gate and sleeps to the next period. Figures: the hand-off's wall
+time (p50, p99), the cycle's lateness (the open part's wall time past its nominal 4 x (GAP_S + WORK_S),
+p50 and p99: what held-off workers that wake and ask for the GIL cost it), and the sinks' CPU per cycle.
+Compare two trees (drivers/sink_worker.py's gate) by running it in each, interleaved.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ from gateway.runtime import Gateway  # noqa: E402
 from gateway.zenoh_io import GatewayZenoh  # noqa: E402
 
 BATCH = 50
+GAP_S, WORK_S = 50e-6, 30e-6  # --periodic: the wait for each of a cycle's 4 frames, the work after it
 
 
 def emit_dicts(gw: Gateway, k, s, theta, tau_j, acc, res, tau, latency, compute) -> None:
@@ -82,10 +91,45 @@ def measure(gw: Gateway, emit, cycles: int, args_of) -> tuple[float, float, floa
     return float(times.min() / 1e3), float(np.median(times) / 1e3), sinks_cpu / 1e3 / cycles
 
 
+def measure_periodic(gw: Gateway, cycles: int, args_of) -> tuple[float, float, float, float, float]:
+    """(hand-off p50, p99, lateness p50, p99 in us, sinks' CPU us per cycle) over ``cycles`` 1 ms periods."""
+    from gateway.runtime import GIL_SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as Gateway.run sets it
+    handoff, late = np.empty(cycles), np.empty(cycles)
+    args = [args_of(k) for k in range(cycles)]  # made before: the period holds only the gate's pattern
+    nominal_ns = 4 * (GAP_S + WORK_S) * 1e9
+    time.sleep(0.2)
+    cpu0, th0 = time.process_time_ns(), time.thread_time_ns()
+    t_next = time.perf_counter()
+    for k in range(cycles):
+        CYCLE_GATE.busy = True
+        t_open = time.perf_counter_ns()
+        for _ in range(4):
+            time.sleep(GAP_S)
+            t_end = time.perf_counter_ns() + WORK_S * 1e9
+            while time.perf_counter_ns() < t_end:
+                pass
+        late[k] = time.perf_counter_ns() - t_open - nominal_ns
+        t0 = time.perf_counter_ns()
+        gw._emit(*args[k])
+        handoff[k] = time.perf_counter_ns() - t0
+        CYCLE_GATE.busy = False
+        t_next += 1e-3
+        left = t_next - time.perf_counter()
+        if left > 0:
+            time.sleep(left)
+    time.sleep(0.2)
+    sinks_cpu = (time.process_time_ns() - cpu0) - (time.thread_time_ns() - th0)
+    h, lt = np.percentile(handoff, [50, 99]) / 1e3, np.percentile(late, [50, 99]) / 1e3
+    return float(h[0]), float(h[1]), float(lt[0]), float(lt[1]), sinks_cpu / 1e3 / cycles
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=4000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--periodic", action="store_true", help="the gate as a real 1 kHz cycle holds it (see above)")
     a = ap.parse_args()
     gc = load_gateway_config(ROOT / "configs" / "gateway.yaml")
     with socket.socket() as sock:
@@ -104,6 +148,17 @@ def main() -> None:
             res = gw.core.step(k, theta.copy(), tau_j.copy(), acc.copy(), tau_applied_prev=np.zeros(n))
             return (k, s, theta.copy(), tau_j.copy(), acc.copy(), res, np.zeros(n), 250.0, 200.0)
         rows = []
+        if a.periodic:
+            fig = [measure_periodic(gw, a.cycles, args_of) for _ in range(a.rounds)]
+            gw.bus.shutdown()
+            mcap.close()
+            zen.close()
+            print(f"sink hand-off, MCAP log + Zenoh (loopback), periodic gate: {a.cycles} cycles of 1 ms per round")
+            print("| round | hand-off p50 us | p99 us | cycle lateness p50 us | p99 us | sinks' CPU us per cycle |")
+            print("|---|---|---|---|---|---|")
+            for r, (h50, h99, l50, l99, cpu) in enumerate(fig):
+                print(f"| {r} | {h50:.2f} | {h99:.2f} | {l50:.1f} | {l99:.1f} | {cpu:.1f} |")
+            return
         for r in range(a.rounds):  # interleaved: one way, then the other, each round
             for name, emit in (("dicts on the cycle (0297ae9)", emit_dicts), ("one tuple (now)", emit_tuple)):
                 rows.append((r, name, *measure(gw, emit, a.cycles, args_of)))
