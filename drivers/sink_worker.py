@@ -10,8 +10,7 @@ The cycle gate: while a cycle is open (its SYNC in, its command not yet out), th
 otherwise a worker that took the GIL in a gap between two of the cycle's frames holds it when the next
 frame arrives, and the cycle waits for it. The work is the same; it moves to the idle part of the period.
 A held-off worker blocks on an event that the gate's opening sets (no GIL while it waits), where a poll
-every 100 us woke it, and had it ask for the GIL, three times in a typical open cycle; the cycle thread
-pays for a transition only (setting ``busy`` to what it already is costs one comparison).
+every 100 us woke it, and had it ask for the GIL, about three times in a typical open cycle (CycleGate).
 """
 
 from __future__ import annotations
@@ -26,31 +25,35 @@ HOLD_OFF_MAX_S = 2e-3  # a worker held off by the gate goes on after this at the
 
 
 class CycleGate:
-    """Set by the gateway's cycle thread: True from a cycle's SYNC until its command is out. Workers
-    wait for it to open with ``wait_open`` (an event: woken by the opening, not by a poll)."""
+    """Set by the gateway's cycle thread: ``busy`` True from a cycle's SYNC until its command is out.
+
+    ``busy`` is a plain attribute (the cycle thread writes it at every frame); the cycle thread opens the
+    gate with ``open()``, which also wakes the workers held off (only if there are any: a cycle without
+    sinks pays one test). A held-off worker blocks in ``wait_open`` on an event (no GIL while it waits)
+    that it clears itself before it looks at ``busy`` once more, so the cycle thread never clears it:
+    closing the gate costs the cycle a store, opening it a set() when someone waits. Written to False
+    directly (tests), a held-off worker goes on at the end of its HOLD_OFF_MAX_S."""
 
     def __init__(self) -> None:
-        self._busy = False
+        self.busy = False
         self._opened = threading.Event()
-        self._opened.set()
+        self._waiting: set[int] = set()  # the workers in wait_open (set.add/discard: atomic under the GIL)
 
-    @property
-    def busy(self) -> bool:
-        return self._busy
-
-    @busy.setter
-    def busy(self, busy: bool) -> None:
-        if busy == self._busy:
-            return  # most frames: no transition, nothing to signal
-        self._busy = bool(busy)
-        if self._busy:
-            self._opened.clear()
-        else:
+    def open(self) -> None:
+        self.busy = False
+        if self._waiting:
             self._opened.set()
 
-    def wait_open(self, timeout_s: float) -> bool:
-        """Block (GIL released) until the gate is open or ``timeout_s`` passed; True if open."""
-        return self._opened.wait(timeout_s)
+    def wait_open(self, timeout_s: float) -> None:
+        """Block (GIL released) until ``open()`` or ``timeout_s``; returns at once if the gate is open."""
+        me = threading.get_ident()
+        self._waiting.add(me)
+        try:
+            self._opened.clear()
+            if self.busy:  # looked at after the clear: an open() from now on sets the event again
+                self._opened.wait(timeout_s)
+        finally:
+            self._waiting.discard(me)
 
 
 CYCLE_GATE = CycleGate()

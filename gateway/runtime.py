@@ -331,7 +331,7 @@ class Gateway:
         try:
             self._run(should_stop, max_cycles, idle_timeout_s)
         finally:  # CPU time per cycle: what load disturbs less than wall time
-            CYCLE_GATE.busy = False
+            CYCLE_GATE.open()
             self.stats.cpu_process_ns += time.process_time_ns() - cpu0
             self.stats.cpu_thread_ns += time.thread_time_ns() - thread0
             self.stats.cpu_cycles += self.stats.cycles - cycles0
@@ -422,7 +422,10 @@ class Gateway:
             # the sinks' threads wait while a cycle is open (drivers.sink_worker): none holds the GIL when
             # the cycle's next frame arrives; they run once its command is out. Real time only: lock-step
             # has no deadline, and its lossless MCAP hand-off waits for the sinks
-            CYCLE_GATE.busy = gated and assembler.current is not None
+            if gated and assembler.current is not None:
+                CYCLE_GATE.busy = True
+            elif CYCLE_GATE.busy:
+                CYCLE_GATE.open()  # wakes the sinks held off (a cycle closed without a command, lock-step)
             if msg is None:
                 self._check_silence(now)
                 if stats.cycles == 0 and now - self._last_hello_s > 0.5:
@@ -530,7 +533,7 @@ class Gateway:
                 st.mark(stg.PERIODIC_HB)
         # the command is out and the cycle's own work done: the sinks may run (drivers.sink_worker). Not
         # at the send: a sink thread woken then takes the GIL from the hand-off, for a switch interval
-        CYCLE_GATE.busy = False
+        CYCLE_GATE.open()
         if st is not None:
             st.end_cycle()
 

@@ -84,6 +84,7 @@ def measure(gw: Gateway, emit, cycles: int, args_of) -> tuple[float, float, floa
             t0 = time.perf_counter_ns()
             emit(gw, *a)
             times[k] = time.perf_counter_ns() - t0
+        getattr(CYCLE_GATE, "open", None) and CYCLE_GATE.open()  # wakes held-off workers where the gate can
         CYCLE_GATE.busy = False
         time.sleep(0.02)  # the sinks drain, as in the idle part of a period
     time.sleep(0.2)
@@ -96,6 +97,8 @@ def measure_periodic(gw: Gateway, cycles: int, args_of) -> tuple[float, float, f
     from gateway.runtime import GIL_SWITCH_INTERVAL_S
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as Gateway.run sets it
+    # as the cycle opens it (a tree whose gate has no open(): the plain flag its workers poll)
+    open_gate = getattr(CYCLE_GATE, "open", None) or (lambda: setattr(CYCLE_GATE, "busy", False))
     handoff, late = np.empty(cycles), np.empty(cycles)
     args = [args_of(k) for k in range(cycles)]  # made before: the period holds only the gate's pattern
     nominal_ns = 4 * (GAP_S + WORK_S) * 1e9
@@ -114,7 +117,7 @@ def measure_periodic(gw: Gateway, cycles: int, args_of) -> tuple[float, float, f
         t0 = time.perf_counter_ns()
         gw._emit(*args[k])
         handoff[k] = time.perf_counter_ns() - t0
-        CYCLE_GATE.busy = False
+        open_gate()
         t_next += 1e-3
         left = t_next - time.perf_counter()
         if left > 0:
