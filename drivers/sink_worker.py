@@ -32,7 +32,9 @@ class CycleGate:
     sinks pays one test). A held-off worker blocks in ``wait_open`` on an event (no GIL while it waits)
     that it clears itself before it looks at ``busy`` once more, so the cycle thread never clears it:
     closing the gate costs the cycle a store, opening it a set() when someone waits. Written to False
-    directly (tests), a held-off worker goes on at the end of its HOLD_OFF_MAX_S."""
+    directly (tests), a held-off worker goes on at the end of its HOLD_OFF_MAX_S; so does one whose
+    wake-up another worker's clear() took between its look at ``busy`` and its wait (rare, and never
+    more than that bound: the sink is late, nothing is lost)."""
 
     def __init__(self) -> None:
         self.busy = False
