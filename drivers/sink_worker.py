@@ -9,6 +9,8 @@ The cycle gate: while a cycle is open (its SYNC in, its command not yet out), th
 ``CYCLE_GATE.busy`` and every worker waits before its next item (at most ``HOLD_OFF_MAX_S`` at a time):
 otherwise a worker that took the GIL in a gap between two of the cycle's frames holds it when the next
 frame arrives, and the cycle waits for it. The work is the same; it moves to the idle part of the period.
+A held-off worker blocks on an event that the gate's opening sets (no GIL while it waits), where a poll
+every 100 us woke it, and had it ask for the GIL, about three times in a typical open cycle (CycleGate).
 """
 
 from __future__ import annotations
@@ -19,14 +21,41 @@ from collections import deque
 from typing import Any, Callable
 
 SLICE = 16  # items between two voluntary GIL hand-overs
-HOLD_OFF_STEP_S = 1e-4  # a worker held off by the gate looks again after this
-HOLD_OFF_MAX_S = 2e-3  # and goes on after this at the latest (a cycle that never closes stops nothing)
+HOLD_OFF_MAX_S = 2e-3  # a worker held off by the gate goes on after this at the latest (a cycle that never closes stops nothing)
 
 
 class CycleGate:
-    """Set by the gateway's cycle thread: True from a cycle's SYNC until its command is out."""
+    """Set by the gateway's cycle thread: ``busy`` True from a cycle's SYNC until its command is out.
 
-    busy: bool = False
+    ``busy`` is a plain attribute (the cycle thread writes it at every frame); the cycle thread opens the
+    gate with ``open()``, which also wakes the workers held off (only if there are any: a cycle without
+    sinks pays one test). A held-off worker blocks in ``wait_open`` on an event (no GIL while it waits)
+    that it clears itself before it looks at ``busy`` once more, so the cycle thread never clears it:
+    closing the gate costs the cycle a store, opening it a set() when someone waits. Written to False
+    directly (tests), a held-off worker goes on at the end of its HOLD_OFF_MAX_S; so does one whose
+    wake-up another worker's clear() took between its look at ``busy`` and its wait (rare, and never
+    more than that bound: the sink is late, nothing is lost)."""
+
+    def __init__(self) -> None:
+        self.busy = False
+        self._opened = threading.Event()
+        self._waiting: set[int] = set()  # the workers in wait_open (set.add/discard: atomic under the GIL)
+
+    def open(self) -> None:
+        self.busy = False
+        if self._waiting:
+            self._opened.set()
+
+    def wait_open(self, timeout_s: float) -> None:
+        """Block (GIL released) until ``open()`` or ``timeout_s``; returns at once if the gate is open."""
+        me = threading.get_ident()
+        self._waiting.add(me)
+        try:
+            self._opened.clear()
+            if self.busy:  # looked at after the clear: an open() from now on sets the event again
+                self._opened.wait(timeout_s)
+        finally:
+            self._waiting.discard(me)
 
 
 CYCLE_GATE = CycleGate()
@@ -89,10 +118,9 @@ class SinkWorker:
         now = time.monotonic()
         if self._held_since is None:
             self._held_since = now
-        until = self._held_since + HOLD_OFF_MAX_S
-        while CYCLE_GATE.busy and now < until:
-            time.sleep(HOLD_OFF_STEP_S)
-            now = time.monotonic()
+        left = self._held_since + HOLD_OFF_MAX_S - now
+        if left > 0:
+            CYCLE_GATE.wait_open(left)
         if not CYCLE_GATE.busy:
             self._held_since = None
 
