@@ -264,23 +264,30 @@ class EstimationControl:
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
         self._model_data = nominal.model.createData()
         self.acc_flagged_cycles = 0
-        # the native cycle implements observer (12); the fused estimator (issue 12) runs on the python engine
-        if self.observer_kind != "deluca":
-            self.engine = "python"
+        # the native cycle runs observer (12) or the fused estimators (issue 12: gateway/native/fused.hpp,
+        # fused_k's stiffness estimate included), with the controller, in one call per cycle
+        self._fused = observer_kind != "deluca"
         self._native = self._native_cycle() if self.engine == "native" else None
         self._native_xi: np.ndarray | None = None  # the native cycle's last estimate (q'' of a flagged sample)
         self._bound_revision = -1
         self._zeros = np.zeros(nominal.n)
+        # fused_k's out carries one more number: K_hat moved (the cycle waits for the re-design, finish)
+        self._out_len = 8 * nominal.n + (3 if observer_kind == "fused_k" else 2)
 
     def _native_cycle(self):
         """The compiled cycle, given the matrices the Python design computed (observer (12)'s exact
         discretization, friction (4)'s parameters); the controller is bound once designed."""
         ob, fr, n = self.observer, self._friction_law, self.nominal.n
         c, a, v, k = (np.array([p[i] for p in fr.params]) for i in range(4))
-        return native_module().GatewayCycle(
-            self.nominal.model.saveToString(), int(self.nominal.accel_frame_id), n,
-            np.ascontiguousarray(ob._transition), np.ascontiguousarray(ob._G1_y2), float(ob.sigma_min_threshold),
-            c, a, v, k, float(fr.band), bool(self.friction_comp))
+        # a fused kind: (12)'s matrices unused (zeros), the fused design is bound below
+        transition = np.zeros((4 * n, 9 * n)) if self._fused else np.ascontiguousarray(ob._transition)
+        g1 = np.zeros((4 * n, n)) if self._fused else np.ascontiguousarray(ob._G1_y2)
+        nat = native_module().GatewayCycle(
+            self.nominal.model.saveToString(), int(self.nominal.accel_frame_id), n, transition, g1,
+            float(ob.sigma_min_threshold), c, a, v, k, float(fr.band), bool(self.friction_comp))
+        if self._fused:
+            ob.bind_native(nat)  # its counters, K_hat and sums read the native cycle from now on
+        return nat
 
     def _bind_controller(self) -> None:
         """Hand the designed (or changed) gains to the native cycle."""
@@ -464,6 +471,11 @@ class EstimationControl:
             acc_faulted or accelerometer_at_full_scale(acc, spec.range_mps2, spec.lsb_mps2))
         if flagged:
             self.acc_flagged_cycles += 1
+        if self._native is not None and self._fused:  # flagged or absent: encoder and torque alone (flags 4)
+            res = self._native_step(k, theta, tau_j, acc, ddq, tau_applied_prev, 4 if (flagged or acc is None) else 0)
+            if flagged:
+                res = res._replace(estimate=res.estimate._replace(sigma_min=0.0, singular=True), acc_flagged=True)
+            return res
         if self._native is not None:
             if self._native_xi is None:
                 self._native_xi = self.observer.xi.copy()  # the rest state start() set
@@ -499,7 +511,7 @@ class EstimationControl:
         return CycleResult(cmd, est, x_d, q_d, flagged)
 
     def _native_step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
-                     ddq: np.ndarray | None, tau_applied_prev: np.ndarray | None) -> CycleResult:
+                     ddq: np.ndarray | None, tau_applied_prev: np.ndarray | None, extra_flags: int = 0) -> CycleResult:
         """``step`` on the native engine: the reference from Python (a table look-up), then observer
         and controller in one call. A fresh output array per cycle: callers may keep the results."""
         ctrl = self.controller
@@ -507,9 +519,9 @@ class EstimationControl:
             self._bind_controller()  # a run-time gain change
         n = self.nominal.n
         x_d, tau_d = self.reference_at(k)
-        out = np.empty(8 * n + 2)
+        out = np.empty(self._out_len)
         z = self._zeros
-        flags = 1
+        flags = 1 | extra_flags
         if tau_applied_prev is None:
             tau_applied_prev, flags = z, 0
         if ddq is not None:
@@ -523,6 +535,9 @@ class EstimationControl:
             args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                     z if ddq is None else ddq)
             self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
+        if self._out_len > 8 * n + 2 and out[8 * n + 2]:  # fused_k: K_hat moved at this block's end
+            self.observer.native_block_end()  # the re-design (Python), then this cycle's controller
+            self._native.finish(out)
         if st is not None:
             st.native_ns = time.perf_counter_ns() - t0
         est = ObserverOutput(out[:4 * n], out[4 * n:5 * n], float(out[8 * n]), bool(out[8 * n + 1]))

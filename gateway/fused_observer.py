@@ -289,8 +289,32 @@ class FusedEstimator:
         self.sigma_min_threshold = sigma_min_threshold
         self.state = np.zeros(STATES * n)
         self._a_prev: np.ndarray | None = None
-        self.singular_cycles = 0
-        self.model_cycles = 0  # cycles the accelerometer joints ran on encoder and torque alone
+        self._singular_cycles = 0
+        self._model_cycles = 0  # cycles the accelerometer joints ran on encoder and torque alone
+        self._native = None  # the native cycle (gateway._native.GatewayCycle) that runs this estimator, if any
+
+    # the counters: of the engine that runs (the native cycle, where bound: bind_native)
+    singular_cycles = property(lambda self: self._native.singular_cycles if self._native is not None
+                               else self._singular_cycles, doc="cycles with T_A near singular ((11) damped)")
+    model_cycles = property(lambda self: self._native.model_cycles if self._native is not None
+                            else self._model_cycles, doc="cycles on encoder and torque alone (model q'')")
+
+    def native_design(self) -> tuple:
+        """The design's matrices as GatewayCycle.set_fused takes them (the per-cycle products and the
+        first cycle's L, H; FusedEstimator.update is the reference the native cycle mirrors)."""
+        n, c = self.n, np.ascontiguousarray
+        ga, gm = self.design["accel"], self.design["model"]
+        SB = np.zeros((n, n)) if self._S_over_B is None else self._S_over_B
+        ST = np.zeros((n, n)) if self.S is None else self.S.T
+        return (c(self._prior_w), c(self._fast_w["accel"]), c(self._fast_w["model"]), c(ga.L), c(ga.H), c(gm.L),
+                c(gm.H), c(self.M0), c(SB), c(ST), self.S is not None, len(self.link_rows["accel"]),
+                self.accel_joints, self.rest_calibration)
+
+    def bind_native(self, native) -> None:
+        """Hand the design to the native cycle that will run this estimator; the counters and the
+        state's readers (disturbance_nm, ...) read it from then on."""
+        native.set_fused(*self.native_design())
+        self._native = native
 
     def _design_for(self, K: np.ndarray) -> None:
         """The model, its discretization and both gain sets for the stiffness K (at construction, and
@@ -425,11 +449,11 @@ class FusedEstimator:
             if acc is not None and acc_usable:
                 a, smin, singular = self.accel_ddq(acc, q, dq, a if a is not None else np.zeros(n))
                 if singular:
-                    self.singular_cycles += 1
+                    self._singular_cycles += 1
                     a = self.model_ddq(q, dq, tau_j - o)
             if acc is None or not acc_usable or singular:
                 mode = "model"
-                self.model_cycles += 1
+                self._model_cycles += 1
         else:
             a = np.asarray(ddq, dtype=float).copy()
         if a_prev is None and self.rest_calibration:
@@ -488,17 +512,20 @@ class FusedEstimator:
         v = (z_{k-1}, u_{k-1}, a_{k-1}, a_{k-1}), y = (theta, tau_J, y3 of the mode's link rows)."""
         return self._posterior[mode] @ np.concatenate((v, da, y))
 
+    def _live_state(self) -> np.ndarray:
+        return self._native.fused_state() if self._native is not None else self.state
+
     @property
     def disturbance_nm(self) -> np.ndarray:
-        return self.state[4 * self.n:5 * self.n]
+        return self._live_state()[4 * self.n:5 * self.n]
 
     @property
     def ddq_bias_rad_s2(self) -> np.ndarray:
-        return self.state[5 * self.n:6 * self.n]
+        return self._live_state()[5 * self.n:6 * self.n]
 
     @property
     def torque_offset_nm(self) -> np.ndarray:
-        return self.state[6 * self.n:]
+        return self._live_state()[6 * self.n:]
 
 
 # The wire's resolution per layout (configs/elastic_hil.dbc; tests/test_fused.py checks them against it):

@@ -221,7 +221,8 @@ class StiffnessEstimator:
         self._gram = np.r_[[j * 2 * m + j for j in range(m)], [j * 2 * m + m + j for j in range(m)],
                            [(m + j) * 2 * m + m + j for j in range(m)]]
         self._noise_block = self.noise_var[:m] * self._weights.sum()
-        self.K_hat = self.K_nom.copy()
+        self._K_hat = self.K_nom.copy()
+        self._native = None  # the native cycle that runs this estimate, if any (bind_native)
         # per-joint gate state as Python lists (the gate runs in plain floats); excited, ever_excited and
         # rejected (K_nom rejected by the data: K_hat follows K_ls from then on) are read as arrays
         self._excited, self._ever, self._rejected = [False] * n, [False] * n, [False] * n
@@ -237,9 +238,34 @@ class StiffnessEstimator:
         self._streak = [0] * m  # consecutive blocks the gate held
         self._blocks = 0
 
+    def native_parameters(self) -> dict:
+        """What GatewayCycle.set_stiffness takes: the block map, the forgetting weights and the gate's
+        figures (the per-cycle and per-block work of this class runs there; this class is its reference)."""
+        m, c = self.joints, np.ascontiguousarray
+        return dict(block_map=c(self._map), joints=m, block=self.block, c0=float(self.filter.c[0]),
+                    weights=c(self._weights), lam_block=float(self._lam_block), noise_block=c(self._noise_block),
+                    K_nom=c(self.K_nom), lo=c(self.lo), hi=c(self.hi), kappa=float(self.excitation_ratio),
+                    fit_min=float(self.fit_min), tol=float(self.steady_tolerance), deadband=float(self.deadband),
+                    settle=int(self._settle), steady=int(self._steady))
+
+    def bind_native(self, native) -> None:
+        """Run on the native cycle from now on (before its first sample): K_hat, the sums and the
+        gate's flags read it."""
+        native.set_stiffness(**self.native_parameters())
+        self._native = native
+
+    @property
+    def K_hat(self) -> np.ndarray:
+        """The stiffness in use per joint (K_nom until the data rejected it), of the engine that runs."""
+        return self._native.stiffness_K_hat() if self._native is not None else self._K_hat
+
     def _sum(self, i: int) -> np.ndarray:
         m = self.joints
-        return np.concatenate((self._sums[i * m:(i + 1) * m], np.zeros(self.n - m)))
+        sums = self._native.stiffness_sums() if self._native is not None else self._sums
+        return np.concatenate((sums[i * m:(i + 1) * m], np.zeros(self.n - m)))
+
+    def _flag(self, i: int, py: list[bool]) -> np.ndarray:
+        return self._native.stiffness_flags()[i] > 0.5 if self._native is not None else np.array(py)
 
     E = property(lambda self: self._sum(0), doc="sum of phi_K^2 per joint (forgetting weights)")
     r = property(lambda self: self._sum(1), doc="sum of phi_K (y - D phi_D) per joint")
@@ -351,12 +377,13 @@ class StiffnessEstimator:
                 K_hat[j] = k_new
         self._excited = excited
         if changed:
-            self.K_hat = np.array(K_hat)
+            self._K_hat = np.array(K_hat)
         return changed
 
-    excited = property(lambda self: np.array(self._excited), doc="per joint: the gate held at the last block")
-    ever_excited = property(lambda self: np.array(self._ever), doc="per joint: the gate held at some block")
-    rejected = property(lambda self: np.array(self._rejected), doc="per joint: K_nom rejected, K_hat follows K_ls")
+    excited = property(lambda self: self._flag(0, self._excited), doc="per joint: the gate held at the last block")
+    ever_excited = property(lambda self: self._flag(1, self._ever), doc="per joint: the gate held at some block")
+    rejected = property(lambda self: self._flag(2, self._rejected),
+                        doc="per joint: K_nom rejected, K_hat follows K_ls")
 
 
 K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat moved by more than 1 %
@@ -402,10 +429,10 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         st = self.stiffness
         slot = st._i  # the sample's slot in the running block (StiffnessEstimator.slot)
         self._w = self._ring[slot]  # the fused update's input buffer of this cycle
-        model_before = self.model_cycles
+        model_before = self._model_cycles
         fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
         out = FusedEstimator.update(self, theta, u_prev, tau_j, acc, ddq, acc_usable)
-        measured = self.model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
+        measured = self._model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
         if fast and self._direct and slot + 1 < st.block:
             # the 9 of 10 cycles that only store their sample (it is in the ring already): update_attached's
             # bookkeeping inline, the same state changes without its call
@@ -418,11 +445,31 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
             src = self._sources[slot]
             src[:m], src[m:2 * m], src[2 * m:] = out.ddq[:m], theta[:m], tau_j[:m]
         if st.update_attached(measured):  # K_hat moved (checked once per block)
-            K_hat = st.K_hat
-            if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
-                    and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
-                self.redesign(K_hat.copy())
+            self._maybe_redesign(st.K_hat)
         return out
+
+    def _maybe_redesign(self, K_hat: np.ndarray) -> bool:
+        """Re-design for K_hat where it moved beyond K_REDESIGN_TOLERANCE from the design's K (and from
+        the last refused one). True if a re-design was tried."""
+        if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
+                and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
+            self.redesign(K_hat.copy())
+            return True
+        return False
+
+    def bind_native(self, native) -> None:
+        super().bind_native(native)
+        self.stiffness.bind_native(native)
+
+    def native_block_end(self) -> None:
+        """On the native engine, a cycle whose block moved K_hat (GatewayCycle.step's out[8n + 2]):
+        the same re-design decision as ``update``, in Python (two DAREs); the new design and the state
+        with its shifted q go back to the native cycle before that cycle's controller runs (finish)."""
+        nat = self._native
+        self.state = nat.fused_state()
+        if self._maybe_redesign(self.stiffness.K_hat):
+            nat.set_fused(*self.native_design())
+            nat.set_fused_state(self.state)
 
     def redesign(self, K_new: np.ndarray) -> None:
         n, K_old = self.n, self.K

@@ -29,6 +29,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <memory>
 #include <stdexcept>
 #include <string>
 
@@ -164,6 +165,8 @@ enum class Law { None, StateFeedback, AlbuSchaeffer };
 
 }  // namespace
 
+#include "fused.hpp"
+
 class GatewayCycle {
  public:
   // model_text: pin.Model.saveToString() of the gateway's nominal model (with the accelerometer frame)
@@ -198,10 +201,11 @@ class GatewayCycle {
     F_ = Mat::Zero(n, 4 * n); offset_ = Vec::Zero(n); tau_gain_ = Vec::Zero(n);
     kP_ = Vec::Zero(n); kD_ = Vec::Zero(n); kT_ = Vec::Zero(n); kS_ = Vec::Zero(n);
     q2d_key_ = Vec::Zero(n); g_d_ = Vec::Zero(n); q1d_ = Vec::Zero(n); mdiag_ = Vec::Zero(n);
+    p_theta_ = Vec::Zero(n); p_tau_j_ = Vec::Zero(n); p_xd_ = Vec::Zero(4 * n); p_taud_ = Vec::Zero(n);
   }
 
   int n() const { return n_; }
-  long singular_cycles() const { return singular_cycles_; }
+  long singular_cycles() const { return fused_ ? fused_->singular_cycles() : singular_cycles_; }
   const char* law() const {
     return law_ == Law::None ? "none" : law_ == Law::StateFeedback ? "state_feedback" : "albu_schaeffer";
   }
@@ -211,6 +215,68 @@ class GatewayCycle {
     need(xi0, 4 * n_, "xi0");
     xi_ = to_vec(xi0);
     have_prev_ = false;
+    if (fused_) fused_->reset(xi_);
+    pending_ = false;
+  }
+
+  // The fused estimator (issue 12) instead of observer (12): FusedEstimator's design (_design_for),
+  // handed in at the start and again after every re-design (the state is not touched here)
+  void set_fused(const In2& prior_w, const In2& fast_accel, const In2& fast_model, const In2& L_accel,
+                 const In2& H_accel, const In2& L_model, const In2& H_model, const In2& M0, const In2& SB,
+                 const In2& ST, bool has_S, int link_rows, int accel_joints, bool rest_calibration) {
+    if (!fused_) fused_ = std::make_unique<FusedCore>(model_, frame_, n_, thr_);
+    fused_->set_design(to_mat(prior_w), to_mat(fast_accel), to_mat(fast_model), to_mat(L_accel), to_mat(H_accel),
+                       to_mat(L_model), to_mat(H_model), to_mat(M0), to_mat(SB), to_mat(ST), has_S, link_rows,
+                       accel_joints, rest_calibration);
+  }
+
+  // the fused state z (7n), handed back after a re-design's shift of q (and q of xi with it)
+  void set_fused_state(const In1& z) {
+    need_fused();
+    need(z, 7 * n_, "z");
+    fused_->set_state(to_vec(z));
+    xi_ = fused_->state().head(4 * n_);
+  }
+
+  Vec fused_state() const { need_fused(); return fused_->state(); }
+  long model_cycles() const { return fused_ ? fused_->model_cycles() : 0; }
+  bool fused() const { return static_cast<bool>(fused_); }
+
+  // fused_k: StiffnessEstimator's block map and gate parameters (gateway/stiffness.py)
+  void set_stiffness(const In2& block_map, int joints, int block, double c0, const In1& weights, double lam_block,
+                     const In1& noise_block, const In1& K_nom, const In1& lo, const In1& hi, double kappa,
+                     double fit_min, double tol, double deadband, int settle, int steady) {
+    need_fused();
+    stiff_ = std::make_unique<StiffCore>(to_mat(block_map), joints, n_, block, c0, to_vec(weights), lam_block,
+                                         to_vec(noise_block), to_vec(K_nom), to_vec(lo), to_vec(hi), kappa, fit_min,
+                                         tol, deadband, settle, steady);
+  }
+
+  Vec stiffness_sums() const { need_stiff(); return stiff_->sums(); }
+  Vec stiffness_K_hat() const { need_stiff(); return stiff_->K_hat(); }
+  // (excited, ever_excited, rejected) per joint, as 0 / 1
+  std::tuple<Vec, Vec, Vec> stiffness_flags() const {
+    need_stiff();
+    Vec e(n_), v(n_), r(n_);
+    for (int i = 0; i < n_; ++i) {
+      e[i] = stiff_->excited()[i];
+      v[i] = stiff_->ever()[i];
+      r[i] = stiff_->rejected()[i];
+    }
+    return {e, v, r};
+  }
+
+  // After a step that returned out[8n + 2] = 1 (K_hat moved: Python re-designs first, as the python
+  // engine does before its controller runs): the controller and friction of that cycle
+  void finish(Out1 out) {
+    if (!pending_) throw std::logic_error("finish: no cycle is waiting for its controller");
+    if (static_cast<Index>(out.shape(0)) < 8 * n_ + 2) throw std::invalid_argument("out: expected 8 n + 3 numbers");
+    nb::gil_scoped_release released;
+    const int n = n_;
+    const CMap th(p_theta_.data(), n), tj(p_tau_j_.data(), n), xd(p_xd_.data(), 4 * n), taud(p_taud_.data(), n);
+    pending_ = false;
+    finish_cycle(th, tj, xd, taud, out.data(), p_smin_, p_singular_);
+    if (static_cast<Index>(out.shape(0)) > 8 * n + 2) out.data()[8 * n + 2] = 1.0;
   }
 
   void set_no_controller() { law_ = Law::None; }
@@ -270,11 +336,14 @@ class GatewayCycle {
     need(tau_d, n, "tau_d");
     need(tau_applied_prev, n, "tau_applied_prev");
     need(ddq_given, n, "ddq");
-    if (static_cast<Index>(out.shape(0)) != 8 * n + 2) throw std::invalid_argument("out: expected 8 n + 2 numbers");
+    const Index len = static_cast<Index>(out.shape(0));
+    if (len != 8 * n + 2 && !(stiff_ && len == 8 * n + 3))
+      throw std::invalid_argument(stiff_ ? "out: expected 8 n + 3 numbers" : "out: expected 8 n + 2 numbers");
+    if (pending_) throw std::logic_error("step: the last cycle waits for finish (its controller)");
     nb::gil_scoped_release released;
     const CMap th(theta.data(), n), tj(tau_j.data(), n), a(acc.data(), 3), xd(x_d.data(), 4 * n),
         taud(tau_d.data(), n), applied(tau_applied_prev.data(), n), ddq_in(ddq_given.data(), n);
-    cycle(th, tj, a, xd, taud, applied, ddq_in, out.data(), flags);
+    cycle(th, tj, a, xd, taud, applied, ddq_in, out.data(), flags, len == 8 * n + 3);
   }
 
   // The cycle itself, timed in the native harness with the given inputs repeated (ns per cycle,
@@ -294,13 +363,14 @@ class GatewayCycle {
     const CMap ap(applied.data(), n);
     nb::gil_scoped_release released;
     const auto t0 = std::chrono::steady_clock::now();
-    for (long r = 0; r < reps; ++r) cycle(th, tj, a, xd, taud, ap, z, out.data(), 1);
+    for (long r = 0; r < reps; ++r) cycle(th, tj, a, xd, taud, ap, z, out.data(), 1, false);
     const auto t1 = std::chrono::steady_clock::now();
     return std::chrono::duration<double, std::nano>(t1 - t0).count() / static_cast<double>(reps);
   }
 
+  // defer: a K_hat that moved (fused_k) stops the cycle before its controller (out[8n + 2] = 1; finish)
   void cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
-             const CMap& ddq_in, double* o, int flags) {
+             const CMap& ddq_in, double* o, int flags, bool defer) {
     const int n = n_;
     if (flags & 1)
       u_obs_ = applied - tau_f_prev_;  // what performed work on theta: applied minus its friction compensation
@@ -308,7 +378,34 @@ class GatewayCycle {
       u_obs_ = u_obs_prev_;
     double smin = 0.0;
     bool singular = false;
-    observe(th, a, (flags & 2) ? &ddq_in : nullptr, smin, singular);
+    if (fused_) {
+      bool measured = true;
+      // flags 4: the accelerometer is flagged or absent: q'' from encoder and torque alone this cycle
+      fused_->update(th, u_obs_, tj, a, (flags & 2) ? &ddq_in : nullptr, !(flags & 4), smin, singular, measured);
+      xi_ = fused_->state().head(4 * n);
+      ddq_ = fused_->ddq();
+      if (stiff_ && stiff_->update(ddq_, th, tj, measured) && defer) {
+        pending_ = true;
+        p_theta_ = th; p_tau_j_ = tj; p_xd_ = xd; p_taud_ = taud;
+        p_smin_ = smin; p_singular_ = singular;
+        Eigen::Map<Vec>(o, 4 * n) = xi_;
+        Eigen::Map<Vec>(o + 4 * n, n) = ddq_;
+        Eigen::Map<Vec>(o + 5 * n, 3 * n).setZero();
+        o[8 * n] = smin;
+        o[8 * n + 1] = singular ? 1.0 : 0.0;
+        o[8 * n + 2] = 1.0;
+        return;
+      }
+      if (defer) o[8 * n + 2] = 0.0;
+    } else {
+      observe(th, a, (flags & 2) ? &ddq_in : nullptr, smin, singular);
+    }
+    finish_cycle(th, tj, xd, taud, o, smin, singular);
+  }
+
+  void finish_cycle(const CMap& th, const CMap& tj, const CMap& xd, const CMap& taud, double* o, double smin,
+                    bool singular) {
+    const int n = n_;
     control(th, tj, xd, taud);
     if (friction_on_) {
       friction(xi_, tau_f_);
@@ -524,6 +621,13 @@ class GatewayCycle {
     if (sensor_) tau_ += (tau_gain_.array() * tau_j.array()).matrix();
   }
 
+  void need_fused() const {
+    if (!fused_) throw std::logic_error("the cycle runs observer (12): no fused estimator set (set_fused)");
+  }
+  void need_stiff() const {
+    if (!stiff_) throw std::logic_error("no stiffness estimate set (set_stiffness)");
+  }
+
   int n_;
   pinocchio::Model model_;
   pinocchio::Data data_obs_, data_ctl_, data_bench_;
@@ -546,6 +650,12 @@ class GatewayCycle {
   RowMat grid_, sched_, sched_x_, sched_fp_;
   double sg_[4][16] = {};  // the scheduled (k_P, k_D, k_T, k_S), n <= 16
   double sink_ = 0.0;
+  // the fused estimator (issue 12) and fused_k's stiffness estimate, where set
+  std::unique_ptr<FusedCore> fused_;
+  std::unique_ptr<StiffCore> stiff_;
+  bool pending_ = false, p_singular_ = false;
+  double p_smin_ = 0.0;
+  Vec p_theta_, p_tau_j_, p_xd_, p_taud_;
 };
 
 NB_MODULE(_native, m) {
@@ -559,6 +669,22 @@ NB_MODULE(_native, m) {
       .def_prop_ro("n", &GatewayCycle::n)
       .def_prop_ro("singular_cycles", &GatewayCycle::singular_cycles)
       .def_prop_ro("law", &GatewayCycle::law)
+      .def_prop_ro("model_cycles", &GatewayCycle::model_cycles)
+      .def_prop_ro("fused", &GatewayCycle::fused)
+      .def("set_fused", &GatewayCycle::set_fused, nb::arg("prior_w"), nb::arg("fast_accel"), nb::arg("fast_model"),
+           nb::arg("L_accel"), nb::arg("H_accel"), nb::arg("L_model"), nb::arg("H_model"), nb::arg("M0"),
+           nb::arg("SB"), nb::arg("ST"), nb::arg("has_S"), nb::arg("link_rows"), nb::arg("accel_joints"),
+           nb::arg("rest_calibration"))
+      .def("set_fused_state", &GatewayCycle::set_fused_state, nb::arg("z"))
+      .def("fused_state", &GatewayCycle::fused_state)
+      .def("set_stiffness", &GatewayCycle::set_stiffness, nb::arg("block_map"), nb::arg("joints"), nb::arg("block"),
+           nb::arg("c0"), nb::arg("weights"), nb::arg("lam_block"), nb::arg("noise_block"), nb::arg("K_nom"),
+           nb::arg("lo"), nb::arg("hi"), nb::arg("kappa"), nb::arg("fit_min"), nb::arg("tol"), nb::arg("deadband"),
+           nb::arg("settle"), nb::arg("steady"))
+      .def("stiffness_sums", &GatewayCycle::stiffness_sums)
+      .def("stiffness_K_hat", &GatewayCycle::stiffness_K_hat)
+      .def("stiffness_flags", &GatewayCycle::stiffness_flags)
+      .def("finish", &GatewayCycle::finish, nb::arg("out").noconvert())
       .def("reset", &GatewayCycle::reset, nb::arg("xi0"))
       .def("set_no_controller", &GatewayCycle::set_no_controller)
       .def("set_state_feedback", &GatewayCycle::set_state_feedback, nb::arg("F"))

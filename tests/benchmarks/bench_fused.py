@@ -8,7 +8,13 @@ estimate, gateway/stiffness.py: samples stored per cycle, its filters and (K4) o
 block; a re-design of the gains, when K_hat moves, is a cycle of its own, a few ms). They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
 host: the robust one there) and of the medians (goal: each kind <= 1.3x (12); ``--runs`` repeats the whole comparison, the summary gives the
-best run's fastest-block ratio, the median of the runs' medians and the load average)."""
+best run's fastest-block ratio, the median of the runs' medians and the load average).
+
+Two engines, each against its own (12): python (the estimator objects' ``update``, numpy + Pinocchio)
+and native (gateway._native.GatewayCycle.step, one call per cycle from Python, as the gateway makes it:
+observer (12) or the fused update, with fused_k's stiffness estimate; controller none and friction
+compensation off, so the call is the estimator alone plus the call's own cost, the same for every
+kind)."""
 
 from __future__ import annotations
 
@@ -49,6 +55,38 @@ def record(joints: int, cycles: int) -> tuple[object, list[tuple[np.ndarray, ...
     return desc, out
 
 
+def native_engine(desc, kind: str, layout: str, theta0: np.ndarray):
+    """The native cycle of observer.kind ``kind`` (controller none, friction compensation off: the
+    estimator alone) and a step function over the recorded stream."""
+    ec = EstimationControl(desc, 1e-3, "none", friction_comp=False, observer_kind=kind, wire_layout=layout,
+                           engine="native")
+    assert ec.engine == "native"
+    ec.start(0, theta0)
+    nat, n = ec._native, desc.n
+    x_d, tau_d, z = np.zeros(4 * n), np.zeros(n), np.zeros(n)
+    out = np.empty(ec._out_len)
+    k_hat_slot = 8 * n + 2 if len(out) > 8 * n + 2 else None
+
+    def step(r) -> None:
+        nat.step(r[0], r[1], r[2], x_d, tau_d, r[3], z, out, 1)
+        if k_hat_slot is not None and out[k_hat_slot]:  # K_hat moved: the re-design, then the controller
+            ec.observer.native_block_end()
+            nat.finish(out)
+
+    return step
+
+
+def bench_native(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[float], ...]:
+    """As ``bench``, on the native engine."""
+    desc, stream = record(joints, cycles)
+    steps = [native_engine(desc, kind, layout, stream[0][0]) for kind in ("deluca", "fused_link", "fused", "fused_k")]
+    times: list[list[float]] = [[] for _ in steps]
+    for start in range(0, cycles - block + 1, block):  # interleaved: all see the same host
+        for t, step in zip(times, steps):
+            t.append(time_block(step, stream, start, block))
+    return tuple(times)
+
+
 def time_block(step, stream, start: int, size: int) -> float:
     t0 = time.perf_counter()
     for i in range(start, start + size):
@@ -82,14 +120,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=3, help="independent runs (>= 3: the spread on a shared host)")
+    ap.add_argument("--engine", choices=("both", "python", "native"), default="both")
     a = ap.parse_args()
-    for joints, layout in ((3, "classical"), (6, "fd")):
+    engines = ("python", "native") if a.engine == "both" else (a.engine,)
+    for (joints, layout), engine in ((c, e) for c in ((3, "classical"), (6, "fd")) for e in engines):
         ratios: dict[str, list[tuple[float, float]]] = {"fused": [], "fused_link": [], "fused_k": []}
         for run in range(a.runs):
-            t12, tfu, tf0, tfk = bench(joints, a.cycles, layout)
+            t12, tfu, tf0, tfk = (bench if engine == "python" else bench_native)(joints, a.cycles, layout)
             load = os.getloadavg()[0]
             for label, f in (("fastest block", min), ("median", lambda x: float(np.median(x)))):
-                print(f"{joints} joints ({layout}), run {run + 1}, {label}, load {load:.2f}: observer (12) "
+                print(f"{engine} engine, {joints} joints ({layout}), run {run + 1}, {label}, load {load:.2f}: observer (12) "
                       f"{f(t12) * 1e6:.1f} us/cycle; fused {f(tf0) * 1e6:.1f} us/cycle, ratio to (12) "
                       f"{f(tf0) / f(t12):.2f}; fused_link {f(tfu) * 1e6:.1f} us/cycle, ratio {f(tfu) / f(t12):.2f}; "
                       f"fused_k {f(tfk) * 1e6:.1f} us/cycle, ratio {f(tfk) / f(t12):.2f}")
@@ -100,7 +140,7 @@ def main() -> None:
         for name, r in ratios.items():
             fastest, median = min(x[0] for x in r), float(np.median([x[1] for x in r]))
             verdict = "goal met" if max(fastest, median) <= GOAL else "goal not met"
-            print(f"{joints} joints ({layout}), {name} over {a.runs} runs (1-min load average now "
+            print(f"{engine} engine, {joints} joints ({layout}), {name} over {a.runs} runs (1-min load average now "
                   f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f} "
                   f"(goal <= {GOAL}): {verdict}")
 

@@ -1,0 +1,374 @@
+// The fused estimator of issue 12 (gateway/fused_observer.py FusedEstimator.update) and the online
+// stiffness estimate of fused_k (gateway/stiffness.py StiffnessEstimator, (K3)/(K4) and its gate),
+// per cycle, for GatewayCycle (cycle.cpp includes this after its least-squares helpers). The design
+// (the DAREs, the folded matrices _prior_w / _fast_w, the block map of the regressor filters) stays
+// in Python and is handed in; here only the per-cycle products, the Pinocchio calls and the gate,
+// preallocated in the setters: nothing is allocated in a cycle.
+#pragma once
+
+#include <pinocchio/algorithm/aba.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
+
+#include <cmath>
+#include <vector>
+
+class FusedCore {
+ public:
+  FusedCore(const pinocchio::Model& model, pinocchio::FrameIndex frame, int n, double thr)
+      : model_(&model), data_(model), frame_(frame), n_(n), thr_(thr) {
+    zero_ = Vec::Zero(n);
+    J_ = pinocchio::Data::Matrix6x::Zero(6, n);
+    gravity_ = model.gravity.linear();
+    q_ = Vec::Zero(n); dq_ = Vec::Zero(n); a_ = Vec::Zero(n); a_prev_ = Vec::Zero(n); a_model_ = Vec::Zero(n);
+    tmp_ = Vec::Zero(n); d_ = Vec::Zero(n); b_ = Vec::Zero(n); o_ = Vec::Zero(n);
+    z_ = Vec::Zero(7 * n); zn_ = Vec::Zero(7 * n); prior_ = Vec::Zero(5 * n);
+  }
+
+  // The design of FusedEstimator._design_for: prior_w (5n x 9n: q, q', d, b, o of the prior over
+  // (z, u_prev, a_prev)), fast_w per mode (7n x (12n + r): the posterior over the input w), the
+  // first cycle's L, H per mode, M0, S B^-1 and S^T (zero without S), r link rows in accel mode
+  void set_design(const Mat& prior_w, const Mat& fast_accel, const Mat& fast_model, const Mat& L_accel,
+                  const Mat& H_accel, const Mat& L_model, const Mat& H_model, const Mat& M0, const Mat& SB,
+                  const Mat& ST, bool has_S, int link_rows, int accel_joints, bool rest_calibration) {
+    const int n = n_, ns = 7 * n_;
+    if (accel_joints < 1 || accel_joints > 3 || accel_joints > n)
+      throw std::invalid_argument("fused: accel_joints must be 1 .. min(n, 3)");
+    if (link_rows < 0 || link_rows > accel_joints) throw std::invalid_argument("fused: link_rows out of range");
+    r_ = link_rows;
+    m_ = accel_joints;
+    auto check = [](const Mat& M, Index rows, Index cols, const char* what) {
+      if (M.rows() != rows || M.cols() != cols)
+        throw std::invalid_argument(std::string("fused: ") + what + ": expected " + std::to_string(rows) + " x " +
+                                    std::to_string(cols) + ", got " + std::to_string(M.rows()) + " x " +
+                                    std::to_string(M.cols()));
+    };
+    check(prior_w, 5 * n, ns + 2 * n, "prior_w");
+    check(fast_accel, ns, ns + 5 * n + r_, "fast_w accel");
+    check(fast_model, ns, ns + 5 * n + r_, "fast_w model");
+    check(L_accel, ns, 2 * n + r_, "L accel");
+    check(H_accel, 2 * n + r_, ns, "H accel");
+    check(L_model, ns, 2 * n, "L model");
+    check(H_model, 2 * n, ns, "H model");
+    check(M0, n, n, "M0");
+    check(SB, n, n, "S B^-1");
+    check(ST, n, n, "S^T");
+    prior_w_ = prior_w; fast_[0] = fast_accel; fast_[1] = fast_model;
+    L_[0] = L_accel; H_[0] = H_accel; L_[1] = L_model; H_[1] = H_model;
+    M0_ = M0; SB_ = SB; ST_ = ST; has_S_ = has_S; rest_ = rest_calibration;
+    w_ = Vec::Zero(ns + 5 * n + r_);
+    y_ = Vec::Zero(2 * n + r_);
+    res_ = Vec::Zero(n);
+    scratch_ = Vec::Zero(n);
+    innov_[0] = Vec::Zero(2 * n + r_);
+    innov_[1] = Vec::Zero(2 * n);
+    designed_ = true;
+  }
+
+  bool designed() const { return designed_; }
+
+  // FusedEstimator.reset: z = (xi0, d = 0, b = 0, o = 0), no previous sample
+  void reset(const Vec& xi0) {
+    z_.setZero();
+    z_.head(4 * n_) = xi0;
+    have_prev_ = false;
+  }
+
+  // the state (and q'' of the last cycle) handed over exactly: after a re-design's shift of q
+  void set_state(const Vec& z) { z_ = z; }
+
+  const Vec& state() const { return z_; }
+  const Vec& ddq() const { return a_; }
+  long singular_cycles() const { return singular_cycles_; }
+  long model_cycles() const { return model_cycles_; }
+
+  // FusedEstimator.update: theta_k, tau_J,k, the accelerometer (usable or not) or a given q'';
+  // u_prev the torque of cycle k-1. measured: q'' came from (11) (or was given) this cycle.
+  void update(const CMap& theta, const Vec& u_prev, const CMap& tj, const CMap& acc, const CMap* ddq_given,
+              bool acc_usable, double& smin, bool& singular, bool& measured) {
+    const int n = n_, ns = 7 * n_;
+    if (have_prev_) {
+      w_.head(ns) = z_;
+      w_.segment(ns, n) = u_prev;
+      w_.segment(ns + n, n) = a_prev_;
+      prior_.noalias() = prior_w_ * w_.head(ns + 2 * n);
+      q_ = prior_.segment(0, n);
+      dq_ = prior_.segment(n, n);
+      d_ = prior_.segment(2 * n, n);
+      b_ = prior_.segment(3 * n, n);
+      o_ = prior_.segment(4 * n, n);
+    } else {
+      q_ = z_.segment(n, n);
+      dq_ = z_.segment(3 * n, n);
+      if (rest_) {
+        // at rest (the start-up's premise): q'' = 0 and tau_J = g(q): the offset on every joint
+        const auto& g = pinocchio::computeGeneralizedGravity(*model_, data_, q_);
+        z_.segment(6 * n, n) = tj - g;
+      }
+      d_ = z_.segment(4 * n, n);
+      b_ = z_.segment(5 * n, n);
+      o_ = z_.segment(6 * n, n);
+    }
+    smin = std::numeric_limits<double>::infinity();
+    singular = false;
+    int mode = 0;  // 0 accel, 1 model
+    if (ddq_given == nullptr) {
+      const bool need_model = n > m_ || !acc_usable;
+      if (need_model) model_ddq(tj);
+      if (acc_usable) {
+        accel_ddq(acc, smin, singular);
+        if (singular) {
+          ++singular_cycles_;
+          model_ddq(tj);
+          a_ = a_model_;
+        }
+      } else {
+        a_ = a_model_;
+      }
+      if (!acc_usable || singular) {
+        mode = 1;
+        ++model_cycles_;
+      }
+    } else {
+      a_ = *ddq_given;
+    }
+    if (!have_prev_) {
+      if (rest_) {
+        z_.segment(5 * n, n) = a_;
+        b_ = a_;
+      }
+      const int rows = mode == 0 ? r_ : 0;
+      y_.head(n) = theta;
+      y_.segment(n, n) = tj;
+      if (rows) {
+        link_row_residual(tj, u_prev);
+        y_.segment(2 * n, rows) = res_.head(rows);
+      }
+      const auto yv = y_.head(2 * n + rows);
+      // z + L (y - H z)
+      Vec& innov = innov_[mode];
+      innov.noalias() = yv - H_[mode] * z_;
+      zn_ = z_;
+      zn_.noalias() += L_[mode] * innov;
+    } else {
+      w_.segment(ns + 2 * n, n) = a_;
+      w_.segment(ns + 3 * n, n) = theta;
+      w_.segment(ns + 4 * n, n) = tj;
+      if (mode == 0 && r_) {  // y3's linear terms are in the folded product: only the RNEA part here
+        tmp_ = a_ - b_;
+        const auto& tau = pinocchio::rnea(*model_, data_, q_, dq_, tmp_);
+        for (int i = 0; i < r_; ++i) w_[ns + 5 * n + i] = tj[i] - tau[i];
+      } else {
+        w_.tail(r_).setZero();
+      }
+      zn_.noalias() = fast_[mode] * w_;
+    }
+    z_.swap(zn_);
+    if (!std::isfinite(z_.sum())) {  // a NaN reading: flagged, the gateway faults on it
+      singular = true;
+      smin = 0.0;
+    }
+    measured = mode == 0;
+    a_prev_ = a_;
+    have_prev_ = true;
+  }
+
+ private:
+  // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA)
+  void model_ddq(const CMap& tj) {
+    tmp_ = tj - o_;
+    a_model_ = pinocchio::aba(*model_, data_, q_, dq_, tmp_);
+  }
+
+  // (11) for the accelerometer joints (T_A, W_A of (10) at the prior), the other joints' q''
+  // (model) moved to the right side; the damped least squares with sigma_min (least_squares.py)
+  void accel_ddq(const CMap& acc, double& smin, bool& singular) {
+    const int n = n_, m = m_;
+    pinocchio::forwardKinematics(*model_, data_, q_, dq_, zero_);
+    pinocchio::updateFramePlacement(*model_, data_, frame_);
+    const auto R = data_.oMf[frame_].rotation();
+    const Eigen::Vector3d W =
+        pinocchio::getFrameClassicalAcceleration(*model_, data_, frame_, pinocchio::LOCAL).linear() -
+        R.transpose() * gravity_;
+    pinocchio::computeJointJacobians(*model_, data_);
+    J_.setZero();
+    pinocchio::getFrameJacobian(*model_, data_, frame_, pinocchio::LOCAL, J_);
+    double r[3];
+    for (int i = 0; i < 3; ++i) {
+      r[i] = acc[i] - W[i];
+      if (n > m) {
+        double s = 0.0;
+        for (int j = m; j < n; ++j) s += J_(i, j) * a_model_[j];
+        r[i] -= s;
+      }
+    }
+    double T[9];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < m; ++j) T[i * m + j] = J_(i, j);
+    double N[3][3], bb[3], x[3] = {0, 0, 0};
+    normal_equations(T, r, 3, m, N, bb);
+    smin = std::sqrt(std::max(smallest_eigenvalue_sym(N, m), 0.0));
+    singular = smin < thr_;
+    solve_sym(N, bb, singular ? thr_ * thr_ : 0.0, m, x);
+    double s = 0.0;
+    for (int j = 0; j < m; ++j) s += x[j];
+    if (!(std::isfinite(smin) && std::isfinite(s))) {
+      smin = 0.0;
+      singular = true;
+      return;
+    }
+    if (n > m) a_ = a_model_;
+    for (int j = 0; j < m; ++j) a_[j] = x[j];
+  }
+
+  // y3 = tau_J,meas - (M(q) (a - b) + c + g + S theta'') - M0 b (FusedEstimator.link_row_residual)
+  void link_row_residual(const CMap& tj, const Vec& u_prev) {
+    tmp_ = a_ - b_;
+    const auto& tau = pinocchio::rnea(*model_, data_, q_, dq_, tmp_);
+    res_ = tj - tau;
+    res_.noalias() -= M0_ * b_;
+    if (has_S_) {
+      Vec& v = scratch_;
+      v = u_prev + d_ - tj + o_;
+      v.noalias() -= ST_ * tmp_;
+      res_.noalias() -= SB_ * v;
+    }
+  }
+
+  const pinocchio::Model* model_;
+  pinocchio::Data data_;
+  pinocchio::FrameIndex frame_;
+  int n_, m_ = 1, r_ = 0;
+  double thr_;
+  bool has_S_ = false, rest_ = false, have_prev_ = false, designed_ = false;
+  Eigen::Vector3d gravity_;
+  pinocchio::Data::Matrix6x J_;
+  Mat prior_w_, fast_[2], L_[2], H_[2], M0_, SB_, ST_;
+  Vec zero_, q_, dq_, a_, a_prev_, a_model_, tmp_, d_, b_, o_, z_, zn_, prior_, w_, y_, res_, innov_[2], scratch_;
+  long singular_cycles_ = 0, model_cycles_ = 0;
+};
+
+// StiffnessEstimator (gateway/stiffness.py): samples (q'', theta, tau_J of the identified joints)
+// stored per cycle; every block the filters over the block (block_maps, one product), the sums of
+// (K4) with their forgetting weights, and the gate (excitation, fit, steady ring, dead band, clamp)
+class StiffCore {
+ public:
+  StiffCore(const Mat& block_map, int m, int n, int block, double c0, const Vec& weights, double lam_block,
+            const Vec& noise_block, const Vec& K_nom, const Vec& lo, const Vec& hi, double kappa, double fit_min,
+            double tol, double deadband, int settle, int steady)
+      : map_(block_map), m_(m), n_(n), block_(block), c0_(c0), w_(weights), lam_block_(lam_block),
+        noise_block_(noise_block), K_nom_(K_nom), lo_(lo), hi_(hi), kappa_(kappa), fit_min_(fit_min), tol_(tol),
+        deadband_(deadband), settle_(settle), steady_(steady) {
+    cols_ = 3 * m;
+    nx_ = 5 * cols_;
+    if (map_.rows() != nx_ + block * 2 * m || map_.cols() != nx_ + block * cols_)
+      throw std::invalid_argument("stiffness: the block map has the wrong shape");
+    if (w_.size() != block || noise_block_.size() != m || K_nom_.size() != n || lo_.size() != n || hi_.size() != n)
+      throw std::invalid_argument("stiffness: parameter sizes");
+    buf_ = Vec::Zero(nx_ + block * cols_);
+    out_ = Vec::Zero(map_.rows());
+    sums_ = Vec::Zero(4 * m);
+    K_hat_ = K_nom_;
+    excited_.assign(n, 0);
+    ever_.assign(n, 0);
+    rejected_.assign(n, 0);
+    streak_.assign(m, 0);
+    ring_.assign(static_cast<size_t>(steady_) * m, 0.0);
+    Eb_.assign(m, 0.0);
+  }
+
+  // update_attached: one sample; true when K_hat changed (at most once per block)
+  bool update(const Vec& a, const CMap& theta, const CMap& tj, bool measured) {
+    const int m = m_;
+    double* u = buf_.data() + nx_ + i_ * cols_;
+    for (int j = 0; j < m; ++j) {
+      u[j] = a[j];
+      u[m + j] = theta[j];
+      u[2 * m + j] = tj[j];
+    }
+    if (!started_) {  // the filters start at rest on the first sample
+      started_ = true;
+      for (int c = 0; c < cols_; ++c) buf_[c] = u[c] / c0_;
+    }
+    block_measured_ = block_measured_ && measured;
+    if (++i_ < block_) return false;
+    i_ = 0;
+    return end_of_block();
+  }
+
+  const Vec& sums() const { return sums_; }
+  const Vec& K_hat() const { return K_hat_; }
+  const std::vector<char>& excited() const { return excited_; }
+  const std::vector<char>& ever() const { return ever_; }
+  const std::vector<char>& rejected() const { return rejected_; }
+
+ private:
+  bool end_of_block() {
+    const int m = m_;
+    out_.noalias() = map_ * buf_;
+    buf_.head(nx_) = out_.head(nx_);  // the filters' state at the block's end starts the next one
+    const bool measured = block_measured_;
+    block_measured_ = true;
+    quiet_ = measured ? quiet_ + 1 : 0;
+    if (quiet_ <= settle_) {
+      std::fill(excited_.begin(), excited_.end(), 0);
+      std::fill(streak_.begin(), streak_.end(), 0);
+      return false;
+    }
+    const double* reads = out_.data() + nx_;  // block x 2m, row-major
+    sums_ *= lam_block_;
+    for (int j = 0; j < m; ++j) {
+      double E = 0.0, r = 0.0, Y = 0.0;
+      for (int i = 0; i < block_; ++i) {
+        const double phi = reads[i * 2 * m + j], y = reads[i * 2 * m + m + j], w = w_[i];
+        E += phi * (w * phi);
+        r += phi * (w * y);
+        Y += y * (w * y);
+      }
+      sums_[j] += E;
+      sums_[m + j] += r;
+      sums_[2 * m + j] += Y;
+      sums_[3 * m + j] += noise_block_[j];
+    }
+    double* ring = ring_.data() + static_cast<size_t>(blocks_ % steady_) * m;
+    ++blocks_;
+    std::fill(excited_.begin(), excited_.end(), 0);
+    bool changed = false;
+    for (int j = 0; j < m; ++j) {
+      const double E = sums_[j], r = sums_[m + j], Y = sums_[2 * m + j], N = sums_[3 * m + j];
+      if (!(E > 0.0 && E >= kappa_ * N && r * r >= fit_min_ * E * Y)) {
+        streak_[j] = 0;
+        continue;
+      }
+      ++streak_[j];
+      const double k_ls = r / E;
+      const double old = ring[j];
+      ring[j] = k_ls;
+      const double k_nom = K_nom_[j];
+      if (streak_[j] <= steady_ || std::abs(k_ls - old) > tol_ * k_nom) continue;
+      excited_[j] = ever_[j] = 1;
+      if (std::abs(k_ls / k_nom - 1.0) > deadband_) rejected_[j] = 1;
+      if (rejected_[j]) {
+        const double k_new = std::min(std::max(k_ls, lo_[j]), hi_[j]);
+        changed = changed || k_new != K_hat_[j];
+        K_hat_[j] = k_new;
+      }
+    }
+    return changed;
+  }
+
+  Mat map_;
+  int m_, n_, block_, cols_ = 0, nx_ = 0;
+  double c0_;
+  Vec w_;
+  double lam_block_;
+  Vec noise_block_, K_nom_, lo_, hi_;
+  double kappa_, fit_min_, tol_, deadband_;
+  int settle_, steady_;
+  Vec buf_, out_, sums_, K_hat_;
+  std::vector<char> excited_, ever_, rejected_;
+  std::vector<int> streak_;
+  std::vector<double> ring_, Eb_;
+  int i_ = 0, quiet_ = 0;
+  long blocks_ = 0;
+  bool started_ = false, block_measured_ = true;
+};
