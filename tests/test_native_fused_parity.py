@@ -91,8 +91,8 @@ def fused_shadow_loop(kind: str, joints: int = 3, layout: str = "classical", k_s
         scale = float(np.max(np.abs(b)))
         diff = float(np.max(np.abs(a - b)))
         figures[g] = diff / scale if scale > 0 else (0.0 if diff == 0 else np.inf)
-    fin = np.isfinite(sigma[1])  # sigma_min is inf in cycles that did not use (11)
-    assert np.array_equal(np.isfinite(sigma[0]), fin)
+    # sigma_min is inf in cycles that did not use (11), 0 in flagged ones: those exactly equal
+    fin = np.isfinite(sigma[1]) & (sigma[1] != 0.0)
     assert np.array_equal(sigma[0][~fin], sigma[1][~fin])
     figures["sigma_min"] = float(np.max(np.abs(sigma[0][fin] - sigma[1][fin]) / np.abs(sigma[1][fin]),
                                         initial=0.0))
@@ -140,7 +140,7 @@ def test_native_and_python_fused_engines_agree_over_a_10_s_closed_loop(kind, joi
         assert np.allclose(nat.stiffness.fit, py.stiffness.fit, rtol=REL_TOL, atol=0)
         assert np.allclose(nat.K, py.K, rtol=REL_TOL, atol=0)  # the design in use
         if k_scale != 1.0:  # the mismatched K was found and the gains re-derived for it, on both engines
-            assert py.redesigns >= 1 and np.all(np.abs(py.K_hat[:1] / (1.1 * py.K_nom[:1]) - 1.0) < 0.02)
+            assert py.redesigns >= 1 and np.all(np.abs(py.K_hat[:1] / (1.1 * py.stiffness.K_nom[:1]) - 1.0) < 0.02)
         else:
             assert py.redesigns == 0
     if joints > 3:
