@@ -523,7 +523,7 @@ class EstimationControl:
         z = self._zeros
         flags = 1 | extra_flags
         if tau_applied_prev is None:
-            tau_applied_prev, flags = z, 0
+            tau_applied_prev, flags = z, extra_flags
         if ddq is not None:
             flags |= 2
         st = self.stage_times
