@@ -164,8 +164,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     if engine not in ENGINES:
         raise ConfigError(f"{where}: engine: expected one of {list(ENGINES)}, got {engine!r}")
     observer_kind = str(ob.get("kind", "deluca"))
-    # the native cycle implements observer (12): the fused estimator runs on the python engine
-    engine = resolve_engine(engine) if observer_kind == "deluca" else "python"
+    engine = resolve_engine(engine)  # the native cycle runs (12) and the fused kinds (gateway/native/fused.hpp)
     return GatewayConfig(
         Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
         get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,

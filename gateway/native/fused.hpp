@@ -12,6 +12,63 @@
 #include <cmath>
 #include <vector>
 
+// y = M x for a constant M: its nonzero entries row by row where M is sparse (the prior's rows are
+// 4-7 % nonzero, the posterior 18-56 % for all but fused_link's accel mode on six joints (93 %), the
+// regressor filters' block map 14 %: the model is decentralized up to S and M0), else dense.
+// Skipping the exact zeros changes nothing but 0 * inf / NaN: a non-finite input still makes the
+// rows that use it non-finite, and the state's finiteness check flags the cycle as before.
+class RowProduct {
+ public:
+  void set(const Mat& M) {
+    rows_ = M.rows();
+    cols_ = M.cols();
+    const Index nz = (M.array() != 0.0).count();
+    dense_ = 4 * nz > 3 * rows_ * cols_;  // CSR up to 75 % nonzero (measured: still faster than Eigen's gemv)
+    ptr_.assign(static_cast<size_t>(rows_) + 1, 0);
+    col_.clear();
+    val_.clear();
+    if (dense_) {
+      M_ = M;
+      return;
+    }
+    M_.resize(0, 0);
+    col_.reserve(static_cast<size_t>(nz));
+    val_.reserve(static_cast<size_t>(nz));
+    for (Index i = 0; i < rows_; ++i) {
+      for (Index j = 0; j < cols_; ++j)
+        if (M(i, j) != 0.0) {
+          col_.push_back(static_cast<int>(j));
+          val_.push_back(M(i, j));
+        }
+      ptr_[static_cast<size_t>(i) + 1] = static_cast<int>(col_.size());
+    }
+  }
+
+  Index rows() const { return rows_; }
+  Index cols() const { return cols_; }
+
+  void apply(const double* x, double* y) const {
+    if (dense_) {
+      Eigen::Map<Vec>(y, rows_).noalias() = M_ * Eigen::Map<const Vec>(x, cols_);
+      return;
+    }
+    const int* col = col_.data();
+    const double* val = val_.data();
+    for (Index i = 0; i < rows_; ++i) {
+      double s = 0.0;
+      for (int k = ptr_[static_cast<size_t>(i)]; k < ptr_[static_cast<size_t>(i) + 1]; ++k) s += val[k] * x[col[k]];
+      y[i] = s;
+    }
+  }
+
+ private:
+  Index rows_ = 0, cols_ = 0;
+  bool dense_ = true;
+  Mat M_;
+  std::vector<int> ptr_, col_;
+  std::vector<double> val_;
+};
+
 class FusedCore {
  public:
   FusedCore(const pinocchio::Model& model, pinocchio::FrameIndex frame, int n, double thr)
@@ -52,7 +109,7 @@ class FusedCore {
     check(M0, n, n, "M0");
     check(SB, n, n, "S B^-1");
     check(ST, n, n, "S^T");
-    prior_w_ = prior_w; fast_[0] = fast_accel; fast_[1] = fast_model;
+    prior_w_.set(prior_w); fast_[0].set(fast_accel); fast_[1].set(fast_model);
     L_[0] = L_accel; H_[0] = H_accel; L_[1] = L_model; H_[1] = H_model;
     M0_ = M0; SB_ = SB; ST_ = ST; has_S_ = has_S; rest_ = rest_calibration;
     w_ = Vec::Zero(ns + 5 * n + r_);
@@ -90,7 +147,7 @@ class FusedCore {
       w_.head(ns) = z_;
       w_.segment(ns, n) = u_prev;
       w_.segment(ns + n, n) = a_prev_;
-      prior_.noalias() = prior_w_ * w_.head(ns + 2 * n);
+      prior_w_.apply(w_.data(), prior_.data());  // over w's first 9n: (z, u_prev, a_prev)
       q_ = prior_.segment(0, n);
       dq_ = prior_.segment(n, n);
       d_ = prior_.segment(2 * n, n);
@@ -160,7 +217,7 @@ class FusedCore {
       } else {
         w_.tail(r_).setZero();
       }
-      zn_.noalias() = fast_[mode] * w_;
+      fast_[mode].apply(w_.data(), zn_.data());
     }
     z_.swap(zn_);
     if (!std::isfinite(z_.sum())) {  // a NaN reading: flagged, the gateway faults on it
@@ -242,7 +299,8 @@ class FusedCore {
   bool has_S_ = false, rest_ = false, have_prev_ = false, designed_ = false;
   Eigen::Vector3d gravity_;
   pinocchio::Data::Matrix6x J_;
-  Mat prior_w_, fast_[2], L_[2], H_[2], M0_, SB_, ST_;
+  RowProduct prior_w_, fast_[2];
+  Mat L_[2], H_[2], M0_, SB_, ST_;
   Vec zero_, q_, dq_, a_, a_prev_, a_model_, tmp_, d_, b_, o_, z_, zn_, prior_, w_, y_, res_, innov_[2], scratch_;
   long singular_cycles_ = 0, model_cycles_ = 0;
 };
@@ -255,11 +313,12 @@ class StiffCore {
   StiffCore(const Mat& block_map, int m, int n, int block, double c0, const Vec& weights, double lam_block,
             const Vec& noise_block, const Vec& K_nom, const Vec& lo, const Vec& hi, double kappa, double fit_min,
             double tol, double deadband, int settle, int steady)
-      : map_(block_map), m_(m), n_(n), block_(block), c0_(c0), w_(weights), lam_block_(lam_block),
+      : m_(m), n_(n), block_(block), c0_(c0), w_(weights), lam_block_(lam_block),
         noise_block_(noise_block), K_nom_(K_nom), lo_(lo), hi_(hi), kappa_(kappa), fit_min_(fit_min), tol_(tol),
         deadband_(deadband), settle_(settle), steady_(steady) {
     cols_ = 3 * m;
     nx_ = 5 * cols_;
+    map_.set(block_map);
     if (map_.rows() != nx_ + block * 2 * m || map_.cols() != nx_ + block * cols_)
       throw std::invalid_argument("stiffness: the block map has the wrong shape");
     if (w_.size() != block || noise_block_.size() != m || K_nom_.size() != n || lo_.size() != n || hi_.size() != n)
@@ -304,7 +363,7 @@ class StiffCore {
  private:
   bool end_of_block() {
     const int m = m_;
-    out_.noalias() = map_ * buf_;
+    map_.apply(buf_.data(), out_.data());
     buf_.head(nx_) = out_.head(nx_);  // the filters' state at the block's end starts the next one
     const bool measured = block_measured_;
     block_measured_ = true;
@@ -356,7 +415,7 @@ class StiffCore {
     return changed;
   }
 
-  Mat map_;
+  RowProduct map_;
   int m_, n_, block_, cols_ = 0, nx_ = 0;
   double c0_;
   Vec w_;

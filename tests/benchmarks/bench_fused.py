@@ -87,6 +87,23 @@ def bench_native(joints: int, cycles: int, layout: str, block: int = 50) -> tupl
     return tuple(times)
 
 
+def native_cycle_alone(joints: int, layout: str, reps: int = 20000, tries: int = 5) -> dict[str, float]:
+    """The native cycle without the call from Python (GatewayCycle.time_step_ns: one recorded sample of
+    the move repeated ``reps`` times in C++, fastest of ``tries``), per kind, in ns: what the engine
+    itself costs, where the per-call figures above add the same call overhead to every kind."""
+    desc, stream = record(joints, 400)
+    theta, tau_j, acc, _ = stream[300]
+    n = desc.n
+    out = {}
+    for kind in ("deluca", "fused", "fused_link", "fused_k"):
+        ec = EstimationControl(desc, 1e-3, "none", friction_comp=False, observer_kind=kind, wire_layout=layout,
+                               engine="native")
+        ec.start(0, stream[0][0])
+        out[kind] = min(ec._native.time_step_ns(theta, tau_j, acc, np.zeros(4 * n), np.zeros(n), reps)
+                        for _ in range(tries))
+    return out
+
+
 def time_block(step, stream, start: int, size: int) -> float:
     t0 = time.perf_counter()
     for i in range(start, start + size):
@@ -143,6 +160,11 @@ def main() -> None:
             print(f"{engine} engine, {joints} joints ({layout}), {name} over {a.runs} runs (1-min load average now "
                   f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f} "
                   f"(goal <= {GOAL}): {verdict}")
+        if engine == "native":
+            t = native_cycle_alone(joints, layout)
+            print(f"native engine, {joints} joints ({layout}), the cycle alone (time_step_ns, C++, no call from "
+                  f"Python): observer (12) {t['deluca']:.0f} ns; " + "; ".join(
+                      f"{k} {t[k]:.0f} ns, ratio {t[k] / t['deluca']:.2f}" for k in ("fused", "fused_link", "fused_k")))
 
 
 if __name__ == "__main__":
