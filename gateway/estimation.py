@@ -271,8 +271,6 @@ class EstimationControl:
         self._native_xi: np.ndarray | None = None  # the native cycle's last estimate (q'' of a flagged sample)
         self._bound_revision = -1
         self._zeros = np.zeros(nominal.n)
-        # fused_k's out carries one more number: K_hat moved (the cycle waits for the re-design, finish)
-        self._out_len = 8 * nominal.n + (3 if observer_kind == "fused_k" else 2)
 
     def _native_cycle(self):
         """The compiled cycle, given the matrices the Python design computed (observer (12)'s exact
@@ -519,7 +517,7 @@ class EstimationControl:
             self._bind_controller()  # a run-time gain change
         n = self.nominal.n
         x_d, tau_d = self.reference_at(k)
-        out = np.empty(self._out_len)
+        out = np.empty(8 * n + 2)
         z = self._zeros
         flags = 1 | extra_flags
         if tau_applied_prev is None:
@@ -529,13 +527,13 @@ class EstimationControl:
         st = self.stage_times
         t0 = time.perf_counter_ns() if st is not None else 0
         try:
-            self._native.step(theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
-                              z if ddq is None else ddq, out, flags)
+            waits = self._native.step(theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d,
+                                      tau_applied_prev, z if ddq is None else ddq, out, flags)
         except TypeError:  # lists or other array-likes: as float arrays
             args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                     z if ddq is None else ddq)
-            self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
-        if self._out_len > 8 * n + 2 and out[8 * n + 2]:  # fused_k: K_hat moved at this block's end
+            waits = self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
+        if waits:  # fused_k: K_hat moved at this block's end
             self.observer.native_block_end()  # the re-design (Python), then this cycle's controller
             self._native.finish(out)
         if st is not None:

@@ -83,6 +83,12 @@ without), chosen per cycle; where a mode has no y3 for a joint, its o is left ou
 (gain row zero). The same check as for (12): the error map's eigenvalues are computed and must lie
 inside the unit circle, the held offsets' exactly on it (ValueError otherwise).
 
+Engines: ``update`` is the reference; the native engine runs the same cycle (the prior and posterior
+products over the preallocated input, (11) with the damped least squares, ABA, the link row's RNEA,
+the finiteness check, the counters) in gateway/native/fused.hpp with the design handed over
+(native_design, bind_native; again after every re-design). Agreement to 1e-9 relative over 10 s closed
+loops: tests/test_native_fused_parity.py.
+
 Discrete form at period T (exact: ZOH for u, first-order hold for q'', as observer.discretize):
     prediction  z-_k = Phi z_{k-1} + Gu u_{k-1} + G0 a_{k-1} + G1 a_k
     correction  z_k  = z-_k + L (y_k - H z-_k)

@@ -63,7 +63,13 @@ Cost: per cycle the three signals are stored (one copy from the fused update's i
 10 cycles one product (block_maps) runs the filters over the block, exactly as per sample, and the
 sums and the gate follow. A re-design (two DAREs, a few ms) happens only when K_hat moved by more
 than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
-late: a known limit of fused_k, python engine only).
+late: a known limit of fused_k, on both engines).
+
+Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
+and the gate run in the native cycle; this class is its reference (tests/test_native_fused_parity.py)
+and reads its K_hat, sums and flags from there once bound (bind_native). The re-design stays in Python
+(StiffnessAdaptiveEstimator.native_block_end): the native cycle stops before its controller, Python
+derives the new gains and hands them and the shifted state back, then the cycle finishes.
 
 Identifiability: E / N and R^2 are the figures that decide (the report lists E / N per joint at the
 end of each run). Joints that a move barely excites (2 and 3 on the 30 deg joint-1 move) do get

@@ -266,17 +266,16 @@ class GatewayCycle {
     return {e, v, r};
   }
 
-  // After a step that returned out[8n + 2] = 1 (K_hat moved: Python re-designs first, as the python
+  // After a step that returned true (fused_k: K_hat moved; Python re-designs first, as the python
   // engine does before its controller runs): the controller and friction of that cycle
   void finish(Out1 out) {
     if (!pending_) throw std::logic_error("finish: no cycle is waiting for its controller");
-    if (static_cast<Index>(out.shape(0)) < 8 * n_ + 2) throw std::invalid_argument("out: expected 8 n + 3 numbers");
+    if (static_cast<Index>(out.shape(0)) != 8 * n_ + 2) throw std::invalid_argument("out: expected 8 n + 2 numbers");
     nb::gil_scoped_release released;
     const int n = n_;
     const CMap th(p_theta_.data(), n), tj(p_tau_j_.data(), n), xd(p_xd_.data(), 4 * n), taud(p_taud_.data(), n);
     pending_ = false;
     finish_cycle(th, tj, xd, taud, out.data(), p_smin_, p_singular_);
-    if (static_cast<Index>(out.shape(0)) > 8 * n + 2) out.data()[8 * n + 2] = 1.0;
   }
 
   void set_no_controller() { law_ = Law::None; }
@@ -325,8 +324,11 @@ class GatewayCycle {
   std::tuple<Vec, Vec, Vec, Vec> albu_gains() const { return {kP_, kD_, kT_, kS_}; }
 
   // One cycle, EstimationControl.step: out = (xi 4n, ddq n, tau_cmd n, tau n, tau_f n, sigma_min, singular)
-  // flags: 1 = tau_applied_prev given (else the last controller torque), 2 = ddq given (the ideal observer)
-  void step(const In1& theta, const In1& tau_j, const In1& acc, const In1& x_d, const In1& tau_d,
+  // flags: 1 = tau_applied_prev given (else the last controller torque), 2 = ddq given (the ideal observer),
+  // 4 = the accelerometer flagged or absent (fused kinds: encoder and torque alone this cycle).
+  // Returns true where fused_k's K_hat moved at this block's end: the cycle stops before its
+  // controller (out holds the estimate) until Python re-designs and calls finish.
+  bool step(const In1& theta, const In1& tau_j, const In1& acc, const In1& x_d, const In1& tau_d,
             const In1& tau_applied_prev, const In1& ddq_given, Out1 out, int flags) {
     const int n = n_;
     need(theta, n, "theta");
@@ -336,14 +338,12 @@ class GatewayCycle {
     need(tau_d, n, "tau_d");
     need(tau_applied_prev, n, "tau_applied_prev");
     need(ddq_given, n, "ddq");
-    const Index len = static_cast<Index>(out.shape(0));
-    if (len != 8 * n + 2 && !(stiff_ && len == 8 * n + 3))
-      throw std::invalid_argument(stiff_ ? "out: expected 8 n + 3 numbers" : "out: expected 8 n + 2 numbers");
+    if (static_cast<Index>(out.shape(0)) != 8 * n + 2) throw std::invalid_argument("out: expected 8 n + 2 numbers");
     if (pending_) throw std::logic_error("step: the last cycle waits for finish (its controller)");
     nb::gil_scoped_release released;
     const CMap th(theta.data(), n), tj(tau_j.data(), n), a(acc.data(), 3), xd(x_d.data(), 4 * n),
         taud(tau_d.data(), n), applied(tau_applied_prev.data(), n), ddq_in(ddq_given.data(), n);
-    cycle(th, tj, a, xd, taud, applied, ddq_in, out.data(), flags, len == 8 * n + 3);
+    return cycle(th, tj, a, xd, taud, applied, ddq_in, out.data(), flags, true);
   }
 
   // The cycle itself, timed in the native harness with the given inputs repeated (ns per cycle,
@@ -368,8 +368,8 @@ class GatewayCycle {
     return std::chrono::duration<double, std::nano>(t1 - t0).count() / static_cast<double>(reps);
   }
 
-  // defer: a K_hat that moved (fused_k) stops the cycle before its controller (out[8n + 2] = 1; finish)
-  void cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
+  // defer: a K_hat that moved (fused_k) stops the cycle before its controller (returns true; finish)
+  bool cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
              const CMap& ddq_in, double* o, int flags, bool defer) {
     const int n = n_;
     if (flags & 1)
@@ -393,14 +393,13 @@ class GatewayCycle {
         Eigen::Map<Vec>(o + 5 * n, 3 * n).setZero();
         o[8 * n] = smin;
         o[8 * n + 1] = singular ? 1.0 : 0.0;
-        o[8 * n + 2] = 1.0;
-        return;
+        return true;
       }
-      if (defer) o[8 * n + 2] = 0.0;
     } else {
       observe(th, a, (flags & 2) ? &ddq_in : nullptr, smin, singular);
     }
     finish_cycle(th, tj, xd, taud, o, smin, singular);
+    return false;
   }
 
   void finish_cycle(const CMap& th, const CMap& tj, const CMap& xd, const CMap& taud, double* o, double smin,

@@ -64,12 +64,10 @@ def native_engine(desc, kind: str, layout: str, theta0: np.ndarray):
     ec.start(0, theta0)
     nat, n = ec._native, desc.n
     x_d, tau_d, z = np.zeros(4 * n), np.zeros(n), np.zeros(n)
-    out = np.empty(ec._out_len)
-    k_hat_slot = 8 * n + 2 if len(out) > 8 * n + 2 else None
+    out = np.empty(8 * n + 2)
 
     def step(r) -> None:
-        nat.step(r[0], r[1], r[2], x_d, tau_d, r[3], z, out, 1)
-        if k_hat_slot is not None and out[k_hat_slot]:  # K_hat moved: the re-design, then the controller
+        if nat.step(r[0], r[1], r[2], x_d, tau_d, r[3], z, out, 1):  # K_hat moved: the re-design, then the rest
             ec.observer.native_block_end()
             nat.finish(out)
 
