@@ -533,8 +533,8 @@ class EstimationControl:
             args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                     z if ddq is None else ddq)
             waits = self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
-        if waits:  # fused_k: K_hat moved at this block's end
-            self.observer.native_block_end()  # the re-design (Python), then this cycle's controller
+        if waits:  # fused_k: K_hat moved at this block's end, or an off-cycle re-design is due
+            self.observer.native_block_end(waits)  # the re-design (Python), then this cycle's controller
             self._native.finish(out)
         if st is not None:
             st.native_ns = time.perf_counter_ns() - t0

@@ -78,7 +78,9 @@ their K where the joint mode rings enough; where not, K_nom stays and the K floo
 
 from __future__ import annotations
 
+import copy
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -393,6 +395,17 @@ class StiffnessEstimator:
 
 
 K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat moved by more than 1 %
+# a re-design (two DAREs, a few ms) runs in a thread and is applied this many cycles after the cycle that
+# asked for it (waiting for the thread there if it is not done): the cycle is never late for it, and a
+# lock-step run replays bit for bit (the same design, applied in the same cycle). 10 ms: the design
+# (3 joints) measured 7.7-9.4 ms on the loaded 2-core host, so a real-time cycle may still wait there
+# for a few ms (and the thread takes the GIL between LAPACK calls); a longer lag runs longer on the old K (noise-free three-joint
+# move, joint 2's K_hat error at the end: -0.87 % at 5 cycles, -0.97 % at 10, -1.06 % at 20)
+REDESIGN_LAG_CYCLES = 10
+# what FusedEstimator._design_for sets (all of it depends on K): handed over from the thread's copy
+# (the input buffer _w excepted: fused_k's update uses its ring of buffers)
+DESIGN_ATTRIBUTES = ("K", "A", "Phi", "_transition", "_G1", "design", "H", "R", "gains", "P", "eigenvalues",
+                     "_prior", "_posterior", "_fast", "_ones", "_prior_w", "_fast_w")
 
 
 class StiffnessAdaptiveEstimator(FusedEstimator):
@@ -406,10 +419,17 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
     check on the error map's eigenvalues as the first design: a ValueError keeps the old design), and
     the state's torsion is rescaled so that the transmitted torque K delta it stands for is kept:
     delta_new = delta K_old / K_new (q = theta - delta_new). A re-design costs a few ms (two DAREs):
-    it happens a few times per run, never per cycle."""
+    it happens a few times per run, never per cycle.
+
+    Off the cycle (``redesign_lag_cycles``, REDESIGN_LAG_CYCLES by default; None: in the cycle that
+    asked): the design for K_hat is computed in a thread on a copy of this estimator, and applied (the
+    gains and the torsion's rescaling above) in the cycle ``redesign_lag_cycles`` after the one whose
+    block moved K_hat, after that cycle's update, waiting for the thread there if it is not done. K_hat
+    moving again meanwhile is checked once the pending design is applied."""
 
     def __init__(self, desc: RobotDescription, period_s: float, noise: NoiseFigures | None = None,
-                 sigma_min_threshold: float = 0.05, **stiffness_kw) -> None:
+                 sigma_min_threshold: float = 0.05, redesign_lag_cycles: int | None = REDESIGN_LAG_CYCLES,
+                 **stiffness_kw) -> None:
         super().__init__(desc, period_s, noise, sigma_min_threshold, offset_state=True, rest_calibration=True)
         nf = self.noise
         self.stiffness = StiffnessEstimator(desc.K, desc.D, period_s, nf.theta_rad, nf.ddq_accel_rad_s2,
@@ -417,6 +437,11 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self.redesigns = 0
         self.redesigns_refused = 0
         self._K_refused = np.full(self.n, np.inf)  # the last K_hat whose design was refused
+        if redesign_lag_cycles is not None and redesign_lag_cycles < 1:
+            raise ValueError(f"redesign_lag_cycles: at least 1 (or None: in the cycle), got {redesign_lag_cycles}")
+        self.redesign_lag_cycles = redesign_lag_cycles
+        self._designer: ThreadPoolExecutor | None = None
+        self._pending: list | None = None  # [cycles left, future of the design, K_new] of an off-cycle re-design
         # one input buffer of the fused update per slot of the stiffness estimate's block: the update
         # writes (a_k, theta_k, tau_J,k) into it anyway, so (K4) reads its samples from there (no copy)
         n, m, ns = self.n, self.accel_joints, STATES * self.n
@@ -445,40 +470,93 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
             if not measured:
                 st._block_measured = False
             st._i = slot + 1
+            if self._pending is not None:
+                self._tick()
             return out
         if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
             m = st.joints
             src = self._sources[slot]
             src[:m], src[m:2 * m], src[2 * m:] = out.ddq[:m], theta[:m], tau_j[:m]
-        if st.update_attached(measured):  # K_hat moved (checked once per block)
+        changed = st.update_attached(measured)  # K_hat moved (checked once per block)
+        if self._pending is not None:
+            self._tick()
+        elif changed:
             self._maybe_redesign(st.K_hat)
         return out
 
     def _maybe_redesign(self, K_hat: np.ndarray) -> bool:
         """Re-design for K_hat where it moved beyond K_REDESIGN_TOLERANCE from the design's K (and from
-        the last refused one). True if a re-design was tried."""
+        the last refused one): now, or off the cycle (submitted; applied redesign_lag_cycles later).
+        True if a re-design was done or submitted."""
         if (np.any(np.abs(K_hat / self.K - 1.0) > K_REDESIGN_TOLERANCE)
                 and np.any(np.abs(K_hat / self._K_refused - 1.0) > K_REDESIGN_TOLERANCE)):
-            self.redesign(K_hat.copy())
+            if self.redesign_lag_cycles is None:
+                self.redesign(K_hat.copy())
+            else:
+                self._submit(K_hat.copy())
             return True
         return False
+
+    def _submit(self, K_new: np.ndarray) -> None:
+        if self._designer is None:
+            self._designer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fused-k-redesign")
+        shadow = copy.copy(self)  # the design reads only what K does not change (B, D, S, noise, M0)
+        future: Future = self._designer.submit(self._design_on, shadow, K_new)
+        self._pending = [self.redesign_lag_cycles, future, K_new]
+        if self._native is not None:
+            self._native.stop_after(self.redesign_lag_cycles)
+
+    @staticmethod
+    def _design_on(shadow: "StiffnessAdaptiveEstimator", K_new: np.ndarray) -> dict:
+        """The thread's work: _design_for on the copy; its attributes, to be applied in the cycle due."""
+        FusedEstimator._design_for(shadow, K_new)
+        return {name: getattr(shadow, name) for name in DESIGN_ATTRIBUTES}
+
+    def _tick(self) -> None:
+        self._pending[0] -= 1
+        if self._pending[0] == 0:
+            self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        """The due cycle: the thread's design (waited for if not done) and the torsion's rescaling, as
+        ``redesign`` does in the cycle; then K_hat's latest move is checked against the new K."""
+        _, future, K_new = self._pending
+        self._pending = None
+        try:
+            attrs = future.result()
+        except (ValueError, np.linalg.LinAlgError):
+            self.redesigns_refused += 1
+            self._K_refused = K_new
+        else:
+            K_old = self.K
+            for name, value in attrs.items():
+                setattr(self, name, value)
+            self._shift_torsion(K_old, K_new)
+        self._maybe_redesign(self.stiffness.K_hat)
 
     def bind_native(self, native) -> None:
         super().bind_native(native)
         self.stiffness.bind_native(native)
 
-    def native_block_end(self) -> None:
-        """On the native engine, a cycle whose block moved K_hat (GatewayCycle.step's out[8n + 2]):
-        the same re-design decision as ``update``, in Python (two DAREs); the new design and the state
-        with its shifted q go back to the native cycle before that cycle's controller runs (finish)."""
+    def native_block_end(self, reason: int = 1) -> None:
+        """On the native engine, a cycle that stopped before its controller (GatewayCycle.step's
+        ``reason``: 1 its block moved K_hat, 2 an off-cycle re-design is due, stop_after): the same
+        decision as ``update`` in Python; a new design and the state with its shifted q go back to the
+        native cycle before that cycle's controller runs (the caller's finish)."""
         nat = self._native
         self.state = nat.fused_state()
-        if self._maybe_redesign(self.stiffness.K_hat):
+        K_before = self.K
+        if self._pending is not None:
+            if reason & 2:
+                self._apply_pending()
+        elif reason & 1:
+            self._maybe_redesign(self.stiffness.K_hat)
+        if self.K is not K_before:  # a design applied (in this cycle, or the thread's)
             nat.set_fused(*self.native_design())
             nat.set_fused_state(self.state)
 
     def redesign(self, K_new: np.ndarray) -> None:
-        n, K_old = self.n, self.K
+        K_old = self.K
         try:
             self._design_for(K_new)
         except (ValueError, np.linalg.LinAlgError):
@@ -486,6 +564,11 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
             self._K_refused = K_new
             self._design_for(K_old)
             return
+        self._shift_torsion(K_old, K_new)
+
+    def _shift_torsion(self, K_old: np.ndarray, K_new: np.ndarray) -> None:
+        """delta_new = delta K_old / K_new: the transmitted torque K delta of the state is kept."""
+        n = self.n
         self.redesigns += 1
         z = self.state
         delta = z[:n] - z[n:2 * n]

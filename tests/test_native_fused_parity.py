@@ -190,27 +190,28 @@ def test_a_nan_accelerometer_reading_is_one_singular_cycle_on_both_engines(kind:
 
 def test_the_mcap_records_the_engine_of_a_fused_kind_and_replays_bit_for_bit(tmp_path) -> None:
     """observer.kind fused_k on each engine through the gateway runtime (in process, lock-step, 600
-    cycles with the standard config's move): the MCAP metadata says the engine that ran, and a replay
-    on it reproduces every recorded cycle bit for bit."""
+    cycles of the fused_3joint_k10 scenario: K off by 10 %, so K_hat moves and the gains are re-derived
+    off the cycle, applied REDESIGN_LAG_CYCLES later): the MCAP metadata says the engine that ran, and
+    a replay on it reproduces every recorded cycle bit for bit, the re-designs included."""
+    import copy
     from dataclasses import replace
 
     from elastic_hil.app import run_in_process
-    from gateway.config import gateway_config_from_mapping, load_gateway_config
+    from elastic_hil.scenario import load_scenario
+    from gateway.config import load_gateway_config
     from gateway.replay import mcap_metadata, replay
-    from drivers.config import load_yaml
-    from virtual_robot.config import load_robot_config
 
-    base = Path(__file__).resolve().parents[1] / "configs"
-    rc = load_robot_config(base / "robot.yaml")
-    data = load_yaml(base / "gateway.yaml")
-    gc = gateway_config_from_mapping({**data, "observer": {**data.get("observer", {}), "kind": "fused_k"}}, base,
-                                     "gw.yaml")
+    sc = load_scenario("fused_3joint_k10")
+    gm = copy.deepcopy(sc.gateway_mapping)
+    gm.setdefault("observer", {})["kind"] = "fused_k"
+    sc = replace(sc, gateway_mapping=gm, run_s=0.6)
+    gc, rc = sc.gateway_config(), sc.robot_config()
     assert gc.observer_kind == "fused_k" and gc.engine == "native"  # the fused kinds run native by default now
-    assert load_gateway_config(base / "gateway.yaml").engine == "native"
+    assert load_gateway_config(Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml").engine == "native"
     for engine in ("python", "native"):
         path = tmp_path / f"{engine}.mcap"
         run = run_in_process(rc, replace(gc, engine=engine), 600, path, channel=f"fused-parity-{engine}")
-        assert run.gateway.core.engine == engine
+        assert run.gateway.core.engine == engine and run.gateway.core.observer.redesigns >= 1
         assert mcap_metadata(path, "gateway")["engine"] == engine
         res = replay(path, replace(gc, engine="native" if engine == "python" else "python"))
         assert res.engine == engine and len(res.recorded) == 600 and res.identical() == 600

@@ -163,6 +163,37 @@ def test_after_a_redesign_the_error_dynamics_are_the_designed_ones(kr15, seed: i
         assert np.max(np.abs(designed)) < 1.0
 
 
+def test_an_off_cycle_redesign_is_applied_at_its_fixed_offset_and_equals_the_in_cycle_one(kr15) -> None:
+    """The re-design off the cycle (a thread; REDESIGN_LAG_CYCLES): nothing changes for 9 cycles after
+    the request, in the 10th the thread's design is applied, bit for bit the design and the torsion's
+    rescaling that redesign() makes in the cycle."""
+    from gateway.stiffness import REDESIGN_LAG_CYCLES
+
+    n = kr15.n
+    now = StiffnessAdaptiveEstimator(kr15, 1e-3, redesign_lag_cycles=None)
+    late = StiffnessAdaptiveEstimator(kr15, 1e-3)
+    assert late.redesign_lag_cycles == REDESIGN_LAG_CYCLES == 10
+    z = np.concatenate([kr15.q_initial_rad + 1e-3, kr15.q_initial_rad, np.zeros(5 * n)])
+    now.state, late.state = z.copy(), z.copy()
+    K_new = kr15.K * 1.08
+    now.stiffness._K_hat, late.stiffness._K_hat = K_new.copy(), K_new.copy()  # as a block's gate would set it
+    assert now._maybe_redesign(K_new) and late._maybe_redesign(K_new)
+    assert now.redesigns == 1 and late.redesigns == 0
+    fast0 = late._fast_w["accel"]
+    for _ in range(REDESIGN_LAG_CYCLES - 1):
+        late._tick()
+    assert late.redesigns == 0 and late._fast_w["accel"] is fast0 and np.array_equal(late.state, z)
+    late._tick()
+    assert late.redesigns == 1 and late._pending is None
+    assert np.array_equal(late.K, now.K) and np.array_equal(late.state, now.state)
+    for mode in ("accel", "model"):
+        assert np.array_equal(late._fast_w[mode], now._fast_w[mode])
+        assert np.array_equal(late.design[mode].L, now.design[mode].L)
+    assert np.array_equal(late._prior_w, now._prior_w)
+    with pytest.raises(ValueError, match="redesign_lag_cycles"):
+        StiffnessAdaptiveEstimator(kr15, 1e-3, redesign_lag_cycles=0)
+
+
 def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
     """F(s) = 1 / (s + a)^5: DC gain 1 / a^5 of the discrete form, its poles at exp(-a T)."""
     f = regressor_filter(20.0, 1e-3)

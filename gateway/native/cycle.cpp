@@ -239,6 +239,13 @@ class GatewayCycle {
   }
 
   Vec fused_state() const { need_fused(); return fused_->state(); }
+
+  // the cycle ``cycles`` from now (1: the next) stops before its controller (step returns 2): where
+  // fused_k applies a re-design computed off the cycle, at a fixed offset (deterministic in lock-step)
+  void stop_after(int cycles) {
+    if (cycles < 1) throw std::invalid_argument("stop_after: at least 1 cycle");
+    stop_in_ = cycles;
+  }
   long model_cycles() const { return fused_ ? fused_->model_cycles() : 0; }
   bool fused() const { return static_cast<bool>(fused_); }
 
@@ -326,9 +333,10 @@ class GatewayCycle {
   // One cycle, EstimationControl.step: out = (xi 4n, ddq n, tau_cmd n, tau n, tau_f n, sigma_min, singular)
   // flags: 1 = tau_applied_prev given (else the last controller torque), 2 = ddq given (the ideal observer),
   // 4 = the accelerometer flagged or absent (fused kinds: encoder and torque alone this cycle).
-  // Returns true where fused_k's K_hat moved at this block's end: the cycle stops before its
-  // controller (out holds the estimate) until Python re-designs and calls finish.
-  bool step(const In1& theta, const In1& tau_j, const In1& acc, const In1& x_d, const In1& tau_d,
+  // Returns why the cycle stopped before its controller (out holds the estimate) until Python
+  // re-designs and calls finish: 1 = fused_k's K_hat moved at this block's end, 2 = the cycle that
+  // stop_after named (an off-cycle re-design is due), 0 = it ran to the end.
+  int step(const In1& theta, const In1& tau_j, const In1& acc, const In1& x_d, const In1& tau_d,
             const In1& tau_applied_prev, const In1& ddq_given, Out1 out, int flags) {
     const int n = n_;
     need(theta, n, "theta");
@@ -368,8 +376,9 @@ class GatewayCycle {
     return std::chrono::duration<double, std::nano>(t1 - t0).count() / static_cast<double>(reps);
   }
 
-  // defer: a K_hat that moved (fused_k) stops the cycle before its controller (returns true; finish)
-  bool cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
+  // defer: a K_hat that moved (fused_k) or a stop_after that is due stops the cycle before its
+  // controller (returns the reason; finish)
+  int cycle(const CMap& th, const CMap& tj, const CMap& a, const CMap& xd, const CMap& taud, const CMap& applied,
              const CMap& ddq_in, double* o, int flags, bool defer) {
     const int n = n_;
     if (flags & 1)
@@ -384,7 +393,9 @@ class GatewayCycle {
       fused_->update(th, u_obs_, tj, a, (flags & 2) ? &ddq_in : nullptr, !(flags & 4), smin, singular, measured);
       xi_ = fused_->state().head(4 * n);
       ddq_ = fused_->ddq();
-      if (stiff_ && stiff_->update(ddq_, th, tj, measured) && defer) {
+      int reason = stiff_ && stiff_->update(ddq_, th, tj, measured) ? 1 : 0;
+      if (stop_in_ > 0 && --stop_in_ == 0) reason |= 2;
+      if (reason && defer) {
         pending_ = true;
         p_theta_ = th; p_tau_j_ = tj; p_xd_ = xd; p_taud_ = taud;
         p_smin_ = smin; p_singular_ = singular;
@@ -393,13 +404,13 @@ class GatewayCycle {
         Eigen::Map<Vec>(o + 5 * n, 3 * n).setZero();
         o[8 * n] = smin;
         o[8 * n + 1] = singular ? 1.0 : 0.0;
-        return true;
+        return reason;
       }
     } else {
       observe(th, a, (flags & 2) ? &ddq_in : nullptr, smin, singular);
     }
     finish_cycle(th, tj, xd, taud, o, smin, singular);
-    return false;
+    return 0;
   }
 
   void finish_cycle(const CMap& th, const CMap& tj, const CMap& xd, const CMap& taud, double* o, double smin,
@@ -653,6 +664,7 @@ class GatewayCycle {
   std::unique_ptr<FusedCore> fused_;
   std::unique_ptr<StiffCore> stiff_;
   bool pending_ = false, p_singular_ = false;
+  int stop_in_ = 0;
   double p_smin_ = 0.0;
   Vec p_theta_, p_tau_j_, p_xd_, p_taud_;
 };
@@ -676,6 +688,7 @@ NB_MODULE(_native, m) {
            nb::arg("rest_calibration"))
       .def("set_fused_state", &GatewayCycle::set_fused_state, nb::arg("z"))
       .def("fused_state", &GatewayCycle::fused_state)
+      .def("stop_after", &GatewayCycle::stop_after, nb::arg("cycles"))
       .def("set_stiffness", &GatewayCycle::set_stiffness, nb::arg("block_map"), nb::arg("joints"), nb::arg("block"),
            nb::arg("c0"), nb::arg("weights"), nb::arg("lam_block"), nb::arg("noise_block"), nb::arg("K_nom"),
            nb::arg("lo"), nb::arg("hi"), nb::arg("kappa"), nb::arg("fit_min"), nb::arg("tol"), nb::arg("deadband"),

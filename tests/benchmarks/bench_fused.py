@@ -67,8 +67,9 @@ def native_engine(desc, kind: str, layout: str, theta0: np.ndarray):
     out = np.empty(8 * n + 2)
 
     def step(r) -> None:
-        if nat.step(r[0], r[1], r[2], x_d, tau_d, r[3], z, out, 1):  # K_hat moved: the re-design, then the rest
-            ec.observer.native_block_end()
+        reason = nat.step(r[0], r[1], r[2], x_d, tau_d, r[3], z, out, 1)
+        if reason:  # K_hat moved or a re-design is due: Python's part, then the rest of the cycle
+            ec.observer.native_block_end(reason)
             nat.finish(out)
 
     return step
