@@ -89,6 +89,9 @@ def _run(frames: list[can.Message], reference: bool) -> dict[str, Any]:
     records: list[tuple[str, Any]] = []
     try:
         gw = Gateway(gc, bus, DB, publish=lambda name, rec: records.append((name, _plain(rec))), clock=lambda: 0.0)
+        # every plan waited for (as replay does): a real-time gateway starts a move whose planner thread is not
+        # done later, which would make the commands depend on the host's load, not on the frame path
+        gw.core.plan_wait_s = None
         if reference:
             gw._send_heartbeat(None, rearm=gw._rearm_pending)  # as run() starts
             for msg in frames:  # Gateway._run's per-frame path as main 0e1abab had it, in its order

@@ -335,3 +335,44 @@ def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
     finally:
         sw.CYCLE_GATE.busy = False
     w.close(5.0)
+
+
+def test_the_gateway_spin_window_polls_only_around_a_due_sync_and_never_returns_early():
+    """--spin-us: between cycles the gateway sleeps until spin before the next SYNC is due, then polls
+    without sleeping until a frame comes or spin after the due time; a frame already there is taken at
+    once; with no SYNC due (before the first, or one long overdue) it waits asleep as without the spin.
+    Timing is checked from below only (a loaded host may add, never take away)."""
+    import time
+
+    import can
+
+    from gateway.config import load_gateway_config
+    from gateway.runtime import Gateway
+
+    cfg = load_gateway_config(ROOT / "configs" / "gateway.yaml")
+    for bad in (-1.0, 501.0, float("nan")):
+        with pytest.raises(ValueError, match="spin_us"):
+            Gateway(cfg, can.Bus(interface="virtual", channel=f"spin-bad-{os.getpid()}"), spin_us=bad)
+    bus = can.Bus(interface="virtual", channel=f"spin-{os.getpid()}", receive_own_messages=False)
+    peer = can.Bus(interface="virtual", channel=f"spin-{os.getpid()}")
+    try:
+        gw = Gateway(cfg, bus, spin_us=300.0)
+        assert gw.spin_s == 3e-4 and Gateway(cfg, bus, spin_us=300.0, lockstep=True).spin_s == 0.0
+        clock = time.time
+        # a SYNC due 1 ms from now, none comes: back no earlier than 1.3 ms
+        gw._sync_due_s = clock() + 1e-3
+        t0 = clock()
+        assert gw._recv_spinning(clock) is None and clock() - t0 >= 1.3e-3 - 1e-5
+        # a frame already queued is returned at once, inside the window or before it
+        for due_in_s in (1e-4, 5e-3):
+            peer.send(can.Message(arbitration_id=0x80, data=b"\x01"))
+            gw._sync_due_s = clock() + due_in_s
+            assert gw._recv_spinning(clock).arbitration_id == 0x80
+        # a SYNC long overdue (the robot stopped): the plain 2 ms sleep in recv, no spinning
+        gw._sync_due_s = clock() - 1.0
+        cpu0, t0 = time.thread_time(), clock()
+        assert gw._recv_spinning(clock) is None
+        assert clock() - t0 >= 2e-3 - 1e-5 and time.thread_time() - cpu0 < 0.5 * (clock() - t0)
+    finally:
+        bus.shutdown()
+        peer.shutdown()
