@@ -33,9 +33,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_foxglove_arguments(p)
     add_can_log_arguments(p)
     realtime.add_arguments(p)
-    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
-                   help="real time: between cycles sleep until US before the next SYNC is due, then poll the bus "
-                        "without sleeping until it comes (0-500; default 0: sleep in recv; worth it on a core of its own)")
 
 
 def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
@@ -70,8 +67,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))
     if args.lockstep and args.listen_only:
         raise ValueError("--lockstep and --listen-only exclude each other: a lock-step robot waits for our commands")
-    if not 0.0 <= args.spin_us <= 500.0:  # (NaN fails it too)
-        raise ValueError(f"--spin-us {args.spin_us:g}: expected 0 to 500 us")
     if args.lockstep:
         # wait for a cycle's frames like a lock-step robot waits for its command (its lockstep_timeout_s / 2)
         cfg = replace(cfg, safety=replace(cfg.safety, sample_timeout_s=max(cfg.safety.sample_timeout_s, 0.5)))
@@ -107,8 +102,7 @@ def run(args: argparse.Namespace) -> int:
             if fox.port is not None:
                 print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
         gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
-                     lockstep=args.lockstep, listen_only=args.listen_only, reopen_bus=open_gateway_bus,
-                     spin_us=args.spin_us)
+                     lockstep=args.lockstep, listen_only=args.listen_only, reopen_bus=open_gateway_bus)
         if zen:
             zen.attach(gw, mcap, fox.truth if fox else None)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "

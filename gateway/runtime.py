@@ -68,7 +68,6 @@ def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
 # about 1 s of them, so a gateway whose receive queue lags behind a stall (this host: tens of ms) does
 # not take its own echoes for another master (16 of them did, and each E-stop heartbeat it then sent
 # was one more echo to miss)
-MAX_SPIN_US = 500.0  # the gateway's spin window before and after a due SYNC (--spin-us), at most
 RECENT_TX_FRAMES = 2048
 
 
@@ -192,16 +191,8 @@ class Gateway:
                  mcap: McapLog | None = None, publish: Callable[[str, Any], None] | None = None,
                  clock: Callable[[], float] = time.time, lockstep: bool = False, listen_only: bool = False,
                  reopen_bus: Callable[[], can.BusABC] | None = None,
-                 stage_times: stg.StageTimes | None = None, spin_us: float = 0.0) -> None:
+                 stage_times: stg.StageTimes | None = None) -> None:
         self.cfg = config
-        # real time: wait for the next SYNC asleep until spin_us before it is due, then poll the bus without
-        # sleeping until it comes (or spin_us after it was due): the wake-up from a sleep is not paid on the
-        # cycle's first frame. Worth its CPU only on a core of its own; 0: sleep in recv() all the way
-        if not (math.isfinite(spin_us) and 0.0 <= spin_us <= MAX_SPIN_US):
-            raise ValueError(f"gateway spin_us {spin_us}: expected 0 to {MAX_SPIN_US:g} us")
-        self.spin_s = 0.0 if lockstep else spin_us * 1e-6
-        self._period_s = 1.0 / config.bus.cycle_hz
-        self._sync_due_s: float | None = None  # when the next SYNC is due (the last one's arrival + a period)
         # per-stage timing of each cycle (gateway.stage_times): given, or ELASTIC_HIL_STAGES=1; else off
         self.stages = stage_times if stage_times is not None else stg.from_environment()
         # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
@@ -362,16 +353,12 @@ class Gateway:
         stale_cycles = self.cfg.safety.stale_cycles
         timeout_open_s = self.cfg.safety.sample_timeout_s / 4
         gated = not self.lockstep
-        spin_s = self.spin_s
         no_samples: list[Sample] = []  # never appended to: a frame that closes nothing shares it
         while not should_stop():
             if max_cycles is not None and stats.cycles >= max_cycles:
                 return
             try:
-                if assembler.current is None:
-                    msg = self._recv_spinning(clock) if spin_s else self.bus.recv(0.002)
-                else:
-                    msg = self.bus.recv(timeout_open_s)
+                msg = self.bus.recv(0.002 if assembler.current is None else timeout_open_s)
             except can.CanError as exc:  # the adapter went away (ENETDOWN, ENODEV, a driver error)
                 self._bus_error("receive", exc)
                 if self._reopen_bus is not None:
@@ -447,26 +434,6 @@ class Gateway:
                 if idle_timeout_s is not None and now - self._last_rx_s > idle_timeout_s:
                     return
 
-    def _recv_spinning(self, clock: Callable[[], float]) -> can.Message | None:
-        """recv() between cycles with the spin window: asleep until ``spin_s`` before the next SYNC is
-        due, then recv(0) in a loop until a frame comes or ``spin_s`` after it was due; a SYNC later
-        than that (a robot that stopped, a lost frame) is waited for asleep, as without the spin."""
-        due = self._sync_due_s
-        if due is None:
-            return self.bus.recv(0.002)
-        now = clock()
-        if now >= due + self.spin_s:
-            return self.bus.recv(0.002)
-        if now < due - self.spin_s:
-            msg = self.bus.recv(due - self.spin_s - now)
-            if msg is not None:
-                return msg
-        until = due + self.spin_s
-        while True:
-            msg = self.bus.recv(0.0)
-            if msg is not None or clock() >= until:
-                return msg
-
     def _check_silence(self, now: float) -> None:
         period = 1.0 / self.cfg.bus.cycle_hz
         # the robot's pace: 1 ms in real time; in lock-step up to its own timeout per cycle (the
@@ -480,7 +447,6 @@ class Gateway:
     def process(self, s: Sample) -> None:
         k = s.cycle
         t_start = time.perf_counter()
-        self._sync_due_s = s.t_sync_s + self._period_s
         st = self.stages
         if st is not None:
             st.restart()

@@ -191,16 +191,8 @@ def role_echo(a: argparse.Namespace) -> None:
     # CPU time per cycle as the gateway measures its own (Gateway.run): process and loop thread, the
     # whole loop (its waits for the first cycle too) over the cycles answered
     cpu0, thread0 = time.process_time_ns(), time.thread_time_ns()
-    spin_s = a.spin_us * 1e-6
-    due = None  # the next SYNC's due time (spin: the gateway's --spin-us window, the same rule)
     while not stop["flag"]:
-        if spin_s and due is not None and time.time() < due + spin_s:
-            wait = due - spin_s - time.time()
-            m = bus.recv(wait) if wait > 0 else None
-            while m is None and time.time() < due + spin_s:
-                m = bus.recv(0.0)
-        else:
-            m = bus.recv(0.1)
+        m = bus.recv(0.1)
         if m is None:
             if not seen and time.monotonic() - t_hello > 0.5:
                 bus.send(hello)
@@ -209,7 +201,6 @@ def role_echo(a: argparse.Namespace) -> None:
         seen = True
         if m.arbitration_id == sync_id:
             alive = m.data[1] & 0x0F
-            due = (m.timestamp or time.time()) + 1e-3
         elif m.arbitration_id == last_sensor and alive is not None:
             bus.send(answers[alive])
             answered += 1
@@ -339,10 +330,6 @@ def main() -> None:
     p.add_argument("--robot-node", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
                    help="also the FD robot + gateway pair with these robot node settings (repeatable: one pair "
                         "each), e.g. command_window_us=850")
-    p.add_argument("--spin-us", type=float, default=0.0, help=argparse.SUPPRESS)  # the echo's spin (a role's)
-    p.add_argument("--gateway-spin-us", type=float, default=None, metavar="US",
-                   help="also the floor and the gateway (no sinks, then MCAP + Zenoh) with a spin window of US "
-                        "before each due SYNC (the echo the same rule; gateway --spin-us)")
     p.add_argument("--switch-interval", type=float, action="append", default=[],
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     a = p.parse_args()
@@ -423,15 +410,6 @@ def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: 
                       str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
                       env={"ELASTIC_HIL_STAGES": "1"})
     rows.append(stages)
-    if a.gateway_spin_us is not None:
-        spin = ["--spin-us", repr(a.gateway_spin_us)]
-        us = f"{a.gateway_spin_us:g} us"
-        rows.append(run_pair(tmp, f"floor, spin {us}", me + ["--role", "echo", "--gateway-config", str(g3), *spin],
-                             r3, a.seconds))
-        rows.append(run_pair(tmp, f"gateway, no sinks, spin {us}", [sys.executable, "-m", "gateway", "--config",
-                             str(g3), "--no-zenoh", *n, *spin], r3, a.seconds))
-        rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, spin {us}", [sys.executable, "-m", "gateway",
-                             "--config", str(gz), "--log", str(tmp / "bench-spin.mcap"), *n, *spin], r3, a.seconds))
     for si in a.switch_interval:
         rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, switch interval {si * 1e6:g} us",
                              [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
@@ -483,15 +461,11 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
     floor = rows[0]
     for f in [r for r in rows if r["name"].startswith("floor")]:
         print(f"{f['name']}: its own figures: {gateway_line(f['responder_log'])}")
-    spin_floor = next((r for r in rows if r["name"].startswith("floor, spin")), None)
     for g in [r for r in rows if r["name"].startswith("gateway")]:
-        # a spinning gateway against the plain floor and against the floor that spins by the same rule
-        for f in [floor] + ([spin_floor] if spin_floor is not None and ", spin " in g["name"] else []):
-            bound_p99 = 1.2 * f["p99"] + 50
-            print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x {f['name'].split(':')[0]} p99 + 50 us = "
-                  f"{bound_p99:.0f} us ({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} "
-                  f"% vs goal floor + 0.1 pp = {f['miss_pct'] + 0.1:.2f} % "
-                  f"({'met' if g['miss_pct'] <= f['miss_pct'] + 0.1 else 'not met'})")
+        bound_p99 = 1.2 * floor["p99"] + 50
+        print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x floor p99 + 50 us = {bound_p99:.0f} us "
+              f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal floor "
+              f"+ 0.1 pp = {floor['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= floor['miss_pct'] + 0.1 else 'not met'})")
         print(f"  its own figures: {gateway_line(g['responder_log'])}")
     if rg6 is not None and fd_floor is not None:
         fd_robot_line("", rg6, fd_floor)
