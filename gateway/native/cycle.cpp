@@ -161,6 +161,37 @@ double interp(double x, const double* xp, const double* fp, int len) {
   return y;
 }
 
+// (10)'s kinematics at (q, q'): W_A (the sensor frame's classical acceleration at q'' = 0 less gravity,
+// in the sensor frame) and J (the frame's LOCAL Jacobian, whose linear rows are T_A); observer (12) and
+// the fused estimators both take them from here
+void accelerometer_kinematics(const pinocchio::Model& model, pinocchio::Data& data, pinocchio::FrameIndex frame,
+                              const Eigen::Vector3d& gravity, const Vec& q, const Vec& dq, const Vec& zero,
+                              pinocchio::Data::Matrix6x& J, Eigen::Vector3d& W) {
+  pinocchio::forwardKinematics(model, data, q, dq, zero);
+  pinocchio::updateFramePlacement(model, data, frame);
+  const auto R = data.oMf[frame].rotation();
+  W = pinocchio::getFrameClassicalAcceleration(model, data, frame, pinocchio::LOCAL).linear() -
+      R.transpose() * gravity;
+  pinocchio::computeJointJacobians(model, data);
+  J.setZero();
+  pinocchio::getFrameJacobian(model, data, frame, pinocchio::LOCAL, J);
+}
+
+// (11) for a T_A of m <= 3 columns (row-major 3 x m): x from the damped least squares of
+// least_squares.py (damped by threshold^2 where sigma_min < threshold); false where x or sigma_min
+// is not finite
+bool damped_least_squares_3(const double* T, const double* r, int m, double threshold, double x[3], double& smin,
+                            bool& singular) {
+  double N[3][3], b[3];
+  normal_equations(T, r, 3, m, N, b);
+  smin = std::sqrt(std::max(smallest_eigenvalue_sym(N, m), 0.0));
+  singular = smin < threshold;
+  solve_sym(N, b, singular ? threshold * threshold : 0.0, m, x);
+  double s = 0.0;
+  for (int j = 0; j < m; ++j) s += x[j];
+  return std::isfinite(smin) && std::isfinite(s);
+}
+
 enum class Law { None, StateFeedback, AlbuSchaeffer };
 
 }  // namespace
@@ -464,14 +495,7 @@ class GatewayCycle {
   // (10): W_A = (9) at q'' = 0 (specific force: classical acceleration minus R^T g), T_A the linear
   // rows of the frame Jacobian, both in the sensor frame (AccelerometerKinematics.jacobians)
   void kinematics(const Vec& q, const Vec& dq, Eigen::Vector3d& W) {
-    pinocchio::forwardKinematics(model_, data_obs_, q, dq, zero_);
-    pinocchio::updateFramePlacement(model_, data_obs_, frame_);
-    const auto R = data_obs_.oMf[frame_].rotation();
-    W = pinocchio::getFrameClassicalAcceleration(model_, data_obs_, frame_, pinocchio::LOCAL).linear() -
-        R.transpose() * gravity_;
-    pinocchio::computeJointJacobians(model_, data_obs_);
-    J_.setZero();
-    pinocchio::getFrameJacobian(model_, data_obs_, frame_, pinocchio::LOCAL, J_);
+    accelerometer_kinematics(model_, data_obs_, frame_, gravity_, q, dq, zero_, J_, W);
   }
 
   // (11): q'' = T_A^+ (y2' - W_A), damped least squares below sigma_min_threshold
@@ -486,14 +510,7 @@ class GatewayCycle {
       double T[9];
       for (int i = 0; i < 3; ++i)
         for (int j = 0; j < n; ++j) T[i * n + j] = J_(i, j);
-      double N[3][3], b[3];
-      normal_equations(T, r, 3, n, N, b);
-      smin = std::sqrt(std::max(smallest_eigenvalue_sym(N, n), 0.0));
-      singular = smin < thr_;
-      solve_sym(N, b, singular ? thr_ * thr_ : 0.0, n, x);
-      double s = 0.0;
-      for (int j = 0; j < n; ++j) s += x[j];
-      finite = std::isfinite(smin) && std::isfinite(s);
+      finite = damped_least_squares_3(T, r, n, thr_, x, smin, singular);
     } else {
       // more joints than the sensor has axes: the minimum-norm (damped) solution
       // V diag(s / (s^2 + l^2)) U^T r = T^T (T T^T + l^2 I)^-1 r, sigma_min^2 the smallest

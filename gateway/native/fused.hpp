@@ -240,15 +240,8 @@ class FusedCore {
   // (model) moved to the right side; the damped least squares with sigma_min (least_squares.py)
   void accel_ddq(const CMap& acc, double& smin, bool& singular) {
     const int n = n_, m = m_;
-    pinocchio::forwardKinematics(*model_, data_, q_, dq_, zero_);
-    pinocchio::updateFramePlacement(*model_, data_, frame_);
-    const auto R = data_.oMf[frame_].rotation();
-    const Eigen::Vector3d W =
-        pinocchio::getFrameClassicalAcceleration(*model_, data_, frame_, pinocchio::LOCAL).linear() -
-        R.transpose() * gravity_;
-    pinocchio::computeJointJacobians(*model_, data_);
-    J_.setZero();
-    pinocchio::getFrameJacobian(*model_, data_, frame_, pinocchio::LOCAL, J_);
+    Eigen::Vector3d W;
+    accelerometer_kinematics(*model_, data_, frame_, gravity_, q_, dq_, zero_, J_, W);
     double r[3];
     for (int i = 0; i < 3; ++i) {
       r[i] = acc[i] - W[i];
@@ -261,14 +254,8 @@ class FusedCore {
     double T[9];
     for (int i = 0; i < 3; ++i)
       for (int j = 0; j < m; ++j) T[i * m + j] = J_(i, j);
-    double N[3][3], bb[3], x[3] = {0, 0, 0};
-    normal_equations(T, r, 3, m, N, bb);
-    smin = std::sqrt(std::max(smallest_eigenvalue_sym(N, m), 0.0));
-    singular = smin < thr_;
-    solve_sym(N, bb, singular ? thr_ * thr_ : 0.0, m, x);
-    double s = 0.0;
-    for (int j = 0; j < m; ++j) s += x[j];
-    if (!(std::isfinite(smin) && std::isfinite(s))) {
+    double x[3] = {0, 0, 0};
+    if (!damped_least_squares_3(T, r, m, thr_, x, smin, singular)) {
       smin = 0.0;
       singular = true;
       return;
