@@ -277,17 +277,6 @@ class CycleAssembler:
             else:
                 self._pending_flags |= SampleFlag.BAD_FRAME
 
-    def _store(self, s: Sample, frame: object) -> None:
-        """One sensor frame's values into ``s`` (by its type; feed takes the store of its ID directly)."""
-        if isinstance(frame, MotorPosition):
-            self._store_position(s, frame)
-        elif isinstance(frame, JointTorque):
-            self._store_torque(s, frame)
-        elif isinstance(frame, Accel):
-            self._store_accel(s, frame)
-        elif isinstance(frame, FdSensors):
-            self._store_fd(s, frame)
-
     def _store_position(self, s: Sample, frame: MotorPosition) -> None:
         n = self.joints
         if self.unwrapper is None:
