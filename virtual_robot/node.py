@@ -264,12 +264,8 @@ class RobotNode:
         return truth, Readings(values["encoder"], values["torque"], values["accel"], r.acc_saturated)
 
     def _pad(self, v: np.ndarray) -> tuple[float, ...]:
-        out = np.zeros(self.layout.joints)
-        out[: self.desc.n] = v
-        return tuple(float(x) for x in out)
-
-    def _fast_pad(self, v: np.ndarray) -> tuple[float, ...]:
-        """= ``_pad``: the same floats (tolist gives each float64 as it is), without a numpy array per call."""
+        """The simulated joints' values as floats (tolist gives each float64 as it is), zeros for the
+        layout's joints beyond them."""
         return tuple(v.tolist()) + self._pad_zeros
 
     def _frame_args(self, k: int, r: Readings) -> list[tuple[type, tuple]]:
@@ -278,11 +274,11 @@ class RobotNode:
         a = k % ALIVE_MODULO
         frames: list[tuple[type, tuple]] = [(Sync, (a, k % 65536, self._prev_applied, self._prev_fresh))]
         acc = tuple(r.acc.tolist())
-        theta = self._fast_pad(r.theta)
+        theta = self._pad(r.theta)
         if self.layout.fd:
-            frames.append((FdSensors, (a, theta, self._fast_pad(r.tau_j), acc)))
+            frames.append((FdSensors, (a, theta, self._pad(r.tau_j), acc)))
         else:
-            frames += [(MotorPosition, (a, theta)), (JointTorque, (a, self._fast_pad(r.tau_j))), (Accel, (a, acc))]
+            frames += [(MotorPosition, (a, theta)), (JointTorque, (a, self._pad(r.tau_j))), (Accel, (a, acc))]
         for name, period, phase in self.layout.periodic_frames:
             if name == RobotStatus.NAME and k % period == phase:
                 frames.append((RobotStatus, (a, self._mode(), self.fault_bits, self.watchdog)))
@@ -321,9 +317,6 @@ class RobotNode:
 
     def _message(self, frame) -> can.Message:
         cid, data = self.db.encode(frame)
-        return self._new_message(cid, data)
-
-    def _new_message(self, cid: int, data: bytes) -> can.Message:
         return self._tx.fresh(cid, data)
 
     def _cycle_message(self, cid: int, data: bytes) -> can.Message:
@@ -357,7 +350,7 @@ class RobotNode:
                 data = bytes([data[0] ^ 0xFF]) + data[1:]
             delay = faults.delay_cycles(k, name)
             if delay:  # kept for later: a Message of its own
-                self._delayed.append((k + delay, self._new_message(cid, data)))
+                self._delayed.append((k + delay, self._tx.fresh(cid, data)))
                 continue
             out.append(self._cycle_message(cid, data))
         due = [m for c, m in self._delayed if c <= k]
