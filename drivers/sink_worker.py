@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 SLICE = 16  # items between two voluntary GIL hand-overs
 HOLD_OFF_MAX_S = 2e-3  # a worker held off by the gate goes on after this at the latest (a cycle that never closes stops nothing)
@@ -104,9 +104,13 @@ class SinkWorker:
         self._items.append(item)
         return True
 
-    def hold_off(self) -> None:
-        """The gate's wait, for a handler between the parts of one item (several samples of one hand-off)."""
-        self._hold_off()
+    def paced(self, parts: Iterable[Any]) -> Iterator[Any]:
+        """The parts of one item (a cycle's samples) one by one, the gate's wait before each but the
+        first: a cycle that opened meanwhile gets the GIL, the rest waits for its command."""
+        for i, part in enumerate(parts):
+            if i:
+                self._hold_off()
+            yield part
 
     def _hold_off(self) -> None:
         """Wait while the cycle is open: the worker's GIL time goes to the idle part of the period. At

@@ -149,9 +149,7 @@ class NonBlockingPublisher:
     def _publish(self, item: tuple[Any, Any]) -> None:
         key, payload = item
         if callable(key):
-            for i, (k, p) in enumerate(key(payload)):
-                if i:
-                    self._worker.hold_off()  # a cycle opened meanwhile: the rest waits for its command
+            for k, p in self._worker.paced(key(payload)):
                 self._publish((k, p))
             return
         if not isinstance(payload, (bytes, bytearray)):

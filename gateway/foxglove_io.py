@@ -190,13 +190,9 @@ class FoxgloveBridge:
     def _handle(self, item: tuple[str, int | None, dict[str, Any]]) -> None:
         name, t_ns, rec = item
         if name == "<cycle>":
-            first = True
-            for name, r in cycle_records(rec):
-                if name in ("estimate", "measurement") or self.settings.live:
-                    if not first:
-                        self._worker.hold_off()  # a cycle opened meanwhile: the rest waits for its command
-                    first = False
-                    self._handle((name, t_ns, r))
+            wanted = ((n, r) for n, r in cycle_records(rec) if n in ("estimate", "measurement") or self.settings.live)
+            for name, r in self._worker.paced(wanted):
+                self._handle((name, t_ns, r))
             return
         t_ns = t_ns if t_ns is not None else time.time_ns()
         if name == "/robot_description":
