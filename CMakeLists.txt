@@ -2,6 +2,7 @@
 # Python they mirror. Built by scikit-build-core as part of `pip install -e .` (.ci/setup).
 #   gateway/native/        -> gateway._native        (observer (12), controllers, friction (4))
 #   virtual_robot/native/  -> virtual_robot._native  (the plant's kernels; added on its own branch)
+#   drivers/native/        -> drivers._native        (bus I/O fast path on python-can's sockets; no Pinocchio)
 # Neither side's kernels may call the other's: each directory builds its own module and links
 # only Pinocchio.
 cmake_minimum_required(VERSION 3.18...3.31)
@@ -35,6 +36,7 @@ message(STATUS "elastic-hil native: Pinocchio ${pinocchio_VERSION} from ${CMEEL_
 set(ELASTIC_HIL_NATIVE_RPATH "$ORIGIN/../cmeel.prefix/lib;${CMEEL_PREFIX}/lib")
 
 add_subdirectory(gateway/native)
+add_subdirectory(drivers/native)
 # The plant's kernels (branch plant): virtual_robot/native/CMakeLists.txt builds virtual_robot._native,
 # as gateway/native/CMakeLists.txt does for its side: a target of its own name (virtual_robot_native)
 # with OUTPUT_NAME _native, INSTALL_RPATH ${ELASTIC_HIL_NATIVE_RPATH}, linked to

@@ -16,6 +16,7 @@ bus:
   fd: false
   layout: classical
   cycle_hz: 1000
+  fast_io: auto                    # per-frame recv/send natively on socketcan and udp_multicast (drivers.fast_io); off: python-can's
 observer:
   kind: deluca                     # deluca (12) | fused | fused_link | fused_k (README, "Observers")
   omega_rad_s: 250                 # |lambda| of the four observer eigenvalues per joint (De Luca et al. Sec. V.A)

@@ -8,6 +8,7 @@ bus:
   fd: false
   layout: classical
   cycle_hz: 1000
+  fast_io: auto                    # per-frame recv/send natively on socketcan and udp_multicast (drivers.fast_io); off: python-can's
 node:
   watchdog_cycles: 20            # no valid command for 20 cycles -> zero torque until re-armed
   lockstep: false                # true: advance a cycle when its command arrives (or the timeout passes)

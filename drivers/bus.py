@@ -29,10 +29,11 @@ import can
 from drivers.busload import BusLoadReport, bus_load, check_bus_budget
 from drivers.config import ConfigError, as_block, check_keys, get_number
 from drivers.errors import BusConfigError
+from drivers.fast_io import FAST_IO_MODES, FastIOBus, fast_io_bus
 from drivers.frames import FrameDatabase, Layout, layout_by_name
 
 BUS_KEYS = frozenset({"interface", "channel", "bitrate", "data_bitrate", "fd", "layout", "cycle_hz",
-                      "max_load", "receive_all", "rx_buffer_bytes", "options"})
+                      "max_load", "receive_all", "rx_buffer_bytes", "fast_io", "options"})
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux: past net.core.rmem_max, needs CAP_NET_ADMIN
 
 
@@ -48,6 +49,7 @@ class BusSettings:
     max_load: float = 0.70
     receive_all: bool = False  # true: no ID filter, every frame on the bus reaches the node (and its log)
     rx_buffer_bytes: int = 4 * 1024 * 1024  # SocketCAN receive buffer: about 1 s of this contract's frames
+    fast_io: str = "auto"  # auto: per-frame recv/send natively where the socket allows (drivers.fast_io); off
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -77,6 +79,11 @@ def bus_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "bus
         raise ConfigError(f"{where}.layout: {exc}") from None
     if lay.fd and not fd:
         raise ConfigError(f"{where}: layout {layout!r} uses CAN FD frames; set fd: true")
+    fast_io = block.get("fast_io", d.fast_io)
+    if fast_io is False or fast_io is True:  # YAML 1.1 reads a bare off/on as a boolean
+        fast_io = "auto" if fast_io else "off"
+    if fast_io not in FAST_IO_MODES:
+        raise ConfigError(f"{where}.fast_io: expected one of {', '.join(FAST_IO_MODES)}, got {block['fast_io']!r}")
     options = block.get("options", {})
     if not isinstance(options, dict):
         raise ConfigError(f"{where}.options: expected a mapping of python-can keyword arguments")
@@ -92,6 +99,7 @@ def bus_settings_from_mapping(block: Mapping[str, Any] | None, where: str = "bus
         receive_all=block.get("receive_all", d.receive_all),
         rx_buffer_bytes=int(get_number(block, "rx_buffer_bytes", where, d.rx_buffer_bytes, positive=True,
                                        maximum=1 << 30)),
+        fast_io=fast_io,
         options=dict(options),
     )
 
@@ -185,7 +193,13 @@ def open_bus(settings: BusSettings, receive_ids: Iterable[int] | None = None) ->
             print(f"bus {settings.interface}:{settings.channel}: receive buffer {got} bytes, asked "
                   f"{settings.rx_buffer_bytes}: raise net.core.rmem_max or give the process CAP_NET_ADMIN",
                   file=sys.stderr, flush=True)
-    return bus
+    fast, why = fast_io_bus(bus, settings.fast_io)
+    if why and settings.fast_io == "auto" and resolved_interface(kw) in FAST_IO_INTERFACES:
+        print(f"bus {settings.interface}:{settings.channel}: {why}", file=sys.stderr, flush=True)
+    return fast
+
+
+FAST_IO_INTERFACES = frozenset({"socketcan", UDP_MULTICAST})  # where drivers.fast_io can take over
 
 
 def raise_receive_buffer(sock: socket.socket, n_bytes: int) -> int:
@@ -255,7 +269,7 @@ def missing_piece(interface: str | None, exc: Exception) -> str:
 # Both senders use it (the gateway's and the robot's send paths); the MCAP log gets (id, data, fd).
 SEND_KEEPS_NOTHING = frozenset({"can.interfaces.socketcan.socketcan.SocketcanBus",
                                 "can.interfaces.udp_multicast.bus.UdpMulticastBus",
-                                "can.interfaces.virtual.VirtualBus"})
+                                "can.interfaces.virtual.VirtualBus", "drivers.fast_io.FastIOBus"})
 
 
 def send_keeps_nothing(bus: object) -> bool:
@@ -272,6 +286,7 @@ class TxMessages:
         self.fd_ids = frozenset(fd_ids)  # the frame IDs sent as CAN FD (with bit-rate switch)
         self.reused: dict[int, can.Message] = {}
         self._reuse_for: tuple[object, bool] = (None, False)  # (bus, whether its send keeps nothing)
+        self._direct_for: tuple[object, Any] = (None, None)  # (bus, its native send_frame or None)
 
     def fresh(self, cid: int, data: bytes) -> can.Message:
         fd = cid in self.fd_ids
@@ -289,3 +304,15 @@ class TxMessages:
         else:
             msg.data = bytearray(data)  # the ID's length: dlc stays
         return msg
+
+    def send(self, bus: can.BusABC, cid: int, data: bytes) -> None:
+        """Send ``data`` as frame ``cid`` on ``bus``: on a fast-I/O bus straight from (id, data, is_fd),
+        else as the Message of ``for_send``. Raises what the bus's send raises (can.CanError)."""
+        if self._direct_for[0] is not bus:
+            # exactly a FastIOBus: a TappedBus around one forwards send_frame, but must see a Message
+            self._direct_for = (bus, bus.io.send_frame if type(bus) is FastIOBus else None)
+        direct = self._direct_for[1]
+        if direct is not None and not bus._is_shutdown:
+            direct(cid, data, cid in self.fd_ids)
+        else:
+            bus.send(self.for_send(bus, cid, data))

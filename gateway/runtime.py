@@ -855,12 +855,10 @@ class Gateway:
 
     def _send_data(self, cid: int, data: bytes) -> float:
         """Send one encoded frame; returns the clock when it was handed to the bus."""
-        bus = self.bus
-        msg = self._tx.for_send(bus, cid, data)  # the MCAP log gets (id, data, fd), not the Message
         t_s = self.clock()
         self._recent_tx.add(cid, data)
-        try:
-            bus.send(msg)
+        try:  # straight from (id, data) on a fast-I/O bus, else a Message (drivers.bus.TxMessages)
+            self._tx.send(self.bus, cid, data)  # the MCAP log gets (id, data, fd), not the Message
         except can.CanError as exc:
             self._bus_error("send", exc)
             return t_s

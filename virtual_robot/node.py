@@ -332,11 +332,10 @@ class RobotNode:
         out: list[can.Message] = []
         faults = self.faults
         if not faults.faults and not self._delayed:  # no fault: encode and send, nothing else to ask
-            for cls, args in self._frame_args(k, r):
-                out.append(self._cycle_message(*self._encode(cls, args)))
+            frames = [self._encode(cls, args) for cls, args in self._frame_args(k, r)]
             if st is not None:
                 st.mark(ST_ENCODE)
-            self._send_all(out)
+            self._send_frames(frames)
             return
         for cls, args in self._frame_args(k, r):
             name = cls.NAME  # type: ignore[attr-defined]
@@ -365,6 +364,18 @@ class RobotNode:
         if faults.silent(k):
             return
         self._send_all(out)
+
+    def _send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """The cycle's (id, data) frames, each sent as TxMessages sends it (no Message on a fast-I/O bus)."""
+        bus, tx, stats = self.bus, self._tx, self.stats
+        for cid, data in frames:
+            try:
+                tx.send(bus, cid, data)
+                stats.frames_sent += 1
+            except can.CanError:
+                stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
+        if self.stage_times is not None:
+            self.stage_times.mark(ST_SEND)
 
     def _send_all(self, out: list[can.Message]) -> None:
         for msg in out:

@@ -7,9 +7,13 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
 
 - floor: a stand-in robot sends each cycle's frames (SYNC, the sensor frames, STATUS every 10th) at
   1 kHz; a bare python-can loop in the second process receives them and, on the cycle's last sensor
-  frame, answers with one pre-encoded command frame (no decoding, no processing).
+  frame, answers with one pre-encoded command frame (no decoding, no processing). The issue's floor
+  (its bounds are computed from it): the echo on python-can's own recv/send.
+- floor, fast I/O: the same echo on the native bus I/O (drivers.fast_io): what the fast path alone buys.
+  The stand-in robot stays on python-can's I/O in every row (the instrument does not change).
 - gateway: the same stand-in robot, the real gateway process (`python -m gateway`) in the second one;
-  without sinks, then with the MCAP log and Zenoh on.
+  without sinks, then with the MCAP log and Zenoh on; each row names the I/O of its config's bus.fast_io
+  (auto: fast I/O, the default; --fast-io off: python-can's, for the before/after in one session).
 - with --without-hygiene: the floor and the gateway (MCAP + Zenoh on) again, neither process with
   its hygiene (what a plain `python -m gateway` gets without it).
 - gateway, MCAP + Zenoh on, stages timed: the same with ELASTIC_HIL_STAGES=1 (gateway.stage_times): the
@@ -50,6 +54,7 @@ sys.path.insert(0, str(ROOT))
 
 from drivers import realtime  # noqa: E402
 from drivers.bus import bus_settings_from_mapping, open_bus  # noqa: E402
+from drivers.fast_io import io_name  # noqa: E402
 from drivers.frames import ALIVE_MODULO, FdTorqueCommand, FrameDatabase, Heartbeat, GatewayState, TorqueCommand  # noqa: E402
 from elastic_hil import realtime as namespaces  # noqa: E402
 
@@ -73,6 +78,13 @@ def steal_since(before: tuple[int, int] | None) -> float:
     return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
 
 
+FAST_IO = {"fast_io": "auto"}  # both sides' bus.fast_io (main: --fast-io)
+
+
+def io_label() -> str:
+    return "fast I/O" if FAST_IO["fast_io"] == "auto" else "python-can I/O"
+
+
 def configs(tmp: Path, bus: dict[str, Any], joints: int, zenoh_port: int | None) -> tuple[Path, Path]:
     """Robot and gateway configs for one run: the shipped ones on ``bus``, ``joints`` joints (6: FD)."""
     robot = yaml.safe_load((CONFIGS / "robot.yaml").read_text())
@@ -80,7 +92,7 @@ def configs(tmp: Path, bus: dict[str, Any], joints: int, zenoh_port: int | None)
     fd = {"fd": True, "layout": "fd"} if joints > 3 else {}
     for cfg in (robot, gateway):
         cfg["robot"] = str((CONFIGS / cfg["robot"]).resolve())
-        cfg["bus"] = {**cfg["bus"], **bus, **fd}
+        cfg["bus"] = {**cfg["bus"], **bus, **fd, **FAST_IO}
     robot["joints_simulated"] = joints
     gateway["joints_observed"] = joints
     robot["zenoh"] = {"enabled": False}
@@ -117,7 +129,8 @@ def role_sender(a: argparse.Namespace) -> None:
     frames = robot_frames(Path(a.robot_config), cycles)
     cmd_id = db.frame_id(FdTorqueCommand if settings.bus_layout.fd else TorqueCommand)
     hb_id = db.frame_id(Heartbeat)
-    bus = open_bus(settings, [cmd_id, hb_id])
+    # the instrument keeps python-can's I/O in every row: only the responder's changes
+    bus = open_bus(settings.with_overrides(fast_io="off"), [cmd_id, hb_id])
     if not a.no_rt_hygiene:
         realtime.Hygiene("robot").apply()
     deadline = time.monotonic() + HELLO_TIMEOUT_S
@@ -169,7 +182,7 @@ def role_echo(a: argparse.Namespace) -> None:
     db = FrameDatabase()
     settings = bus_settings_from_mapping(yaml.safe_load(Path(a.gateway_config).read_text())["bus"])
     layout = settings.bus_layout
-    bus = open_bus(settings, db.received_by("GATEWAY", layout))
+    bus = open_bus(settings.with_overrides(fast_io=a.echo_io), db.received_by("GATEWAY", layout))
     cmd_type = FdTorqueCommand if layout.fd else TorqueCommand
     answers = []
     for alive in range(ALIVE_MODULO):
@@ -206,7 +219,7 @@ def role_echo(a: argparse.Namespace) -> None:
             answered += 1
             alive = None
     cpu_ns, thread_ns = time.process_time_ns() - cpu0, time.thread_time_ns() - thread0
-    print(f"echo: {answered} cycles answered; CPU per cycle {cpu_ns / 1e3 / max(answered, 1):.0f} us "
+    print(f"echo: {answered} cycles answered ({io_name(bus)}); CPU per cycle {cpu_ns / 1e3 / max(answered, 1):.0f} us "
           f"(loop thread {thread_ns / 1e3 / max(answered, 1):.0f} us)", flush=True)
     bus.shutdown()
 
@@ -318,6 +331,9 @@ def main() -> None:
     p.add_argument("--robot-config", help=argparse.SUPPRESS)
     p.add_argument("--gateway-config", help=argparse.SUPPRESS)
     p.add_argument("--result", help=argparse.SUPPRESS)
+    p.add_argument("--echo-io", choices=("off", "auto"), default="off", help=argparse.SUPPRESS)
+    p.add_argument("--fast-io", choices=("auto", "off"), default="auto",
+                   help="bus.fast_io of the gateway and the robot (default auto); the floors are run either way")
     p.add_argument("--no-rt-hygiene", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--without-hygiene", action="store_true",
                    help="also the floor and the gateway (MCAP + Zenoh on) with no real-time hygiene in either process")
@@ -333,6 +349,7 @@ def main() -> None:
     p.add_argument("--switch-interval", type=float, action="append", default=[],
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     a = p.parse_args()
+    FAST_IO["fast_io"] = a.fast_io
     if a.role == "sender":
         return role_sender(a)
     if a.role == "echo":
@@ -346,7 +363,8 @@ def main() -> None:
     bus = namespaces.bus_block(a.interface, a.channel)
     me = [sys.executable, str(Path(__file__).resolve())]
     print(f"real time, two processes, {a.seconds:g} s per run, bus {bus['interface']}:{bus['channel']}, "
-          f"{os.cpu_count()} CPUs; engine: the one each side's config selects (Python where no native core is built)")
+          f"{os.cpu_count()} CPUs; engine: the one each side's config selects (Python where no native core is built); "
+          f"gateway and robot bus.fast_io: {a.fast_io}; load average {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         rows = []
@@ -360,6 +378,8 @@ def main() -> None:
             fd_floor = run_pair(tmp, "floor, FD layout (6 joints)", me + ["--role", "echo", "--gateway-config",
                                 str(g6)], r6, a.seconds)
             rows.append(fd_floor)
+            rows.append(run_pair(tmp, "floor, FD layout (6 joints), fast I/O", me + ["--role", "echo", "--echo-io",
+                                 "auto", "--gateway-config", str(g6)], r6, a.seconds))
             robot_env = {"ELASTIC_HIL_ROBOT_STAGES": "1"} if a.robot_stages else None
             rg6 = run_robot_gateway(tmp, r6, g6, a.seconds, robot_env)
             if a.robot_spin_us is not None:
@@ -397,28 +417,31 @@ def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: 
     r3, g3 = configs(tmp, bus, 3, None)
     rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
                          r3, a.seconds))
+    rows.append(run_pair(tmp, "floor, fast I/O", me + ["--role", "echo", "--echo-io", "auto", "--gateway-config",
+                                                       str(g3)], r3, a.seconds))
     n = ["--cycles", str(int(a.seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)]  # ends on its own
-    gw = run_pair(tmp, "gateway, no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
+    io = io_label()
+    gw = run_pair(tmp, f"gateway ({io}), no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
                   r3, a.seconds)
     rows.append(gw)
     _, gz = configs(tmp, bus, 3, _free_port())
-    gwz = run_pair(tmp, "gateway, MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
+    gwz = run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
                                                      str(tmp / "bench.mcap"), *n],
                    r3, a.seconds)
     rows.append(gwz)
-    stages = run_pair(tmp, "gateway, MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
+    stages = run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
                       str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
                       env={"ELASTIC_HIL_STAGES": "1"})
     rows.append(stages)
     for si in a.switch_interval:
-        rows.append(run_pair(tmp, f"gateway, MCAP + Zenoh on, switch interval {si * 1e6:g} us",
+        rows.append(run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, switch interval {si * 1e6:g} us",
                              [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
                               str(tmp / f"bench-si{si}.mcap"), *n], r3, a.seconds,
                              env={"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}))
     if a.without_hygiene:
         rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
                              a.seconds, hygiene=False))
-        rows.append(run_pair(tmp, "gateway, MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
+        rows.append(run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
                              "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
                              hygiene=False))
     return gw, stages
@@ -426,7 +449,7 @@ def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: 
 
 def fd_robot_line(label: str, rg6: dict[str, Any], fd_floor: dict[str, Any]) -> None:
     run_pct = 100 * rg6['running_overruns'] / max(rg6['running_cycles'], 1)
-    print(f"6 joints, FD layout, robot process + gateway process{label}, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} "
+    print(f"6 joints, FD layout, robot process + gateway process ({io_label()}){label}, {rg6['cycles']} cycles in {rg6['wall_s']:.1f} "
           f"s, {rg6['missed_before_first']} of them before the gateway's first command (start-up, "
           f"{rg6['overruns_before_first']} overruns there); from the first command on, {rg6['running_cycles']} "
           f"cycles: robot overruns {rg6['running_overruns']} ({run_pct:.2f} %), commands missed "
@@ -458,14 +481,18 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(row(r))
-    floor = rows[0]
+    floor = rows[0]  # the issue's floor: the echo on python-can's I/O; the bounds are computed from it
+    fast_floor = next((r for r in rows if r["name"] == "floor, fast I/O"), None)
     for f in [r for r in rows if r["name"].startswith("floor")]:
         print(f"{f['name']}: its own figures: {gateway_line(f['responder_log'])}")
     for g in [r for r in rows if r["name"].startswith("gateway")]:
-        bound_p99 = 1.2 * floor["p99"] + 50
-        print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x floor p99 + 50 us = {bound_p99:.0f} us "
-              f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal floor "
-              f"+ 0.1 pp = {floor['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= floor['miss_pct'] + 0.1 else 'not met'})")
+        for label, fl in (("floor", floor), ("fast-I/O floor", fast_floor)):
+            if fl is None:
+                continue
+            bound_p99 = 1.2 * fl["p99"] + 50
+            print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x {label} p99 + 50 us = {bound_p99:.0f} us "
+                  f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal {label} "
+                  f"+ 0.1 pp = {fl['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= fl['miss_pct'] + 0.1 else 'not met'})")
         print(f"  its own figures: {gateway_line(g['responder_log'])}")
     if rg6 is not None and fd_floor is not None:
         fd_robot_line("", rg6, fd_floor)

@@ -6,7 +6,11 @@ The virtual robot's frames of N cycles are sent beforehand on one udp_multicast 
 second one opened as the gateway opens it (its watched IDs as python-can filters); then the same
 datagrams are read again piece by piece. CPU time of this thread per frame (``time.thread_time_ns``):
 
-- python-can's whole ``recv()`` (the floor's echo pays it for every frame too);
+- python-can's whole ``recv()`` (the floor's echo pays it for every frame too), and the fast path's
+  (drivers.fast_io: the same datagrams on a third bus opened the same way with bus.fast_io auto; the two
+  are read in turn, twice, in this one run);
+- the send of one frame: python-can's ``send(Message)``, the fast path's ``send(Message)`` and its
+  ``send_frame(id, data, fd)`` (what the gateway's and the robot's send paths use);
 - its parts: the socket's select + recvmsg with the timestamp, msgpack's unpack, ``can.Message(check=True)``,
   the software filter match;
 - the gateway's own per-frame work after recv: ``CycleAssembler.feed`` (decode with CRC, assembly),
@@ -55,8 +59,13 @@ def main() -> None:
     r3, g3 = br.configs(tmp, namespaces.bus_block(None, None), 3, None)
     settings = bus_settings_from_mapping(yaml.safe_load(g3.read_text())["bus"])
     flat = [m for cycle in br.robot_frames(r3, a.cycles) for m in cycle]
-    rx = open_bus(settings, db.watched_by("GATEWAY", settings.bus_layout))
-    tx = open_bus(settings, [])
+    off = settings.with_overrides(fast_io="off")
+    rx = open_bus(off, db.watched_by("GATEWAY", settings.bus_layout))
+    rx_fast = open_bus(settings.with_overrides(fast_io="auto"), db.watched_by("GATEWAY", settings.bus_layout))
+    tx = open_bus(off, [])
+    tx_fast = open_bus(settings.with_overrides(fast_io="auto"), [])
+    from drivers.fast_io import FastIOBus
+    assert type(rx_fast) is FastIOBus and type(rx) is not FastIOBus, "the fast path did not open"
 
     def send_all() -> None:
         for m in flat:
@@ -70,13 +79,48 @@ def main() -> None:
             out.append(fn(it))
         return (time.thread_time_ns() - t0) / max(len(items), 1), out
 
-    try:
-        send_all()
-        t0 = time.thread_time_ns()
+    def drain_all(bus) -> None:
+        while bus.recv(0.05) is not None:
+            pass
+
+    def whole_recv(bus) -> tuple[float, list]:
+        # recv(0.0) ends at the first frame the filters refuse (BusABC.recv): read until a short wait is empty
         msgs = []
-        while (m := rx.recv(0.0)) is not None:
+        t0 = time.thread_time_ns()
+        while (m := bus.recv(0.002)) is not None:
             msgs.append(m)
-        full = (time.thread_time_ns() - t0) / max(len(msgs), 1)
+        return (time.thread_time_ns() - t0) / max(len(msgs), 1), msgs
+
+    def send_cost(fn) -> float:
+        t0 = time.thread_time_ns()
+        for m in flat:
+            fn(m)
+        ns = (time.thread_time_ns() - t0) / max(len(flat), 1)
+        time.sleep(0.1)
+        for bus in (rx, rx_fast):
+            drain_all(bus)
+        return ns
+
+    try:
+        recv_rounds = []
+        for _ in range(2):  # python-can's and the fast path's recv of the same datagrams, in turn
+            send_all()
+            full, msgs = whole_recv(rx)
+            fast, fast_msgs = whole_recv(rx_fast)
+            recv_rounds.append((full, fast, len(msgs), len(fast_msgs)))
+        same = [(m.arbitration_id, bytes(m.data)) for m in msgs] == [(m.arbitration_id, bytes(m.data)) for m in fast_msgs]
+        pairs = [(m.arbitration_id, bytes(m.data), m.is_fd) for m in flat]
+        send_rounds = []
+        for _ in range(2):
+            send_rounds.append((send_cost(tx.send), send_cost(tx_fast.send),
+                                send_cost(lambda m: tx_fast.send_frame(m.arbitration_id, bytes(m.data), m.is_fd))))
+        t0 = time.thread_time_ns()
+        for cid, data, fd in pairs:
+            tx_fast.send_frame(cid, data, fd)
+        direct_ns = (time.thread_time_ns() - t0) / max(len(pairs), 1)
+        time.sleep(0.1)
+        for bus in (rx, rx_fast):
+            drain_all(bus)
         send_all()
         raws = []
         t0 = time.thread_time_ns()
@@ -92,12 +136,21 @@ def main() -> None:
         own_ns, _ = per_frame(lambda m: m.arbitration_id in own and bytes(m.data), msgs)
         mark_ns, _ = per_frame(lambda m: time.perf_counter_ns(), msgs)
     finally:
-        rx.shutdown()
-        tx.shutdown()
+        for bus in (rx, rx_fast, tx, tx_fast):
+            bus.shutdown()
     print(f"per-frame CPU, warm, udp_multicast in a private namespace, {len(msgs)} frames of {a.cycles} cycles "
           f"(3 joints, classical layout)")
     print("| step | ns per frame |")
     print("|---|---|")
+    for i, (full_i, fast_i, n_i, nf_i) in enumerate(recv_rounds):
+        print(f"| round {i + 1}: python-can recv() whole ({n_i} frames) | {full_i:.0f} |")
+        print(f"| round {i + 1}: fast I/O recv() whole ({nf_i} frames) | {fast_i:.0f} |")
+    print(f"| fast / python-can recv, per round | {', '.join(f'{f / p:.2f}' for p, f, _, _ in recv_rounds)} |")
+    for i, (pc, fm, ff) in enumerate(send_rounds):
+        print(f"| round {i + 1}: send: python-can send(Message) / fast send(Message) / fast send_frame "
+              f"| {pc:.0f} / {fm:.0f} / {ff:.0f} |")
+    print(f"| fast send_frame from (id, data, fd) tuples, no Message read | {direct_ns:.0f} |")
+    print(f"| the same frames on both paths (id, data) | {same} |")
     for name, ns in (("python-can recv() whole", full), ("  socket select + recvmsg (timestamp)", socket_ns),
                      ("  msgpack unpack", unpack_ns), ("  can.Message(check=True)", message_ns),
                      ("  filter match (8 IDs)", filter_ns), ("gateway: CycleAssembler.feed (decode, CRC, assembly)",
