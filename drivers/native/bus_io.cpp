@@ -520,7 +520,10 @@ public:
     nb::object parse(nb::bytes datagram, double timestamp) {
         Fields f;
         PyObject* channel = nullptr;
-        if (!parse_datagram(reinterpret_cast<const uint8_t*>(datagram.c_str()), datagram.size(), f, channel)) return nb::none();
+        if (!parse_datagram(reinterpret_cast<const uint8_t*>(datagram.c_str()), datagram.size(), f, channel)) {
+            Py_XDECREF(channel);
+            return nb::none();
+        }
         nb::object keep = nb::steal(channel ? channel : Py_NewRef(Py_None));
         f.timestamp = timestamp;
         f.channel = channel;

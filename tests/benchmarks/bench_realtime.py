@@ -254,7 +254,7 @@ def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, second
     """The stand-in robot against ``responder`` (a command line) for ``seconds``."""
     me = [sys.executable, str(Path(__file__).resolve())] + ([] if hygiene else ["--no-rt-hygiene"])
     responder = responder + ([] if hygiene else ["--no-rt-hygiene"])
-    result = tmp / f"{name}.json"
+    result = tmp / (re.sub(r"[^\w.-]+", "_", name) + ".json")  # a run's name may hold a "/" (I/O)
     resp = subprocess.Popen(responder, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, **(env or {})))
     steal0 = None
