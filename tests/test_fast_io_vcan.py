@@ -48,10 +48,11 @@ def test_socketcan_frames_received_by_both_paths_are_equal_and_sent_ones_too() -
         fast.send_frame(0x101, bytes(range(48)), True)
         TxMessages([]).send(fast, 0x080, b"\x01\x02")
         got = _drain(plain, len(FRAMES) + 2)
-        want = [can.Message(**kw, channel="vcan0") for kw in FRAMES] + \
-            [TxMessages([0x101]).fresh(0x101, bytes(range(48))), TxMessages([]).fresh(0x080, b"\x01\x02")]
-        for w in want:
-            w.channel = "vcan0"
+        # what python-can's own send of the same frames gave python-can's recv (a: is_rx False, MSG_DONTROUTE:
+        # a frame another socket of this host sent), then TxMessages' frames as python-can would read them
+        want = a + [TxMessages([0x101]).fresh(0x101, bytes(range(48))), TxMessages([]).fresh(0x080, b"\x01\x02")]
+        for w in want[len(a):]:
+            w.channel, w.is_rx = "vcan0", a[0].is_rx
         assert [fields(m) for m in got] == [fields(m) for m in want]
     finally:
         for b in (tx, plain, fast):
