@@ -467,12 +467,20 @@ public:
         const double t0 = now_s();
         double left = timeout_s;
         for (;;) {
-            int w = wait_fd(fd_, POLLIN, left);
-            if (w < 0) raise(g_operation_error, os_text("Failed to wait for IP/UDP socket", -w), -w);
-            if (w == 0) return nb::none();
             uint8_t buf[UDP_MAX_BUFFER];
             double ts;
+            // a datagram already queued (the cycle's frames come back to back) is read without a wait
             ssize_t n = receive(buf, ts);
+            if (n < 0) {  // none queued: wait for one with the GIL released
+                int w = wait_fd(fd_, POLLIN, left);
+                if (w < 0) raise(g_operation_error, os_text("Failed to wait for IP/UDP socket", -w), -w);
+                if (w == 0) return nb::none();
+                n = receive(buf, ts);
+                if (n < 0) {  // ready but nothing to read (a spurious wake-up): wait for what is left
+                    if (!time_left(timeout_s, t0, left)) return nb::none();
+                    continue;
+                }
+            }
             Fields f;
             PyObject* channel = nullptr;
             if (!parse_datagram(buf, static_cast<size_t>(n), f, channel) || (f.timestamp = ts, !message_valid(f))) {
@@ -532,20 +540,19 @@ public:
     }
 
 private:
+    // one queued datagram, read without blocking and with the GIL held (a release for a call that
+    // does not wait would hand the GIL to a sink thread, to be had back only at its switch interval);
+    // -1: none queued
     ssize_t receive(uint8_t* buf, double& ts) {
-        ssize_t n;
-        int err = 0, flags = 0;
         alignas(cmsghdr) char control[CMSG_SPACE(sizeof(timespec))];
         msghdr mh{};
         iovec iov{buf, UDP_MAX_BUFFER};
         mh.msg_iov = &iov; mh.msg_iovlen = 1;
         if (ns_timestamps_) { mh.msg_control = control; mh.msg_controllen = sizeof control; }
-        {
-            nb::gil_scoped_release nogil;
-            n = recvmsg(fd_, &mh, 0);
-            if (n < 0) err = errno;
-            flags = mh.msg_flags;
-        }
+        ssize_t n = recvmsg(fd_, &mh, MSG_DONTWAIT);
+        const int err = n < 0 ? errno : 0;
+        const int flags = mh.msg_flags;
+        if (n < 0 && (err == EAGAIN || err == EWOULDBLOCK)) return -1;
         if (n < 0) raise(g_operation_error, os_text("Failed to receive via IP/UDP socket", err), err);
         if (ns_timestamps_) {
             // python-can: exactly one control message, SOL_SOCKET/SO_TIMESTAMPNS, else CanOperationError
@@ -573,11 +580,9 @@ private:
         if (n == 0) raise(g_operation_error, "failed to send via socket: the frame does not fit one datagram");
         ssize_t sent;
         int err = 0;
-        {
-            nb::gil_scoped_release nogil;
-            sent = sendto(fd_, buf, n, 0, reinterpret_cast<const sockaddr*>(&dest_), dest_len_);
-            if (sent < 0) err = errno;
-        }
+        // with the GIL held (see receive); a full send buffer is python-can's timeout, not a wait
+        sent = sendto(fd_, buf, n, MSG_DONTWAIT, reinterpret_cast<const sockaddr*>(&dest_), dest_len_);
+        if (sent < 0) err = errno;
         if (sent < 0 && (err == EAGAIN || err == EWOULDBLOCK)) raise(g_timeout_error, "");
         if (sent < 0) raise(g_operation_error, os_text("failed to send via socket", err), err);
         if (static_cast<size_t>(sent) < n) raise(g_timeout_error, "");
@@ -607,12 +612,17 @@ public:
         const double t0 = now_s();
         double left = timeout_s;
         for (;;) {
-            int w = wait_fd(fd_, POLLIN, left);
-            if (w < 0) raise(g_operation_error, os_text("Failed to receive", -w), -w);
-            if (w == 0) return nb::none();
             Fields f;
             uint8_t frame[CANFD_MTU];
-            capture(frame, f);
+            if (!capture(frame, f)) {  // none queued: wait for one with the GIL released
+                int w = wait_fd(fd_, POLLIN, left);
+                if (w < 0) raise(g_operation_error, os_text("Failed to receive", -w), -w);
+                if (w == 0) return nb::none();
+                if (!capture(frame, f)) {  // ready but nothing to read (a spurious wake-up)
+                    if (!time_left(timeout_s, t0, left)) return nb::none();
+                    continue;
+                }
+            }
             f.channel = channel_.ptr();
             if (filters_.matches(f.arbitration_id, f.is_extended_id)) return make_message(f);
             if (!time_left(timeout_s, t0, left)) return nb::none();
@@ -691,19 +701,17 @@ private:
         f.n_data = data_len;
     }
 
-    void capture(uint8_t* frame, Fields& f) {
+    // one queued frame, read without blocking and with the GIL held (UdpMulticastIO::receive says why);
+    // false: none queued
+    bool capture(uint8_t* frame, Fields& f) {
         alignas(cmsghdr) char control[CMSG_SPACE(sizeof(timespec))];
         msghdr mh{};
         iovec iov{frame, CANFD_MTU};
         mh.msg_iov = &iov; mh.msg_iovlen = 1;
         mh.msg_control = control; mh.msg_controllen = sizeof control;
-        ssize_t n;
-        int err = 0;
-        {
-            nb::gil_scoped_release nogil;
-            n = recvmsg(fd_, &mh, 0);
-            if (n < 0) err = errno;
-        }
+        ssize_t n = recvmsg(fd_, &mh, MSG_DONTWAIT);
+        const int err = n < 0 ? errno : 0;
+        if (n < 0 && (err == EAGAIN || err == EWOULDBLOCK)) return false;
         if (n < 0) raise(g_operation_error, os_text("Error receiving", err), err);
         if (mh.msg_flags & MSG_TRUNC) raise(g_operation_error, "Error receiving: a frame longer than canfd_frame");
         dissect_frame(frame, static_cast<size_t>(n), f);
@@ -716,6 +724,7 @@ private:
             raise(g_operation_error, "Timestamp nanoseconds field was out of range: " + std::to_string(t.tv_nsec) + " not less than 1e9");
         f.timestamp = static_cast<double>(t.tv_sec) + static_cast<double>(t.tv_nsec) * 1e-9;
         f.is_rx = !(mh.msg_flags & MSG_DONTROUTE);  // set on frames this host sent
+        return true;
     }
 
     void transmit(uint32_t can_id, uint8_t len, uint8_t flags, uint8_t len8_dlc, const uint8_t* data, size_t n, bool is_fd) {
