@@ -7,7 +7,10 @@
 #pragma once
 
 #include <pinocchio/algorithm/aba.hpp>
+#include <pinocchio/algorithm/crba.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
+
+#include <Eigen/Cholesky>
 
 #include <cmath>
 #include <vector>
@@ -77,7 +80,7 @@ class FusedCore {
     J_ = pinocchio::Data::Matrix6x::Zero(6, n);
     gravity_ = model.gravity.linear();
     q_ = Vec::Zero(n); dq_ = Vec::Zero(n); a_ = Vec::Zero(n); a_prev_ = Vec::Zero(n); a_model_ = Vec::Zero(n);
-    tmp_ = Vec::Zero(n); d_ = Vec::Zero(n); b_ = Vec::Zero(n); o_ = Vec::Zero(n);
+    tmp_ = Vec::Zero(n); tau_ = Vec::Zero(n); d_ = Vec::Zero(n); b_ = Vec::Zero(n); o_ = Vec::Zero(n);
     z_ = Vec::Zero(7 * n); zn_ = Vec::Zero(7 * n); prior_ = Vec::Zero(5 * n);
   }
 
@@ -118,6 +121,12 @@ class FusedCore {
     scratch_ = Vec::Zero(n);
     innov_[0] = Vec::Zero(2 * n + r_);
     innov_[1] = Vec::Zero(2 * n);
+    // the link row's RNEA after a model q'' in the same cycle (joints beyond the accelerometer's):
+    // from the M(q) and n(q, q') that gave that q'' (measured: cheaper than ABA + RNEA from 6 dof)
+    crba_ = r_ > 0 && n > m_;
+    M_ = Mat::Zero(n, n);
+    nle_ = Vec::Zero(n);
+    llt_ = Eigen::LLT<Mat>(n);
     designed_ = true;
   }
 
@@ -143,6 +152,7 @@ class FusedCore {
   void update(const CMap& theta, const Vec& u_prev, const CMap& tj, const CMap& acc, const CMap* ddq_given,
               bool acc_usable, double& smin, bool& singular, bool& measured) {
     const int n = n_, ns = 7 * n_;
+    have_Mn_ = false;
     if (have_prev_) {
       w_.head(ns) = z_;
       w_.segment(ns, n) = u_prev;
@@ -212,7 +222,7 @@ class FusedCore {
       w_.segment(ns + 4 * n, n) = tj;
       if (mode == 0 && r_) {  // y3's linear terms are in the folded product: only the RNEA part here
         tmp_ = a_ - b_;
-        const auto& tau = pinocchio::rnea(*model_, data_, q_, dq_, tmp_);
+        const Vec& tau = link_torque(tmp_);
         for (int i = 0; i < r_; ++i) w_[ns + 5 * n + i] = tj[i] - tau[i];
       } else {
         w_.tail(r_).setZero();
@@ -230,10 +240,31 @@ class FusedCore {
   }
 
  private:
-  // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA)
+  // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA,
+  // Pinocchio's world convention: 20 % cheaper than its local one on 6 dof). Where the link row
+  // follows in the same cycle (crba_), M(q) (CRBA), n(q, q') (NLE) and a Cholesky solve instead,
+  // kept for link_torque: CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us (6 dof)
   void model_ddq(const CMap& tj) {
     tmp_ = tj - o_;
-    a_model_ = pinocchio::aba(*model_, data_, q_, dq_, tmp_);
+    if (!crba_) {
+      a_model_ = pinocchio::aba(*model_, data_, q_, dq_, tmp_, pinocchio::Convention::WORLD);
+      return;
+    }
+    M_ = pinocchio::crba(*model_, data_, q_, pinocchio::Convention::WORLD).selfadjointView<Eigen::Upper>();
+    nle_ = pinocchio::nonLinearEffects(*model_, data_, q_, dq_);
+    llt_.compute(M_);
+    a_model_ = tmp_ - nle_;
+    llt_.solveInPlace(a_model_);
+    have_Mn_ = true;
+  }
+
+  // RNEA(q, q', ddq) = M(q) ddq + n(q, q') (the same quantity; from model_ddq's M and n where this
+  // cycle computed them at the prior's q, q', else Pinocchio's RNEA)
+  const Vec& link_torque(const Vec& ddq) {
+    if (!have_Mn_) return pinocchio::rnea(*model_, data_, q_, dq_, ddq);
+    tau_ = nle_;
+    tau_.noalias() += M_ * ddq;
+    return tau_;
   }
 
   // (11) for the accelerometer joints (T_A, W_A of (10) at the prior), the other joints' q''
@@ -267,7 +298,7 @@ class FusedCore {
   // y3 = tau_J,meas - (M(q) (a - b) + c + g + S theta'') - M0 b (FusedEstimator.link_row_residual)
   void link_row_residual(const CMap& tj, const Vec& u_prev) {
     tmp_ = a_ - b_;
-    const auto& tau = pinocchio::rnea(*model_, data_, q_, dq_, tmp_);
+    const Vec& tau = link_torque(tmp_);
     res_ = tj - tau;
     res_.noalias() -= M0_ * b_;
     if (has_S_) {
@@ -283,11 +314,13 @@ class FusedCore {
   pinocchio::FrameIndex frame_;
   int n_, m_ = 1, r_ = 0;
   double thr_;
-  bool has_S_ = false, rest_ = false, have_prev_ = false, designed_ = false;
+  bool has_S_ = false, rest_ = false, have_prev_ = false, designed_ = false, crba_ = false, have_Mn_ = false;
   Eigen::Vector3d gravity_;
   pinocchio::Data::Matrix6x J_;
   RowProduct prior_w_, fast_[2];
-  Mat L_[2], H_[2], M0_, SB_, ST_;
+  Mat L_[2], H_[2], M0_, SB_, ST_, M_;
+  Eigen::LLT<Mat> llt_;
+  Vec nle_, tau_;
   Vec zero_, q_, dq_, a_, a_prev_, a_model_, tmp_, d_, b_, o_, z_, zn_, prior_, w_, y_, res_, innov_[2], scratch_;
   long singular_cycles_ = 0, model_cycles_ = 0;
 };
