@@ -58,9 +58,19 @@ class RowProduct {
     const int* col = col_.data();
     const double* val = val_.data();
     for (Index i = 0; i < rows_; ++i) {
-      double s = 0.0;
-      for (int k = ptr_[static_cast<size_t>(i)]; k < ptr_[static_cast<size_t>(i) + 1]; ++k) s += val[k] * x[col[k]];
-      y[i] = s;
+      // four partial sums: one running sum waits on its previous add for every entry (the latency
+      // of the add bounds the loop, not its throughput); only the rounding's order differs
+      double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+      int k = ptr_[static_cast<size_t>(i)];
+      const int end = ptr_[static_cast<size_t>(i) + 1];
+      for (; k + 4 <= end; k += 4) {
+        s0 += val[k] * x[col[k]];
+        s1 += val[k + 1] * x[col[k + 1]];
+        s2 += val[k + 2] * x[col[k + 2]];
+        s3 += val[k + 3] * x[col[k + 3]];
+      }
+      for (; k < end; ++k) s0 += val[k] * x[col[k]];
+      y[i] = (s0 + s1) + (s2 + s3);
     }
   }
 
