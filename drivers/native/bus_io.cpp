@@ -222,6 +222,21 @@ inline bool time_left(double timeout_s, double t0, double& left) {
     return left > 0;
 }
 
+// One frame for BusABC.recv's loop: read_one() takes a queued frame without waiting (false: none
+// queued); only the wait between reads releases the GIL (see UdpMulticastIO::receive). False: the
+// timeout passed. A wake-up with nothing to read waits again for what is left of the timeout.
+template <class ReadOne>
+bool next_frame(int fd, double timeout_s, double t0, double& left, const char* wait_error, ReadOne&& read_one) {
+    for (;;) {
+        if (read_one()) return true;
+        int w = wait_fd(fd, POLLIN, left);
+        if (w < 0) raise(g_operation_error, os_text(wait_error, -w), -w);
+        if (w == 0) return false;
+        if (read_one()) return true;
+        if (!time_left(timeout_s, t0, left)) return false;
+    }
+}
+
 // ---- msgpack, as python-can packs a Message (use_bin_type=True) and unpacks it (raw=False) --------
 struct Reader {
     const uint8_t* p;
@@ -469,18 +484,10 @@ public:
         for (;;) {
             uint8_t buf[UDP_MAX_BUFFER];
             double ts;
-            // a datagram already queued (the cycle's frames come back to back) is read without a wait
-            ssize_t n = receive(buf, ts);
-            if (n < 0) {  // none queued: wait for one with the GIL released
-                int w = wait_fd(fd_, POLLIN, left);
-                if (w < 0) raise(g_operation_error, os_text("Failed to wait for IP/UDP socket", -w), -w);
-                if (w == 0) return nb::none();
-                n = receive(buf, ts);
-                if (n < 0) {  // ready but nothing to read (a spurious wake-up): wait for what is left
-                    if (!time_left(timeout_s, t0, left)) return nb::none();
-                    continue;
-                }
-            }
+            ssize_t n = -1;
+            if (!next_frame(fd_, timeout_s, t0, left, "Failed to wait for IP/UDP socket",
+                            [&] { return (n = receive(buf, ts)) >= 0; }))
+                return nb::none();
             Fields f;
             PyObject* channel = nullptr;
             if (!parse_datagram(buf, static_cast<size_t>(n), f, channel) || (f.timestamp = ts, !message_valid(f))) {
@@ -614,15 +621,8 @@ public:
         for (;;) {
             Fields f;
             uint8_t frame[CANFD_MTU];
-            if (!capture(frame, f)) {  // none queued: wait for one with the GIL released
-                int w = wait_fd(fd_, POLLIN, left);
-                if (w < 0) raise(g_operation_error, os_text("Failed to receive", -w), -w);
-                if (w == 0) return nb::none();
-                if (!capture(frame, f)) {  // ready but nothing to read (a spurious wake-up)
-                    if (!time_left(timeout_s, t0, left)) return nb::none();
-                    continue;
-                }
-            }
+            if (!next_frame(fd_, timeout_s, t0, left, "Failed to receive", [&] { return capture(frame, f); }))
+                return nb::none();
             f.channel = channel_.ptr();
             if (filters_.matches(f.arbitration_id, f.is_extended_id)) return make_message(f);
             if (!time_left(timeout_s, t0, left)) return nb::none();
