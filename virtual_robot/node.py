@@ -133,7 +133,7 @@ class RobotNode:
         self._tau_cmd = np.zeros(self.desc.n)
         self._enable = False
         self._cycles_without_cmd = 0
-        self._delayed: list[tuple[int, can.Message]] = []  # (cycle to send in, frame)
+        self._delayed: list[tuple[int, tuple[int, bytes]]] = []  # (cycle to send in, (id, data))
         self._stuck: dict[str, np.ndarray] = {}
         self._cmd_type = FdTorqueCommand if self.layout.fd else TorqueCommand
         self._cmd_id = self.db.frame_id(self._cmd_type)
@@ -319,17 +319,13 @@ class RobotNode:
         cid, data = self.db.encode(frame)
         return self._tx.fresh(cid, data)
 
-    def _cycle_message(self, cid: int, data: bytes) -> can.Message:
-        """A Message sent this cycle and kept by nobody (drivers.bus.TxMessages)."""
-        return self._tx.for_send(self.bus, cid, data)
-
     def cycle_messages(self, k: int, r: Readings) -> list[can.Message]:
         """Cycle k's frames (SYNC first) as CAN messages, before any injected fault."""
         return [self._message(f) for f in self._frames_for(k, r)]
 
     def _send_cycle_frames(self, k: int, r: Readings) -> None:
         st = self.stage_times
-        out: list[can.Message] = []
+        out: list[tuple[int, bytes]] = []
         faults = self.faults
         if not faults.faults and not self._delayed:  # no fault: encode and send, nothing else to ask
             frames = [self._encode(cls, args) for cls, args in self._frame_args(k, r)]
@@ -348,22 +344,22 @@ class RobotNode:
             if faults.corrupts_crc(k, name):
                 data = bytes([data[0] ^ 0xFF]) + data[1:]
             delay = faults.delay_cycles(k, name)
-            if delay:  # kept for later: a Message of its own
-                self._delayed.append((k + delay, self._tx.fresh(cid, data)))
+            if delay:  # kept for later
+                self._delayed.append((k + delay, (cid, data)))
                 continue
-            out.append(self._cycle_message(cid, data))
+            out.append((cid, data))
         due = [m for c, m in self._delayed if c <= k]
         if due:
             self._delayed = [(c, m) for c, m in self._delayed if c > k]
             # a frame held back in a TX queue goes out once the cycle's SYNC (the lowest ID) has won
             # arbitration: it lands inside the open cycle, where only its alive counter betrays it
-            at = 1 if out and out[0].arbitration_id == self._sync_id else 0
+            at = 1 if out and out[0][0] == self._sync_id else 0
             out[at:at] = due
         if st is not None:
             st.mark(ST_ENCODE)
         if faults.silent(k):
             return
-        self._send_all(out)
+        self._send_frames(out)
 
     def _send_frames(self, frames: list[tuple[int, bytes]]) -> None:
         """The cycle's (id, data) frames, each sent as TxMessages sends it (no Message on a fast-I/O bus)."""
@@ -374,16 +370,6 @@ class RobotNode:
                 stats.frames_sent += 1
             except can.CanError:
                 stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
-        if self.stage_times is not None:
-            self.stage_times.mark(ST_SEND)
-
-    def _send_all(self, out: list[can.Message]) -> None:
-        for msg in out:
-            try:
-                self.bus.send(msg)
-                self.stats.frames_sent += 1
-            except can.CanError:
-                self.stats.tx_errors += 1  # a full TX queue: the frame is lost, as on a real bus
         if self.stage_times is not None:
             self.stage_times.mark(ST_SEND)
 
