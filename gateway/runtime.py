@@ -215,7 +215,14 @@ class Gateway:
         self._publish_for: Any = None  # the publish that _publish_cycle serves (publish may be replaced)
         self._publish_cycle: Callable[[tuple], None] | None = None
         self.clock = clock
-        self.assembler = CycleAssembler(self.db, self.layout, self.n, config.safety.sample_timeout_s,
+        # the native engine assembles in C++ (gateway/native/assembler.cpp: the reference's samples and
+        # counters, tests/test_native_assembler.py); the python engine keeps the readable reference
+        if config.engine == "native":
+            from gateway.native_assembler import NativeCycleAssembler
+            assembler_type: type = NativeCycleAssembler
+        else:
+            assembler_type = CycleAssembler
+        self.assembler = assembler_type(self.db, self.layout, self.n, config.safety.sample_timeout_s,
                                         config.safety.max_sync_gap)
         self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
         self._recent_tx = RecentFrames(RECENT_TX_FRAMES)  # to tell our echoes from a second master

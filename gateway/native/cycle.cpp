@@ -728,4 +728,5 @@ NB_MODULE(_native, m) {
            nb::arg("x_d"), nb::arg("tau_d"), nb::arg("reps"))
       .def("time_pinocchio_ns", &GatewayCycle::time_pinocchio_ns, nb::arg("q"), nb::arg("dq"), nb::arg("reps"),
            nb::arg("gravity") = false, nb::arg("crba") = false);
+  { void bind_assembler(nb::module_&); bind_assembler(m); }  // gateway/native/assembler.cpp: CycleAssemblerCore
 }

@@ -8,12 +8,15 @@ the gateway runs, which returns the same frames and bytes (tests/test_fast_frame
   bytearray to the typed frame (the reference gets ``bytes(data)``, as the assembler gave it);
 - encode, per frame: the torque command of each layout (reference ``encode`` of the frame; fast:
   ``encode`` of the same frame, and ``pack`` from its fields without building the frame);
-- assembly, per cycle: ``CycleAssembler.feed`` of every frame of ``--cycles`` cycles (classical:
-  SYNC, MOTOR_POS, JOINT_TORQUE, ACCEL, with STATUS and MOTOR_ABS on their slots; FD: SYNC,
-  FD_SENSORS, STATUS), the reference decoder (``fast_decode=False``) against the fast one.
+- assembly, per cycle: ``feed`` of every frame of ``--cycles`` cycles (classical: SYNC, MOTOR_POS,
+  JOINT_TORQUE, ACCEL, with STATUS and MOTOR_ABS on their slots; FD: SYNC, FD_SENSORS, STATUS):
+  ``CycleAssembler`` with the reference decoder (``fast_decode=False``), with the fast one (what the
+  python engine runs), and ``NativeCycleAssembler`` (gateway/native/assembler.cpp: what the native
+  engine runs; the same samples, tests/test_native_assembler.py), each building its Samples.
 
-Each figure is the best of ``--repeats`` runs (the least disturbed by other load), the two codecs
-interleaved run by run; the ratio is reference / fast from the same run. One core, CPython 3.11.
+Each figure is the best of ``--repeats`` runs (the least disturbed by other load), the codecs
+interleaved run by run; each ratio is between two figures of the same run (the per-frame rows:
+reference / fast; the assembly rows: reference / fast and fast / native). One core, CPython 3.11.
 """
 
 from __future__ import annotations
@@ -36,6 +39,11 @@ from drivers.frames import (  # noqa: E402
 )
 from drivers.motor_wire import ABS_PERIOD_CYCLES, ABS_PHASES # noqa: E402
 from gateway.assembler import CycleAssembler # noqa: E402
+
+try:
+    from gateway.native_assembler import NativeCycleAssembler  # noqa: E402
+except ImportError:  # gateway._native not built: the native column is left out
+    NativeCycleAssembler = None  # type: ignore[assignment,misc]
 
 
 def best_us(fn: Callable[[], object], number: int, repeats: int) -> float:
@@ -79,9 +87,11 @@ def cycle_messages(db: FrameDatabase, fd: bool, cycles: int) -> list[can.Message
     return out
 
 
-def assembly_us(db: FrameDatabase, fd: bool, msgs: list[can.Message], cycles: int, fast: bool) -> tuple[float, int]:
-    """Wall time per cycle of feeding every frame (and the samples it closed)."""
-    asm = CycleAssembler(db, FD if fd else CLASSICAL, 6 if fd else 3, timeout_s=1.0, fast_decode=fast)
+def assembly_us(db: FrameDatabase, fd: bool, msgs: list[can.Message], cycles: int, kind: str) -> tuple[float, int]:
+    """Wall time per cycle of feeding every frame (and the samples it closed); kind: reference, fast, native."""
+    layout, n = (FD, 6) if fd else (CLASSICAL, 3)
+    asm = (NativeCycleAssembler(db, layout, n, timeout_s=1.0) if kind == "native" else
+           CycleAssembler(db, layout, n, timeout_s=1.0, fast_decode=kind == "fast"))
     closed = 0
     t0 = time.perf_counter()
     for m in msgs:
@@ -126,16 +136,23 @@ def main() -> None:
             pk = min(pk, best_us(lambda: pack(cmd.alive, cmd.tau_m_nm, cmd.enable), args.number, 1))
         print(f"{'encode ' + cmd.NAME + ' (frame)':44s} {ref:13.2f} {enc:9.2f} {ref / enc:7.1f}")
         print(f"{'encode ' + cmd.NAME + ' (pack from fields)':44s} {ref:13.2f} {pk:9.2f} {ref / pk:7.1f}")
+    kinds = ("reference", "fast", "native") if NativeCycleAssembler is not None else ("reference", "fast")
+    print(f"{'row':44s} {'reference us':>13s} {'fast us':>9s} {'ratio':>7s} {'native us':>10s} {'fast/native':>12s}")
     for fd in (False, True):
         msgs = cycle_messages(db, fd, args.cycles)
-        ref = fst = float("inf")
-        for _ in range(args.repeats):
-            r, n_ref = assembly_us(db, fd, msgs, args.cycles, fast=False)
-            f, n_fast = assembly_us(db, fd, msgs, args.cycles, fast=True)
-            assert n_ref == n_fast
-            ref, fst = min(ref, r), min(fst, f)
+        best = dict.fromkeys(kinds, float("inf"))
+        for _ in range(args.repeats):  # interleaved
+            closed = set()
+            for kind in kinds:
+                us, n_closed = assembly_us(db, fd, msgs, args.cycles, kind)
+                best[kind] = min(best[kind], us)
+                closed.add(n_closed)
+            assert len(closed) == 1, closed
+        ref, fst = best["reference"], best["fast"]
         name = f"assembly per cycle, {'FD' if fd else 'classical'} ({len(msgs) / args.cycles:.1f} frames)"
-        print(f"{name:44s} {ref:13.2f} {fst:9.2f} {ref / fst:7.1f}")
+        nat = (f" {best['native']:10.2f} {fst / best['native']:12.1f}" if "native" in best
+               else " (gateway._native not built)")
+        print(f"{name:44s} {ref:13.2f} {fst:9.2f} {ref / fst:7.1f}{nat}")
 
 
 if __name__ == "__main__":
