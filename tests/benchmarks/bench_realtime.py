@@ -20,6 +20,10 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
   per-stage p50/p99 table of where the cycle spends its wall time (a few us of timer cost; its latency row
   is not the goal's). Each gateway's own line adds its CPU time per cycle (whole process and cycle thread).
 - --switch-interval S (repeatable): the gateway with MCAP + Zenoh again at that GIL switch interval.
+- --rounds R: each 3-joint run R times, interleaved round by round (floor, fast floor, gateway, ..., then
+  again), so that the floor and the gateway sample the same stretch of the host's noise (the floor's p99
+  moves by a factor of 1.5 between runs minutes apart); a row pools its rounds' cycles, and each gateway
+  row is also judged round by round against that round's floor.
 - 6 joints, FD layout (left out with --no-fd): the real robot process (`python -m virtual_robot`, joints_simulated 6) and the
   gateway; its overruns against the FD floor's misses (stand-in robot and echo on the FD layout).
   --fd-only runs just these two; --robot-stages adds the robot's per-stage table and its wake-up lateness
@@ -225,17 +229,32 @@ def role_echo(a: argparse.Namespace) -> None:
 
 
 # ---- the runs ----------------------------------------------------------------------------------------
-def figures(result: Path) -> dict[str, float]:
+def figures(result: Path) -> dict[str, Any]:
     r = json.loads(result.read_text())
     t_sync, t_cmd = np.asarray(r["t_sync"]), np.asarray(r["t_cmd"])
     lat = (t_cmd - t_sync) * 1e6
     nxt = np.append(t_sync[1:], t_sync[-1] + 1e-3)
     miss = np.isnan(t_cmd) | (t_cmd > nxt)
-    got = lat[~np.isnan(lat)]
+    return {**summary(lat, miss), "late_sender": int(r["late_sender"]), "lat_us": lat, "miss": miss}
+
+
+def summary(lat_us: np.ndarray, miss: np.ndarray) -> dict[str, Any]:
+    """p50 / p99 / max of the answered cycles' latencies (NaN: never answered) and the deadline misses."""
+    got = lat_us[~np.isnan(lat_us)]
     p = np.percentile(got, [50, 99]) if len(got) else [np.nan, np.nan]
-    return {"cycles": len(t_sync), "p50": float(p[0]), "p99": float(p[1]), "max": float(got.max()) if len(got) else np.nan,
-            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(t_cmd).sum()),
-            "late_sender": int(r["late_sender"])}
+    return {"cycles": len(lat_us), "p50": float(p[0]), "p99": float(p[1]), "max": float(got.max()) if len(got) else np.nan,
+            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(lat_us).sum())}
+
+
+def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row from the rounds of one run name (--rounds): the cycles of all rounds together; the CPU steal
+    averaged; the logs of the last round (its own summary and stage lines)."""
+    if len(runs) == 1:
+        return runs[0]
+    lat, miss = np.concatenate([r["lat_us"] for r in runs]), np.concatenate([r["miss"] for r in runs])
+    return {**runs[-1], **summary(lat, miss), "late_sender": sum(r["late_sender"] for r in runs),
+            "steal": float(np.mean([r["steal"] for r in runs])), "lat_us": lat, "miss": miss,
+            "rounds": [(r["p99"], r["miss_pct"]) for r in runs]}
 
 
 def _stop(p: subprocess.Popen, timeout: float = 30.0) -> str:
@@ -325,6 +344,8 @@ def row(r: dict[str, Any]) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=60.0, help="length of each run (default 60)")
+    p.add_argument("--rounds", type=int, default=1, metavar="R",
+                   help="make each 3-joint run R times, interleaved round by round; a row pools its rounds (default 1)")
     p.add_argument("-i", "--interface", help="a CAN bus instead of udp_multicast in a private namespace")
     p.add_argument("-c", "--channel")
     p.add_argument("--role", choices=("sender", "echo"), help=argparse.SUPPRESS)
@@ -413,38 +434,39 @@ def node_settings(spec: str) -> dict[str, Any]:
 
 def three_joint_rows(a: argparse.Namespace, tmp: Path, bus: dict[str, Any], me: list[str],
                      rows: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The 3-joint floor and gateway runs (appended to ``rows``); the plain gateway's and the staged one's."""
+    """The 3-joint floor and gateway runs (appended to ``rows``); the plain gateway's and the staged one's.
+    With --rounds R every run is made R times, the runs interleaved round by round (floor, gateway, ...,
+    floor, gateway, ...), so that each row samples the same stretch of the host's noise; a row pools its
+    rounds' cycles."""
     r3, g3 = configs(tmp, bus, 3, None)
-    rows.append(run_pair(tmp, "floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)],
-                         r3, a.seconds))
-    rows.append(run_pair(tmp, "floor, fast I/O", me + ["--role", "echo", "--echo-io", "auto", "--gateway-config",
-                                                       str(g3)], r3, a.seconds))
+    _, gz = configs(tmp, bus, 3, _free_port())
     n = ["--cycles", str(int(a.seconds * 1000)), "--idle-timeout", str(HELLO_TIMEOUT_S)]  # ends on its own
     io = io_label()
-    gw = run_pair(tmp, f"gateway ({io}), no sinks", [sys.executable, "-m", "gateway", "--config", str(g3), "--no-zenoh", *n],
-                  r3, a.seconds)
-    rows.append(gw)
-    _, gz = configs(tmp, bus, 3, _free_port())
-    gwz = run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on", [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
-                                                     str(tmp / "bench.mcap"), *n],
-                   r3, a.seconds)
-    rows.append(gwz)
-    stages = run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, stages timed", [sys.executable, "-m", "gateway", "--config",
-                      str(gz), "--log", str(tmp / "bench-st.mcap"), *n], r3, a.seconds,
-                      env={"ELASTIC_HIL_STAGES": "1"})
-    rows.append(stages)
+    gateway = [sys.executable, "-m", "gateway", "--config"]
+    # (name, responder's command line, its extra environment, hygiene); a log path per round (below)
+    specs: list[tuple[str, list[str], dict[str, str] | None, bool]] = [
+        ("floor: bare python-can echo", me + ["--role", "echo", "--gateway-config", str(g3)], None, True),
+        ("floor, fast I/O", me + ["--role", "echo", "--echo-io", "auto", "--gateway-config", str(g3)], None, True),
+        (f"gateway ({io}), no sinks", gateway + [str(g3), "--no-zenoh", *n], None, True),
+        (f"gateway ({io}), MCAP + Zenoh on", gateway + [str(gz), "--log", "{log}", *n], None, True),
+        (f"gateway ({io}), MCAP + Zenoh on, stages timed", gateway + [str(gz), "--log", "{log}", *n],
+         {"ELASTIC_HIL_STAGES": "1"}, True),
+    ]
     for si in a.switch_interval:
-        rows.append(run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, switch interval {si * 1e6:g} us",
-                             [sys.executable, "-m", "gateway", "--config", str(gz), "--log",
-                              str(tmp / f"bench-si{si}.mcap"), *n], r3, a.seconds,
-                             env={"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}))
+        specs.append((f"gateway ({io}), MCAP + Zenoh on, switch interval {si * 1e6:g} us",
+                      gateway + [str(gz), "--log", "{log}", *n], {"ELASTIC_HIL_SWITCH_INTERVAL_S": repr(si)}, True))
     if a.without_hygiene:
-        rows.append(run_pair(tmp, "floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], r3,
-                             a.seconds, hygiene=False))
-        rows.append(run_pair(tmp, f"gateway ({io}), MCAP + Zenoh on, no hygiene", [sys.executable, "-m", "gateway",
-                             "--config", str(gz), "--log", str(tmp / "bench-nh.mcap"), *n], r3, a.seconds,
-                             hygiene=False))
-    return gw, stages
+        specs.append(("floor, no hygiene", me + ["--role", "echo", "--gateway-config", str(g3)], None, False))
+        specs.append((f"gateway ({io}), MCAP + Zenoh on, no hygiene", gateway + [str(gz), "--log", "{log}", *n],
+                      None, False))
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name, *_ in specs}
+    for k in range(a.rounds):
+        for i, (name, cmd, env, hygiene) in enumerate(specs):
+            cmd = [c.replace("{log}", str(tmp / f"bench-{i}-{k}.mcap")) for c in cmd]
+            runs[name].append(run_pair(tmp, name, cmd, r3, a.seconds, hygiene=hygiene, env=env))
+    for name, *_ in specs:
+        rows.append(pooled(runs[name]))
+    return rows[-len(specs) + 2], rows[-len(specs) + 4]
 
 
 def fd_robot_line(label: str, rg6: dict[str, Any], fd_floor: dict[str, Any]) -> None:
@@ -493,6 +515,13 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
             print(f"{g['name']}: p99 {g['p99']:.0f} us vs goal 1.2 x {label} p99 + 50 us = {bound_p99:.0f} us "
                   f"({'met' if g['p99'] <= bound_p99 else 'not met'}); misses {g['miss_pct']:.2f} % vs goal {label} "
                   f"+ 0.1 pp = {fl['miss_pct'] + 0.1:.2f} % ({'met' if g['miss_pct'] <= fl['miss_pct'] + 0.1 else 'not met'})")
+        if "rounds" in g and "rounds" in floor:  # each round against the floor of the same round
+            verdicts = []
+            for k, ((p99, miss), (f99, fmiss)) in enumerate(zip(g["rounds"], floor["rounds"])):
+                ok = p99 <= 1.2 * f99 + 50 and miss <= fmiss + 0.1
+                verdicts.append(f"round {k + 1}: p99 {p99:.0f} vs {1.2 * f99 + 50:.0f}, misses {miss:.2f} vs "
+                                f"{fmiss + 0.1:.2f} % ({'met' if ok else 'not met'})")
+            print("  by round, against that round's floor: " + "; ".join(verdicts))
         print(f"  its own figures: {gateway_line(g['responder_log'])}")
     if rg6 is not None and fd_floor is not None:
         fd_robot_line("", rg6, fd_floor)
