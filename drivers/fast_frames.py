@@ -22,6 +22,13 @@ range or NaN, a tuple of the wrong length) goes to ``FrameDatabase.decode``/``en
 reference, and tests/test_fast_frames.py checks that the fast path returns the same frames and bytes
 as the reference for every frame type of both layouts over random payloads and the golden frames.
 Only the gateway's strict mode is generated (CRC checked, exact length); other modes use the reference.
+
+The packers that the per-cycle senders call (``packers``: the robot's SYNC and sensor frames, the gateway's
+torque command) are drivers._native's FramePacker where the extension is built (drivers/native/frame_pack.cpp):
+the generated packer's fast path in C (the same range checks, double arithmetic, round half to even, bits
+and CRC), the generated packer itself for any argument it does not take (an enum, NaN, a value beyond its
+range, a numpy scalar); tests/test_fast_frames.py checks the two give the same bytes or the same error. The
+FD sensor frame packs in 0.8 us against 23 us (tests/benchmarks/bench_robot_frames.py).
 """
 
 from __future__ import annotations
@@ -31,6 +38,11 @@ import enum
 from typing import Any, Callable
 
 from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
+
+try:  # the per-cycle frames' packer in C (drivers/native/frame_pack.cpp); absent in a checkout without .ci/setup
+    from drivers import _native
+except ImportError:
+    _native = None
 from drivers.frames import (
     ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, FrameDatabase, GatewayState, MessageCodec, RobotFault,
     RobotMode, SignalLayout, TypedFrame, WatchdogState,
@@ -108,23 +120,74 @@ def _value_expr(s: SignalLayout, raw: str) -> str:
     return f"({raw}) * {s.scale!r} + {s.offset!r}"
 
 
+def _pack_slots(codec: MessageCodec) -> dict[str, tuple[int, int, float, float, float, float]]:
+    """MessageCodec.pack's plan by signal: (start bit, mask, lo, hi, scale, offset); within [lo, hi] a value
+    is packed as round((v - offset) / scale), outside it the reference saturates or raises."""
+    return {name: (start, mask, lo, hi, scale, offset) for name, start, mask, lo, hi, scale, offset, _s in codec._pack_plan}
+
+
+def _covered(cls: type) -> set[str]:
+    """The signals that the frame type's alive and fields set."""
+    out = {"AliveCounter"}
+    for sig in _FIELD_SIGNALS[cls].values():
+        out.update(sig if isinstance(sig, tuple) else (sig,))
+    return out
+
+
+def _const_word(codec: MessageCodec, cls: type) -> int:
+    """The bits of the signals that no field sets: 0 as MessageCodec.pack takes it."""
+    word, covered = 0, _covered(cls)
+    for name, (start, mask, lo, hi, scale, offset) in _pack_slots(codec).items():
+        if name not in covered:
+            raw = int(round((0 - offset) / scale)) if lo <= 0 <= hi else codec.signal(name).to_raw(0)[0]
+            word |= (raw & mask) << start
+    return word
+
+
+def _native_packer(codec: MessageCodec, cls: type, fallback: Callable[..., tuple[int, bytes]]) -> Any:
+    """drivers._native's FramePacker of this frame type (drivers/native/frame_pack.cpp): the generated
+    packer's fast path in C, the generated packer itself for everything else; None where not built."""
+    if _native is None:
+        return None
+    plan = _pack_slots(codec)
+    arity, slots = [], []
+    for sig in _FIELD_SIGNALS[cls].values():
+        names = sig if isinstance(sig, tuple) else (sig,)
+        arity.append(len(sig) if isinstance(sig, tuple) else 0)
+        slots += [plan[s] for s in names]
+    return _native.FramePacker(codec.frame_id, _const_word(codec, cls).to_bytes(codec.length, "little"),
+                               plan["AliveCounter"], arity, slots, bytes(_TABLE), _id_state(codec.frame_id),
+                               ALIVE_MODULO, fallback)
+
+
 class FastFrames:
     """``decode(can_id, data)`` and ``encode(frame)`` with the results of ``FrameDatabase.decode`` (strict:
     CRC checked, exact length) and ``FrameDatabase.encode`` (saturating), generated per frame ID."""
 
-    def __init__(self, db: FrameDatabase) -> None:
+    def __init__(self, db: FrameDatabase, native: bool = True) -> None:
         self.db = db
         self._powers = _table_powers(max(c.length for c in db.codecs_by_id.values()))
         self.decoders: dict[int, Callable[[bytes | bytearray], TypedFrame]] = {}
         self.encoders: dict[type, Callable[[TypedFrame], tuple[int, bytes]]] = {}
-        # pack_<NAME>(alive, *fields in the dataclass's order) -> (CAN ID, data): encode without a frame object
+        # pack_<NAME>(alive, *fields in the dataclass's order) -> (CAN ID, data): encode without a frame object;
+        # drivers._native's FramePacker where built and native (the generated one's fast path in C, the same
+        # bytes), else the generated pack_<NAME> itself (kept in python_packers either way). The per-cycle
+        # senders (the robot's frames, the gateway's command) take these; encode(frame) stays generated Python
         self.packers: dict[type, Callable[..., tuple[int, bytes]]] = {}
+        self.python_packers: dict[type, Callable[..., tuple[int, bytes]]] = {}
         self.sources: dict[str, str] = {}  # name -> generated source, for reading and the tests
         for name, cls in FRAME_TYPES.items():
             codec = db.codecs_by_name[name]
             self.decoders[codec.frame_id] = self._compile(f"decode_{name}", *self._decoder_source(codec, cls))
             self.encoders[cls] = self._compile(f"encode_{name}", *self._encoder_source(codec, cls))
-            self.packers[cls] = self.encoders[cls].__globals__[f"pack_{name}"]
+            ns = self.encoders[cls].__globals__
+            self.python_packers[cls] = ns[f"pack_{name}"]
+            # encode_<NAME>(frame) keeps the generated packer: the FramePacker holds that function (its
+            # fallback), and a FramePacker in the function's own namespace would be a reference cycle
+            # through an object the collector cannot traverse
+            fast = _native_packer(codec, cls, ns[f"pack_{name}"]) if native else None
+            self.packers[cls] = fast if fast is not None else self.python_packers[cls]
+        self.native = native and _native is not None
 
     def decode(self, can_id: int, data: bytes | bytearray) -> TypedFrame:
         """= ``FrameDatabase.decode(can_id, bytes(data))``: the same frame, or the same ``FrameError``."""
@@ -208,12 +271,10 @@ class FastFrames:
         if names != ["alive", *fields]:  # the packer builds cls(*args) for the reference
             raise ValueError(f"{cls.__name__}: fields {names}, expected alive, {fields}")
         ref = g.const(lambda *args, _cls=cls, _encode=self.db.encode: _encode(_cls(*args)))
-        plan = {name: (start, mask, lo, hi, scale, offset)
-                for name, start, mask, lo, hi, scale, offset, _s in codec._pack_plan}
+        plan = _pack_slots(codec)
         params = ", ".join(["alive"] + [f"f_{f}" for f in fields])
         lines = [f"def pack_{codec.name}({params}):"]
         terms: list[str] = []
-        covered = {"AliveCounter"}
 
         def packed(sname: str, value: str) -> None:
             start, mask, lo, hi, scale, offset = plan[sname]
@@ -234,7 +295,6 @@ class FastFrames:
                 for i, sname in enumerate(sig):
                     lines.append(f"    v_{sname} = _float(f_{fname}[{i}])")
                     packed(sname, f"v_{sname}")
-                    covered.add(sname)
             else:
                 # FrameDatabase.encode_checked: bool and enum values go in as int; plain numbers as they are
                 lines.append(f"    v_{fname} = f_{fname}")
@@ -243,12 +303,7 @@ class FastFrames:
                 lines.append(f"    elif v_{fname}.__class__ not in (int, float):")
                 lines.append(f"        return {ref}({params})")
                 packed(sig, f"v_{fname}")
-                covered.add(sig)
-        const_word = 0
-        for name, (start, mask, lo, hi, scale, offset) in plan.items():
-            if name not in covered:  # a signal no field sets: 0, as MessageCodec.pack takes it
-                raw = int(round((0 - offset) / scale)) if lo <= 0 <= hi else codec.signal(name).to_raw(0)[0]
-                const_word |= (raw & mask) << start
+        const_word = _const_word(codec, cls)
         lines.append(f"    w = {' | '.join(terms + [str(const_word)])}")
         crc = _crc_expr(g, cid, n, lambda i: f"((w >> {8 * i}) & 255)", self._powers)
         lines.append(f"    return {cid}, (w | ({crc})).to_bytes({n}, 'little')")

@@ -198,3 +198,95 @@ def test_one_codec_per_database_freed_with_it() -> None:
     del db, fast
     gc.collect()
     assert ref() is None  # a gateway made and dropped (tests make thousands) leaves nothing behind
+
+
+def _native_packers() -> FastFrames:
+    """The codec with drivers._native's FramePacker: .ci/setup builds it (README), so missing is a failure."""
+    assert FAST.native, "drivers._native not built: run .ci/setup"
+    return FAST
+
+
+def _tie(rng: random.Random, s) -> float:
+    """A value whose (v - offset) / scale is (about) k + 0.5: where round-half-to-even decides."""
+    k = rng.randint(int(s.raw_min), int(s.raw_max) - 1) if s.raw_max > s.raw_min else 0
+    return (k + 0.5) * s.scale + s.offset
+
+
+def _any_value(rng: random.Random, s, in_tuple: bool) -> object:
+    """What a sender might hand a packer, and some things it should not."""
+    pick = rng.random()
+    if pick < 0.15:
+        return _tie(rng, s)
+    if pick < 0.25:
+        v = rng.randint(int(s.minimum) - 2, int(s.maximum) + 2) if abs(s.maximum) < 1e9 else rng.randint(-5, 5)
+        return v  # an int where a float is usual (and beyond the range at the ends)
+    if pick < 0.30:
+        return rng.random() < 0.5  # a bool
+    if pick < 0.34:
+        import numpy as np
+
+        return np.float64(rng.uniform(s.minimum, s.maximum))  # a float subclass: the generated path's
+    if pick < 0.36:
+        return rng.choice([2 ** 70, -(2 ** 70), 2 ** 53 + 1, "1.5", None])
+    return _random_value(rng, s)
+
+
+@pytest.mark.parametrize("name", list(FRAME_TYPES))
+def test_the_native_packer_gives_the_generated_packer_s_bytes_or_its_error(name: str) -> None:
+    """drivers/native/frame_pack.cpp against the generated pack_<NAME>: the same (CAN ID, data) or the same
+    exception (type and words), over tuples and lists, ints, bools, ties, -0.0, NaN, out of range, wrong
+    lengths, numpy floats and things no sender gives."""
+    fast = _native_packers()
+    cls = FRAME_TYPES[name]
+    codec = DB.codecs_by_name[name]
+    native, python = fast.packers[cls], fast.python_packers[cls]
+    assert native is not python
+    rng = random.Random("native " + name)
+
+    def outcome(fn, *args):
+        try:
+            return "ok", fn(*args)
+        except Exception as exc:  # noqa: BLE001 (compared, type and words)
+            return "error", (type(exc), str(exc))
+
+    for _ in range(3000):
+        args: list[object] = [rng.choice([rng.randrange(16), rng.randrange(-100, 100), 65535, 2 ** 64, 3.0])]
+        for sig in _FIELD_SIGNALS[cls].values():
+            if isinstance(sig, tuple):
+                size = len(sig) if rng.random() > 0.02 else len(sig) + rng.choice([-1, 1])
+                items = [_any_value(rng, codec.signal(sig[min(i, len(sig) - 1)]), True) for i in range(size)]
+                args.append(tuple(items) if rng.random() < 0.8 else items)
+            else:
+                args.append(_any_value(rng, codec.signal(sig), False))
+        assert outcome(native, *args) == outcome(python, *args), (name, args)
+
+
+def test_the_native_packer_takes_the_senders_arguments_itself_and_hands_the_rest_on() -> None:
+    """The fast path is exercised (the bytes compared above are the C code's, not the fallback's): the
+    arguments the robot and the gateway send never reach the fallback; an enum, NaN or a numpy float do."""
+    from drivers.fast_frames import _native_packer
+    from drivers.frames import RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState
+
+    _native_packers()
+    calls: list[tuple] = []
+
+    def packer(cls):
+        python = FAST.python_packers[cls]
+
+        def fallback(*args):
+            calls.append(args)
+            return python(*args)
+        return _native_packer(DB.codecs_by_name[cls.NAME], cls, fallback)
+
+    sync, cmd, status = packer(Sync), packer(TorqueCommand), packer(RobotStatus)
+    assert sync(5, 1234, True, False) == FAST.python_packers[Sync](5, 1234, True, False)
+    assert cmd(21, (1.0, -2.5, 0.0), True) == FAST.python_packers[TorqueCommand](21, (1.0, -2.5, 0.0), True)
+    assert cmd(3, [0.125, -0.0, 40], False) == FAST.python_packers[TorqueCommand](3, [0.125, -0.0, 40], False)
+    assert calls == []
+    status(1, RobotMode.READY, RobotFault(0), WatchdogState.ARMED)
+    with pytest.raises(SignalRangeError):  # the reference's word for it, through the fallback
+        cmd(3, (math.nan, 0.0, 0.0), True)
+    import numpy as np
+
+    cmd(3, (np.float64(1.0), 0.0, 0.0), True)
+    assert len(calls) == 3

@@ -750,8 +750,12 @@ private:
 
 }  // namespace
 
+void bind_frame_pack(nb::module_& m);  // frame_pack.cpp
+
 NB_MODULE(_native, m) {
-    m.doc() = "Per-frame recv/send on the sockets python-can opened (SocketCAN, udp_multicast); see drivers/fast_io.py";
+    m.doc() = ("Per-frame recv/send on the sockets python-can opened (SocketCAN, udp_multicast), see drivers/fast_io.py; "
+               "the per-cycle frames' packer, see drivers/fast_frames.py");
+    bind_frame_pack(m);
     m.def("init", &init, nb::arg("message_type"), nb::arg("operation_error"), nb::arg("timeout_error"),
           "Give the module can.Message and python-can's error classes (once, before any recv/send)");
     nb::class_<UdpMulticastIO>(m, "UdpMulticastIO")

@@ -3,8 +3,10 @@
 
 6 joints on the FD layout, no faults, a python-can virtual bus (its send keeps nothing: the reused
 Message path) and nobody listening: per cycle, the sensors' sample and the encode + send of the cycle's
-frames (SYNC, FD_SENSORS, STATUS every 10th), with the generated codec (drivers/fast_frames.py) and with
-the reference FrameDatabase, interleaved in blocks in one run; and the decode of one FD command.
+frames (SYNC, FD_SENSORS, STATUS every 10th), with the reference FrameDatabase, the generated codec
+(drivers/fast_frames.py) with its Python packers, and the same with drivers._native's FramePacker (the
+default where built: drivers/native/frame_pack.cpp), interleaved in blocks in one run; and the decode of
+one FD command. A last table: each packer alone per call, generated Python against native.
 """
 
 from __future__ import annotations
@@ -20,7 +22,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from drivers.frames import FD, FdTorqueCommand, FrameDatabase  # noqa: E402
+from drivers.fast_frames import FastFrames  # noqa: E402
+from drivers.frames import (  # noqa: E402
+    FD, Accel, FdSensors, FdTorqueCommand, FrameDatabase, JointTorque, MotorPosition, Sync, TorqueCommand,
+)
 from drivers.robot_description import load_robot_description  # noqa: E402
 from virtual_robot.node import NodeConfig, RobotNode  # noqa: E402
 
@@ -30,9 +35,15 @@ def main() -> None:
     p.add_argument("--cycles", type=int, default=20000)
     a = p.parse_args()
     desc = load_robot_description(ROOT / "configs" / "robots" / "kr15_2.yaml", 6)
-    db = FrameDatabase()
     bus = can.Bus(interface="virtual", channel="bench-robot-frames", receive_own_messages=False)
-    nodes = {ref: RobotNode(desc, bus, db, FD, NodeConfig(lockstep=True), reference_codec=ref) for ref in (False, True)}
+    codecs = ("reference codec", "generated, Python packers", "generated, native packers")
+    nodes = {}
+    for name in codecs:
+        db = FrameDatabase()  # each its own FastFrames (FastFrames.of keeps one per database)
+        db.__dict__["_fast_frames"] = FastFrames(db, native=name.endswith("native packers"))
+        nodes[name] = RobotNode(desc, bus, db, FD, NodeConfig(lockstep=True), reference_codec=name == codecs[0])
+    if not nodes[codecs[2]]._frames.native:
+        raise SystemExit("drivers._native not built: run .ci/setup")
     cmd = db.encode(FdTorqueCommand(3, (1.5, -2.0, 0.25, 7.0, -0.5, 3.0), True))
     msg = can.Message(arbitration_id=cmd[0], data=cmd[1], is_fd=True)
     per = {ref: {"sample": [], "encode + send": [], "command decode": []} for ref in nodes}
@@ -59,11 +70,37 @@ def main() -> None:
         bus.shutdown()
     print(f"robot frame work per cycle, 6 joints, FD layout, no faults, {a.cycles} cycles each, us "
           f"(median over blocks of {block} cycles, interleaved)")
-    print("| stage | reference codec | generated codec | ratio |")
+    print("| stage | " + " | ".join(codecs) + " | reference / native | Python / native packers |")
+    print("|---|---|---|---|---|---|")
+    for stage in per[codecs[0]]:
+        m = [float(np.median(per[c][stage])) for c in codecs]
+        print(f"| {stage} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[0] / m[2]:.2f} | {m[1] / m[2]:.2f} |")
+    packer_table(FastFrames(FrameDatabase()))
+
+
+def packer_table(fast: FastFrames) -> None:
+    """Each per-cycle frame's packer alone, per call (best of 7 blocks of 20,000 calls, interleaved)."""
+    calls = [(Sync, (5, 12345, True, False)),
+             (FdSensors, (3, (0.1, -0.2, 1.5, -3.0, 100.0, -2000.0), (1.0, -2.0, 300.5, -3276.8, 0.0, 3276.7),
+                          (1.2, -9.8004, 39.3))),
+             (MotorPosition, (7, (0.012345, 0.1, 0.131071))), (JointTorque, (15, (100.25, -512.5, 0.0))),
+             (Accel, (0, (0.0048, -9.8112, 39.0))), (TorqueCommand, (9, (250.0, -1000.0, 2047.75), True)),
+             (FdTorqueCommand, (1, (1.0, 2.0, -3.0, 1000.0, -2000.0, 0.1), False))]
+    print("each packer alone, us per call (best of 7 blocks of 20,000 calls, interleaved)")
+    print("| frame | generated Python packer | native FramePacker | ratio |")
     print("|---|---|---|---|")
-    for stage in per[False]:
-        ref, fast = float(np.median(per[True][stage])), float(np.median(per[False][stage]))
-        print(f"| {stage} | {ref:.2f} | {fast:.2f} | {ref / fast:.2f} |")
+    n = 20000
+    for cls, args in calls:
+        py, nat = fast.python_packers[cls], fast.packers[cls]
+        assert py(*args) == nat(*args)
+        best = {py: float("inf"), nat: float("inf")}
+        for _ in range(7):
+            for fn in (py, nat):
+                t0 = time.perf_counter_ns()
+                for _ in range(n):
+                    fn(*args)
+                best[fn] = min(best[fn], (time.perf_counter_ns() - t0) / n / 1e3)
+        print(f"| {cls.NAME} | {best[py]:.2f} | {best[nat]:.2f} | {best[py] / best[nat]:.1f} |")
 
 
 if __name__ == "__main__":
