@@ -19,6 +19,8 @@ with ``.cycle`` and ``.t_sync_s``, not a Sample being filled. ``errors`` is the 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
@@ -98,8 +100,18 @@ def assembler_plan(db: FrameDatabase, layout: Layout, joints: int, timeout_s: fl
         "flags": {f.name: int(f) for f in SampleFlag if f.name},
         "crc_table": list(_TABLE), "crc_init": CRC8_INIT, "crc_xorout": CRC8_XOROUT, "own_ids": own,
         "codecs": [_codec_plan(db, name, cls, layout) for name, cls in FRAME_TYPES.items()],
-        "errors": errors, "sample": Sample, "flag": SampleFlag, "np_empty": np.empty,
+        "errors": errors, "sample": Sample, "sample_fields": _sample_fields(), "flag": SampleFlag,
+        "np_empty": np.empty,
     }
+
+
+def _sample_fields() -> list[str]:
+    """Sample's fields in order; C++ sets them on a bare instance, which is what the dataclass's
+    generated __init__ does where there is no __post_init__, no slots and no frozen."""
+    params = Sample.__dataclass_params__  # type: ignore[attr-defined]
+    if hasattr(Sample, "__post_init__") or hasattr(Sample, "__slots__") or params.frozen or not params.init:
+        raise TypeError("gateway.assembler.Sample is no longer a plain dataclass: build it by its __init__")
+    return [f.name for f in dataclasses.fields(Sample)]
 
 
 class NativeCycleAssembler(_native.CycleAssemblerCore):

@@ -257,7 +257,11 @@ class CycleAssemblerCore {
 
     errors = nb::borrow(plan["errors"]);
     sample_cls_ = nb::borrow(plan["sample"]);
+    if (!PyType_Check(sample_cls_.ptr())) throw std::invalid_argument("CycleAssemblerCore: sample is not a class");
+    for (nb::handle f : nb::cast<nb::list>(plan["sample_fields"])) sample_fields_.push_back(nb::borrow<nb::str>(f));
+    if (sample_fields_.size() != 9) throw std::invalid_argument("CycleAssemblerCore: a Sample has 9 fields");
     flag_cls_ = nb::borrow(plan["flag"]);
+    flag_cache_.assign(size_t(1) << 12, nb::object());
     np_empty_ = nb::borrow(plan["np_empty"]);
     for (const char* n : {"bad_crc", "bad_length", "unknown_id", "late", "repeated", "missing", "cycle_jumps",
                           "invalid", "bad_flags", "sync_rejected", "abs_mismatch"})
@@ -636,6 +640,13 @@ class CycleAssemblerCore {
     return a;
   }
 
+  nb::object flag_object(int64_t flags) {  // SampleFlag(flags), one object per value (an enum call costs ~1 us)
+    if (flags < 0 || flags >= int64_t(flag_cache_.size())) return flag_cls_(flags);
+    nb::object& f = flag_cache_[size_t(flags)];
+    if (!f.is_valid()) f = flag_cls_(flags);
+    return f;
+  }
+
   // CycleAssembler._close: the missing frames flagged and counted, the robot's fault bits; a Sample
   nb::object close(double t_s) {
     Cycle& s = cur_c_;
@@ -661,9 +672,19 @@ class CycleAssemblerCore {
     cur_ = false;
     current_obj_ = nb::none();
     nb::object none = nb::none();
-    return sample_cls_(s.cycle, s.t_sync_s, s.has_theta ? array(s.theta, joints_) : none,
-                       s.has_tau ? array(s.tau, joints_) : none, s.has_acc ? array(s.acc, 3) : none,
-                       flag_cls_(s.flags), t_s, s.prev_applied, s.prev_fresh);
+    // the dataclass's own __init__ only sets its fields in order (the plan checks it has no
+    // __post_init__, no slots, no frozen): set them on a bare instance, a third of its cost
+    nb::object values[9] = {nb::int_(s.cycle), nb::float_(s.t_sync_s),
+                            s.has_theta ? array(s.theta, joints_) : none, s.has_tau ? array(s.tau, joints_) : none,
+                            s.has_acc ? array(s.acc, 3) : none, flag_object(s.flags), nb::float_(t_s),
+                            nb::bool_(s.prev_applied), nb::bool_(s.prev_fresh)};
+    PyTypeObject* type = reinterpret_cast<PyTypeObject*>(sample_cls_.ptr());
+    nb::object obj = nb::steal(type->tp_alloc(type, 0));
+    if (!obj.is_valid()) throw nb::python_error();
+    for (int i = 0; i < 9; ++i)
+      if (PyObject_GenericSetAttr(obj.ptr(), sample_fields_[size_t(i)].ptr(), values[i].ptr()) != 0)
+        throw nb::python_error();
+    return obj;
   }
 
   int joints_ = 0;
@@ -691,6 +712,8 @@ class CycleAssemblerCore {
   std::optional<int64_t> last_rejected_alive_;
 
   nb::object sample_cls_, flag_cls_, np_empty_;
+  std::vector<nb::str> sample_fields_;
+  std::vector<nb::object> flag_cache_;
   nb::object one_ = nb::int_(1);
   std::vector<nb::str> names_;
   nb::str a_id_{"arbitration_id"}, a_ext_{"is_extended_id"}, a_fd_{"is_fd"}, a_remote_{"is_remote_frame"},
