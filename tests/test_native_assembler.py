@@ -410,3 +410,30 @@ def test_the_reference_s_behaviour_tests_pass_on_the_native_class(module: Any, n
             fn(direction)
     else:
         fn()
+
+
+# ---- the MCAP / replay path ------------------------------------------------------------------------------
+
+def test_a_recorded_run_with_faults_replays_the_same_through_either_assembler(tmp_path, monkeypatch) -> None:
+    """A live run (native engine: the native assembler) with lost, corrupted and miscounted frames,
+    replayed bit for bit; and the same replay with the reference assembler under the native engine
+    gives the same estimates and commands."""
+    from elastic_hil.app import run_in_process
+    from gateway.replay import replay
+    from tests.test_gateway_runtime import _configs
+    from virtual_robot.faults import Fault
+
+    rc, gc = _configs()
+    assert gc.engine == "native"
+    rc = replace(rc, faults=(Fault("drop_frame", 30, 60, {"frame": "ROBOT_JOINT_TORQUE", "every": 3}),
+                             Fault("corrupt_crc", 70, 75, {"frame": "ROBOT_MOTOR_POS"}),
+                             Fault("bad_counter", 90, 93, {"frame": "ROBOT_ACCEL", "offset": 1})))
+    run = run_in_process(rc, gc, 150, tmp_path / "f.mcap", channel="native-asm-replay")
+    errors = dict(vars(run.gateway.assembler.errors))
+    assert type(run.gateway.assembler) is NativeCycleAssembler and errors["bad_crc"] > 0 and errors["late"] > 0
+    native = replay(tmp_path / "f.mcap", gc)
+    assert native.engine == "native" and native.replayed == native.recorded and native.replayed
+    assert native.replayed_commands == native.recorded_commands
+    monkeypatch.setattr(native_assembler, "NativeCycleAssembler", CycleAssembler)  # what Gateway builds
+    reference = replay(tmp_path / "f.mcap", gc)
+    assert reference.replayed == native.replayed and reference.replayed_commands == native.replayed_commands
