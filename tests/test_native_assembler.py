@@ -306,6 +306,51 @@ def test_a_sync_gap_above_one_and_a_resync_run_are_identical() -> None:
     assert cyc == sorted(cyc)
 
 
+def random_payload_cycles(layout: Layout, seed: int, cycles: int = 300) -> list[Step]:
+    """Each cycle's SYNC, then its frames with random payloads (every raw value of every signal, signed
+    extremes, enum values outside their members, absolute frames for any joint and coarse value) under
+    the cycle's alive counter and a good CRC: the values decoded and stored bit for bit."""
+    rng = random.Random(seed)
+    names = (["ROBOT_FD_SENSORS"] if layout.fd else ["ROBOT_MOTOR_POS", "ROBOT_JOINT_TORQUE", "ROBOT_ACCEL"])
+    extra = ["ROBOT_STATUS"] + ([] if layout.fd else ["ROBOT_MOTOR_ABS"] * 2)
+    steps: list[Step] = []
+    u = [rng.randrange(-4_000_000, 4_000_000) for _ in range(3)]  # classical: the true micro-radians
+    for k in range(cycles):
+        t = 300.0 + k * 1e-3
+        a = k % 16
+        msgs = [_msg(Sync(a, k, rng.random() < 0.5, rng.random() < 0.5))]
+        for name in names + rng.sample(extra, rng.randrange(len(extra) + 1)):
+            codec = DB.codec(name)
+            if name == "ROBOT_MOTOR_POS" and rng.random() < 0.8:
+                # steps up to near W/2 (65536 urad), any low bits: unwrapped, referenced, checked and lost
+                u = [max(-4_190_000, min(4_180_000, x + rng.randrange(-60_000, 60_000))) for x in u]
+                msgs.append(_msg(MotorPosition(a, tuple(x * 1e-6 for x in u))))
+                continue
+            if name == "ROBOT_MOTOR_ABS" and rng.random() < 0.7:  # the true coarse value of a joint
+                j = rng.randrange(1, 4)
+                msgs.append(_msg(MotorAbsolute(a, j, (u[j - 1] >> 13) * COARSE_LSB_RAD)))
+                continue
+            b = bytearray(rng.randrange(256) for _ in range(codec.length))
+            b[1] = (b[1] & 0xF0) | a  # AliveCounter: bits 8..11
+            msgs.append(_raw(codec.frame_id, _with_crc(codec.frame_id, b), is_fd=codec.is_fd))
+        rng.shuffle(msgs[1:])
+        steps += [("feed", m, t + j * 1e-5) for j, m in enumerate(msgs)]
+    return steps
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("layout", [CLASSICAL, FD], ids=["classical", "fd"])
+def test_random_payloads_with_good_crcs_decode_and_assemble_identically(layout: Layout, seed: int) -> None:
+    samples, nat = run_both(layout, layout.joints, random_payload_cycles(layout, seed))
+    assert nat.errors.invalid > 0 and len(samples) == 300
+    assert any(s.tau_j is not None and s.tau_j.min() < -1000 for s in samples)  # signed values came through
+    if layout.fd:
+        assert all(s.theta is not None for s in samples)
+    else:
+        assert nat.errors.abs_mismatch > 0 and sum(s.theta is not None for s in samples) > 50
+        assert nat.last_position_loss
+
+
 # ---- the comparison catches a deliberate difference ----------------------------------------------------
 
 class _OneFlagMore(CycleAssembler):
