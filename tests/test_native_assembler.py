@@ -403,6 +403,16 @@ def test_errors_are_a_frame_error_counts_the_runtime_can_count_into() -> None:
     assert nat.last_rejected_alive is None
 
 
+def test_ids_no_frame_can_have_are_unknown_on_both() -> None:
+    steps: list[Step] = [("feed", _msg(Sync(0, 0)), 0.0)]
+    for cid in (-1, (1 << 32) + SYNC_ID, 1 << 70, 0x1FFFFFFF):
+        m = _msg(Sync(1, 1))
+        m.arbitration_id = cid  # python-can checks nothing unless asked
+        steps.append(("feed", m, 1e-5))
+    _, nat = run_both(CLASSICAL, 3, steps)
+    assert nat.errors.unknown_id == 4 and nat.current.cycle == 0
+
+
 def test_a_layout_with_more_joints_than_its_frames_carry_is_refused() -> None:
     with pytest.raises(ValueError, match="joints"):
         NativeCycleAssembler(DB, CLASSICAL, 4, TIMEOUT_S)

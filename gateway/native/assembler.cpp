@@ -276,10 +276,10 @@ class CycleAssemblerCore {
   // CycleAssembler.feed: one received frame; the samples it closed
   nb::object feed(nb::handle msg, double t_s) {
     PyObject* m = msg.ptr();
-    const uint32_t cid = uint32_t(attr_int(m, a_id_));
+    const int64_t cid = attr_id(m);  // -1: no ID a frame of the DBC can have (unknown, as the reference finds)
     for (uint32_t own : own_ids_)
-      if (cid == own) return empty();  // our own IDs: the runtime tells its own echoes from a second master's
-    const Codec* c = find(cid);
+      if (cid == int64_t(own)) return empty();  // our own IDs: the runtime tells its own echoes from a second master's
+    const Codec* c = cid >= 0 ? find(uint32_t(cid)) : nullptr;
     if (c == nullptr) {
       bump(UNKNOWN_ID);  // FrameDatabase.decode's UnknownFrameError: counted, not flagged
       return empty();
@@ -408,13 +408,14 @@ class CycleAssemblerCore {
     return nullptr;
   }
 
-  static int64_t attr_int(PyObject* m, const nb::str& name) {
-    PyObject* v = PyObject_GetAttr(m, name.ptr());
+  int64_t attr_id(PyObject* m) const {
+    PyObject* v = PyObject_GetAttr(m, a_id_.ptr());
     if (v == nullptr) throw nb::python_error();
-    const long long x = PyLong_AsLongLong(v);
+    int overflow = 0;
+    const long long x = PyLong_AsLongLongAndOverflow(v, &overflow);
     Py_DECREF(v);
     if (x == -1 && PyErr_Occurred()) throw nb::python_error();
-    return x;
+    return overflow != 0 || x < 0 || x > 0xFFFFFFFFLL ? -1 : x;
   }
 
   static bool attr_true(PyObject* m, const nb::str& name) {
