@@ -11,6 +11,10 @@ joint's position: its samples miss theta (MISSING_POSITION), and the stale rule 
 The robot's ROBOT_SYNC opens cycle k; the sensor frames of cycle k carry alive = k mod 16. A
 cycle's sample is complete when all sensor frames of the layout arrived; it is closed incomplete
 (with the missing frames flagged) when the next SYNC arrives or ``timeout_s`` after its SYNC.
+
+CycleAssembler is the readable reference and the python engine's assembler; the native engine runs
+gateway.native_assembler.NativeCycleAssembler (this per-frame path in C++), tested against it frame
+by frame (tests/test_native_assembler.py): a change here is a change there.
 """
 
 from __future__ import annotations
