@@ -8,11 +8,14 @@
 
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
 #include <Eigen/Cholesky>
 
+#include <algorithm>
 #include <cmath>
+#include <iterator>
 #include <vector>
 
 // y = M x for a constant M: its nonzero entries row by row where M is sparse (the prior's rows are
@@ -82,6 +85,71 @@ class RowProduct {
   std::vector<double> val_;
 };
 
+// The joints whose motion subspace S is constant in the joint's own frame and whose bias c is zero
+// (1-dof revolute and prismatic): for them d/dt (world S) = ov x (world S), so the velocities and
+// the q'' = 0 accelerations of the whole tree follow from the world placements and Jacobian
+// columns (data.oMi, data.J) that Pinocchio's world-convention CRBA / ABA / computeJointJacobians
+// leave at q, without a second forward kinematics (tree_pass)
+inline bool tree_pass_applies(const pinocchio::Model& model) {
+  static const char* const kinds[] = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
+                                      "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"};
+  for (pinocchio::JointIndex i = 1; i < static_cast<pinocchio::JointIndex>(model.njoints); ++i) {
+    const std::string name = model.joints[i].shortname();
+    if (model.joints[i].nv() != 1 || model.joints[i].nq() != 1 ||
+        std::find(std::begin(kinds), std::end(kinds), name) == std::end(kinds))
+      return false;
+  }
+  return true;
+}
+
+// One pass over the tree at (q, q') from data.oMi and data.J (world) at q, in Pinocchio's world
+// convention: ov_i = ov_p + S_i q'_i, oa_gf_i = oa_gf_p + ov_p x ov_i (q'' = 0, gravity as an
+// acceleration of the base: oa_gf_0 = -g), as AbaWorldConventionForwardStep1 does; with nle also
+// n(q, q') = S^T f (f_i = I_i oa_gf_i + ov_i x* I_i ov_i summed over the subtree: RNEA at q'' = 0,
+// what pinocchio::nonLinearEffects gives, rounding apart)
+inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, const Vec& dq, bool nle, Vec& n_out) {
+  using Motion = pinocchio::Data::Motion;
+  const auto nj = static_cast<pinocchio::JointIndex>(model.njoints);
+  data.ov[0].setZero();
+  data.oa_gf[0] = -model.gravity;
+  for (pinocchio::JointIndex i = 1; i < nj; ++i) {
+    const pinocchio::JointIndex p = model.parents[i];
+    const int k = model.joints[i].idx_v();
+    const Motion s(data.J.col(k));
+    data.ov[i] = data.ov[p] + s * dq[k];
+    data.oa_gf[i] = data.oa_gf[p] + data.ov[p].cross(data.ov[i]);
+    if (nle) {
+      const auto I = data.oMi[i].act(model.inertias[i]);
+      data.of[i] = I * data.oa_gf[i] + data.ov[i].cross(I * data.ov[i]);
+    }
+  }
+  if (!nle) return;
+  for (pinocchio::JointIndex i = nj - 1; i > 0; --i) {
+    const int k = model.joints[i].idx_v();
+    n_out[k] = data.J.col(k).dot(data.of[i].toVector());
+    const pinocchio::JointIndex p = model.parents[i];
+    if (p > 0) data.of[p] += data.of[i];
+  }
+}
+
+// (10) from a tree_pass: W_A (the frame's classical acceleration at q'' = 0 less gravity, in the
+// frame) and the linear rows of its LOCAL Jacobian (T_A; the other rows are not read), the
+// quantities of accelerometer_kinematics, rounding apart; J's columns off the frame's support stay zero
+inline void frame_from_tree(const pinocchio::Model& model, const pinocchio::Data& data, pinocchio::FrameIndex frame,
+                            const std::vector<int>& support, pinocchio::Data::Matrix6x& J, Eigen::Vector3d& W) {
+  const auto& f = model.frames[frame];
+  const pinocchio::SE3 oMf = data.oMi[f.parentJoint] * f.placement;
+  const auto v = oMf.actInv(data.ov[f.parentJoint]);
+  const auto a = oMf.actInv(data.oa_gf[f.parentJoint]);
+  W = a.linear() + v.angular().cross(v.linear());
+  const auto Rt = oMf.rotation().transpose();
+  const Eigen::Vector3d p = oMf.translation();
+  for (const int k : support) {  // the linear part of oMf^-1 S_k: R^T (v_k + w_k x p)
+    const auto c = data.J.col(k);
+    J.col(k).head<3>().noalias() = Rt * (c.head<3>() + c.tail<3>().cross(p));
+  }
+}
+
 class FusedCore {
  public:
   FusedCore(const pinocchio::Model& model, pinocchio::FrameIndex frame, int n, double thr)
@@ -92,6 +160,9 @@ class FusedCore {
     q_ = Vec::Zero(n); dq_ = Vec::Zero(n); a_ = Vec::Zero(n); a_prev_ = Vec::Zero(n); a_model_ = Vec::Zero(n);
     tmp_ = Vec::Zero(n); tau_ = Vec::Zero(n); d_ = Vec::Zero(n); b_ = Vec::Zero(n); o_ = Vec::Zero(n);
     z_ = Vec::Zero(7 * n); zn_ = Vec::Zero(7 * n); prior_ = Vec::Zero(5 * n);
+    tree_ = tree_pass_applies(model);
+    for (const auto j : model.supports[model.frames[frame].parentJoint])
+      if (j > 0) support_.push_back(model.joints[j].idx_v());
   }
 
   // The design of FusedEstimator._design_for: prior_w (5n x 9n: q, q', d, b, o of the prior over
@@ -131,9 +202,11 @@ class FusedCore {
     scratch_ = Vec::Zero(n);
     innov_[0] = Vec::Zero(2 * n + r_);
     innov_[1] = Vec::Zero(2 * n);
-    // the link row's RNEA after a model q'' in the same cycle (joints beyond the accelerometer's):
-    // from the M(q) and n(q, q') that gave that q'' (measured: cheaper than ABA + RNEA from 6 dof)
-    crba_ = r_ > 0 && n > m_;
+    // the model q'' of the joints beyond the accelerometer's by CRBA + n(q, q') + LLT where the link
+    // row's RNEA follows in the same cycle (from the same M and n: cheaper than ABA + RNEA from 6 dof),
+    // and with the tree pass also where it does not: its n(q, q') and (10)'s kinematics come from one
+    // pass over CRBA's placements (6 dof, C++ cycle alone: 3.30 us against 3.68 us by ABA + the pass)
+    crba_ = n > m_ && (r_ > 0 || tree_);
     M_ = Mat::Zero(n, n);
     nle_ = Vec::Zero(n);
     llt_ = Eigen::LLT<Mat>(n);
@@ -162,7 +235,7 @@ class FusedCore {
   void update(const CMap& theta, const Vec& u_prev, const CMap& tj, const CMap& acc, const CMap* ddq_given,
               bool acc_usable, double& smin, bool& singular, bool& measured) {
     const int n = n_, ns = 7 * n_;
-    have_Mn_ = false;
+    have_Mn_ = placed_ = moved_ = false;
     if (have_prev_) {
       w_.head(ns) = z_;
       w_.segment(ns, n) = u_prev;
@@ -258,10 +331,16 @@ class FusedCore {
     tmp_ = tj - o_;
     if (!crba_) {
       a_model_ = pinocchio::aba(*model_, data_, q_, dq_, tmp_, pinocchio::Convention::WORLD);
+      placed_ = true;  // data_.oMi and data_.J (world) at q_
       return;
     }
     M_ = pinocchio::crba(*model_, data_, q_, pinocchio::Convention::WORLD).selfadjointView<Eigen::Upper>();
-    nle_ = pinocchio::nonLinearEffects(*model_, data_, q_, dq_);
+    if (tree_) {
+      tree_pass(*model_, data_, dq_, true, nle_);
+      placed_ = moved_ = true;
+    } else {
+      nle_ = pinocchio::nonLinearEffects(*model_, data_, q_, dq_);
+    }
     llt_.compute(M_);
     a_model_ = tmp_ - nle_;
     llt_.solveInPlace(a_model_);
@@ -282,7 +361,14 @@ class FusedCore {
   void accel_ddq(const CMap& acc, double& smin, bool& singular) {
     const int n = n_, m = m_;
     Eigen::Vector3d W;
-    accelerometer_kinematics(*model_, data_, frame_, gravity_, q_, dq_, zero_, J_, W);
+    if (tree_) {  // from the world placements of this cycle's model q'' where it ran, else one pass here
+      if (!placed_) pinocchio::computeJointJacobians(*model_, data_, q_);
+      if (!moved_) tree_pass(*model_, data_, dq_, false, nle_);
+      placed_ = moved_ = true;
+      frame_from_tree(*model_, data_, frame_, support_, J_, W);
+    } else {
+      accelerometer_kinematics(*model_, data_, frame_, gravity_, q_, dq_, zero_, J_, W);
+    }
     double r[3];
     for (int i = 0; i < 3; ++i) {
       r[i] = acc[i] - W[i];
@@ -325,6 +411,10 @@ class FusedCore {
   int n_, m_ = 1, r_ = 0;
   double thr_;
   bool has_S_ = false, rest_ = false, have_prev_ = false, designed_ = false, crba_ = false, have_Mn_ = false;
+  // tree_: the model takes tree_pass; placed_: data_.oMi, data_.J (world) are at this cycle's q_;
+  // moved_: data_.ov, data_.oa_gf at its q_' (q'' = 0) too
+  bool tree_ = false, placed_ = false, moved_ = false;
+  std::vector<int> support_;  // the velocity indices of the joints that move the accelerometer's frame
   Eigen::Vector3d gravity_;
   pinocchio::Data::Matrix6x J_;
   RowProduct prior_w_, fast_[2];
