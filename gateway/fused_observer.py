@@ -416,16 +416,17 @@ class FusedEstimator:
             r -= self._S_over_B @ (u_prev + d - tau_j + o - self.S.T @ ddq)
         return r
 
-    def accel_ddq(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq_model: np.ndarray
+    def accel_ddq(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq_model: np.ndarray | None
                   ) -> tuple[np.ndarray, float, bool]:
-        """(11) for the accelerometer joints, the other joints' q'' (model) moved to the right side."""
+        """(11) for the accelerometer joints, the other joints' q'' (model) moved to the right side
+        (``ddq_model`` None where the accelerometer serves every joint: zeros where (11) fails)."""
         m = self.accel_joints
         T, W = self._accelerometer.jacobians(q, dq)
         rhs = acc - W if self.n == m else acc - W - T[:, m:] @ ddq_model[m:]
         x, smin, singular = damped_least_squares((T if self.n == m else T[:, :m]).tolist(), rhs.tolist(),
                                                  self.sigma_min_threshold)
         if not (math.isfinite(smin) and math.isfinite(sum(x))):
-            return ddq_model, 0.0, True
+            return (np.zeros(self.n) if ddq_model is None else ddq_model), 0.0, True
         if self.n == m:
             return np.array(x), smin, singular
         out = ddq_model.copy()
@@ -462,7 +463,7 @@ class FusedEstimator:
             # the model's q'' input: the measured torque less the offset estimate
             a = self.model_ddq(q, dq, tau_j - o) if (n > self.accel_joints or acc is None or not acc_usable) else None
             if acc is not None and acc_usable:
-                a, smin, singular = self.accel_ddq(acc, q, dq, a if a is not None else np.zeros(n))
+                a, smin, singular = self.accel_ddq(acc, q, dq, a)
                 if singular:
                     self._singular_cycles += 1
                     a = self.model_ddq(q, dq, tau_j - o)
@@ -485,7 +486,11 @@ class FusedEstimator:
             w[ns + 3 * n:ns + 4 * n] = theta
             w[ns + 4 * n:ns + 5 * n] = tau_j
             if rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
-                w[ns + 5 * n:] = tau_j[:rows] - pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])[:rows]
+                tau = pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])
+                if rows == n:  # into its slot, without the slices' views and a temporary
+                    np.subtract(tau_j, tau, out=w[ns + 5 * n:])
+                else:
+                    np.subtract(tau_j[:rows], tau[:rows], out=w[ns + 5 * n:])
             else:
                 w[ns + 5 * n:] = 0.0
             self.state = self._fast_w[mode] @ w
