@@ -87,11 +87,16 @@ Engines: ``update`` is the reference; the native engine runs the same cycle (the
 products over the preallocated input, (11) with the damped least squares, ABA, the link row's RNEA,
 the finiteness check, the counters) in gateway/native/fused.hpp with the design handed over
 (native_design, bind_native; again after every re-design). Agreement to 1e-9 relative over 10 s closed
-loops: tests/test_native_fused_parity.py. Two routes differ there, for the same quantities (rounding
-apart): the model's q'' by Pinocchio's world-convention ABA (this reference: pin.aba, local), and where
-the link row follows in the same cycle (fused_link / fused_k on six joints) by M(q) (CRBA), n(q, q')
-(NLE) and a Cholesky solve, the link row's RNEA(q, q', a - b) then M (a - b) + n from them (cheaper
-than ABA + RNEA on 6 dof: bench_fused.py).
+loops: tests/test_native_fused_parity.py. Its routes differ there, for the same quantities (rounding
+apart): the model's q'' (joints beyond the accelerometer's) by M(q) (Pinocchio's world-convention
+CRBA), n(q, q') and a Cholesky solve (this reference: pin.aba), the link row's RNEA(q, q', a - b) then
+M (a - b) + n from them where it follows in the same cycle (fused_link / fused_k on six joints); where
+the model's joints are all 1-dof revolute or prismatic, n(q, q') and (10)'s T_A, W_A (this reference:
+forward kinematics, the frame's classical acceleration, the joint Jacobians) come from one pass over
+the world placements and Jacobian columns that CRBA (or computeJointJacobians, where no model q'' ran)
+left (fused.hpp tree_pass, frame_from_tree), instead of Pinocchio's NLE and a second forward
+kinematics; elsewhere ABA (world convention) and Pinocchio's kinematics (cheaper than the reference's
+calls on 6 dof: bench_fused.py).
 
 Discrete form at period T (exact: ZOH for u, first-order hold for q'', as observer.discretize):
     prediction  z-_k = Phi z_{k-1} + Gu u_{k-1} + G0 a_{k-1} + G1 a_k
@@ -411,16 +416,17 @@ class FusedEstimator:
             r -= self._S_over_B @ (u_prev + d - tau_j + o - self.S.T @ ddq)
         return r
 
-    def accel_ddq(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq_model: np.ndarray
+    def accel_ddq(self, acc: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq_model: np.ndarray | None
                   ) -> tuple[np.ndarray, float, bool]:
-        """(11) for the accelerometer joints, the other joints' q'' (model) moved to the right side."""
+        """(11) for the accelerometer joints, the other joints' q'' (model) moved to the right side
+        (``ddq_model`` None where the accelerometer serves every joint: zeros where (11) fails)."""
         m = self.accel_joints
         T, W = self._accelerometer.jacobians(q, dq)
         rhs = acc - W if self.n == m else acc - W - T[:, m:] @ ddq_model[m:]
         x, smin, singular = damped_least_squares((T if self.n == m else T[:, :m]).tolist(), rhs.tolist(),
                                                  self.sigma_min_threshold)
         if not (math.isfinite(smin) and math.isfinite(sum(x))):
-            return ddq_model, 0.0, True
+            return (np.zeros(self.n) if ddq_model is None else ddq_model), 0.0, True
         if self.n == m:
             return np.array(x), smin, singular
         out = ddq_model.copy()
@@ -457,7 +463,7 @@ class FusedEstimator:
             # the model's q'' input: the measured torque less the offset estimate
             a = self.model_ddq(q, dq, tau_j - o) if (n > self.accel_joints or acc is None or not acc_usable) else None
             if acc is not None and acc_usable:
-                a, smin, singular = self.accel_ddq(acc, q, dq, a if a is not None else np.zeros(n))
+                a, smin, singular = self.accel_ddq(acc, q, dq, a)
                 if singular:
                     self._singular_cycles += 1
                     a = self.model_ddq(q, dq, tau_j - o)
@@ -480,7 +486,11 @@ class FusedEstimator:
             w[ns + 3 * n:ns + 4 * n] = theta
             w[ns + 4 * n:ns + 5 * n] = tau_j
             if rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
-                w[ns + 5 * n:] = tau_j[:rows] - pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])[:rows]
+                tau = pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])
+                if rows == n:  # into its slot, without the slices' views and a temporary
+                    np.subtract(tau_j, tau, out=w[ns + 5 * n:])
+                else:
+                    np.subtract(tau_j[:rows], tau[:rows], out=w[ns + 5 * n:])
             else:
                 w[ns + 5 * n:] = 0.0
             self.state = self._fast_w[mode] @ w
