@@ -13,9 +13,14 @@
 
 #include <Eigen/Cholesky>
 
+#include "dense_avx2.hpp"
+
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <iterator>
+#include <memory>
+#include <new>
 #include <vector>
 
 // y = M x for a constant M: its nonzero entries row by row where M is sparse (the prior's rows are
@@ -29,15 +34,33 @@ class RowProduct {
     rows_ = M.rows();
     cols_ = M.cols();
     const Index nz = (M.array() != 0.0).count();
-    dense_ = 4 * nz > 3 * rows_ * cols_;  // CSR up to 75 % nonzero (measured: still faster than Eigen's gemv)
+    // CSR costs about two loads an entry; Eigen's SSE2 gemv pays for the zeros but not the indices
+    // (CSR measured faster up to 75 % nonzero); the AVX2 kernel loads 4 entries at once and wins
+    // from about a quarter nonzero (bench_fused.py, six joints)
+    avx2_ = false;
+#ifdef ELASTIC_HIL_HAVE_AVX2_KERNEL
+    avx2_ = dense_avx2::cpu_supports() && 4 * nz > rows_ * cols_;
+#endif
+    dense_ = avx2_ || 4 * nz > 3 * rows_ * cols_;
     ptr_.assign(static_cast<size_t>(rows_) + 1, 0);
     col_.clear();
     val_.clear();
+    M_.resize(0, 0);
+    Mp_.reset();
+    yp_.reset();
+    if (avx2_) {
+      ld_ = (rows_ + 3) / 4 * 4;
+      // 32-byte aligned (Eigen's own storage is only 16-byte aligned at SSE2), the padding rows zero
+      Mp_ = aligned_zeros(ld_ * cols_);
+      yp_ = aligned_zeros(ld_);
+      for (Index j = 0; j < cols_; ++j)
+        for (Index i = 0; i < rows_; ++i) Mp_[j * ld_ + i] = M(i, j);
+      return;
+    }
     if (dense_) {
       M_ = M;
       return;
     }
-    M_.resize(0, 0);
     col_.reserve(static_cast<size_t>(nz));
     val_.reserve(static_cast<size_t>(nz));
     for (Index i = 0; i < rows_; ++i) {
@@ -54,6 +77,13 @@ class RowProduct {
   Index cols() const { return cols_; }
 
   void apply(const double* x, double* y) const {
+#ifdef ELASTIC_HIL_HAVE_AVX2_KERNEL
+    if (avx2_) {
+      dense_avx2::gemv(Mp_.get(), ld_, cols_, x, yp_.get());
+      std::copy(yp_.get(), yp_.get() + rows_, y);
+      return;
+    }
+#endif
     if (dense_) {
       Eigen::Map<Vec>(y, rows_).noalias() = M_ * Eigen::Map<const Vec>(x, cols_);
       return;
@@ -78,9 +108,23 @@ class RowProduct {
   }
 
  private:
-  Index rows_ = 0, cols_ = 0;
-  bool dense_ = true;
+  struct Free {
+    void operator()(double* p) const { std::free(p); }
+  };
+  using Buffer = std::unique_ptr<double[], Free>;
+  static Buffer aligned_zeros(Index count) {
+    const size_t bytes = (static_cast<size_t>(count) * sizeof(double) + 31) / 32 * 32;
+    Buffer b(static_cast<double*>(std::aligned_alloc(32, bytes)));
+    if (!b) throw std::bad_alloc();
+    std::fill(b.get(), b.get() + bytes / sizeof(double), 0.0);
+    return b;
+  }
+
+  Index rows_ = 0, cols_ = 0, ld_ = 0;
+  bool dense_ = true, avx2_ = false;
   Mat M_;
+  // the AVX2 kernel's column-major copy of M (ld_ rows) and its output
+  Buffer Mp_, yp_;
   std::vector<int> ptr_, col_;
   std::vector<double> val_;
 };
