@@ -10,6 +10,7 @@
 #pragma once
 
 #include <algorithm>
+#include <cstdlib>
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #include <immintrin.h>
@@ -17,7 +18,13 @@
 
 namespace dense_avx2 {
 
-inline bool cpu_supports() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+// ELASTIC_HIL_NO_AVX2=1 (read when a product is set up, not per cycle) keeps the baseline kernels: the
+// A/B of bench_fused.py in one session, and a way round a CPU that misreports
+inline bool cpu_supports() {
+  const char* off = std::getenv("ELASTIC_HIL_NO_AVX2");
+  if (off != nullptr && off[0] != '\0' && off[0] != '0') return false;
+  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+}
 
 // NV vectors of 4 rows (NV <= 12: 12 accumulators and the broadcast stay in the 16 ymm registers)
 template <int NV>

@@ -160,10 +160,17 @@ def main() -> None:
                   f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f} "
                   f"(goal <= {GOAL}): {verdict}")
         if engine == "native":
-            t = native_cycle_alone(joints, layout)
-            print(f"native engine, {joints} joints ({layout}), the cycle alone (time_step_ns, C++, no call from "
-                  f"Python): observer (12) {t['deluca']:.0f} ns; " + "; ".join(
-                      f"{k} {t[k]:.0f} ns, ratio {t[k] / t['deluca']:.2f}" for k in ("fused", "fused_link", "fused_k")))
+            # the same cycle with the baseline products (ELASTIC_HIL_NO_AVX2, read when a cycle is built):
+            # what the AVX2 posterior kernel buys, A/B in this process, alternating
+            for kernels in ("AVX2 where the CPU has it", "baseline kernels", "AVX2 where the CPU has it",
+                            "baseline kernels"):
+                if kernels == "baseline kernels":
+                    os.environ["ELASTIC_HIL_NO_AVX2"] = "1"
+                t = native_cycle_alone(joints, layout)
+                os.environ.pop("ELASTIC_HIL_NO_AVX2", None)
+                print(f"native engine, {joints} joints ({layout}), the cycle alone (time_step_ns, C++, no call from "
+                      f"Python; {kernels}): observer (12) {t['deluca']:.0f} ns; " + "; ".join(
+                          f"{k} {t[k]:.0f} ns, ratio {t[k] / t['deluca']:.2f}" for k in ("fused", "fused_link", "fused_k")))
 
 
 if __name__ == "__main__":
