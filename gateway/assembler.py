@@ -89,6 +89,11 @@ class FrameErrorCounts:
     def total(self) -> int:
         return sum(vars(self).values())
 
+    def breakdown(self) -> str:
+        """The nonzero kinds, e.g. "late 5, missing 3" (empty where there are none): the summary line's
+        reader wants the kind, not only the sum."""
+        return ", ".join(f"{name} {count}" for name, count in vars(self).items() if count)
+
 
 @dataclass
 class CycleAssembler:

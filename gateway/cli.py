@@ -114,9 +114,11 @@ def run(args: argparse.Namespace) -> int:
         if hygiene is not None:
             hygiene.exit_line()
         s = gw.stats.summary()
+        kinds = gw.assembler.errors.breakdown()
+        kinds = f" ({kinds})" if kinds else ""
         print(f"gateway: {s['cycles']} cycles, state {gw.state.value} {gw.fault_reason}; latency p50 "
               f"{s['latency_us_p50']:.0f} us p99 {s['latency_us_p99']:.0f} us; overruns {s['overruns']}; "
-              f"frame errors {gw.assembler.errors.total()}; bus errors {s['bus_errors']}; CPU per cycle "
+              f"frame errors {gw.assembler.errors.total()}{kinds}; bus errors {s['bus_errors']}; CPU per cycle "
               f"{s['cpu_us_per_cycle']:.0f} us (cycle thread {s['cycle_thread_cpu_us_per_cycle']:.0f} us)", flush=True)
         if gw.stages is not None:
             print(gw.stages.summary_line(), flush=True)

@@ -21,7 +21,7 @@ from drivers.motor_wire import (
     THETA_LSB_RAD, UNWRAP_BRIDGE_CYCLES, WRAP_RAD, abs_joint_for_cycle, coarse_counts, low_counts, max_unwrap_speed_rad_s,
     micro_counts, reference, unwrap,
 )
-from gateway.assembler import MISSING, CycleAssembler, SampleFlag
+from gateway.assembler import MISSING, CycleAssembler, FrameErrorCounts, SampleFlag
 from gateway.config import gateway_config_from_mapping, load_gateway_config
 from virtual_robot.config import robot_config_from_mapping
 
@@ -263,3 +263,12 @@ def test_an_absolute_frame_for_no_joint_is_refused_and_counted() -> None:
     asm = CycleAssembler(DB, CLASSICAL, 3, timeout_s=1.0)
     _feed(asm, [can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False)])
     assert asm.errors.invalid == 1
+
+
+def test_the_summary_names_each_kind_of_frame_error_that_occurred() -> None:
+    errors = FrameErrorCounts()
+    assert errors.breakdown() == ""
+    errors.late += 2
+    errors.abs_mismatch += 1
+    assert errors.breakdown() == "late 2, abs_mismatch 1"
+    assert errors.total() == 3
