@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import sys
 from typing import Any, Callable
 
 from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
@@ -42,6 +43,10 @@ from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
 try:  # the per-cycle frames' packer in C (drivers/native/frame_pack.cpp); absent in a checkout without .ci/setup
     from drivers import _native
 except ImportError:
+    _native = None
+if _native is not None and not hasattr(_native, "FramePacker"):  # built before the packer existed
+    print("drivers: the native extension predates FramePacker (rebuild: bash .ci/setup); frames pack in Python",
+          file=sys.stderr)
     _native = None
 from drivers.frames import (
     ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, FrameDatabase, GatewayState, MessageCodec, RobotFault,
@@ -157,7 +162,7 @@ def _native_packer(codec: MessageCodec, cls: type, fallback: Callable[..., tuple
         slots += [plan[s] for s in names]
     return _native.FramePacker(codec.frame_id, _const_word(codec, cls).to_bytes(codec.length, "little"),
                                plan["AliveCounter"], arity, slots, bytes(_TABLE), _id_state(codec.frame_id),
-                               ALIVE_MODULO, fallback)
+                               CRC8_XOROUT, ALIVE_MODULO, fallback)
 
 
 class FastFrames:
@@ -183,8 +188,8 @@ class FastFrames:
             ns = self.encoders[cls].__globals__
             self.python_packers[cls] = ns[f"pack_{name}"]
             # encode_<NAME>(frame) keeps the generated packer: the FramePacker holds that function (its
-            # fallback), and a FramePacker in the function's own namespace would be a reference cycle
-            # through an object the collector cannot traverse
+            # fallback); it is not put into the function's own namespace (a reference cycle for the
+            # collector to break, where nothing needs it)
             fast = _native_packer(codec, cls, ns[f"pack_{name}"]) if native else None
             self.packers[cls] = fast if fast is not None else self.python_packers[cls]
         self.native = native and _native is not None

@@ -47,8 +47,9 @@ RECENT_WINDOW = 10_000  # raw latencies kept (benchmarks slice them); percentile
 MAX_PENDING_REQUESTS = 1000  # ordinary requests; past it the newest are refused (counted, one event a cycle)
 MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; past it E-stop and disarm still latch
 # a sink thread holding the GIL when a frame arrives delays the cycle up to this (benchmarks vary it:
-# bench_realtime.py --switch-interval; 30 s with MCAP + Zenoh on, SYNC-to-command p99 / misses: 200 us
-# 407 us / 0.16 %, 100 us 379 us / 0.16 %, 50 us 312 us / 0.04 %, without sinks 262 us / 0.04 %)
+# bench_realtime.py --switch-interval; with MCAP + Zenoh on, SYNC-to-command p99 / misses, 30 s: 200 us
+# 407 us / 0.16 %, 100 us 379 us / 0.16 %, 50 us 312 us / 0.04 %, without sinks 262 us / 0.04 %; 60 s:
+# 200 us 490 us / 0.31 %, 50 us 318 us / 0.04 %)
 GIL_SWITCH_INTERVAL_S = float(os.environ.get("ELASTIC_HIL_SWITCH_INTERVAL_S", "5e-5"))
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
 REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it

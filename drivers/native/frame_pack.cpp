@@ -3,7 +3,7 @@
 // command): the same range checks, the same double arithmetic and rounding, the same bits and CRC-8.
 //
 // What it takes is the generated packer's fast path only: alive an int; a tuple field a tuple or list of
-// the signal count whose items float() would take; a scalar field an exact int, float or bool; every value
+// the signal count whose items are exact floats, ints or bools; a scalar field an exact int, float or bool; every value
 // within its plan's [lo, hi] (NaN is not). Anything else (an enum, a numpy scalar as a scalar field, a
 // value out of range, a wrong length) calls the generated Python packer with the same arguments, which
 // goes on to the reference FrameDatabase.encode exactly as before: so every result is the generated
@@ -38,13 +38,16 @@ public:
     // alive: the AliveCounter's slot; fields: per field of the frame type after alive, 0 for a scalar or
     // the signal count of a tuple; slots: the fields' signals in order; const_data: the bits of the
     // signals no field sets (length = the frame's); crc_table: drivers.crc's 256-byte CRC-8 table;
-    // id_state: the CRC register after the frame ID's two bytes; fallback: the generated pack_<NAME>
+    // id_state: the CRC register after the frame ID's two bytes; crc_xorout: drivers.crc.CRC8_XOROUT
+    // (no bus constant is written here); fallback: the generated pack_<NAME>
     FramePacker(uint32_t can_id, nb::bytes const_data, SlotSpec alive,
                 std::vector<int> fields, std::vector<SlotSpec> slots, nb::bytes crc_table,
-                int id_state, int alive_modulo, nb::object fallback)
+                int id_state, int crc_xorout, int alive_modulo, nb::object fallback)
         : can_id_(can_id), length_(static_cast<int>(const_data.size())), alive_(slot_of(alive)),
-          fields_(std::move(fields)), id_state_(static_cast<uint8_t>(id_state)), alive_modulo_(alive_modulo),
-          fallback_(std::move(fallback)) {
+          fields_(std::move(fields)), id_state_(static_cast<uint8_t>(id_state)),
+          xorout_(static_cast<uint8_t>(crc_xorout)), alive_modulo_(alive_modulo), fallback_(std::move(fallback)) {
+        if (id_state < 0 || id_state > 255 || crc_xorout < 0 || crc_xorout > 255)
+            throw nb::value_error("FramePacker: id_state and crc_xorout are bytes (0..255)");
         if (length_ < 1 || length_ > 64) throw nb::value_error("FramePacker: a frame of 1..64 bytes");
         if (crc_table.size() != 256) throw nb::value_error("FramePacker: a 256-byte CRC table");
         if (alive_modulo_ < 1) throw nb::value_error("FramePacker: alive modulo >= 1");
@@ -193,7 +196,7 @@ private:
         // CRC-8 over the ID's two bytes (the register after them: id_state) and data bytes 1..n-1
         uint8_t crc = id_state_;
         for (int b = 1; b < length_; ++b) crc = table_[crc ^ out[b]];
-        out[0] = static_cast<uint8_t>(crc ^ 0xFF);  // drivers.crc.CRC8_XOROUT
+        out[0] = static_cast<uint8_t>(crc ^ xorout_);
         return true;
     }
 
@@ -205,6 +208,7 @@ private:
     uint8_t const_[64];
     uint8_t table_[256];
     uint8_t id_state_;
+    uint8_t xorout_;
     int alive_modulo_;
     nb::object fallback_;
     nb::object cid_;
@@ -219,9 +223,10 @@ PyType_Slot frame_packer_slots[] = {{Py_tp_traverse, reinterpret_cast<void*>(&Fr
 void bind_frame_pack(nb::module_& m) {
     nb::class_<FramePacker>(m, "FramePacker", nb::type_slots(frame_packer_slots))
         .def(nb::init<uint32_t, nb::bytes, SlotSpec, std::vector<int>, std::vector<SlotSpec>,
-                      nb::bytes, int, int, nb::object>(),
+                      nb::bytes, int, int, int, nb::object>(),
              nb::arg("can_id"), nb::arg("const_data"), nb::arg("alive"), nb::arg("fields"), nb::arg("slots"),
-             nb::arg("crc_table"), nb::arg("id_state"), nb::arg("alive_modulo"), nb::arg("fallback"))
+             nb::arg("crc_table"), nb::arg("id_state"), nb::arg("crc_xorout"), nb::arg("alive_modulo"),
+             nb::arg("fallback"))
         .def("__call__", &FramePacker::call, "pack(alive, *fields) -> (CAN ID, data), as the generated packer")
         .def_prop_ro("length", &FramePacker::length);
 }

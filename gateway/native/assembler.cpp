@@ -127,7 +127,7 @@ struct Unwrapper {
   // 1: agrees (or references), 0: disagrees, -1: no position frame of that cycle (MotorUnwrapper's None)
   int feed_abs(int64_t cycle, int64_t joint, int64_t coarse) {
     const int64_t j = joint - 1;
-    if (j >= joints) return 1;
+    if (j < 0 || j >= joints) return 1;  // the plan's enum check keeps joint in 1..3; never an index below 0
     const auto& low = last_low[j];
     if (last_cycle != cycle || !low) return -1;
     if (!position[j]) {

@@ -5,8 +5,9 @@
 // posterior on six joints is 42 x 72..75 and 56-93 % nonzero; with SSE2 (two doubles an instruction,
 // a multiply and an add) or row-wise CSR (two loads an entry) it cost 0.3-0.6 us a cycle, with four
 // doubles a fused multiply-add and up to 12 independent accumulators (48 rows in registers) the
-// loads bound it: 13 a column. Rounding: each row is one FMA chain over the columns in order
-// (deterministic on one machine; differs from the SSE2 path and numpy in the last bits only).
+// loads bound it: per column one load a 4-row vector (11 at 42 rows) and the broadcast. Rounding: each
+// row is one FMA chain over the columns in order (deterministic on one machine; differs from the SSE2
+// path and numpy in the last bits only).
 #pragma once
 
 #include <algorithm>
@@ -18,8 +19,9 @@
 
 namespace dense_avx2 {
 
-// ELASTIC_HIL_NO_AVX2=1 (read when a product is set up, not per cycle) keeps the baseline kernels: the
-// A/B of bench_fused.py in one session, and a way round a CPU that misreports
+// ELASTIC_HIL_NO_AVX2 set to anything but empty or 0 (read when a product is set up: a cycle built, a
+// fused_k re-design applied; not per cycle) keeps the baseline kernels: the A/B of bench_fused.py in one
+// session, and a way round a CPU that misreports
 inline bool cpu_supports() {
   const char* off = std::getenv("ELASTIC_HIL_NO_AVX2");
   if (off != nullptr && off[0] != '\0' && off[0] != '0') return false;

@@ -23,9 +23,10 @@
 #include <new>
 #include <vector>
 
-// y = M x for a constant M: its nonzero entries row by row where M is sparse (the prior's rows are
-// 4-7 % nonzero, the posterior 18-56 % for all but fused_link's accel mode on six joints (93 %), the
-// regressor filters' block map 14 %: the model is decentralized up to S and M0), else dense.
+// y = M x for a constant M (the prior's rows are 4-7 % nonzero, the posterior 18-56 % on three joints
+// and 56-93 % on six, the regressor filters' block map 14 %: the model is decentralized up to S and
+// M0): the AVX2 dense kernel above a quarter nonzero where the CPU has it (dense_avx2.hpp), else its
+// nonzero entries row by row (CSR) up to 75 % nonzero and Eigen's dense product above.
 // Skipping the exact zeros changes nothing but 0 * inf / NaN: a non-finite input still makes the
 // rows that use it non-finite, and the state's finiteness check flags the cycle as before.
 class RowProduct {
@@ -368,9 +369,10 @@ class FusedCore {
 
  private:
   // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA,
-  // Pinocchio's world convention: 20 % cheaper than its local one on 6 dof). Where the link row
-  // follows in the same cycle (crba_), M(q) (CRBA), n(q, q') (NLE) and a Cholesky solve instead,
-  // kept for link_torque: CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us (6 dof)
+  // Pinocchio's world convention: 20 % cheaper than its local one on 6 dof). With crba_ (set_design:
+  // the link row follows in the same cycle, or the tree pass serves): M(q) by CRBA, n(q, q') from the
+  // tree pass over CRBA's placements (else NLE) and a Cholesky solve, M and n kept for link_torque
+  // (CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us, 6 dof)
   void model_ddq(const CMap& tj) {
     tmp_ = tj - o_;
     if (!crba_) {

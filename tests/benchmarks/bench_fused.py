@@ -162,6 +162,7 @@ def main() -> None:
         if engine == "native":
             # the same cycle with the baseline products (ELASTIC_HIL_NO_AVX2, read when a cycle is built):
             # what the AVX2 posterior kernel buys, A/B in this process, alternating
+            user_setting = os.environ.pop("ELASTIC_HIL_NO_AVX2", None)  # put back after the A/B
             for kernels in ("AVX2 where the CPU has it", "baseline kernels", "AVX2 where the CPU has it",
                             "baseline kernels"):
                 if kernels == "baseline kernels":
@@ -171,6 +172,8 @@ def main() -> None:
                 print(f"native engine, {joints} joints ({layout}), the cycle alone (time_step_ns, C++, no call from "
                       f"Python; {kernels}): observer (12) {t['deluca']:.0f} ns; " + "; ".join(
                           f"{k} {t[k]:.0f} ns, ratio {t[k] / t['deluca']:.2f}" for k in ("fused", "fused_link", "fused_k")))
+            if user_setting is not None:
+                os.environ["ELASTIC_HIL_NO_AVX2"] = user_setting
 
 
 if __name__ == "__main__":
