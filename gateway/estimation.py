@@ -141,11 +141,13 @@ def native_module():
         from gateway import _native
     except ImportError:
         return None
+    if not hasattr(_native, "CycleAssemblerCore"):  # built from older sources than these (the assembler came last)
+        return None
     return _native
 
 
-_ENGINE = EngineChoice("gateway: engine native is not built (gateway._native missing; bash .ci/setup builds it): "
-                       "running the python engine")
+_ENGINE = EngineChoice("gateway: engine native is not built (gateway._native missing or older than these sources; "
+                       "bash .ci/setup builds it): running the python engine")
 
 
 def resolve_engine(requested: str = "native") -> str:
