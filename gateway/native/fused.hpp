@@ -42,7 +42,7 @@ class RowProduct {
 #ifdef ELASTIC_HIL_HAVE_AVX2_KERNEL
     avx2_ = dense_avx2::cpu_supports() && 4 * nz > rows_ * cols_;
 #endif
-    dense_ = avx2_ || 4 * nz > 3 * rows_ * cols_;
+    dense_ = !avx2_ && 4 * nz > 3 * rows_ * cols_;  // Eigen's dense product
     ptr_.assign(static_cast<size_t>(rows_) + 1, 0);
     col_.clear();
     val_.clear();
