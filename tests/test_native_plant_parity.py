@@ -22,7 +22,7 @@ from drivers.robot_description import load_robot_description
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
 from virtual_robot.config import load_robot_config
-from virtual_robot.plant import ElasticJointPlant, joint_torque, native_module, rest_state
+from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque, native_module, rest_state
 from virtual_robot.sensors import SensorModel
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -220,6 +220,60 @@ def test_sensors_take_the_states_joint_torque_bit_for_bit() -> None:
             assert np.array_equal(r1.theta, r2.theta) and np.array_equal(r1.acc, r2.acc)
             plant.step_cycle(desc.K * (s.theta - s.q) + 40.0 * np.sin(0.01 * k))
         assert np.ptp(desc.K * (plant.state.theta - plant.state.q)) > 0  # a real, moving torque
+
+
+def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays() -> None:
+    """sample_plant (the node's call: on the native engine the kernels read the plant's last cycle output
+    as one array) against sample of the same state's arrays, seed for seed, over 1,300 cycles that cross
+    a noise block's edge: the same truth and readings bit for bit on both engines, also where the state
+    is written in place (the buffer's views), replaced from outside (the arrays' path), the range
+    saturates, and the bias and offset are reassigned. The plant's own step reads the buffer too (a twin
+    plant stepped from copies of its state arrays ends with the same bits)."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml")
+    for engine in ("python", "native"):
+        plant, twin = ElasticJointPlant(desc, engine=engine), ElasticJointPlant(desc, engine=engine)
+        fast, ref = SensorModel(desc, seed=9, engine=engine), SensorModel(desc, seed=9, engine=engine)
+        buffered = 0
+        for k in range(1300):
+            s = plant.state
+            if k == 400:
+                s.theta += 0.002  # in place: the buffer sees it
+            if k == 700:
+                plant.state = s.copy()  # replaced: the arrays' path until the next step
+            if k == 900:
+                for m in (fast, ref):
+                    m.acc_bias, m.tau_offset = np.array([0.3, -0.2, 0.1]), np.array([1.0, -2.0, 0.5])
+            rng = 0.4 if 1000 <= k < 1010 else None
+            buffered += plant.cycle_buffer() is not None
+            t1, r1 = fast.sample_plant(k, plant, rng)
+            t2, r2 = ref.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied, rng)
+            for a, b in ((t1.values, t2.values), (r1.theta, r2.theta), (r1.tau_j, r2.tau_j), (r1.acc, r2.acc)):
+                assert np.array_equal(a, b), (engine, k)
+            assert r1.acc_saturated == r2.acc_saturated == (rng is not None), (engine, k)
+            tau = desc.K * (s.theta - s.q) + 40.0 * np.sin(0.01 * k)
+            twin.state = PlantState(s.q.copy(), s.theta.copy(), s.dq.copy(), s.dtheta.copy(), s.t_s)
+            plant.step_cycle(tau)
+            twin.step_cycle(tau)
+            assert np.array_equal(plant.state.vector(), twin.state.vector()), (engine, k)
+        assert buffered == (1298 if engine == "native" else 0)  # all but the first cycle and the replaced one
+        assert np.ptp(desc.K * (plant.state.theta - plant.state.q)) > 0  # a real, moving torque
+
+
+def test_sampled_truth_is_the_cycles_own_copy() -> None:
+    """Truth is one array with views on read: a state written in place after sampling, or the next
+    cycle, never moves a truth already sampled (both engines, both of sample's paths)."""
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml")
+    for engine in ("python", "native"):
+        plant = ElasticJointPlant(desc, engine=engine)
+        sensors = SensorModel(desc, seed=2, engine=engine)
+        plant.step_cycle(np.zeros(3))
+        truth, _ = sensors.sample_plant(0, plant)
+        kept = {f: getattr(truth, f).copy() for f in ("theta", "q", "dtheta", "dq", "ddq", "tau_j", "tau_m",
+                                                       "acc_true")}
+        assert np.array_equal(truth.q, plant.state.q) and np.array_equal(truth.tau_m, plant.tau_m_applied)
+        plant.state.q += 0.1
+        plant.step_cycle(np.full(3, 50.0))
+        assert all(np.array_equal(getattr(truth, f), v) for f, v in kept.items()), engine
 
 
 @pytest.mark.parametrize("engine", ["python", "native"])

@@ -236,13 +236,12 @@ class RobotNode:
     def sample(self, k: int) -> tuple[Truth, Readings]:
         """Ground truth and the (faulted) sensor readings of cycle k, from the plant's present state."""
         p = self.plant
-        s = p.state
         sat_range = None
         if self.faults.faults:
             for f in self.faults.active(k, "accel_saturation"):
                 sat_range = float(f.params["range_mps2"])
-        # tau_j None: the sensors take the state's tau_J (1) (native: in the kernel's call, not in Python)
-        truth, r = self.sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, p.ddq, None, p.tau_m_applied, sat_range)
+        # the state's tau_J (1); native: the kernel reads the plant's cycle output in place
+        truth, r = self.sensors.sample_plant(k, p, sat_range)
         if not self.faults.faults and not self._stuck:  # no fault at all: the readings as sampled (fresh arrays)
             if r.acc_saturated:
                 self.fault_bits |= RobotFault.ACCEL_SATURATED

@@ -65,6 +65,12 @@ import pinocchio as pin
 from drivers.engines import EngineChoice
 from drivers.robot_description import Friction, RobotDescription, mass_matrix
 
+# Pinocchio's ABA with the spatial quantities in the world frame: the same recursion as LOCAL (the
+# default) to rounding, 20-25 % fewer ns per call on these 3- and 6-joint chains (measured in C++
+# against libpinocchio_default, 3 joints 0.94-1.12 us against 1.19-1.21). Both engines use it, so
+# they run the same algorithm; gateway/native/fused.hpp does the same.
+ABA_CONVENTION = pin.Convention.WORLD
+
 _native_module: ModuleType | None = None
 
 
@@ -279,6 +285,8 @@ class ElasticJointPlant:
             n = self.desc.n
             self._out_size = 8 * n
             self._out_slices = tuple(slice(i * n, (i + 1) * n) for i in range(8))
+        self._out: np.ndarray | None = None  # the native engine's last cycle output, and its views
+        self._out_views: tuple[np.ndarray, ...] | None = None
         self._cycle_s = 1.0 / self.cycle_hz
 
     def _make_kernel(self) -> Any:
@@ -301,12 +309,12 @@ class ElasticJointPlant:
         tau_j = d.K * (theta - q) + d.D * (dtheta - dq)
         r_m = tau_motor - tau_j
         if not self._coupled:
-            ddq = pin.aba(self.model, self._data, q, dq, tau_j)
+            ddq = pin.aba(self.model, self._data, q, dq, tau_j, ABA_CONVENTION)
             return ddq, r_m * self.Binv
         if self._aba_model is not None:
             # (M - S B^-1 S^T) q'' = tau_J - n(q, q') - S B^-1 r_m
             self._set_armature(np.ones(d.n, dtype=bool))
-            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - self._SB @ r_m)
+            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - self._SB @ r_m, ABA_CONVENTION)
         else:
             M = mass_matrix(self.model, self._data, q)
             nle = pin.nonLinearEffects(self.model, self._data, q, dq)
@@ -359,17 +367,37 @@ class ElasticJointPlant:
         tau_F and the applied torque are fresh arrays after each cycle (nobody's old reference moves)."""
         s = self.state
         out = np.empty(self._out_size)
-        # the state as it is now, set from outside or not, read in place by the kernel
-        inputs = (s.q, s.theta, s.dq, s.dtheta, tau_m_nm)
+        prev = self.cycle_buffer(state_only=True)
         try:
-            self._kernel.step_cycle(*inputs, out)
+            if prev is not None:  # the state is still the last cycle's views (written in place or not)
+                self._kernel.step_state(prev, tau_m_nm, out)
+            else:  # the state as it is now, set from outside, read in place by the kernel
+                self._kernel.step_cycle(s.q, s.theta, s.dq, s.dtheta, tau_m_nm, out)
         except TypeError:  # not contiguous float64 (a list, ints, a strided view): convert and retry
+            inputs = (s.q, s.theta, s.dq, s.dtheta, tau_m_nm)
             self._kernel.step_cycle(*(np.ascontiguousarray(a, dtype=float) for a in inputs), out)
         q, th, dq, dth, ddq, ddth, tf, tm = self._out_slices  # views of one fresh buffer (slicing: no copies)
         s.q, s.theta, s.dq, s.dtheta = out[q], out[th], out[dq], out[dth]
         self.ddq, self.ddtheta, self.tau_f, self.tau_m_applied = out[ddq], out[ddth], out[tf], out[tm]
+        self._out, self._out_views = out, (s.q, s.theta, s.dq, s.dtheta, self.ddq, self.tau_m_applied)
         s.t_s += self._cycle_s
         return s
+
+    def cycle_buffer(self, state_only: bool = False) -> np.ndarray | None:
+        """The native engine's last cycle output (q, theta, q', theta', q'', theta'', tau_F, tau_m; 8n)
+        while the state, q'' and the applied torque are still its views (``state_only``: the state's
+        four), else None (python engine, before the first cycle, or an array replaced from outside).
+        Values written into those views in place are in it, as they are views: the kernels may read
+        this one array instead of one per quantity (fewer arrays crossing into C++ per call)."""
+        v = self._out_views
+        if v is None:
+            return None
+        s = self.state
+        if s.q is not v[0] or s.theta is not v[1] or s.dq is not v[2] or s.dtheta is not v[3]:
+            return None
+        if not state_only and (self.ddq is not v[4] or self.tau_m_applied is not v[5]):
+            return None
+        return self._out
 
     # --- the event scheme (plant docstring, "Substeps") ---
 
@@ -391,14 +419,14 @@ class ElasticJointPlant:
         k = np.empty(4 * n)
         k[:2 * n] = x[2 * n:]
         if not self._coupled:
-            ddq = pin.aba(self.model, self._data, q, dq, tau_j)
+            ddq = pin.aba(self.model, self._data, q, dq, tau_j, ABA_CONVENTION)
             k[2 * n:3 * n] = ddq
             k[3 * n:] = self.Binv * r_m
             return k, tau_m - tau_j
         SB_f = self._SB * free  # S B^-1 with the stuck motors' columns zeroed
         if self._aba_model is not None:
             self._set_armature(free)
-            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - SB_f @ r_m)
+            ddq = pin.aba(self._aba_model, self._aba_data, q, dq, tau_j - SB_f @ r_m, ABA_CONVENTION)
         else:
             M = mass_matrix(self.model, self._data, q)
             nle = pin.nonLinearEffects(self.model, self._data, q, dq)
@@ -507,11 +535,11 @@ class ElasticJointPlant:
             ki[: 2 * n] = xs[2 * n:]
             if coupled:
                 # (M - S B^-1 S^T) q'' = (I + S B^-1) tau_J - S B^-1 tau_motor - n(q, q')
-                ddq = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j + SB @ tau_j - c)
+                ddq = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j + SB @ tau_j - c, ABA_CONVENTION)
                 ki[2 * n:3 * n] = ddq
                 ki[3 * n:] = b_m - Binv * tau_j - Binv * (ST @ ddq)
             else:
-                ki[2 * n:3 * n] = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j)
+                ki[2 * n:3 * n] = pin.aba(model, data, xs[:n], xs[2 * n:3 * n], tau_j, ABA_CONVENTION)
                 ki[3 * n:] = b_m - Binv * tau_j
             if a:
                 xs = x + a * ki

@@ -18,29 +18,49 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.robot_description import AccelerometerKinematics, AccelerometerSpec, RobotDescription
-from virtual_robot.plant import joint_torque, native_module, resolve_engine
+from virtual_robot.plant import ElasticJointPlant, joint_torque, native_module, resolve_engine
 
 
-# Truth and Readings are built once per cycle: slots=True, not frozen (frozen's __init__ goes through
+class Truth:
+    """Ground truth of one cycle (the HIL's optical tracker and gyroscopes), SI units.
+
+    Held as one array, (theta, q, theta', q', q'', tau_J, tau_m) n values each then acc_true (3), the
+    layout the native sensor kernel's output starts with; each field is a view made when it is read: a cycle whose truth nobody reads (no truth sink)
+    makes none of the eight views. The arrays are the cycle's own (copies of the state it was
+    sampled from); nobody writes to them afterwards.
+    """
+
+    __slots__ = ("cycle", "t_s", "values", "_n")
+
+    def __init__(self, cycle: int, t_s: float, values: np.ndarray, n: int) -> None:
+        self.cycle, self.t_s, self.values, self._n = cycle, t_s, values, n
+
+    @classmethod
+    def of(cls, cycle: int, t_s: float, theta: np.ndarray, q: np.ndarray, dtheta: np.ndarray, dq: np.ndarray,
+           ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray, acc_true: np.ndarray) -> "Truth":
+        """A Truth of copies of these arrays (the Python engine's)."""
+        return cls(cycle, t_s, np.concatenate([theta, q, dtheta, dq, ddq, tau_j, tau_m, acc_true]).astype(float,
+                                                                                                      copy=False), len(q))
+
+    def _field(self, i: int) -> np.ndarray:
+        n = self._n
+        return self.values[i * n:(i + 1) * n]
+
+    theta = property(lambda self: self._field(0), doc="motor positions, rad")
+    q = property(lambda self: self._field(1), doc="link positions, rad")
+    dtheta = property(lambda self: self._field(2), doc="motor velocities, rad/s")
+    dq = property(lambda self: self._field(3), doc="link velocities, rad/s")
+    ddq = property(lambda self: self._field(4), doc="link accelerations, rad/s^2")
+    tau_j = property(lambda self: self._field(5), doc="joint torques, N m")
+    tau_m = property(lambda self: self._field(6), doc="motor torques applied, N m")
+    acc_true = property(lambda self: self.values[7 * self._n:7 * self._n + 3],
+                        doc="noiseless specific force in the sensor frame, m/s^2")
+
+
+# Readings are built once per cycle: slots=True, not frozen (frozen's __init__ goes through
 # object.__setattr__ field by field, about 5 times the cost). They are still values nobody writes
 # to after the sensors made them (no code in the project assigns a field; the node builds a new
 # Readings for its faults); slots also refuse a field that is not there.
-@dataclass(slots=True)
-class Truth:
-    """Ground truth of one cycle (the HIL's optical tracker and gyroscopes), SI units."""
-
-    cycle: int
-    t_s: float
-    theta: np.ndarray
-    q: np.ndarray
-    dtheta: np.ndarray
-    dq: np.ndarray
-    ddq: np.ndarray
-    tau_j: np.ndarray
-    tau_m: np.ndarray
-    acc_true: np.ndarray  # noiseless specific force in the sensor frame
-
-
 @dataclass(slots=True)
 class Readings:
     """What the sensors report in one cycle, before the wire's own quantization."""
@@ -91,22 +111,45 @@ class SensorModel:
         self.noise = noise
         self.engine = resolve_engine(engine)
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
+        self._kernel = None
         self.acc_bias = np.ascontiguousarray(desc.accelerometer.bias_mps2 if noise else np.zeros(3), dtype=float)
         self.tau_offset = np.ascontiguousarray(desc.torque_offset_nm if noise else np.zeros(desc.n), dtype=float)
         self._zero_acc, self._zero_tau = np.zeros(3), np.zeros(desc.n)
         self._acc_noise, self._tau_noise = np.empty((0, 3)), np.empty((0, desc.n))  # the block being used
         self._noise_row = 0
-        self._kernel = None
-        # the native kernel's output buffer, (theta, q, theta', q', q'', tau_J, tau_m, f_true (3), acc (3),
-        # theta_meas, tau_meas, saturated): slice objects made once (slicing is faster than unpacking rows)
+        # the native kernel's output buffer: the truth (Truth's layout: theta, q, theta', q', q'', tau_J,
+        # tau_m, f_true (3)), then the readings (acc (3), theta_meas, tau_meas, saturated): the readings'
+        # slice objects made once (slicing is faster than unpacking rows)
         n = desc.n
-        bounds = np.cumsum([0, *[n] * 7, 3, 3, n, n, 1])
-        self._out_slices = tuple(slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]))
+        self._out_slices = (slice(7 * n + 3, 7 * n + 6), slice(7 * n + 6, 8 * n + 6), slice(8 * n + 6, 9 * n + 6))
         if self.engine == "native":
             self._kernel = native_module().SensorKernel(  # type: ignore[union-attr]
                 desc.model.saveToString(), int(desc.accel_frame_id), np.asarray(desc.gear_ratio, dtype=float),
                 np.asarray(desc.encoder_counts_per_rev, dtype=float), float(desc.accelerometer.lsb_mps2),
                 np.asarray(desc.K, dtype=float), np.asarray(desc.D, dtype=float))
+            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
+
+    # The bias and offsets are set on the kernel too (sample_plant's call passes neither); assigning
+    # a new array is how a test or a user changes them, and that goes through here.
+    @property
+    def acc_bias(self) -> np.ndarray:
+        return self._acc_bias
+
+    @acc_bias.setter
+    def acc_bias(self, value: np.ndarray) -> None:
+        self._acc_bias = np.ascontiguousarray(value, dtype=float)
+        if self._kernel is not None:
+            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
+
+    @property
+    def tau_offset(self) -> np.ndarray:
+        return self._tau_offset
+
+    @tau_offset.setter
+    def tau_offset(self, value: np.ndarray) -> None:
+        self._tau_offset = np.ascontiguousarray(value, dtype=float)
+        if self._kernel is not None:
+            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
 
     def specific_force(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
         return self._accelerometer.specific_force(q, dq, ddq)
@@ -123,8 +166,7 @@ class SensorModel:
         if tau_j is None:
             tau_j = joint_torque(d.K, d.D, q, theta, dq, dtheta)
         f = self.specific_force(q, dq, ddq)
-        truth = Truth(cycle, t_s, theta.copy(), q.copy(), dtheta.copy(), dq.copy(), ddq.copy(), tau_j.copy(),
-                      tau_m.copy(), f)
+        truth = Truth.of(cycle, t_s, theta, q, dtheta, dq, ddq, tau_j, tau_m, f)
         acc_noise, tau_noise = self._noise()
         acc, sat = accelerometer_output(f, d.accelerometer, self.acc_bias, acc_noise, acc_range_mps2)
         theta_meas = quantize_encoder(theta, d.gear_ratio, d.encoder_counts_per_rev)
@@ -134,14 +176,45 @@ class SensorModel:
         """This sample's noise draws, in the order the Python engine has always drawn them."""
         if not self.noise:
             return self._zero_acc, self._zero_tau
+        i = self._next_noise_row()
+        return self._acc_noise[i], self._tau_noise[i]
+
+    def _next_noise_row(self) -> int:
+        """The row of the noise block this sample uses; a new block drawn (and handed to the native
+        kernel, which indexes it in sample_plant) when the last one is used up."""
         i = self._noise_row
         if i == len(self._acc_noise):
             d = self.desc
             self._acc_noise, self._tau_noise = noise_block(self.rng, NOISE_BLOCK_CYCLES, d.accelerometer.noise_rms_mps2,
                                                            d.torque_noise_nm)
+            if self._kernel is not None:
+                self._kernel.set_noise(self._acc_noise, self._tau_noise)
             i = 0
         self._noise_row = i + 1
-        return self._acc_noise[i], self._tau_noise[i]
+        return i
+
+    def sample_plant(self, cycle: int, plant: ElasticJointPlant,
+                     acc_range_mps2: float | None = None) -> tuple[Truth, Readings]:
+        """``sample`` of the plant's present state, tau_J the state's (what the robot node samples).
+        Native engine on both: the kernel reads the plant's last cycle output in place (one array
+        crossing into C++ instead of eleven; ``ElasticJointPlant.cycle_buffer``); the same bits as
+        ``sample`` (tests/test_native_plant_parity.py). Otherwise it is ``sample``."""
+        buf = plant.cycle_buffer() if self._kernel is not None else None
+        s = plant.state
+        if buf is None:
+            return self.sample(cycle, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied,
+                               acc_range_mps2)
+        row = self._next_noise_row() if self.noise else -1
+        rng_limit = self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
+        out = np.empty(9 * self.desc.n + 7)
+        self._kernel.sample_state(buf, row, rng_limit, out)
+        return self._results(cycle, s.t_s, out)
+
+    def _results(self, cycle: int, t_s: float, out: np.ndarray) -> tuple[Truth, Readings]:
+        """Truth and readings as views of the native kernel's one output buffer (no copies)."""
+        n = self.desc.n
+        acc, th_meas, tau_meas = self._out_slices
+        return Truth(cycle, t_s, out, n), Readings(out[th_meas], out[tau_meas], out[acc], bool(out[9 * n + 6]))
 
     def _sample_native(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray,
                        dtheta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray | None, tau_m: np.ndarray,
@@ -158,6 +231,4 @@ class SensorModel:
         except TypeError:  # not contiguous float64 (a list, a strided view): convert, as the Python engine would
             inputs = tuple(None if a is None else np.ascontiguousarray(a, dtype=float) for a in inputs)
             self._kernel.sample(*inputs, acc_noise, tau_noise, self.acc_bias, self.tau_offset, rng_limit, out)
-        th, q_, dth, dq_, ddq_, tj, tm, f, acc, th_meas, tau_meas, sat = self._out_slices  # views: no copies
-        truth = Truth(cycle, t_s, out[th], out[q_], out[dth], out[dq_], out[ddq_], out[tj], out[tm], out[f])
-        return truth, Readings(out[th_meas], out[tau_meas], out[acc], bool(out[sat]))
+        return self._results(cycle, t_s, out)

@@ -32,6 +32,9 @@ class TruthPublisher:
         self.key = truth_key(prefix, robot)
 
     def __call__(self, t: Truth) -> None:
-        # the JSON is made in the publisher's thread, off the cycle: the truth's arrays are the cycle's
-        # own fresh ones (nobody writes to them later), so the dict can wait in the queue as it is
-        self.publisher.put(self.key, truth_fields(t))
+        # the dict and its JSON are made in the publisher's thread, off the cycle: the truth's arrays are
+        # the cycle's own fresh ones (nobody writes to them later), so the Truth can wait in the queue
+        self.publisher.put_expanded(self._records, t)
+
+    def _records(self, t: Truth) -> tuple[tuple[str, dict[str, object]]]:
+        return ((self.key, truth_fields(t)),)

@@ -2,9 +2,10 @@
 
     python tests/benchmarks/bench_plant.py [--chunks N] [--cycles C]
 
-What one timed cycle is: what the robot node does per cycle apart from the bus, i.e. tau_J (in the
-sensor kernel's call, ``SensorModel.sample(..., tau_j=None, ...)``), SensorModel.sample (seeded noise
-on, truth and readings) and ElasticJointPlant.step_cycle. No CAN frames are built or sent (frame
+What one timed cycle is: what the robot node does per cycle apart from the bus, i.e.
+``SensorModel.sample_plant`` (tau_J of the state, seeded noise on, truth and readings; on the native
+engine the kernel reads the plant's last cycle output in place), ElasticJointPlant.step_cycle, and the
+bench's own torque profile (one np.sin a cycle, about 1 us, counted against the plant). No CAN frames are built or sent (frame
 packing is the node's, not the plant's). KR15/2, a smooth torque about the gravity hold (the motors
 move and reverse, so the event scheme's reversals and stuck phases are in the figures).
 
@@ -51,8 +52,7 @@ def plant_cycles(engine: str, joints: int, substeps: int, scheme: str) -> Callab
         nonlocal done
         t0 = time.perf_counter()
         for k in range(done, done + cycles):
-            s = plant.state
-            sensors.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied)
+            sensors.sample_plant(k, plant)
             plant.step_cycle(hold + 20.0 * np.sin(2 * np.pi * 0.5 * k * 1e-3))
         done += cycles
         return time.perf_counter() - t0
@@ -61,22 +61,23 @@ def plant_cycles(engine: str, joints: int, substeps: int, scheme: str) -> Callab
 
 
 def bare_native_us(joints: int, substeps: int, scheme: str, cycles: int) -> tuple[float, float]:
-    """Microseconds per call of the two kernels alone (buffers reused, no Python work between)."""
+    """Microseconds per call of the two kernels alone, as the node's path calls them (step_state and
+    sample_state on the plant's cycle output; buffers reused, no Python work between)."""
     desc = load_robot_description(ROBOT, joints)
     plant = ElasticJointPlant(desc, substeps=substeps, engine="native", friction_scheme=scheme)
     sensors = SensorModel(desc, seed=0, engine="native")
     n = desc.n
-    s, out = plant.state, np.empty(8 * n)
+    s = plant.state  # at rest (the layout of the plant's cycle output, q'' and the torques zero)
     tau = desc.K * (s.theta - s.q)
+    state, out = np.concatenate([s.q, s.theta, s.dq, s.dtheta, np.zeros(4 * n)]), np.empty(8 * n)
     t0 = time.perf_counter()
     for _ in range(cycles):
-        plant._kernel.step_cycle(s.q, s.theta, s.dq, s.dtheta, tau, out)
+        plant._kernel.step_state(state, tau, out)
     step = (time.perf_counter() - t0) / cycles * 1e6
-    z3, zn, sout = np.zeros(3), np.zeros(n), np.empty(9 * n + 7)
-    q, th = s.q.copy(), s.theta.copy()
+    sout = np.empty(9 * n + 7)
     t0 = time.perf_counter()
     for _ in range(cycles):
-        sensors._kernel.sample(q, th, zn, zn, zn, None, zn, z3, zn, z3, zn, 39.2, sout)
+        sensors._kernel.sample_state(state, -1, 39.2, sout)
     return step, (time.perf_counter() - t0) / cycles * 1e6
 
 
@@ -99,7 +100,7 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, default=12, help="alternated chunks per variant; the fastest counts")
     ap.add_argument("--cycles", type=int, default=200, help="cycles per Python-engine chunk (native: 10 times)")
     a = ap.parse_args()
-    print("plant + sensors at 1 kHz (tau_J, SensorModel.sample, ElasticJointPlant.step_cycle; no frames), "
+    print("plant + sensors at 1 kHz (SensorModel.sample_plant, ElasticJointPlant.step_cycle; no frames), "
           f"real-time factor (x), KR15/2, fastest of {a.chunks} alternated chunks, all rows in this one run")
     runs = {}
     for joints, scheme, substeps, _ in ROWS:

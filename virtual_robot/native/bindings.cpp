@@ -77,6 +77,26 @@ NB_MODULE(_native, m) {
            "q"_a, "theta"_a, "dq"_a, "dtheta"_a, "tau_cmd_nm"_a, "out"_a,
            "One control cycle from the state (q, theta, q', theta'); writes out = (q, theta, q', theta', q'', "
            "theta'', tau_F, tau_m applied). The state comes as four arrays: no concatenation in Python.")
+      .def("step_state",
+           [](PlantKernel& k, In state, In tau_cmd_nm, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             if (state.shape(0) < 4 * n)
+               throw nb::value_error(("state: expected at least " + std::to_string(4 * n) + " values, got " +
+                                      std::to_string(state.shape(0))).c_str());
+             const double* sp = state.data();
+             const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
+             double* op = sized(out, 8 * n, "out").data();
+             if (sp == op) throw nb::value_error("state and out must be different buffers");
+             for (size_t i = 0; i < n; ++i)
+               if (!std::isfinite(tp[i]))
+                 throw nb::value_error(("plant: motor torque command of joint " + std::to_string(i + 1) +
+                                        " is not finite; the plant refuses it (state unchanged)").c_str());
+             nb::gil_scoped_release release;
+             k.step_cycle(sp, sp + n, sp + 2 * n, sp + 3 * n, tp, op);
+           },
+           "state"_a, "tau_cmd_nm"_a, "out"_a,
+           "step_cycle with the state as one array whose first 4n values are (q, theta, q', theta'): the "
+           "previous cycle's out, so 3 arrays cross instead of 6.")
       .def_prop_ro("n", &PlantKernel::n)
       .def_prop_ro("coupled", &PlantKernel::coupled)
       .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);
@@ -110,5 +130,35 @@ NB_MODULE(_native, m) {
            "Writes out = (theta, q, theta', q', q'', tau_J, tau_m (the truth's copies), f_true (3), acc (3), "
            "theta_meas (n), tau_meas (n), saturated (1)), 9n + 7. tau_j None: tau_J = K (theta - q) + "
            "D (theta' - q') of the state, De Luca (1).")
+      .def("set_offsets",
+           [](SensorKernel& k, In acc_bias, In tau_offset) {
+             k.set_offsets(sized(acc_bias, 3, "acc_bias").data(),
+                           sized(tau_offset, static_cast<size_t>(k.n()), "tau_offset").data());
+           },
+           "acc_bias"_a, "tau_offset"_a, "The accelerometer bias (3) and torque offsets (n) sample_state adds.")
+      .def("set_noise",
+           [](SensorKernel& k, nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu> acc_noise,
+              nb::ndarray<const double, nb::ndim<2>, nb::c_contig, nb::device::cpu> tau_noise) {
+             const size_t rows = acc_noise.shape(0);
+             if (acc_noise.shape(1) != 3 || tau_noise.shape(0) != rows ||
+                 tau_noise.shape(1) != static_cast<size_t>(k.n()))
+               throw nb::value_error("set_noise: expected rows x 3 and rows x n arrays");
+             k.set_noise(acc_noise.data(), tau_noise.data(), static_cast<long>(rows));
+           },
+           "acc_noise"_a, "tau_noise"_a, "A block of noise rows (copied) that sample_state's row indexes.")
+      .def("sample_state",
+           [](SensorKernel& k, In plant_out, long row, double range_mps2, Out out) {
+             const size_t n = static_cast<size_t>(k.n());
+             const double* pp = sized(plant_out, 8 * n, "plant_out").data();
+             if (row >= k.noise_rows())
+               throw nb::value_error(("row " + std::to_string(row) + ": the noise block has " +
+                                      std::to_string(k.noise_rows()) + " rows").c_str());
+             double* op = sized(out, 9 * n + 7, "out").data();
+             nb::gil_scoped_release release;
+             k.sample_state(pp, row, range_mps2, op);
+           },
+           "plant_out"_a, "row"_a, "range_mps2"_a, "out"_a,
+           "sample() from the plant's cycle output (8n: q, theta, q', theta', q'', theta'', tau_F, tau_m), "
+           "tau_J the state's, the set offsets, noise row `row` of the set block (< 0: none).")
       .def_prop_ro("n", &SensorKernel::n);
 }

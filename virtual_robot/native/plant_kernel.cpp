@@ -18,6 +18,9 @@ namespace elastic_hil::plant {
 namespace {
 
 constexpr int kMaxEventsPerSubstepPerJoint = 2;  // plant.MAX_EVENTS_PER_SUBSTEP_PER_JOINT
+// plant.ABA_CONVENTION: Pinocchio's ABA with the spatial quantities in the world frame, the same
+// algorithm as LOCAL to rounding and 20-25 % fewer ns on these chains (fused.hpp does the same)
+constexpr pinocchio::Convention kAbaConvention = pinocchio::Convention::WORLD;
 
 double sign(double v) { return v > 0.0 ? 1.0 : (v < 0.0 ? -1.0 : 0.0); }  // np.sign (0 at 0)
 
@@ -105,7 +108,7 @@ void PlantKernel::derivative(const Vec& xs, double* k) {
       for (int j = 0; j < n; ++j) s += SB_(i, j) * tj_[j];
       tau_[i] = (tj_[i] + s) - c_[i];
     }
-    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_, kAbaConvention);
     for (int i = 0; i < n; ++i) {
       double s = 0.0;
       for (int j = 0; j < n; ++j) s += ST_(i, j) * a[j];
@@ -113,7 +116,7 @@ void PlantKernel::derivative(const Vec& xs, double* k) {
       k[3 * n + i] = (b_m_[i] - Binv_[i] * tj_[i]) - Binv_[i] * s;
     }
   } else {
-    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tj_);
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tj_, kAbaConvention);
     for (int i = 0; i < n; ++i) {
       k[2 * n + i] = a[i];
       k[3 * n + i] = b_m_[i] - Binv_[i] * tj_[i];
@@ -135,7 +138,7 @@ void PlantKernel::accelerations(const Vec& xs, const double* tau_motor, double* 
     v_[i] = dq[i];
   }
   if (!coupled_) {
-    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_);
+    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_, kAbaConvention);
     for (int i = 0; i < n; ++i) {
       ddq_out[i] = a[i];
       ddth_out[i] = r_m_[i] * Binv_[i];
@@ -149,7 +152,7 @@ void PlantKernel::accelerations(const Vec& xs, const double* tau_motor, double* 
       for (int j = 0; j < n; ++j) s += SB_(i, j) * r_m_[j];
       tau_[i] = tj_[i] - s;
     }
-    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_, kAbaConvention);
     for (int i = 0; i < n; ++i) ddq_w_[i] = a[i];
   } else {
     pinocchio::crba(model_, data_, q_);
@@ -232,7 +235,7 @@ void PlantKernel::derivative_events(const double* x, double* k, double* tau_c) {
   }
   std::copy(dq, dq + 2 * n, k);
   if (!coupled_) {
-    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_);
+    const Vec& a = pinocchio::aba(model_, data_, q_, v_, tj_, kAbaConvention);
     for (int i = 0; i < n; ++i) {
       k[2 * n + i] = a[i];
       k[3 * n + i] = Binv_[i] * r_m_[i];
@@ -256,7 +259,7 @@ void PlantKernel::derivative_events(const double* x, double* k, double* tau_c) {
       for (int j = 0; j < n; ++j) s += (free_[j] ? SB_(i, j) : 0.0) * r_m_[j];
       tau_[i] = tj_[i] - s;
     }
-    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_);
+    const Vec& a = pinocchio::aba(aba_model_, aba_data_, q_, v_, tau_, kAbaConvention);
     for (int i = 0; i < n; ++i) ddq_w_[i] = a[i];
   } else {
     pinocchio::crba(model_, data_, q_);
@@ -474,6 +477,29 @@ SensorKernel::SensorKernel(const std::string& model_text, int accel_frame_id, co
   for (int i = 0; i < n_; ++i) rad_per_count_[i] = 2.0 * M_PI / (gear_ratio[i] * encoder_counts_per_rev[i]);
   gravity_ = model_.gravity.linear();
   q_ = v_ = a_ = Vec::Zero(n_);
+  acc_bias_.assign(3, 0.0);
+  tau_offset_.assign(n_, 0.0);
+  zeros_.assign(std::max(n_, 3), 0.0);
+}
+
+void SensorKernel::set_offsets(const double* acc_bias, const double* tau_offset) {
+  std::copy(acc_bias, acc_bias + 3, acc_bias_.begin());
+  std::copy(tau_offset, tau_offset + n_, tau_offset_.begin());
+}
+
+void SensorKernel::set_noise(const double* acc_noise, const double* tau_noise, long rows) {
+  // once per noise block (sensors.NOISE_BLOCK_CYCLES cycles), not per cycle
+  acc_noise_.assign(acc_noise, acc_noise + 3 * rows);
+  tau_noise_.assign(tau_noise, tau_noise + n_ * rows);
+  noise_rows_ = rows;
+}
+
+void SensorKernel::sample_state(const double* plant_out, long row, double range_mps2, double* out) {
+  const int n = n_;
+  const double* acc_noise = row < 0 ? zeros_.data() : acc_noise_.data() + 3 * row;
+  const double* tau_noise = row < 0 ? zeros_.data() : tau_noise_.data() + n * row;
+  sample(plant_out, plant_out + n, plant_out + 2 * n, plant_out + 3 * n, plant_out + 4 * n, nullptr,
+         plant_out + 7 * n, acc_noise, tau_noise, acc_bias_.data(), tau_offset_.data(), range_mps2, out);
 }
 
 void SensorKernel::sample(const double* q, const double* theta, const double* dq, const double* dtheta,
