@@ -139,6 +139,10 @@ class Hygiene:
         if not self.freeze_gc:
             return ""
         found = gc.collect()
+        # the frozen objects back into the collected generations: without it the shutdown's collection
+        # never reaches the start-up's reference cycles, and nanobind reports their native objects as
+        # leaked at exit ("nanobind: leaked 13 instances!" after every real-time run)
+        gc.unfreeze()
         gc.enable()
         line = f"{self.role} realtime: garbage collector was off for the run; a final collection found {found} objects"
         print(line, file=sys.stderr, flush=True)

@@ -84,7 +84,8 @@ class GatewayZenoh:
         return [(f"{self.prefix}/{name}", rec) for name, rec in cycle_records(cycle)]
 
     def _on_request(self, sample) -> None:  # runs in a Zenoh thread: only validate and enqueue
-        if self.gateway is None:
+        gateway = self.gateway  # once: close() drops it while a late callback may still run
+        if gateway is None:
             return
         key = str(sample.key_expr)
         kind = key.rsplit("/", 1)[-1]
@@ -93,12 +94,13 @@ class GatewayZenoh:
         if not why:
             req, why = from_key(kind, payload, self.joints)
         if why:  # refused where the cycle logs it: nothing a client sends vanishes unseen
-            self.gateway.request("refused", {"key": key, "reason": why})
+            gateway.request("refused", {"key": key, "reason": why})
             return
-        self.gateway.request(req.kind, req.payload)
+        gateway.request(req.kind, req.payload)
 
     def _on_truth(self, sample) -> None:
-        if self.mcap is None and self.on_truth is None:
+        mcap, on_truth = self.mcap, self.on_truth
+        if mcap is None and on_truth is None:
             return
         try:
             t = json.loads(sample.payload.to_bytes())
@@ -107,15 +109,16 @@ class GatewayZenoh:
         n = self.joints
         rec = {"cycle": t["cycle"], **{k: t[k][:n] for k in ("theta", "q", "dtheta", "dq", "ddq", "tau_j")}}
         import time
-        if self.mcap is not None:
-            self.mcap.log("/truth", time.time_ns(), rec)
-        if self.on_truth is not None:
-            self.on_truth(rec)
+        if mcap is not None:
+            mcap.log("/truth", time.time_ns(), rec)
+        if on_truth is not None:
+            on_truth(rec)
 
     def _on_status(self, query) -> None:
-        if self.gateway is None:
+        gateway = self.gateway
+        if gateway is None:
             return
-        query.reply(f"{self.prefix}/status", dumps(self.gateway.status()))
+        query.reply(f"{self.prefix}/status", dumps(gateway.status()))
 
     def close(self) -> None:
         self.publisher.close()
@@ -125,3 +128,7 @@ class GatewayZenoh:
             except Exception:
                 pass
         self.session.close()
+        # Zenoh's threads may release the callbacks (bound methods of this object) after the
+        # interpreter has gone: nothing of the gateway stays reachable from them (nanobind would
+        # report its native objects as leaked at exit)
+        self.gateway = self.mcap = self.on_truth = None

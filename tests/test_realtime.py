@@ -197,6 +197,9 @@ def test_run_realtime_two_processes_in_their_own_namespace_record_every_cycle(tm
     for role in ("robot", "gateway"):
         assert f"{role} realtime: cpu affinity" in log and f"{role} realtime: garbage collector" in log
     assert f"robot: {n} cycles" in log and f"gateway: {n} cycles" in log
+    # both processes leave nothing alive at exit: the frozen collector is unfrozen after the cycles
+    # (drivers/realtime.py exit_line) and the robot's fault subscriber undeclared (it held the node)
+    assert "nanobind: leaked" not in log + r.stderr, log
 
 
 def test_run_realtime_says_what_to_do_where_it_cannot_make_a_namespace(tmp_path):

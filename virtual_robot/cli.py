@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     bus = open_bus(bus_settings, db.received_by("ROBOT", bus_settings.bus_layout))
     if can_log is not None:
         bus = TappedBus(bus, can_log)
-    session = publisher = None
+    session = publisher = faults_sub = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -92,9 +92,9 @@ def run(args: argparse.Namespace) -> int:
         injector = FaultInjector(list(cfg.faults))
         node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, injector, sink,
                          stage_times=None if node_cfg.lockstep else stages_from_environment())
-        if session is not None:
-            session.declare_subscriber(faults_key(cfg.zenoh.prefix, cfg.description.name),
-                                       lambda sample: _inject(sample, injector, node))
+        if session is not None:  # kept, and undeclared at the end (its callback holds the node)
+            faults_sub = session.declare_subscriber(faults_key(cfg.zenoh.prefix, cfg.description.name),
+                                                    lambda sample: _inject(sample, injector, node))
         print(f"robot {cfg.description.name}: {cfg.description.n} elastic joints on {bus_settings.interface}:"
               f"{bus_settings.channel} ({bus_settings.layout}), {'lock-step' if node_cfg.lockstep else 'real time'} "
               f"at {node_cfg.cycle_hz:g} Hz", flush=True)
@@ -120,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if publisher is not None:
             publisher.close()
+        if faults_sub is not None:
+            try:
+                faults_sub.undeclare()
+            except Exception:  # a session already closed underneath: nothing left to undeclare
+                pass
         if session is not None:
             session.close()
         error = close_bus(bus)

@@ -3,7 +3,9 @@
 All randomness comes from one seeded ``numpy.random.Generator``, so a run is reproducible. The
 noise stays drawn here, in Python, on both engines (the same draws in the same order); with
 ``engine="native"`` the deterministic rest (specific force (9), bias, range and LSB, encoder
-counts, torque offset) is one C++ call (virtual_robot/native/plant_kernel.cpp, SensorKernel).
+counts, torque offset) is one C++ call (virtual_robot/native/plant_kernel.cpp, SensorKernel); the
+robot node's ``sample_plant`` hands that call the plant's last cycle output as one array and the
+noise as a row index into the block the kernel holds.
 
 The noise is drawn ``NOISE_BLOCK_CYCLES`` cycles at a time (one call of the Generator instead of
 two per cycle): row k of a block is cycle k's 3 accelerometer values, then its n torque values,
@@ -24,10 +26,10 @@ from virtual_robot.plant import ElasticJointPlant, joint_torque, native_module, 
 class Truth:
     """Ground truth of one cycle (the HIL's optical tracker and gyroscopes), SI units.
 
-    Held as one array, (theta, q, theta', q', q'', tau_J, tau_m) n values each then acc_true (3), the
-    layout the native sensor kernel's output starts with; each field is a view made when it is read: a cycle whose truth nobody reads (no truth sink)
-    makes none of the eight views. The arrays are the cycle's own (copies of the state it was
-    sampled from); nobody writes to them afterwards.
+    Held as one array ``values``: (theta, q, theta', q', q'', tau_J, tau_m), n values each, then
+    acc_true (3), the layout the native sensor kernel's output starts with. Each field is a view made
+    when it is read, so a cycle whose truth nobody reads (no truth sink) makes none of the eight. The
+    values are the cycle's own (copies of the state it was sampled from); nobody writes to them.
     """
 
     __slots__ = ("cycle", "t_s", "values", "_n")
@@ -39,8 +41,8 @@ class Truth:
     def of(cls, cycle: int, t_s: float, theta: np.ndarray, q: np.ndarray, dtheta: np.ndarray, dq: np.ndarray,
            ddq: np.ndarray, tau_j: np.ndarray, tau_m: np.ndarray, acc_true: np.ndarray) -> "Truth":
         """A Truth of copies of these arrays (the Python engine's)."""
-        return cls(cycle, t_s, np.concatenate([theta, q, dtheta, dq, ddq, tau_j, tau_m, acc_true]).astype(float,
-                                                                                                      copy=False), len(q))
+        values = np.concatenate([theta, q, dtheta, dq, ddq, tau_j, tau_m, acc_true]).astype(float, copy=False)
+        return cls(cycle, t_s, values, len(q))
 
     def _field(self, i: int) -> np.ndarray:
         n = self._n
