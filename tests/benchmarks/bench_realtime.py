@@ -535,7 +535,8 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
     print("|---|---|---|")
     for ln in stage_table(stages["responder_log"]):
         print(ln)
-    hyg = [ln for ln in (gw["responder_log"] + gw["sender_log"]).splitlines() if " realtime: " in ln]
+    # each log's lines on their own (a log need not end in a newline: joined, its last line ran into the next's first)
+    hyg = [ln for log in (gw["responder_log"], gw["sender_log"]) for ln in log.splitlines() if " realtime: " in ln]
     print("hygiene, as each process reported it:")
     for ln in hyg:
         print(f"  {ln}")
