@@ -227,7 +227,7 @@ def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays()
     as one array) against sample of the same state's arrays, seed for seed, over 1,300 cycles that cross
     a noise block's edge: the same truth and readings bit for bit on both engines, also where the state
     is written in place (the buffer's views), replaced from outside (the arrays' path), the range
-    saturates, and the bias and offset are reassigned. The plant's own step reads the buffer too (a twin
+    saturates, and the bias and offset are reassigned (a write into them in place is refused). The plant's own step reads the buffer too (a twin
     plant stepped from copies of its state arrays ends with the same bits)."""
     desc = load_robot_description(ROBOTS / "kr15_2.yaml")
     for engine in ("python", "native"):
@@ -243,6 +243,8 @@ def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays()
             if k == 900:
                 for m in (fast, ref):
                     m.acc_bias, m.tau_offset = np.array([0.3, -0.2, 0.1]), np.array([1.0, -2.0, 0.5])
+                    with pytest.raises(ValueError, match="read-only"):  # in place would reach one path only
+                        m.tau_offset[0] = 3.0
             rng = 0.4 if 1000 <= k < 1010 else None
             buffered += plant.cycle_buffer() is not None
             t1, r1 = fast.sample_plant(k, plant, rng)

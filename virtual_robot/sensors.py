@@ -89,6 +89,12 @@ def accelerometer_output(f_true: np.ndarray, spec: AccelerometerSpec, bias: np.n
     return np.round(clipped / spec.lsb_mps2) * spec.lsb_mps2, sat
 
 
+def _read_only(values: np.ndarray) -> np.ndarray:
+    a = np.array(values, dtype=float)  # a copy: the caller's array stays writable
+    a.setflags(write=False)
+    return a
+
+
 NOISE_BLOCK_CYCLES = 1024  # cycles of sensor noise drawn in one call of the Generator
 
 
@@ -114,8 +120,8 @@ class SensorModel:
         self.engine = resolve_engine(engine)
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self._kernel = None
-        self.acc_bias = np.ascontiguousarray(desc.accelerometer.bias_mps2 if noise else np.zeros(3), dtype=float)
-        self.tau_offset = np.ascontiguousarray(desc.torque_offset_nm if noise else np.zeros(desc.n), dtype=float)
+        self._set_offsets(desc.accelerometer.bias_mps2 if noise else np.zeros(3),
+                          desc.torque_offset_nm if noise else np.zeros(desc.n))
         self._zero_acc, self._zero_tau = np.zeros(3), np.zeros(desc.n)
         self._acc_noise, self._tau_noise = np.empty((0, 3)), np.empty((0, desc.n))  # the block being used
         self._noise_row = 0
@@ -131,27 +137,18 @@ class SensorModel:
                 np.asarray(desc.K, dtype=float), np.asarray(desc.D, dtype=float))
             self._kernel.set_offsets(self._acc_bias, self._tau_offset)
 
-    # The bias and offsets are set on the kernel too (sample_plant's call passes neither); assigning
-    # a new array is how a test or a user changes them, and that goes through here.
-    @property
-    def acc_bias(self) -> np.ndarray:
-        return self._acc_bias
-
-    @acc_bias.setter
-    def acc_bias(self, value: np.ndarray) -> None:
-        self._acc_bias = np.ascontiguousarray(value, dtype=float)
+    # The bias and offsets are copied into the kernel too (sample_plant's call passes neither), so they
+    # are read-only arrays: a new array assigned is how a test or a user changes them, and that goes
+    # through here (a write in place would reach one of the two paths only, so it is refused)
+    def _set_offsets(self, acc_bias: np.ndarray, tau_offset: np.ndarray) -> None:
+        self._acc_bias, self._tau_offset = (_read_only(acc_bias), _read_only(tau_offset))
         if self._kernel is not None:
             self._kernel.set_offsets(self._acc_bias, self._tau_offset)
 
-    @property
-    def tau_offset(self) -> np.ndarray:
-        return self._tau_offset
-
-    @tau_offset.setter
-    def tau_offset(self, value: np.ndarray) -> None:
-        self._tau_offset = np.ascontiguousarray(value, dtype=float)
-        if self._kernel is not None:
-            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
+    acc_bias = property(lambda self: self._acc_bias, lambda self, v: self._set_offsets(v, self._tau_offset),
+                        doc="accelerometer bias, m/s^2 (3), read-only: assign a new array to change it")
+    tau_offset = property(lambda self: self._tau_offset, lambda self, v: self._set_offsets(self._acc_bias, v),
+                          doc="torque sensor offsets, N m (n), read-only: assign a new array to change them")
 
     def specific_force(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
         return self._accelerometer.specific_force(q, dq, ddq)
