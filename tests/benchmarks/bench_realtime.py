@@ -32,7 +32,9 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
 
 The stand-in robot times each cycle the same way for the echo and the gateway: from the SYNC's send to
 the command's kernel receive timestamp. A deadline miss is a command that arrives after the next SYNC
-was sent (or never). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
+was sent (or never). Miss episodes: runs of consecutive missed cycles (a host stall of several ms is one
+long episode; single-cycle ones are a cycle that was merely slow), and how many misses fell in the first
+second (start-up). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
 """
 
 from __future__ import annotations
@@ -243,7 +245,20 @@ def summary(lat_us: np.ndarray, miss: np.ndarray) -> dict[str, Any]:
     got = lat_us[~np.isnan(lat_us)]
     p = np.percentile(got, [50, 99]) if len(got) else [np.nan, np.nan]
     return {"cycles": len(lat_us), "p50": float(p[0]), "p99": float(p[1]), "max": float(got.max()) if len(got) else np.nan,
-            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(lat_us).sum())}
+            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(lat_us).sum()),
+            **miss_episodes(miss)}
+
+
+def miss_episodes(miss: np.ndarray) -> dict[str, int]:
+    """The misses as episodes, runs of consecutive missed cycles: a host stall of several ms is one long
+    episode, a cycle that is merely slow now and then many of one cycle each; and the misses of the first
+    second (start-up: the gateway answers only once it has a position, and its sinks open). Where the
+    misses come from. (Pooled rounds: the first second of the first round only.)"""
+    m = np.concatenate(([False], np.asarray(miss, dtype=bool), [False]))
+    edges = np.flatnonzero(m[1:] != m[:-1])  # starts and ends alternate
+    lengths = edges[1::2] - edges[::2]
+    return {"episodes": int(len(lengths)), "longest_episode": int(lengths.max()) if len(lengths) else 0,
+            "single_misses": int(np.sum(lengths == 1)), "first_second_misses": int(np.sum(miss[:1000]))}
 
 
 def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -338,7 +353,9 @@ def stage_table(log: str) -> list[str]:
 
 def row(r: dict[str, Any]) -> str:
     return (f"| {r['name']} | {r['p50']:.0f} | {r['p99']:.0f} | {r['max']:.0f} | {r['misses']} of {r['cycles']} "
-            f"({r['miss_pct']:.2f} %) | {r['lost']} | {r['late_sender']} | {r['steal']:.1f} % |")
+            f"({r['miss_pct']:.2f} %) | {r['episodes']}, longest {r['longest_episode']}, {r['single_misses']} of one cycle, "
+            f"{r['first_second_misses']} misses in the first second "
+            f"| {r['lost']} | {r['late_sender']} | {r['steal']:.1f} % |")
 
 
 def main() -> None:
@@ -499,8 +516,9 @@ def print_table(a: argparse.Namespace, rows: list[dict[str, Any]], gw: dict[str,
                 rg6_spin: dict[str, Any] | None) -> None:
     print("SYNC-to-command at the stand-in robot (SYNC sent -> command's receive timestamp), us; a miss: the "
           "command after the next SYNC or never (answers are matched to cycles in order by their 4-bit counter)")
-    print("| run | p50 | p99 | max | deadline misses | never answered | stand-in late | CPU steal |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| run | p50 | p99 | max | deadline misses | miss episodes (runs of consecutive missed cycles) | never answered "
+          "| stand-in late | CPU steal |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(row(r))
     floor = rows[0]  # the issue's floor: the echo on python-can's I/O; the bounds are computed from it
