@@ -10,8 +10,9 @@ permitted, one line each on stderr saying what was applied and what was not, and
   8 MiB stack is locked as it is used, not all at once): no page of the cycle waits for the disk.
 - The garbage collector: one full collection, then everything alive ``gc.freeze()``d into the permanent
   generation and automatic collection off, so no collection ever starts inside a cycle. The cycle
-  itself makes no reference cycles (arrays and tuples), so nothing piles up; ``gc_exit_line`` says
-  how much a final collection found, as a check.
+  itself makes no reference cycles (arrays and tuples), so nothing piles up; ``exit_line`` says
+  how much a final collection found, as a check, and ``restore_gc`` (also on a failed run's way out)
+  unfreezes and re-enables the collector, so the shutdown collects the start-up's reference cycles.
 
 Linux only for affinity, SCHED_FIFO and mlockall; elsewhere each is reported as not available.
 """
@@ -133,17 +134,22 @@ class Hygiene:
         gc.disable()
         return f"garbage collector: {gc.get_freeze_count()} objects frozen, automatic collection off"
 
+    def restore_gc(self) -> None:
+        """The frozen objects back into the collected generations and the collector on (idempotent):
+        without it the shutdown's collection never reaches the start-up's reference cycles, and nanobind
+        reports their native objects as leaked at exit ("nanobind: leaked 13 instances!"). The cycle
+        processes call it on every way out, a failed run's too."""
+        if self.freeze_gc:
+            gc.unfreeze()
+            gc.enable()
+
     def exit_line(self) -> str:
         """After the last cycle: what a full collection finds (garbage the cycle left in reference
         cycles while the collector was off), and the collector back on."""
         if not self.freeze_gc:
             return ""
         found = gc.collect()
-        # the frozen objects back into the collected generations: without it the shutdown's collection
-        # never reaches the start-up's reference cycles, and nanobind reports their native objects as
-        # leaked at exit ("nanobind: leaked 13 instances!" after every real-time run)
-        gc.unfreeze()
-        gc.enable()
+        self.restore_gc()
         line = f"{self.role} realtime: garbage collector was off for the run; a final collection found {found} objects"
         print(line, file=sys.stderr, flush=True)
         return line

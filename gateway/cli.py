@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg), lossless=args.lockstep,
                    attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
     fox_settings = foxglove_settings(args)
-    zen = fox = None
+    zen = fox = hygiene = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -123,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
         if gw.stages is not None:
             print(gw.stages.summary_line(), flush=True)
     finally:
+        if hygiene is not None:  # a failed run's way out too (exit_line did it on the good one)
+            hygiene.restore_gc()
         if zen is not None:
             zen.close()
         if fox is not None:

@@ -227,7 +227,8 @@ def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays()
     as one array) against sample of the same state's arrays, seed for seed, over 1,300 cycles that cross
     a noise block's edge: the same truth and readings bit for bit on both engines, also where the state
     is written in place (the buffer's views), replaced from outside (the arrays' path), the range
-    saturates, and the bias and offset are reassigned (a write into them in place is refused). The plant's own step reads the buffer too (a twin
+    saturates, q'' and the applied torque are replaced (the arrays' path), and the bias and offset are
+    reassigned (a write into them in place, or a wrong size, is refused). The plant's own step reads the buffer too (a twin
     plant stepped from copies of its state arrays ends with the same bits)."""
     desc = load_robot_description(ROBOTS / "kr15_2.yaml")
     for engine in ("python", "native"):
@@ -245,10 +246,17 @@ def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays()
                     m.acc_bias, m.tau_offset = np.array([0.3, -0.2, 0.1]), np.array([1.0, -2.0, 0.5])
                     with pytest.raises(ValueError, match="read-only"):  # in place would reach one path only
                         m.tau_offset[0] = 3.0
+                    with pytest.raises(ValueError, match="acc_bias needs 3 values"):  # refused: both keep the old
+                        m.acc_bias = np.zeros(4)
+            if k == 1100:  # q'' and the applied torque replaced, the state's views kept: the arrays' path
+                plant.ddq, plant.tau_m_applied = plant.ddq + 1.0, plant.tau_m_applied - 2.0
+                if engine == "native":
+                    assert plant.cycle_buffer() is None and plant.cycle_buffer(state_only=True) is not None
             rng = 0.4 if 1000 <= k < 1010 else None
             buffered += plant.cycle_buffer() is not None
             t1, r1 = fast.sample_plant(k, plant, rng)
             t2, r2 = ref.sample(k, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied, rng)
+            assert len(t1.values) == len(t2.values) == 7 * desc.n + 3  # the truth's layout on both engines
             for a, b in ((t1.values, t2.values), (r1.theta, r2.theta), (r1.tau_j, r2.tau_j), (r1.acc, r2.acc)):
                 assert np.array_equal(a, b), (engine, k)
             assert r1.acc_saturated == r2.acc_saturated == (rng is not None), (engine, k)
@@ -257,7 +265,7 @@ def test_sampling_the_plants_buffer_gives_the_same_bits_as_sampling_its_arrays()
             plant.step_cycle(tau)
             twin.step_cycle(tau)
             assert np.array_equal(plant.state.vector(), twin.state.vector()), (engine, k)
-        assert buffered == (1298 if engine == "native" else 0)  # all but the first cycle and the replaced one
+        assert buffered == (1297 if engine == "native" else 0)  # all but the first cycle and the two replaced
         assert np.ptp(desc.K * (plant.state.theta - plant.state.q)) > 0  # a real, moving torque
 
 

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     bus = open_bus(bus_settings, db.received_by("ROBOT", bus_settings.bus_layout))
     if can_log is not None:
         bus = TappedBus(bus, can_log)
-    session = publisher = faults_sub = None
+    session = publisher = faults_sub = hygiene = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -118,6 +118,8 @@ def run(args: argparse.Namespace) -> int:
             for line in node.stage_summary():
                 print(line, flush=True)
     finally:
+        if hygiene is not None:  # a failed run's way out too (exit_line did it on the good one)
+            hygiene.restore_gc()
         if publisher is not None:
             publisher.close()
         if faults_sub is not None:

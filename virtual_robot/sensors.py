@@ -141,9 +141,13 @@ class SensorModel:
     # are read-only arrays: a new array assigned is how a test or a user changes them, and that goes
     # through here (a write in place would reach one of the two paths only, so it is refused)
     def _set_offsets(self, acc_bias: np.ndarray, tau_offset: np.ndarray) -> None:
-        self._acc_bias, self._tau_offset = (_read_only(acc_bias), _read_only(tau_offset))
+        bias, offset = _read_only(acc_bias), _read_only(tau_offset)
+        for name, v, size in (("acc_bias", bias, 3), ("tau_offset", offset, self.desc.n)):
+            if v.shape != (size,):  # refused before either path holds it: both keep the old values
+                raise ValueError(f"sensors: {name} needs {size} values, got shape {v.shape}")
         if self._kernel is not None:
-            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
+            self._kernel.set_offsets(bias, offset)
+        self._acc_bias, self._tau_offset = bias, offset
 
     acc_bias = property(lambda self: self._acc_bias, lambda self, v: self._set_offsets(v, self._tau_offset),
                         doc="accelerometer bias, m/s^2 (3), read-only: assign a new array to change it")
@@ -195,9 +199,9 @@ class SensorModel:
     def sample_plant(self, cycle: int, plant: ElasticJointPlant,
                      acc_range_mps2: float | None = None) -> tuple[Truth, Readings]:
         """``sample`` of the plant's present state, tau_J the state's (what the robot node samples).
-        Native engine on both: the kernel reads the plant's last cycle output in place (one array
-        crossing into C++ instead of eleven; ``ElasticJointPlant.cycle_buffer``); the same bits as
-        ``sample`` (tests/test_native_plant_parity.py). Otherwise it is ``sample``."""
+        Native engine on both: the kernel reads the plant's last cycle output in place (two arrays
+        cross into C++, it and the output, instead of eleven; ``ElasticJointPlant.cycle_buffer``); the
+        same bits as ``sample`` (tests/test_native_plant_parity.py). Otherwise it is ``sample``."""
         buf = plant.cycle_buffer() if self._kernel is not None else None
         s = plant.state
         if buf is None:
@@ -213,7 +217,8 @@ class SensorModel:
         """Truth and readings as views of the native kernel's one output buffer (no copies)."""
         n = self.desc.n
         acc, th_meas, tau_meas = self._out_slices
-        return Truth(cycle, t_s, out, n), Readings(out[th_meas], out[tau_meas], out[acc], bool(out[9 * n + 6]))
+        truth = Truth(cycle, t_s, out[:7 * n + 3], n)  # the truth's part only, as the Python engine's
+        return truth, Readings(out[th_meas], out[tau_meas], out[acc], bool(out[9 * n + 6]))
 
     def _sample_native(self, cycle: int, t_s: float, q: np.ndarray, theta: np.ndarray, dq: np.ndarray,
                        dtheta: np.ndarray, ddq: np.ndarray, tau_j: np.ndarray | None, tau_m: np.ndarray,

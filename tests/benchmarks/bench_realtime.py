@@ -253,7 +253,7 @@ def miss_episodes(miss: np.ndarray) -> dict[str, int]:
     """The misses as episodes, runs of consecutive missed cycles: a host stall of several ms is one long
     episode, a cycle that is merely slow now and then many of one cycle each; and the misses of the first
     second (start-up: the gateway answers only once it has a position, and its sinks open). Where the
-    misses come from. (Pooled rounds: the first second of the first round only.)"""
+    misses come from. (Pooled rounds: counted per round and added up, the first second of the first round.)"""
     m = np.concatenate(([False], np.asarray(miss, dtype=bool), [False]))
     edges = np.flatnonzero(m[1:] != m[:-1])  # starts and ends alternate
     lengths = edges[1::2] - edges[::2]
@@ -267,7 +267,11 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     if len(runs) == 1:
         return runs[0]
     lat, miss = np.concatenate([r["lat_us"] for r in runs]), np.concatenate([r["miss"] for r in runs])
-    return {**runs[-1], **summary(lat, miss), "late_sender": sum(r["late_sender"] for r in runs),
+    # episodes counted per round (a miss ending one round and one starting the next are two), then added up
+    episodes = {"episodes": sum(r["episodes"] for r in runs), "longest_episode": max(r["longest_episode"] for r in runs),
+                "single_misses": sum(r["single_misses"] for r in runs),
+                "first_second_misses": runs[0]["first_second_misses"]}
+    return {**runs[-1], **summary(lat, miss), **episodes, "late_sender": sum(r["late_sender"] for r in runs),
             "steal": float(np.mean([r["steal"] for r in runs])), "lat_us": lat, "miss": miss,
             "rounds": [(r["p99"], r["miss_pct"]) for r in runs]}
 

@@ -96,7 +96,7 @@ NB_MODULE(_native, m) {
            },
            "state"_a, "tau_cmd_nm"_a, "out"_a,
            "step_cycle with the state as one array whose first 4n values are (q, theta, q', theta'): the "
-           "previous cycle's out, so 3 arrays cross instead of 6.")
+           "previous cycle's out, so 3 arrays cross (state, torque, out) instead of 6.")
       .def_prop_ro("n", &PlantKernel::n)
       .def_prop_ro("coupled", &PlantKernel::coupled)
       .def_prop_ro("diagonal_schur", &PlantKernel::diagonal_schur);

@@ -112,7 +112,7 @@ class SensorKernel {
   // sample() with the state read from the plant's cycle output (PlantKernel::step_cycle's out: q,
   // theta, q', theta', q'', theta'', tau_F, tau_m; 8n), tau_J the state's, the bias and offset of
   // set_offsets and the noise row `row` of the block given to set_noise (row < 0: no noise). The
-  // same arithmetic as sample(): the robot node's call, with 1 array crossing instead of 11.
+  // same arithmetic as sample(): the robot node's call, 2 arrays crossing (it and out) instead of 11.
   void sample_state(const double* plant_out, long row, double range_mps2, double* out);
   void set_offsets(const double* acc_bias, const double* tau_offset);
   void set_noise(const double* acc_noise, const double* tau_noise, long rows);  // rows x 3, rows x n, C order
