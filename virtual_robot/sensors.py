@@ -120,8 +120,6 @@ class SensorModel:
         self.engine = resolve_engine(engine)
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self._kernel = None
-        self._set_offsets(desc.accelerometer.bias_mps2 if noise else np.zeros(3),
-                          desc.torque_offset_nm if noise else np.zeros(desc.n))
         self._zero_acc, self._zero_tau = np.zeros(3), np.zeros(desc.n)
         self._acc_noise, self._tau_noise = np.empty((0, 3)), np.empty((0, desc.n))  # the block being used
         self._noise_row = 0
@@ -135,7 +133,8 @@ class SensorModel:
                 desc.model.saveToString(), int(desc.accel_frame_id), np.asarray(desc.gear_ratio, dtype=float),
                 np.asarray(desc.encoder_counts_per_rev, dtype=float), float(desc.accelerometer.lsb_mps2),
                 np.asarray(desc.K, dtype=float), np.asarray(desc.D, dtype=float))
-            self._kernel.set_offsets(self._acc_bias, self._tau_offset)
+        self._set_offsets(desc.accelerometer.bias_mps2 if noise else np.zeros(3),
+                          desc.torque_offset_nm if noise else np.zeros(desc.n))
 
     # The bias and offsets are copied into the kernel too (sample_plant's call passes neither), so they
     # are read-only arrays: a new array assigned is how a test or a user changes them, and that goes
@@ -208,10 +207,13 @@ class SensorModel:
             return self.sample(cycle, s.t_s, s.q, s.theta, s.dq, s.dtheta, plant.ddq, None, plant.tau_m_applied,
                                acc_range_mps2)
         row = self._next_noise_row() if self.noise else -1
-        rng_limit = self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
         out = np.empty(9 * self.desc.n + 7)
-        self._kernel.sample_state(buf, row, rng_limit, out)
+        self._kernel.sample_state(buf, row, self._range(acc_range_mps2), out)
         return self._results(cycle, s.t_s, out)
+
+    def _range(self, acc_range_mps2: float | None) -> float:
+        """The accelerometer's range this sample (a fault's, or the spec's)."""
+        return self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
 
     def _results(self, cycle: int, t_s: float, out: np.ndarray) -> tuple[Truth, Readings]:
         """Truth and readings as views of the native kernel's one output buffer (no copies)."""
@@ -225,7 +227,7 @@ class SensorModel:
                        acc_range_mps2: float | None) -> tuple[Truth, Readings]:
         n = self.desc.n
         acc_noise, tau_noise = self._noise()
-        rng_limit = self.desc.accelerometer.range_mps2 if acc_range_mps2 is None else float(acc_range_mps2)
+        rng_limit = self._range(acc_range_mps2)
         # one buffer per cycle: the truth's copies of the inputs (as Truth has always held them), then
         # the readings; the kernel writes all of it and Python only slices
         out = np.empty(9 * n + 7)

@@ -32,6 +32,14 @@ const A& sized(const A& a, size_t size, const char* what) {
   return a;
 }
 
+// as the Python engine: a NaN would stick a motor or poison the state (both step bindings, before any substep)
+void refuse_non_finite_torque(const double* tau_nm, size_t n) {
+  for (size_t i = 0; i < n; ++i)
+    if (!std::isfinite(tau_nm[i]))
+      throw nb::value_error(("plant: motor torque command of joint " + std::to_string(i + 1) +
+                             " is not finite; the plant refuses it (state unchanged)").c_str());
+}
+
 }  // namespace
 
 NB_MODULE(_native, m) {
@@ -67,10 +75,7 @@ NB_MODULE(_native, m) {
              const double* dthp = sized(dtheta, n, "dtheta").data();
              const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
              double* op = sized(out, 8 * n, "out").data();
-             for (size_t i = 0; i < n; ++i)  // as the Python engine: a NaN would stick a motor or poison the state
-               if (!std::isfinite(tp[i]))
-                 throw nb::value_error(("plant: motor torque command of joint " + std::to_string(i + 1) +
-                                        " is not finite; the plant refuses it (state unchanged)").c_str());
+             refuse_non_finite_torque(tp, n);
              nb::gil_scoped_release release;
              k.step_cycle(qp, thp, dqp, dthp, tp, op);
            },
@@ -87,10 +92,7 @@ NB_MODULE(_native, m) {
              const double* tp = sized(tau_cmd_nm, n, "tau_cmd_nm").data();
              double* op = sized(out, 8 * n, "out").data();
              if (sp == op) throw nb::value_error("state and out must be different buffers");
-             for (size_t i = 0; i < n; ++i)
-               if (!std::isfinite(tp[i]))
-                 throw nb::value_error(("plant: motor torque command of joint " + std::to_string(i + 1) +
-                                        " is not finite; the plant refuses it (state unchanged)").c_str());
+             refuse_non_finite_torque(tp, n);
              nb::gil_scoped_release release;
              k.step_cycle(sp, sp + n, sp + 2 * n, sp + 3 * n, tp, op);
            },
