@@ -61,6 +61,32 @@ class CycleGate:
 CYCLE_GATE = CycleGate()
 
 
+class HoldOff:
+    """A background thread's wait at the gate (a sink worker before each item, the move planner between
+    samples): while the cycle is open, block until it closes, at most HOLD_OFF_MAX_S per opening. A cycle
+    held open long (a frame lost, a robot stalled) gets one wait, then the thread runs on until the gate
+    has been seen open again: a background thread is slowed, never stopped. One per thread."""
+
+    def __init__(self, gate: CycleGate = CYCLE_GATE) -> None:
+        self._gate = gate
+        self._held_since: float | None = None  # when the gate began holding this thread off
+
+    def __call__(self, skip: bool = False) -> None:
+        """Wait while the cycle is open (``skip``: go on at once, as a closing sink does)."""
+        gate = self._gate
+        if not gate.busy or skip:
+            self._held_since = None
+            return
+        now = time.monotonic()
+        if self._held_since is None:
+            self._held_since = now
+        left = self._held_since + HOLD_OFF_MAX_S - now
+        if left > 0:
+            gate.wait_open(left)
+        if not gate.busy:
+            self._held_since = None
+
+
 class SinkWorker:
     """``put`` never blocks in real time; when ``max_items`` are pending it drops the new item, or
     the oldest (``drop_oldest``: a live stream wants the latest data), and counts it.
@@ -85,7 +111,7 @@ class SinkWorker:
         self.errors = 0
         self.last_error = ""
         self._closing = False
-        self._held_since: float | None = None  # when the gate began holding this worker off
+        self._hold = HoldOff()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -113,20 +139,8 @@ class SinkWorker:
             yield part
 
     def _hold_off(self) -> None:
-        """Wait while the cycle is open: the worker's GIL time goes to the idle part of the period. At
-        most HOLD_OFF_MAX_S per opening: a cycle held open long (a frame lost, a robot stalled) gets
-        one wait, then the worker runs on until the gate has been seen open again."""
-        if not CYCLE_GATE.busy or self._closing:
-            self._held_since = None
-            return
-        now = time.monotonic()
-        if self._held_since is None:
-            self._held_since = now
-        left = self._held_since + HOLD_OFF_MAX_S - now
-        if left > 0:
-            CYCLE_GATE.wait_open(left)
-        if not CYCLE_GATE.busy:
-            self._held_since = None
+        """Wait while the cycle is open: the worker's GIL time goes to the idle part of the period (HoldOff)."""
+        self._hold(skip=self._closing)
 
     def _run(self) -> None:
         items = self._items

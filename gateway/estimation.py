@@ -11,13 +11,14 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from drivers.engines import EngineChoice
 from drivers.robot_description import RobotDescription, mass_matrix
+from drivers.sink_worker import HoldOff
 from gateway.control import (
     AlbuSchaefferController, ControlInput, FullStateController, LinearizedJoints, MotorPD, albu_gains_for_bandwidth,
     FrictionCompensation, check_albu_schaeffer_gains, design_gain_schedule, full_state_gains,
@@ -92,10 +93,12 @@ def is_tracking(controller_kind: str, feedforward: str) -> bool:
 
 
 def move_violations(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
-                    tracking: bool = True, planned: ReferenceTable | None = None) -> list[str]:
+                    tracking: bool = True, planned: ReferenceTable | None = None,
+                    pace: Callable[[], None] | None = None) -> list[str]:
     """Every limit a move breaks (empty: feasible). Tracked moves: positions, velocities and the
     elastic INVDYN torque demand; set points (a regulator's reference): positions and g(q_d).
-    ``planned``: the move's table if already planned with the same feedforward as the check needs."""
+    ``planned``: the move's table if already planned with the same feedforward as the check needs;
+    ``pace``: the planning's yield to the cycle (reference_for_move)."""
     if not np.any(move.delta(nominal.n)):
         return []
     limits = joint_limits(nominal)
@@ -103,7 +106,7 @@ def move_violations(nominal: RobotDescription, q_start: np.ndarray, move: MoveSp
     if out:
         return out  # no planning for a move already refused
     table = planned if planned is not None else reference_for_move(
-        nominal, q_start, move, period_s, "elastic" if tracking else "gravity")
+        nominal, q_start, move, period_s, "elastic" if tracking else "gravity", pace)
     return reference_violations(table, limits, velocity=tracking)
 
 
@@ -157,18 +160,28 @@ def resolve_engine(requested: str = "native") -> str:
 
 
 def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
-                       feedforward: str = "elastic") -> ReferenceTable:
+                       feedforward: str = "elastic", pace: Callable[[], None] | None = None) -> ReferenceTable:
     """The move's reference: elastic INVDYN (for (13)), the rigid-model one (an industrial motor PD),
-    or gravity only (Tomei's PD / a regulator following the set point)."""
+    or gravity only (Tomei's PD / a regulator following the set point). ``pace``: called every few
+    samples while the table is built (the planner thread's wait at the cycle gate; None: no waits)."""
     n = nominal.n
     t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
     q_end = q_start + move.delta(n)
     derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
     if feedforward == "rigid":
-        return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s)
+        return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s, pace)
     if feedforward == "gravity":
-        return gravity_reference(nominal.model, nominal.K, derivs, period_s)
-    return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s)
+        return gravity_reference(nominal.model, nominal.K, derivs, period_s, pace)
+    return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s,
+                                    pace=pace)
+
+
+def rest_reference(nominal: RobotDescription, q: np.ndarray, period_s: float) -> ReferenceTable:
+    """Rest at q: the static equilibrium each feedforward reduces to when q_d is constant (all its
+    derivatives zero): tau_J,d = g(q), theta_d = q + K^-1 g(q) (model (2) at rest; Albu-Schaeffer (17)),
+    tau_d = g(q), no velocity. In closed form, one gravity call: INVDYN on a constant trajectory gives the
+    same to rounding (tests/test_trajectory_limits.py) after ~1 ms of numpy, in the first estimated cycle."""
+    return gravity_reference(nominal.model, nominal.K, [np.asarray(q, dtype=float)[None, :]], period_s)
 
 
 def inertia_range(nominal: RobotDescription, samples: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -436,26 +449,36 @@ class EstimationControl:
         return table, k0
 
     def _hold(self, q: np.ndarray) -> ReferenceTable:
-        """Rest at q under the same feedforward as a move (a few samples: INVDYN takes derivatives)."""
-        still = MoveSpec(self.move.joint, 0.0, 1.0, 1.0, 2.0 * self.period_s)
-        return reference_for_move(self.nominal, q, still, self.period_s, self.feedforward)
+        """Rest at q (rest_reference: what every feedforward gives a constant q_d)."""
+        return rest_reference(self.nominal, q, self.period_s)
 
     def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec, tag: object = None) -> None:
         """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) and check it against the
         limits (move_violations) in the planner thread; it starts in cycle k_switch unless refused."""
         if not np.any(move.delta(self.nominal.n)):
             return
-        if self._planner is None:
-            self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
-        future = self._planner.submit(self._plan_checked, q_start, move)
+        future = self.start_planner().submit(self._plan_checked, q_start, move)
         self._pending.append(_PlannedMove(k_switch, k0, future, move, tag))
         self._busy_until = k_switch + int(round(move.duration_s / self.period_s))
 
+    def start_planner(self) -> ThreadPoolExecutor:
+        """The planner thread, started now if not yet. The gateway starts it before its first cycle: started
+        by the first cycle's move, the thread's start-up (and its first hold of the GIL) fell in that cycle."""
+        if self._planner is None:
+            self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
+            self._planner.submit(lambda: None).result()  # its one thread running, waiting for work
+        return self._planner
+
     def _plan_checked(self, q_start: np.ndarray, move: MoveSpec) -> tuple[ReferenceTable, list[str]]:
-        table = reference_for_move(self.nominal, q_start, move, self.period_s, self.feedforward)
+        """The planner thread's work: it waits at the cycle gate every few samples (HoldOff: in real time
+        the plan's ~10 ms of Python take the GIL between the cycles, not within them; lock-step and offline
+        never close the gate)."""
+        pace = HoldOff()
+        table = reference_for_move(self.nominal, q_start, move, self.period_s, self.feedforward, pace)
         tracking = is_tracking(self.kind, self.feedforward)
         same = self.feedforward == ("elastic" if tracking else "gravity")
-        return table, move_violations(self.nominal, q_start, move, self.period_s, tracking, table if same else None)
+        return table, move_violations(self.nominal, q_start, move, self.period_s, tracking, table if same else None,
+                                      pace)
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
              ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None,

@@ -240,6 +240,8 @@ class Gateway:
                                       config.gain_scheduling, config.observer_kind, config.bus.layout,
                                       engine=config.engine)
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
+        if not lockstep:  # its thread's start would fall in the first estimated cycle (the first move's plan)
+            self.core.start_planner()
         # the cycle never waits for a move's plan in real time; lock-step waits a bounded while, so two
         # runs agree unless planning is very late (then the move starts later, with an event)
         self.core.plan_wait_s = config.safety.sample_timeout_s / 2 if lockstep else 0.0
@@ -474,8 +476,9 @@ class Gateway:
             self._stale = 0
         self._account_applied(s)
         if theta is None:  # nothing to estimate from yet (classical: no absolute position frame so far)
-            if self.lockstep or self.state is State.FAULT:  # a lock-step robot waits for an answer: the safe one
-                self._send_command(k, np.zeros(self.n), enable=False)
+            # the safe answer, in every mode: a lock-step robot waits for it, and a real-time robot sees its
+            # master answer every cycle from the first (a cycle without one is a deadline miss to it)
+            self._send_command(k, np.zeros(self.n), enable=False)
             self.stats.cycles += 1
             if st is not None:
                 st.end_cycle()

@@ -16,12 +16,14 @@ strictly upper triangular and small, resolved by fixed-point passes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Iterator
 
 import numpy as np
 import pinocchio as pin
 from scipy.signal import lfilter
 
 # s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
+PACE_SAMPLES = 8  # samples between two calls of a table builder's pace (~100 us of Pinocchio calls)
 _BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
@@ -59,15 +61,27 @@ class ReferenceTable:
         return self.x_d[i], self.tau_d[i]
 
 
+def _paced(N: int, pace: Callable[[], None] | None) -> Iterator[int]:
+    """0 .. N-1, with ``pace`` called before every PACE_SAMPLES-th (the move planner's wait at the gateway's
+    cycle gate, drivers.sink_worker.HoldOff: a plan computed beside real-time cycles takes the GIL only
+    between them; None in lock-step and offline)."""
+    for i in range(N):
+        if pace is not None and i % PACE_SAMPLES == 0:
+            pace()
+        yield i
+
+
 def elastic_inverse_dynamics(model: pin.Model, B: np.ndarray, K: np.ndarray, D: np.ndarray, S: np.ndarray,
-                             derivs: list[np.ndarray], period_s: float, passes: int = 3) -> ReferenceTable:
-    """INVDYN (x_d, tau_d) of the sampled trajectory ``derivs`` = [q, q', q'', q''', q''''] (see module doc)."""
+                             derivs: list[np.ndarray], period_s: float, passes: int = 3,
+                             pace: Callable[[], None] | None = None) -> ReferenceTable:
+    """INVDYN (x_d, tau_d) of the sampled trajectory ``derivs`` = [q, q', q'', q''', q''''] (see module doc).
+    ``pace``: called every PACE_SAMPLES samples of the per-sample loop (_paced)."""
     q, dq, ddq, d3q, d4q = derivs
     N, n = q.shape
     data = model.createData()
     tau_rigid = np.zeros((N, n))
     dtau_dq, dtau_dv, M_upper = (np.zeros((N, n, n)) for _ in range(3))
-    for i in range(N):
+    for i in _paced(N, pace):
         tau_rigid[i] = pin.rnea(model, data, q[i], dq[i], ddq[i])
         pin.computeRNEADerivatives(model, data, q[i], dq[i], ddq[i])
         dtau_dq[i], dtau_dv[i], M_upper[i] = data.dtau_dq, data.dtau_dv, data.M  # M: upper triangle only
@@ -118,7 +132,7 @@ def _torsion_filter(tau_j: np.ndarray, dtau_j: np.ndarray, K: np.ndarray, D: np.
 
 
 def rigid_reference(model: pin.Model, B: np.ndarray, K: np.ndarray, derivs: list[np.ndarray],
-                    period_s: float) -> ReferenceTable:
+                    period_s: float, pace: Callable[[], None] | None = None) -> ReferenceTable:
     """What a controller that ignores joint elasticity commands: tau_d = (M + B) q_d'' + n(q_d, q_d'),
     theta_d = q_d + K^-1 g(q_d) (static deflection only), theta_d' = q_d'."""
     q, dq, ddq = derivs[:3]
@@ -126,20 +140,21 @@ def rigid_reference(model: pin.Model, B: np.ndarray, K: np.ndarray, derivs: list
     N, n = q.shape
     tau_d = np.zeros((N, n))
     theta = np.zeros((N, n))
-    for i in range(N):
+    for i in _paced(N, pace):
         tau_d[i] = pin.rnea(model, data, q[i], dq[i], ddq[i]) + B * ddq[i]
         theta[i] = q[i] + pin.computeGeneralizedGravity(model, data, q[i]) / K
     x_d = np.hstack([theta, q, dq, dq])
     return ReferenceTable(period_s, x_d, tau_d, tau_d - B * ddq, q)
 
 
-def gravity_reference(model: pin.Model, K: np.ndarray, derivs: list[np.ndarray], period_s: float) -> ReferenceTable:
+def gravity_reference(model: pin.Model, K: np.ndarray, derivs: list[np.ndarray], period_s: float,
+                      pace: Callable[[], None] | None = None) -> ReferenceTable:
     """Tomei's PD with gravity compensation (a regulator following the set point q_d(t)):
     theta_d = q_d + K^-1 g(q_d) (Albu-Schaeffer (17)), no velocity reference, tau_d = g(q_d)."""
     q = derivs[0]
     data = model.createData()
     N, n = q.shape
-    g = np.array([pin.computeGeneralizedGravity(model, data, q[i]) for i in range(N)])
+    g = np.array([pin.computeGeneralizedGravity(model, data, q[i]) for i in _paced(N, pace)])
     z = np.zeros((N, n))
     return ReferenceTable(period_s, np.hstack([q + g / K, q, z, z]), g, g, q)
 

@@ -240,7 +240,7 @@ def test_moves_are_planned_off_the_cycle_and_start_on_their_cycle(kr15) -> None:
     ec.design(kr15.q_initial_rad)
     plant = ElasticJointPlant(kr15)
     ec.start(0, plant.state.theta)
-    assert len(ec.reference.tau_d) == 3  # the hold table: nothing heavy ran in the cycle
+    assert len(ec.reference.tau_d) == 1  # the hold (rest_reference): nothing heavy ran in the cycle
     q0 = ec.reference.q_d[0]
     full = reference_for_move(kr15, q0, move, 1e-3, "elastic")
     for k in (0, 150, 199):

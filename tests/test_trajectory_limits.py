@@ -155,3 +155,45 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     assert "joint 2: the move ends at +60.0 deg, past its upper position limit +35.0 deg" in refused[0]["payload"]["reason"]
     from gateway.requests import quote
     assert refused[0]["payload"]["requested"] == quote(bad)  # quoted (bounded) as every refusal quotes
+
+
+@pytest.mark.parametrize("robot, joints", [("kr15_2.yaml", 3), ("kr15_2.yaml", 6), ("lwr_axis2.yaml", 1)])
+def test_the_hold_is_the_static_equilibrium_each_feedforward_reaches_at_rest(robot: str, joints: int) -> None:
+    """rest_reference in closed form against each feedforward's table of a constant q_d (the hold's old
+    way: a 2 ms move of amplitude 0), and both against the statics of model (2): K (theta - q) = g(q) = tau_d."""
+    import pinocchio as pin
+
+    from gateway.estimation import MoveSpec, rest_reference
+
+    desc = load_robot_description(ROBOTS / robot, joints)
+    rng = np.random.default_rng(7)
+    q = rng.uniform(desc.q_lower_rad, desc.q_upper_rad)
+    g = pin.computeGeneralizedGravity(desc.model, desc.model.createData(), q)
+    hold = rest_reference(desc, q, 1e-3)
+    x, tau_d = hold.at(0)
+    n = desc.n
+    assert np.abs(g).max() > 1.0  # a pose where gravity loads the joints: the check below has something to check
+    assert np.allclose(desc.K * (x[:n] - x[n:2 * n]), g, rtol=1e-12, atol=1e-9) and np.array_equal(x[n:2 * n], q)
+    assert np.array_equal(tau_d, g) and not np.any(x[2 * n:])
+    still = MoveSpec(1, 0.0, 1.0, 1.0, 2e-3)
+    for feedforward in ("elastic", "rigid", "gravity"):
+        table = reference_for_move(desc, q, still, 1e-3, feedforward)
+        for k in range(len(table.tau_d)):
+            xk, tk = table.at(k)
+            assert np.allclose(xk, x, rtol=1e-12, atol=1e-12 * np.abs(x).max()), (feedforward, k)
+            assert np.allclose(tk, tau_d, rtol=1e-12, atol=1e-12 * np.abs(g).max()), (feedforward, k)
+
+
+def test_a_paced_plan_calls_its_pace_every_few_samples_and_is_the_same_table() -> None:
+    """The planner thread's yield to the cycle (HoldOff at the gate) changes when the table is built, not what."""
+    from gateway.trajectory import PACE_SAMPLES
+
+    desc = load_robot_description(ROBOTS / "kr15_2.yaml", 3)
+    move = move_of(np.deg2rad([10.0, -5.0, 5.0]), 0.3)
+    for feedforward in ("elastic", "rigid", "gravity"):
+        calls = []
+        paced = reference_for_move(desc, desc.q_initial_rad, move, 1e-3, feedforward, lambda: calls.append(1))
+        plain = reference_for_move(desc, desc.q_initial_rad, move, 1e-3, feedforward)
+        n_samples = len(plain.tau_d)
+        assert len(calls) == -(-n_samples // PACE_SAMPLES) and n_samples > 10 * PACE_SAMPLES
+        assert np.array_equal(paced.x_d, plain.x_d) and np.array_equal(paced.tau_d, plain.tau_d)

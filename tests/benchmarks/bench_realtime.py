@@ -35,6 +35,9 @@ the command's kernel receive timestamp. A deadline miss is a command that arrive
 was sent (or never). Miss episodes: runs of consecutive missed cycles (a host stall of several ms is one
 long episode; single-cycle ones are a cycle that was merely slow), and how many misses fell in the first
 second (start-up). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
+--save-cycles DIR keeps each run's per-cycle times (t_sync: SYNC sent, t_cmd: the command's receive
+timestamp, NaN where never answered; s) as DIR/<run>.json, -2, -3 ... per further round: a look at each
+miss (a stall shows as one late answer after the other, the start-up as the first cycles' answers).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -85,6 +89,8 @@ def steal_since(before: tuple[int, int] | None) -> float:
 
 
 FAST_IO = {"fast_io": "auto"}  # both sides' bus.fast_io (main: --fast-io)
+SAVE: dict[str, Path | None] = {"dir": None}  # --save-cycles: where each run's per-cycle times are kept
+SAVED: dict[str, int] = {}  # runs saved so far, by name
 
 
 def io_label() -> str:
@@ -307,6 +313,10 @@ def run_pair(tmp: Path, name: str, responder: list[str], robot_cfg: Path, second
     steal = steal_since(steal0)
     if sender.returncode != 0:
         raise RuntimeError(f"{name}: sender failed:\n{s_out}\n{r_out}")
+    if SAVE["dir"] is not None:  # the run's own cycle times, for a look at its misses one by one
+        k = SAVED.setdefault(result.stem, 0) + 1  # one file per round
+        SAVED[result.stem] = k
+        shutil.copy(result, SAVE["dir"] / f"{result.stem}{'' if k == 1 else f'-{k}'}.json")
     return {"name": name, **figures(result), "steal": steal, "responder_log": r_out, "sender_log": s_out}
 
 
@@ -390,8 +400,13 @@ def main() -> None:
                         "each), e.g. command_window_us=850")
     p.add_argument("--switch-interval", type=float, action="append", default=[],
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
+    p.add_argument("--save-cycles", type=Path, metavar="DIR",
+                   help="keep each run's per-cycle SYNC and command times (t_sync, t_cmd: s) as DIR/<run>.json")
     a = p.parse_args()
     FAST_IO["fast_io"] = a.fast_io
+    if a.save_cycles is not None:
+        a.save_cycles.mkdir(parents=True, exist_ok=True)
+        SAVE["dir"] = a.save_cycles.resolve()
     if a.role == "sender":
         return role_sender(a)
     if a.role == "echo":
