@@ -165,6 +165,8 @@ def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: Mov
     or gravity only (Tomei's PD / a regulator following the set point). ``pace``: called every few
     samples while the table is built (the planner thread's wait at the cycle gate; None: no waits)."""
     n = nominal.n
+    if pace is not None:  # the blend below is one vectorized stretch of the GIL: an open cycle goes first
+        pace()
     t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
     q_end = q_start + move.delta(n)
     derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
