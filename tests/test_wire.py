@@ -272,3 +272,43 @@ def test_the_summary_names_each_kind_of_frame_error_that_occurred() -> None:
     errors.abs_mismatch += 1
     assert errors.breakdown() == "late 2, abs_mismatch 1"
     assert errors.total() == 3
+
+
+def test_a_real_time_gateway_answers_every_cycle_from_the_first_with_the_safe_command_until_referenced() -> None:
+    """Real time (not lock-step): cycles 0-6 have no position yet (classical wire), and each still gets its
+    command, zero torque and enable off, with its own counter; from the first referenced cycle on the
+    controller's. A cycle without an answer is a deadline miss to a real-time robot (bench_realtime counted
+    7 of them at every start-up before)."""
+    import can
+
+    from drivers.frames import ALIVE_MODULO
+    from gateway.runtime import Gateway, State
+    from tests.test_gateway_runtime import _configs
+    from virtual_robot.faults import FaultInjector
+    from virtual_robot.node import RobotNode
+
+    rc, gc = _configs()
+    robot_bus = can.Bus(interface="virtual", channel="rt-startup")
+    gw_bus = can.Bus(interface="virtual", channel="rt-startup")
+    listener = can.Bus(interface="virtual", channel="rt-startup")
+    try:
+        node = RobotNode(rc.description, robot_bus, DB, rc.bus.bus_layout, rc.node, FaultInjector([]), None)
+        gw = Gateway(gc, gw_bus, DB, None, None, lockstep=False)
+        cmd_id = DB.codecs_by_name["GW_TORQUE_CMD"].frame_id
+        commands, flags = [], {}
+        for k in range(12):
+            for m in node.cycle_messages(k, node.sample(k)[1]):
+                for s in gw.assembler.feed(m, k * 1e-3):
+                    flags[s.cycle] = s.flags
+                    gw.process(s)
+            while (m := listener.recv(0.0)) is not None:
+                if m.arbitration_id == cmd_id:
+                    commands.append(DB.decode(m.arbitration_id, bytes(m.data)))
+    finally:
+        for b in (robot_bus, gw_bus, listener):
+            b.shutdown()
+    unreferenced = [k for k, f in flags.items() if f & SampleFlag.POSITION_UNREFERENCED]
+    assert unreferenced == list(range(FIRST_REFERENCED_CYCLE)) and sorted(flags) == list(range(len(flags)))
+    assert [c.alive for c in commands] == [k % ALIVE_MODULO for k in range(len(flags))]  # one per cycle, in order
+    assert all(not c.enable and not any(c.tau_m_nm) for c in commands[:FIRST_REFERENCED_CYCLE])
+    assert gw.stats.commands_sent == len(flags) and gw.state is State.ACTIVE
