@@ -107,6 +107,8 @@ def move_violations(nominal: RobotDescription, q_start: np.ndarray, move: MoveSp
         return out  # no planning for a move already refused
     table = planned if planned is not None else reference_for_move(
         nominal, q_start, move, period_s, "elastic" if tracking else "gravity", pace)
+    if pace is not None:
+        pace()
     return reference_violations(table, limits, velocity=tracking)
 
 
@@ -431,6 +433,10 @@ class EstimationControl:
                     entry.k0 += k + 1 - entry.k_switch
                     entry.k_switch = k + 1
                     self.plans_deferred += 1
+                    # the move still runs whole, later: busy as long (a request meanwhile is refused as busy,
+                    # never planned from this plan's table while the cycle would wait for it, _table_for)
+                    self._busy_until = max(self._busy_until or 0,
+                                           entry.k_switch + int(round(entry.move.duration_s / self.period_s)))
                     break
             if self._decide(entry):
                 self._pending.pop(0)
@@ -464,17 +470,18 @@ class EstimationControl:
         self._busy_until = k_switch + int(round(move.duration_s / self.period_s))
 
     def start_planner(self) -> ThreadPoolExecutor:
-        """The planner thread, started now if not yet. The gateway starts it before its first cycle: started
-        by the first cycle's move, the thread's start-up (and its first hold of the GIL) fell in that cycle."""
+        """The planner thread, started now if not yet. A real-time gateway starts it before its first cycle:
+        started by the first cycle's move, the thread's start-up (and its first hold of the GIL) fell in that
+        cycle. Lock-step and offline start it with the first move (no deadline there)."""
         if self._planner is None:
             self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
             self._planner.submit(lambda: None).result()  # its one thread running, waiting for work
         return self._planner
 
     def _plan_checked(self, q_start: np.ndarray, move: MoveSpec) -> tuple[ReferenceTable, list[str]]:
-        """The planner thread's work: it waits at the cycle gate every few samples (HoldOff: in real time
-        the plan's ~10 ms of Python take the GIL between the cycles, not within them; lock-step and offline
-        never close the gate)."""
+        """The planner thread's work: it waits at the cycle gate every few samples and between the stages of
+        the plan (HoldOff: in real time most of the plan's ~10 ms of Python take the GIL between the cycles;
+        lock-step and offline never close the gate, so it never waits there)."""
         pace = HoldOff()
         table = reference_for_move(self.nominal, q_start, move, self.period_s, self.feedforward, pace)
         tracking = is_tracking(self.kind, self.feedforward)

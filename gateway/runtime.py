@@ -476,9 +476,14 @@ class Gateway:
             self._stale = 0
         self._account_applied(s)
         if theta is None:  # nothing to estimate from yet (classical: no absolute position frame so far)
-            # the safe answer, in every mode: a lock-step robot waits for it, and a real-time robot sees its
-            # master answer every cycle from the first (a cycle without one is a deadline miss to it)
-            self._send_command(k, np.zeros(self.n), enable=False)
+            # the safe answer wherever an estimated cycle would answer (lock-step, FAULT, a gateway that arms
+            # itself: a real-time robot then hears its master every cycle from the first, where a cycle without
+            # an answer is a deadline miss to it); an INACTIVE listener stays silent on another master's bus
+            if self.lockstep or self.state is State.FAULT or (self._rearm_pending and not self._estop):
+                self._send_command(k, np.zeros(self.n), enable=False)
+            if self._heartbeat_estop and self.layout.event_slot(k, "GW_HEARTBEAT"):  # the robot hears it now
+                self._send_heartbeat(k, estop=True)
+                self._heartbeat_estop = False
             self.stats.cycles += 1
             if st is not None:
                 st.end_cycle()

@@ -63,8 +63,8 @@ class ReferenceTable:
 
 def _paced(N: int, pace: Callable[[], None] | None) -> Iterator[int]:
     """0 .. N-1, with ``pace`` called before every PACE_SAMPLES-th (the move planner's wait at the gateway's
-    cycle gate, drivers.sink_worker.HoldOff: a plan computed beside real-time cycles takes the GIL only
-    between them; None in lock-step and offline)."""
+    cycle gate, drivers.sink_worker.HoldOff: a plan computed beside real-time cycles takes the GIL mostly
+    between them; it returns at once where the gate is never closed, lock-step and offline). None: no calls."""
     for i in range(N):
         if pace is not None and i % PACE_SAMPLES == 0:
             pace()
@@ -93,6 +93,8 @@ def elastic_inverse_dynamics(model: pin.Model, B: np.ndarray, K: np.ndarray, D: 
     d2tau_rigid = np.gradient(dtau_rigid, period_s, axis=0)
     ddtheta = ddq.copy()
     for _ in range(passes):
+        if pace is not None:  # each pass is a vectorized stretch (gradients, the torsion filter)
+            pace()
         tau_j = tau_rigid + ddtheta @ S.T
         dtau_j = dtau_rigid + np.gradient(ddtheta, period_s, axis=0) @ S.T
         d2tau_j = d2tau_rigid

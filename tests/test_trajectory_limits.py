@@ -195,6 +195,8 @@ def test_a_paced_plan_calls_its_pace_every_few_samples_and_is_the_same_table() -
         paced = reference_for_move(desc, desc.q_initial_rad, move, 1e-3, feedforward, lambda: calls.append(1))
         plain = reference_for_move(desc, desc.q_initial_rad, move, 1e-3, feedforward)
         n_samples = len(plain.tau_d)
-        # once before the blend, then every PACE_SAMPLES samples of the per-sample loop
-        assert len(calls) == 1 + -(-n_samples // PACE_SAMPLES) and n_samples > 10 * PACE_SAMPLES
+        # once before the blend, then every PACE_SAMPLES samples of the per-sample loop, and before each of
+        # INVDYN's three fixed-point passes
+        passes = 3 if feedforward == "elastic" else 0
+        assert len(calls) == 1 + -(-n_samples // PACE_SAMPLES) + passes and n_samples > 10 * PACE_SAMPLES
         assert np.array_equal(paced.x_d, plain.x_d) and np.array_equal(paced.tau_d, plain.tau_d)

@@ -274,41 +274,74 @@ def test_the_summary_names_each_kind_of_frame_error_that_occurred() -> None:
     assert errors.total() == 3
 
 
-def test_a_real_time_gateway_answers_every_cycle_from_the_first_with_the_safe_command_until_referenced() -> None:
-    """Real time (not lock-step): cycles 0-6 have no position yet (classical wire), and each still gets its
-    command, zero torque and enable off, with its own counter; from the first referenced cycle on the
-    controller's. A cycle without an answer is a deadline miss to a real-time robot (bench_realtime counted
-    7 of them at every start-up before)."""
+def _real_time_start_up(cycles: int, estop_at: int | None = None, listen_only: bool = False, **safety):
+    """A real-time (not lock-step) gateway's first cycles from a real robot node's frames, on a virtual bus:
+    the samples' flags by cycle, the command frames and the heartbeats it sent (decoded), the gateway."""
     import can
 
-    from drivers.frames import ALIVE_MODULO
-    from gateway.runtime import Gateway, State
+    from drivers.frames import Heartbeat, TorqueCommand
+    from gateway.runtime import Gateway
     from tests.test_gateway_runtime import _configs
     from virtual_robot.faults import FaultInjector
     from virtual_robot.node import RobotNode
 
-    rc, gc = _configs()
-    robot_bus = can.Bus(interface="virtual", channel="rt-startup")
-    gw_bus = can.Bus(interface="virtual", channel="rt-startup")
-    listener = can.Bus(interface="virtual", channel="rt-startup")
+    rc, gc = _configs(**safety)
+    robot_bus, gw_bus, listener = (can.Bus(interface="virtual", channel="rt-startup") for _ in range(3))
     try:
         node = RobotNode(rc.description, robot_bus, DB, rc.bus.bus_layout, rc.node, FaultInjector([]), None)
-        gw = Gateway(gc, gw_bus, DB, None, None, lockstep=False)
-        cmd_id = DB.codecs_by_name["GW_TORQUE_CMD"].frame_id
-        commands, flags = [], {}
-        for k in range(12):
+        gw = Gateway(gc, gw_bus, DB, None, None, lockstep=False, listen_only=listen_only)
+        sent: dict[type, list] = {TorqueCommand: [], Heartbeat: []}
+        flags = {}
+        for k in range(cycles):
+            if k == estop_at:
+                gw.request("estop")
             for m in node.cycle_messages(k, node.sample(k)[1]):
                 for s in gw.assembler.feed(m, k * 1e-3):
                     flags[s.cycle] = s.flags
                     gw.process(s)
             while (m := listener.recv(0.0)) is not None:
-                if m.arbitration_id == cmd_id:
-                    commands.append(DB.decode(m.arbitration_id, bytes(m.data)))
+                if m.arbitration_id in (DB.frame_id(TorqueCommand), DB.frame_id(Heartbeat)):
+                    frame = DB.decode(m.arbitration_id, bytes(m.data))
+                    sent[type(frame)].append((k, frame))
     finally:
         for b in (robot_bus, gw_bus, listener):
             b.shutdown()
+    return flags, sent[TorqueCommand], sent[Heartbeat], gw
+
+
+def test_a_real_time_gateway_answers_every_cycle_from_the_first_with_the_safe_command_until_referenced() -> None:
+    """Real time (not lock-step): cycles 0-6 have no position yet (classical wire), and a gateway that arms
+    itself still answers each, zero torque and enable off, with its own counter; from the first referenced
+    cycle on the controller's. A cycle without an answer is a deadline miss to a real-time robot
+    (bench_realtime counted 7 of them at every start-up before)."""
+    from drivers.frames import ALIVE_MODULO
+    from gateway.runtime import State
+
+    flags, commands, _, gw = _real_time_start_up(12)
     unreferenced = [k for k, f in flags.items() if f & SampleFlag.POSITION_UNREFERENCED]
     assert unreferenced == list(range(FIRST_REFERENCED_CYCLE)) and sorted(flags) == list(range(len(flags)))
-    assert [c.alive for c in commands] == [k % ALIVE_MODULO for k in range(len(flags))]  # one per cycle, in order
-    assert all(not c.enable and not any(c.tau_m_nm) for c in commands[:FIRST_REFERENCED_CYCLE])
+    # one per cycle, in order, each in its own cycle
+    assert [(k, c.alive) for k, c in commands] == [(k, k % ALIVE_MODULO) for k in range(len(flags))]
+    assert all(not c.enable and not any(c.tau_m_nm) for _, c in commands[:FIRST_REFERENCED_CYCLE])
     assert gw.stats.commands_sent == len(flags) and gw.state is State.ACTIVE
+
+
+def test_an_inactive_real_time_gateway_stays_silent_before_and_after_the_first_position() -> None:
+    """A gateway that does not arm itself (auto_arm off), or listens only, sends no command in real time:
+    it may sit on a bus another master drives (the README's INACTIVE), with a position or without."""
+    from gateway.runtime import State
+
+    for kwargs in ({"auto_arm": False}, {"listen_only": True}):
+        flags, commands, _, gw = _real_time_start_up(12, **kwargs)
+        assert len(flags) == 12 and commands == [] and gw.stats.commands_sent == 0, kwargs
+        assert gw.state is State.INACTIVE
+
+
+def test_an_estop_before_the_first_position_reaches_the_robot_at_once() -> None:
+    """E-stop requested in cycle 2 (no position until cycle 7): FAULT, the safe command from that cycle on
+    and the E-stop heartbeat in the first cycle with room for an event (3), not from cycle 7."""
+    from gateway.runtime import State
+
+    flags, commands, heartbeats, gw = _real_time_start_up(12, estop_at=2, auto_arm=False)
+    assert [k for k, _ in commands] == list(range(2, 12)) and not any(c.enable for _, c in commands)
+    assert [k for k, hb in heartbeats if hb.estop][0] == 3 and gw.state is State.FAULT
