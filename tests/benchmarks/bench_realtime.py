@@ -36,8 +36,9 @@ was sent (or never). Miss episodes: runs of consecutive missed cycles (a host st
 long episode; single-cycle ones are a cycle that was merely slow), and how many misses fell in the first
 second (start-up). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
 --save-cycles DIR keeps each run's per-cycle times (t_sync: SYNC sent, t_cmd: the command's receive
-timestamp, NaN where never answered; s) as DIR/<run>.json, -2, -3 ... per further round: a look at each
-miss (a stall shows as one late answer after the other, the start-up as the first cycles' answers).
+timestamp, NaN where never answered, as Python's json writes it: not strict JSON; s) as DIR/<run>.json,
+-2, -3 ... per further round: a look at each miss (a stall shows as one late answer after the other, the
+start-up as the first cycles' answers).
 """
 
 from __future__ import annotations
