@@ -22,8 +22,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import lfilter
 
-# s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
 PACE_SAMPLES = 8  # samples between two calls of a table builder's pace (~100 us of Pinocchio calls)
+# s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
 _BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
@@ -75,7 +75,7 @@ def elastic_inverse_dynamics(model: pin.Model, B: np.ndarray, K: np.ndarray, D: 
                              derivs: list[np.ndarray], period_s: float, passes: int = 3,
                              pace: Callable[[], None] | None = None) -> ReferenceTable:
     """INVDYN (x_d, tau_d) of the sampled trajectory ``derivs`` = [q, q', q'', q''', q''''] (see module doc).
-    ``pace``: called every PACE_SAMPLES samples of the per-sample loop (_paced)."""
+    ``pace``: called every PACE_SAMPLES samples of the per-sample loop (_paced) and before each pass."""
     q, dq, ddq, d3q, d4q = derivs
     N, n = q.shape
     data = model.createData()

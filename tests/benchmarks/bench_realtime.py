@@ -37,8 +37,8 @@ long episode; single-cycle ones are a cycle that was merely slow), and how many 
 second (start-up). CPU steal: the hypervisor's share of all CPUs during the run (/proc/stat).
 --save-cycles DIR keeps each run's per-cycle times (t_sync: SYNC sent, t_cmd: the command's receive
 timestamp, NaN where never answered, as Python's json writes it: not strict JSON; s) as DIR/<run>.json,
--2, -3 ... per further round: a look at each miss (a stall shows as one late answer after the other, the
-start-up as the first cycles' answers).
+-2, -3 ... per further round; --episodes FILE... prints each miss episode of such files with the answers
+around it (a stall shows as one late answer after the other, the start-up as the first cycles' answers).
 """
 
 from __future__ import annotations
@@ -268,6 +268,21 @@ def miss_episodes(miss: np.ndarray) -> dict[str, int]:
             "single_misses": int(np.sum(lengths == 1)), "first_second_misses": int(np.sum(miss[:1000]))}
 
 
+def print_episodes(paths: list[Path]) -> None:
+    """Each miss episode of saved runs (--save-cycles): its cycles and the SYNC-to-command times around it, ms
+    (nan: never answered). A stall reads as one late answer after the other, each about a period less late."""
+    for path in paths:
+        f = figures(path)
+        lat, miss = f["lat_us"], f["miss"]
+        print(f"{path.name}: {f['misses']} misses of {f['cycles']} cycles in {f['episodes']} episodes; p99 {f['p99']:.0f} us")
+        m = np.concatenate(([False], miss, [False]))
+        edges = np.flatnonzero(m[1:] != m[:-1])
+        for start, end in zip(edges[::2], edges[1::2]):
+            around = lat[max(start - 2, 0):min(end + 2, len(lat))] / 1e3
+            print(f"  cycles {start}-{end - 1} ({end - start}): answers around it, ms: "
+                  + " ".join(f"{x:.2f}" for x in around[:16]))
+
+
 def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """One row from the rounds of one run name (--rounds): the cycles of all rounds together; the CPU steal
     averaged; the logs of the last round (its own summary and stage lines)."""
@@ -403,7 +418,11 @@ def main() -> None:
                    help="also the gateway with MCAP + Zenoh at this GIL switch interval (s; repeatable)")
     p.add_argument("--save-cycles", type=Path, metavar="DIR",
                    help="keep each run's per-cycle SYNC and command times (t_sync, t_cmd: s) as DIR/<run>.json")
+    p.add_argument("--episodes", type=Path, nargs="+", metavar="FILE",
+                   help="print the miss episodes of runs saved with --save-cycles (no run)")
     a = p.parse_args()
+    if a.episodes:
+        return print_episodes(a.episodes)
     FAST_IO["fast_io"] = a.fast_io
     if a.save_cycles is not None:
         a.save_cycles.mkdir(parents=True, exist_ok=True)
