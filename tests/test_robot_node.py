@@ -208,7 +208,15 @@ def test_a_zenoh_fault_request_is_checked_before_it_reaches_the_cycle(kr15, caps
         assert node.faults.faults == []
         err = capsys.readouterr().err
         assert err.count("robot: ignored fault request") == 3 and "needs range_mps2" in err and "JSON object" in err
-        _inject(Sample('{"kind": "accel_saturation", "range_mps2": 5.0, "start": 0, "end": 3}'), node.faults, node)
+        # the subscriber's own callback reaches the node through the run's targets; once they are emptied (the
+        # run over: Zenoh may still hold the callback) a request reaches nothing, and holds nothing alive
+        from virtual_robot.cli import _inject_into
+
+        targets = {"node": node, "injector": node.faults}
+        _inject_into(Sample('{"kind": "accel_saturation", "range_mps2": 5.0, "start": 0, "end": 3}'), targets)
+        assert len(node.faults.faults) == 1
+        targets.clear()
+        _inject_into(Sample('{"kind": "accel_saturation", "range_mps2": 4.0, "start": 0, "end": 3}'), targets)
         assert len(node.faults.faults) == 1
         for _ in range(6):
             node.step()  # the injected one applies, and nothing missing is read

@@ -7,7 +7,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from drivers import realtime
 from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
@@ -31,6 +31,14 @@ def faults_key(prefix: str, robot: str) -> str:
     """Run-time fault injection: JSON like the config's faults, with start/end relative to now;
     ``{"kind": "clear"}`` removes all faults."""
     return f"{prefix}/{robot}/faults"
+
+
+def _inject_into(sample, targets: dict[str, Any]) -> None:
+    """The fault subscriber's callback: ``_inject`` into the node of ``targets``, or nothing once it is emptied
+    (the run is over)."""
+    node, injector = targets.get("node"), targets.get("injector")
+    if node is not None and injector is not None:
+        _inject(sample, injector, node)
 
 
 def _inject(sample, injector, node) -> None:
@@ -80,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if can_log is not None:
         bus = TappedBus(bus, can_log)
     session = publisher = faults_sub = hygiene = None
+    targets: dict[str, Any] = {}  # what the Zenoh fault callback reaches: the node and its injector, while it runs
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
@@ -92,9 +101,14 @@ def run(args: argparse.Namespace) -> int:
         injector = FaultInjector(list(cfg.faults))
         node = RobotNode(cfg.description, bus, db, bus_settings.bus_layout, node_cfg, injector, sink,
                          stage_times=None if node_cfg.lockstep else stages_from_environment())
-        if session is not None:  # kept, and undeclared at the end (its callback holds the node)
+        if session is not None:  # kept, and undeclared at the end
+            # the callback reaches the node through ``targets``, emptied at the end: Zenoh may drop its last
+            # reference to the callback late, from its own thread, and a callback holding the node then kept
+            # the node's native objects alive past the interpreter's end ("nanobind: leaked", seen once in CI;
+            # the gateway's Zenoh callbacks were mended the same way, GatewayZenoh.close)
+            targets["node"], targets["injector"] = node, injector
             faults_sub = session.declare_subscriber(faults_key(cfg.zenoh.prefix, cfg.description.name),
-                                                    lambda sample: _inject(sample, injector, node))
+                                                    lambda sample: _inject_into(sample, targets))
         print(f"robot {cfg.description.name}: {cfg.description.n} elastic joints on {bus_settings.interface}:"
               f"{bus_settings.channel} ({bus_settings.layout}), {'lock-step' if node_cfg.lockstep else 'real time'} "
               f"at {node_cfg.cycle_hz:g} Hz", flush=True)
@@ -122,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
             hygiene.restore_gc()
         if publisher is not None:
             publisher.close()
+        targets.clear()  # a fault request from now on finds no node (_inject_into)
         if faults_sub is not None:
             try:
                 faults_sub.undeclare()
