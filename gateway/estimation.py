@@ -353,7 +353,7 @@ class EstimationControl:
         q0 = xi0[n:2 * n]
         if not self._designed:
             self.design(q0)
-        self.reference, self.k0 = self._hold(q0), k
+        self.reference, self.k0 = rest_reference(self.nominal, q0, self.period_s), k  # rest where it is
         self._schedule(k + int(round(self.move.start_s / self.period_s)), k, q0, self.move)
 
     def plan_move(self, k: int, joint: int, amplitude_rad: float, duration_s: float,
@@ -415,8 +415,7 @@ class EstimationControl:
         if refused:
             if entry in self._pending:
                 self._pending.remove(entry)
-            self._busy_until = max((p.k_switch + int(round(p.move.duration_s / self.period_s)) for p in self._pending),
-                                   default=None)
+            self._busy_until = max((self._end_cycle(p.k_switch, p.move) for p in self._pending), default=None)
         return not refused
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -435,8 +434,7 @@ class EstimationControl:
                     self.plans_deferred += 1
                     # the move still runs whole, later: busy as long (a request meanwhile is refused as busy,
                     # never planned from this plan's table while the cycle would wait for it, _table_for)
-                    self._busy_until = max(self._busy_until or 0,
-                                           entry.k_switch + int(round(entry.move.duration_s / self.period_s)))
+                    self._busy_until = max(self._busy_until or 0, self._end_cycle(entry.k_switch, entry.move))
                     break
             if self._decide(entry):
                 self._pending.pop(0)
@@ -456,10 +454,6 @@ class EstimationControl:
                 table, k0 = p.future.result()[0], p.k0
         return table, k0
 
-    def _hold(self, q: np.ndarray) -> ReferenceTable:
-        """Rest at q (rest_reference: what every feedforward gives a constant q_d)."""
-        return rest_reference(self.nominal, q, self.period_s)
-
     def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec, tag: object = None) -> None:
         """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) and check it against the
         limits (move_violations) in the planner thread; it starts in cycle k_switch unless refused."""
@@ -467,7 +461,11 @@ class EstimationControl:
             return
         future = self.start_planner().submit(self._plan_checked, q_start, move)
         self._pending.append(_PlannedMove(k_switch, k0, future, move, tag))
-        self._busy_until = k_switch + int(round(move.duration_s / self.period_s))
+        self._busy_until = self._end_cycle(k_switch, move)
+
+    def _end_cycle(self, k_switch: int, move: MoveSpec) -> int:
+        """The cycle a move starting in cycle k_switch ends in (the busy window's end)."""
+        return k_switch + int(round(move.duration_s / self.period_s))
 
     def start_planner(self) -> ThreadPoolExecutor:
         """The planner thread, started now if not yet. A real-time gateway starts it before its first cycle:

@@ -481,9 +481,7 @@ class Gateway:
             # an answer is a deadline miss to it); an INACTIVE listener stays silent on another master's bus
             if self.lockstep or self.state is State.FAULT or (self._rearm_pending and not self._estop):
                 self._send_command(k, np.zeros(self.n), enable=False)
-            if self._heartbeat_estop and self.layout.event_slot(k, "GW_HEARTBEAT"):  # the robot hears it now
-                self._send_heartbeat(k, estop=True)
-                self._heartbeat_estop = False
+            self._send_event_heartbeat(k)  # an E-stop meanwhile: the robot hears it now, not from cycle 7
             self.stats.cycles += 1
             if st is not None:
                 st.end_cycle()
@@ -519,13 +517,9 @@ class Gateway:
         # an event heartbeat (re-arm, E-stop) goes before the command, so a robot re-armed in this
         # cycle applies this cycle's command; only in a cycle with room for it (Layout.event_slot).
         # The periodic one (state only: no effect on the robot's cycle) goes after it, with the sinks
-        events_due = self._heartbeat_rearm or self._heartbeat_estop
-        event_heartbeat = events_due and self.layout.event_slot(k, "GW_HEARTBEAT")
-        if event_heartbeat:
-            self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
-            self._heartbeat_rearm = self._heartbeat_estop = False
-            if st is not None:
-                st.mark(stg.EVENT_HB)
+        event_heartbeat = self._send_event_heartbeat(k)
+        if event_heartbeat and st is not None:
+            st.mark(stg.EVENT_HB)
         # the moment the command went to the bus (not when send() returned: the wake-up of a
         # receiver in this process can hold the GIL for a while); None when none is due
         commands = send or self.state is State.FAULT or self.lockstep
@@ -895,6 +889,15 @@ class Gateway:
         self._safe_alives.clear()
         self.stats.commands_sent += 1
         return t_s
+
+    def _send_event_heartbeat(self, k: int) -> bool:
+        """The event heartbeat due (re-arm, E-stop), in cycle k if it has room for it (Layout.event_slot);
+        True if it went out."""
+        if not (self._heartbeat_rearm or self._heartbeat_estop) or not self.layout.event_slot(k, "GW_HEARTBEAT"):
+            return False
+        self._send_heartbeat(k, rearm=self._heartbeat_rearm, estop=self._heartbeat_estop)
+        self._heartbeat_rearm = self._heartbeat_estop = False
+        return True
 
     def _send_heartbeat(self, k: int | None, rearm: bool = False, estop: bool = False) -> None:
         alive = 0 if k is None else k % ALIVE_MODULO

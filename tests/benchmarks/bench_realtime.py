@@ -244,7 +244,8 @@ def figures(result: Path) -> dict[str, Any]:
     lat = (t_cmd - t_sync) * 1e6
     nxt = np.append(t_sync[1:], t_sync[-1] + 1e-3)
     miss = np.isnan(t_cmd) | (t_cmd > nxt)
-    return {**summary(lat, miss), "late_sender": int(r["late_sender"]), "lat_us": lat, "miss": miss}
+    return {**summary(lat, miss), **miss_episodes(miss), "late_sender": int(r["late_sender"]), "lat_us": lat,
+            "miss": miss}
 
 
 def summary(lat_us: np.ndarray, miss: np.ndarray) -> dict[str, Any]:
@@ -252,8 +253,14 @@ def summary(lat_us: np.ndarray, miss: np.ndarray) -> dict[str, Any]:
     got = lat_us[~np.isnan(lat_us)]
     p = np.percentile(got, [50, 99]) if len(got) else [np.nan, np.nan]
     return {"cycles": len(lat_us), "p50": float(p[0]), "p99": float(p[1]), "max": float(got.max()) if len(got) else np.nan,
-            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(lat_us).sum()),
-            **miss_episodes(miss)}
+            "misses": int(miss.sum()), "miss_pct": 100.0 * float(miss.mean()), "lost": int(np.isnan(lat_us).sum())}
+
+
+def _episode_bounds(miss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first cycle, one past the last) of each run of consecutive missed cycles."""
+    m = np.concatenate(([False], np.asarray(miss, dtype=bool), [False]))
+    edges = np.flatnonzero(m[1:] != m[:-1])  # starts and ends alternate
+    return edges[::2], edges[1::2]
 
 
 def miss_episodes(miss: np.ndarray) -> dict[str, int]:
@@ -261,9 +268,8 @@ def miss_episodes(miss: np.ndarray) -> dict[str, int]:
     episode, a cycle that is merely slow now and then many of one cycle each; and the misses of the first
     second (start-up: the gateway answers only once it has a position, and its sinks open). Where the
     misses come from. (Pooled rounds: counted per round and added up, the first second of the first round.)"""
-    m = np.concatenate(([False], np.asarray(miss, dtype=bool), [False]))
-    edges = np.flatnonzero(m[1:] != m[:-1])  # starts and ends alternate
-    lengths = edges[1::2] - edges[::2]
+    starts, ends = _episode_bounds(miss)
+    lengths = ends - starts
     return {"episodes": int(len(lengths)), "longest_episode": int(lengths.max()) if len(lengths) else 0,
             "single_misses": int(np.sum(lengths == 1)), "first_second_misses": int(np.sum(miss[:1000]))}
 
@@ -275,9 +281,7 @@ def print_episodes(paths: list[Path]) -> None:
         f = figures(path)
         lat, miss = f["lat_us"], f["miss"]
         print(f"{path.name}: {f['misses']} misses of {f['cycles']} cycles in {f['episodes']} episodes; p99 {f['p99']:.0f} us")
-        m = np.concatenate(([False], miss, [False]))
-        edges = np.flatnonzero(m[1:] != m[:-1])
-        for start, end in zip(edges[::2], edges[1::2]):
+        for start, end in zip(*_episode_bounds(miss)):
             around = lat[max(start - 2, 0):min(end + 2, len(lat))] / 1e3
             print(f"  cycles {start}-{end - 1} ({end - start}): answers around it, ms: "
                   + " ".join(f"{x:.2f}" for x in around[:16]))
@@ -289,7 +293,8 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     if len(runs) == 1:
         return runs[0]
     lat, miss = np.concatenate([r["lat_us"] for r in runs]), np.concatenate([r["miss"] for r in runs])
-    # episodes counted per round (a miss ending one round and one starting the next are two), then added up
+    # episodes counted per round (a miss ending one round and one starting the next are two), then added up;
+    # the other figures over the joined cycles
     episodes = {"episodes": sum(r["episodes"] for r in runs), "longest_episode": max(r["longest_episode"] for r in runs),
                 "single_misses": sum(r["single_misses"] for r in runs),
                 "first_second_misses": runs[0]["first_second_misses"]}
