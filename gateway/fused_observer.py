@@ -321,7 +321,8 @@ class FusedEstimator:
         ga, gm = self.design["accel"], self.design["model"]
         SB = np.zeros((n, n)) if self._S_over_B is None else self._S_over_B
         ST = np.zeros((n, n)) if self.S is None else self.S.T
-        return (c(self._prior_w), c(self._fast_w["accel"]), c(self._fast_w["model"]), c(ga.L), c(ga.H), c(gm.L),
+        ns = STATES * n  # the native cycle checks the state's finiteness itself: fast_w without the sum row
+        return (c(self._prior_w), c(self._fast_w["accel"][:ns]), c(self._fast_w["model"][:ns]), c(ga.L), c(ga.H), c(gm.L),
                 c(gm.H), c(self.M0), c(SB), c(ST), self.S is not None, len(self.link_rows["accel"]),
                 self.accel_joints, self.rest_calibration)
 
@@ -379,7 +380,7 @@ class FusedEstimator:
         r = len(self.link_rows["accel"])
         ns = STATES * n
         self._w = np.zeros(ns + 5 * n + r)
-        self._ones = np.ones(ns)  # the state's finiteness in one dot product (any NaN or inf makes it non-finite)
+        self._ones = np.ones(ns)  # the first cycle's finiteness check (later cycles: the sum row of _fast_w)
         self._prior_w = np.hstack([self._prior[:, :ns + n], self._prior[:, ns + n:ns + 2 * n]
                                    + self._prior[:, ns + 2 * n:ns + 3 * n]])
         self._fast_w = {}
@@ -388,7 +389,11 @@ class FusedEstimator:
             c0, c1, cda = F[:, ns + n:ns + 2 * n], F[:, ns + 2 * n:ns + 3 * n], F[:, ns + 3 * n:ns + 4 * n]
             rest = F[:, ns + 4 * n:]
             pad = np.zeros((ns, r - (rest.shape[1] - 2 * n)))
-            self._fast_w[mode] = np.ascontiguousarray(np.hstack([cz, cu, c0 + c1 - cda, cda, rest, pad]))
+            F = np.hstack([cz, cu, c0 + c1 - cda, cda, rest, pad])
+            # and one row more, the column sums: its product is the sum of the new state's entries, which
+            # is non-finite where an entry is (a NaN or inf input reaches every row, 0 * NaN included):
+            # the state's finiteness check without a second product per cycle
+            self._fast_w[mode] = np.ascontiguousarray(np.vstack([F, F.sum(axis=0)]))
 
     @property
     def xi(self) -> np.ndarray:
@@ -480,6 +485,7 @@ class FusedEstimator:
             y = np.concatenate((theta, tau_j, self.link_row_residual(q, dq, a, tau_j, u_prev, dbo[:n], o,
                                                                      dbo[n:2 * n])[:rows]))
             self.state = z + gs.L @ (y - gs.H @ z)
+            total = self._ones @ self.state
         else:
             ns = STATES * n
             w[ns + 2 * n:ns + 3 * n] = a
@@ -493,8 +499,9 @@ class FusedEstimator:
                     np.subtract(tau_j[:rows], tau[:rows], out=w[ns + 5 * n:])
             else:
                 w[ns + 5 * n:] = 0.0
-            self.state = self._fast_w[mode] @ w
-        if not math.isfinite(float(self._ones @ self.state)):
+            z_sum = self._fast_w[mode] @ w
+            self.state, total = z_sum[:ns], z_sum[ns]
+        if not math.isfinite(total):
             singular, smin = True, 0.0  # a NaN reading: flagged, the gateway faults on it
         self._a_prev = a
         return ObserverOutput(self.xi, a, smin, singular)

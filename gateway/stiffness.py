@@ -59,9 +59,12 @@ The band: a = 60 rad/s puts the filters' pass band (|s^3 F| peaks at sqrt(3/2) a
 a = 20 rad/s (the moves' own band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the
 three-joint move, noise free.
 
-Cost: per cycle the three signals are stored (one copy from the fused update's input buffer); every
-10 cycles one product (block_maps) runs the filters over the block, exactly as per sample, and the
-sums and the gate follow. A re-design (two DAREs, a few ms) happens only when K_hat moved by more
+Cost: per cycle nothing but the bookkeeping (fused_k's fused update writes the three signals into
+this estimate's storage row of the cycle: its input buffer is that row); every 10 cycles one product
+(column_map) runs the filters over the block, exactly as per sample, two more and a multiplication
+give the sums of (K4), and the gate follows (_store_rows). Python engine, 3 joints: the block end
+~20 us and the cycle after it ~6 us slower (caches), ~2.5 us a cycle in all
+(tests/benchmarks/bench_fused.py). A re-design (two DAREs, a few ms) happens only when K_hat moved by more
 than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
 late: a known limit of fused_k, on both engines).
 
@@ -146,31 +149,43 @@ def stationary_variance(f: RegressorFilter, j: int, sigma: float, period_s: floa
 BLOCK_CYCLES = 10  # (K4) and the gate run once per block of samples (the filters' math is per sample, exact)
 
 
-def block_maps(f: RegressorFilter, rows: np.ndarray, cols: int, block: int) -> np.ndarray:
-    """The filter over a block of ``block`` samples of ``cols`` signals as one matrix: from
-    (x_0 flattened, u_0 .. u_(block-1)) to (x_block, and ``rows`` @ x_i for each sample i), where
-    x_(i+1) = Ad x_i + Bd u_i per signal column and each readout row picks filter states (rows: r x
-    (FILTER_ORDER * cols), over x flattened row-major). Built by running unit inputs through it."""
-    nx = FILTER_ORDER * cols
-    n_in = nx + block * cols
-    out = np.zeros((nx + block * rows.shape[0], n_in))
+def column_map(f: RegressorFilter, block: int, read_scale: np.ndarray) -> np.ndarray:
+    """The filter over a block for one signal column as one matrix: from (x_0, u_0 .. u_(block-1))
+    to (x_block, read_scale[i] x_i for each sample i), x_(i+1) = Ad x_i + Bd u_i (every signal has
+    the same filter, so one matrix serves all columns). Built by running unit inputs through it."""
+    n_in = FILTER_ORDER + block
+    out = np.zeros((FILTER_ORDER * (block + 1), n_in))
     for c in range(n_in):
         e = np.zeros(n_in)
         e[c] = 1.0
-        x = e[:nx].reshape(FILTER_ORDER, cols)
-        reads = []
+        x, reads = e[:FILTER_ORDER], []
         for i in range(block):
-            reads.append(rows @ x.ravel())
-            x = f.Ad @ x + np.outer(f.Bd, e[nx + i * cols:nx + (i + 1) * cols])
-        out[:, c] = np.concatenate([x.ravel()] + reads)
+            reads.append(read_scale[i] * x)
+            x = f.Ad @ x + f.Bd * e[FILTER_ORDER + i]
+        out[:, c] = np.concatenate([x] + reads)
     return out
+
+
+def block_maps(f: RegressorFilter, rows: np.ndarray, cols: int, block: int) -> np.ndarray:
+    """The filter over a block of ``block`` samples of ``cols`` signals as one matrix (the native
+    cycle's form): from (x_0 flattened, u_0 .. u_(block-1)) to (x_block, and ``rows`` @ x_i for each
+    sample i), each readout row picking filter states (rows: r x (FILTER_ORDER * cols), over x
+    flattened row-major, x of shape (FILTER_ORDER, cols)). The input is (x_0; u) of shape
+    (FILTER_ORDER + block, cols) flattened, so this is column_map spread over the signals: x_block
+    per signal (a Kronecker product with the identity) and each sample's readouts contracted with
+    that sample's state rows."""
+    M = column_map(f, block, np.ones(block))
+    per_state = rows.reshape(rows.shape[0], FILTER_ORDER, cols)
+    reads = [np.einsum("rsc,sk->rkc", per_state, M[FILTER_ORDER * (i + 1):FILTER_ORDER * (i + 2)]
+                       ).reshape(rows.shape[0], -1) for i in range(block)]
+    return np.vstack([np.kron(M[:FILTER_ORDER], np.eye(cols))] + reads)
 
 
 class StiffnessEstimator:
     """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``.
 
     Per cycle the samples are only stored; every BLOCK_CYCLES cycles one product runs the regressor
-    filters over the block (block_maps: the same per-sample recursion, exactly), the sums of (K4) take
+    filters over the block (column_map: the same per-sample recursion, exactly), the sums of (K4) take
     the block with the forgetting weights lambda^(B-1-i), and the gate is checked once: K_hat may
     change every 10 ms (``update`` returns True then)."""
 
@@ -179,7 +194,8 @@ class StiffnessEstimator:
                  forgetting: float = FORGETTING, excitation_ratio: float = EXCITATION_RATIO,
                  band: tuple[float, float] = K_BAND, band_pass: bool = True, fit_min: float = FIT_MIN,
                  deadband: float = DEADBAND, steady_s: float = STEADY_S,
-                 steady_tolerance: float = STEADY_TOLERANCE, block: int = BLOCK_CYCLES) -> None:
+                 steady_tolerance: float = STEADY_TOLERANCE, block: int = BLOCK_CYCLES,
+                 row_width: int | None = None, row_offset: int = 0) -> None:
         self.K_nom = np.asarray(K_nom, dtype=float).copy()
         self.D_nom = np.asarray(D_nom, dtype=float).copy()
         n = len(self.K_nom)
@@ -205,15 +221,10 @@ class StiffnessEstimator:
             rows[m + j, (p + 3) * cols + th + j] = -self.D_nom[j]
             rows[m + j, (p + 1) * cols + dd + j] = self.D_nom[j]
         self.block = block
-        self._map = block_maps(f, rows, cols, block)
-        self._nx = FILTER_ORDER * cols
-        self._buf = np.zeros(self._nx + block * cols)  # (x_0, u_0 .. u_(B-1)) of the running block
-        self._u = self._buf[self._nx:].reshape(block, cols)
-        self._u_flat = self._buf[self._nx:]  # the block's samples, flat (a view made once, not per block)
+        self._map = block_maps(f, rows, cols, block)  # the native cycle's form of the block (native_parameters)
         self._i = 0
         self._block_measured = True
         self._weights = forgetting ** np.arange(block - 1, -1, -1.0)
-        self._wcol = self._weights[:, None].copy()
         self._lam_block = forgetting**block
         th = np.broadcast_to(np.asarray(theta_sigma_rad, float), (n,))
         dd = np.broadcast_to(np.asarray(ddq_sigma_rad_s2, float), (n,))
@@ -221,14 +232,8 @@ class StiffnessEstimator:
         self.noise_var = np.array([stationary_variance(f, p + 2, th[j], period_s)
                                    + stationary_variance(f, p, dd[j], period_s) for j in range(n)])
         self._started = False
-        # the sums of (K4) per joint: E (phi_K^2), r (phi_K y), Y (y^2, for the fit's R^2 = r^2 / (E Y)) and
-        # N (the noise's share of E): the identified joints' in one array (E, r, Y, N give all n, zero beyond)
-        self._sums = np.zeros(4 * m)
-        # E, r, Y from the block's weighted Gram matrix G = reads^T diag(w) reads (2 m x 2 m, flattened):
-        # G[j, j], G[j, m + j], G[m + j, m + j]
-        self._gram = np.r_[[j * 2 * m + j for j in range(m)], [j * 2 * m + m + j for j in range(m)],
-                           [(m + j) * 2 * m + m + j for j in range(m)]]
         self._noise_block = self.noise_var[:m] * self._weights.sum()
+        self._store_rows(rows, cols, row_width, row_offset)
         self._K_hat = self.K_nom.copy()
         self._native = None  # the native cycle that runs this estimate, if any (bind_native)
         # per-joint gate state as Python lists (the gate runs in plain floats); excited, ever_excited and
@@ -301,35 +306,29 @@ class StiffnessEstimator:
 
     def update_stacked(self, signals: np.ndarray, measured: bool = True) -> bool:
         """``update`` with (q'', theta, tau_J) of the identified joints in one array (copied)."""
+        self.store_sample(signals)
+        return self.update_in_row(measured)
+
+    def store_sample(self, signals: np.ndarray) -> None:
+        """Write (q'', theta, tau_J) of the identified joints into this slot's row (``update_in_row`` next)."""
+        self._rows[self._i][self._cols] = signals
+
+    def sample_row(self, i: int) -> np.ndarray:
+        """The storage row of sample i of each block (``row_width`` values, the signals at
+        ``row_offset``): a caller that writes the signals there (the fused update's input buffer, for
+        fused_k) calls ``update_in_row`` instead of ``update``: no copy per cycle."""
+        return self._rows[i]
+
+    def update_in_row(self, measured: bool = True) -> bool:
+        """``update`` for a sample the caller wrote into ``sample_row(slot)``."""
         if not self._started:  # the filters start at rest on the first sample (no start-up transient)
             self._started = True
-            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = signals / self.filter.c[0]
-        self._u[self._i] = signals
+            self._U[0] = self._U[FILTER_ORDER] / self.filter.c[0]
         self._block_measured &= bool(measured)
         self._i += 1
         if self._i < self.block:
             return False
         self._i = 0
-        return self._end_of_block()
-
-    def attach(self, sources: list[np.ndarray]) -> None:
-        """Read sample i of each block from ``sources[i]`` ((q'', theta, tau_J) of the identified
-        joints, 3 m values; the caller writes them there) instead of copying it per cycle."""
-        if len(sources) != self.block:
-            raise ValueError(f"stiffness estimate: {len(sources)} sources for a block of {self.block}")
-        self._sources = sources
-
-    def update_attached(self, measured: bool = True) -> bool:
-        """``update`` for a sample the caller wrote into the attached source of this slot (``slot``)."""
-        if not self._started:  # the filters start at rest on the first sample (no start-up transient)
-            self._started = True
-            self._buf[:self._nx].reshape(FILTER_ORDER, -1)[0] = self._sources[self._i] / self.filter.c[0]
-        self._block_measured &= bool(measured)
-        self._i += 1
-        if self._i < self.block:
-            return False
-        self._i = 0
-        np.concatenate(self._sources, out=self._u_flat)
         return self._end_of_block()
 
     @property
@@ -337,29 +336,62 @@ class StiffnessEstimator:
         """The sample's index in the running block."""
         return self._i
 
+    def _store_rows(self, rows: np.ndarray, cols: int, row_width: int | None, row_offset: int) -> None:
+        """The block's storage and its products, laid out so that a block end is five numpy calls
+        and a list (each numpy call costs ~3-5 us there: cold caches, every 10th cycle).
+
+        One array of FILTER_ORDER + block rows: the first rows hold the filters' state x_0 (one column
+        per signal), row FILTER_ORDER + i the signals of sample i (at ``row_offset`` of a row of
+        ``row_width``: a caller's buffer may be that row, sample_row). U, its signal columns, is
+        (x_0; u_0 .. u_(B-1)) per signal, so the filters over the block are one product with the same
+        (FILTER_ORDER + B) matrix for every signal (column_map), whose sample rows carry sqrt(w_i).
+        One more product gives per sample the pairs (phi, phi, y) and (phi, y, y) of each joint; their
+        element-wise products summed with the weights (the square roots' squares) are the block's E, r,
+        Y, and one weighted row sum over (those products; the noise row; the old sums x lambda^B) is
+        (K4)'s update of (E, r, Y, N) at once (the forgetting's multiplication and the addition in
+        one call)."""
+        m, B, width = self.joints, self.block, cols if row_width is None else row_width
+        if row_offset < 0 or row_offset + cols > width:
+            raise ValueError(f"stiffness estimate: {cols} signals at {row_offset} do not fit a row of {width}")
+        self._cols = slice(row_offset, row_offset + cols)
+        self._store = np.zeros((FILTER_ORDER + B, width))
+        self._rows = [self._store[FILTER_ORDER + i] for i in range(B)]
+        self._U = self._store[:, self._cols]  # (x_0; u_0 .. u_(B-1)), one column per signal (a strided view)
+        self._x0 = self._U[:FILTER_ORDER]
+        self._column_map = column_map(self.filter, B, np.sqrt(self._weights))
+        self._X = np.zeros((FILTER_ORDER * (B + 1), cols))  # (x_B; sqrt(w_i) x_i for each sample i)
+        self._x_end = self._X[:FILTER_ORDER]
+        self._Xs = self._X[FILTER_ORDER:].reshape(B, FILTER_ORDER * cols)  # row i: sqrt(w_i) x_i, as rows reads it
+        first = np.r_[0:m, 0:m, m:2 * m]  # phi, phi, y
+        second = np.r_[0:m, m:2 * m, m:2 * m]  # phi, y, y
+        self._pairs_T = np.ascontiguousarray(rows[np.r_[first, second]].T)
+        self._pairs = np.zeros((B, 6 * m))
+        self._firsts, self._seconds = self._pairs[:, :3 * m], self._pairs[:, 3 * m:]
+        # rows 0 .. B-1: the weighted products (E, r, Y terms; N's columns zero), row B: the noise's share of
+        # N, row B + 1: (E, r, Y, N) of the identified joints, updated in place by one row sum
+        self._acc = np.zeros((B + 2, 4 * m))
+        self._acc[B, 3 * m:] = self._noise_block
+        self._products = self._acc[:B, :3 * m]
+        self._acc_weights = np.r_[np.ones(B + 1), self._lam_block]
+        self._sums = self._acc[B + 1]
+
     def _end_of_block(self) -> bool:
-        """The block's product, the sums of (K4) with their forgetting weights (from the weighted Gram
-        matrix of the block's readouts: E = sum w phi^2, r = sum w phi y, Y = sum w y^2), then the
-        gate per joint in plain Python floats and lists (three joints: cheaper than a dozen small
-        numpy calls)."""
-        m, nx = self.joints, self._nx
-        out = self._map @ self._buf
-        self._buf[:nx] = out[:nx]  # the filters' state at the block's end starts the next one
+        """The block's filters (one product), the sums of (K4) with their forgetting weights (two
+        products and one multiplication: _store_rows), then the gate per joint in plain Python floats
+        and lists (three joints: cheaper than a dozen small numpy calls)."""
+        m = self.joints
+        np.matmul(self._column_map, self._U, out=self._X)
+        self._x0[...] = self._x_end  # the filters' state at the block's end starts the next one
         measured, self._block_measured = self._block_measured, True
         self._quiet = self._quiet + 1 if measured else 0
         if self._quiet <= self._settle:
             self._excited = [False] * self.n
             self._streak = [0] * m
             return False
-        reads = out[nx:].reshape(self.block, 2 * m)
-        S = self._sums  # (E, r, Y, N) of the identified joints, 4 m
-        S *= self._lam_block
-        # the same element-wise sums as adding (Gram entries, noise) in one array: bit for bit, without
-        # np.append's Python-level concatenation per block
-        S[:3 * m] += (reads.T @ (self._wcol * reads)).ravel()[self._gram]
-        S[3 * m:] += self._noise_block
-        sums = S.tolist()
-        E, r, Y, N = sums[:m], sums[m:2 * m], sums[2 * m:3 * m], sums[3 * m:]
+        np.matmul(self._Xs, self._pairs_T, out=self._pairs)
+        np.multiply(self._firsts, self._seconds, out=self._products)
+        np.matmul(self._acc_weights, self._acc, out=self._sums)  # lambda^B S + the block's terms + noise
+        S = self._sums.tolist()  # (E, r, Y, N) per joint: S[j], S[m + j], S[2 m + j], S[3 m + j]
         kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
         ring = self._k_ls_ring[self._blocks % self._steady]  # K_ls steady_s ago (where the streak is that long)
         self._blocks += 1
@@ -367,11 +399,12 @@ class StiffnessEstimator:
         K_hat = self._K_hat_list
         changed = False
         for j in range(m):
-            if not (E[j] > 0.0 and E[j] >= kappa * N[j] and r[j] * r[j] >= fit_min * E[j] * Y[j]):
+            E, r = S[j], S[m + j]
+            if not (E > 0.0 and E >= kappa * S[3 * m + j] and r * r >= fit_min * E * S[2 * m + j]):
                 self._streak[j] = 0
                 continue
             self._streak[j] += 1
-            k_ls = r[j] / E[j]
+            k_ls = r / E
             old, ring[j] = ring[j], k_ls
             k_nom = self._K_nom_list[j]
             if self._streak[j] <= self._steady or abs(k_ls - old) > tol * k_nom:
@@ -432,8 +465,14 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
                  **stiffness_kw) -> None:
         super().__init__(desc, period_s, noise, sigma_min_threshold, offset_state=True, rest_calibration=True)
         nf = self.noise
+        n, m, ns = self.n, self.accel_joints, STATES * self.n
+        # where the accelerometer serves every joint, the fused update's input buffer of each cycle is the
+        # stiffness estimate's storage row of its slot: the update writes (a_k, theta_k, tau_J,k) there
+        # anyway, the 3 m signals in order, so (K4) reads its samples without a copy
+        self._direct = m == n
+        rows = dict(row_width=len(self._w), row_offset=ns + 2 * n) if self._direct else {}
         self.stiffness = StiffnessEstimator(desc.K, desc.D, period_s, nf.theta_rad, nf.ddq_accel_rad_s2,
-                                            self.accel_joints, **stiffness_kw)
+                                            self.accel_joints, **rows, **stiffness_kw)
         self.redesigns = 0
         self.redesigns_refused = 0
         self._K_refused = np.full(self.n, np.inf)  # the last K_hat whose design was refused
@@ -442,14 +481,9 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self.redesign_lag_cycles = redesign_lag_cycles
         self._designer: ThreadPoolExecutor | None = None
         self._pending: list | None = None  # [cycles left, future of the design, K_new] of an off-cycle re-design
-        # one input buffer of the fused update per slot of the stiffness estimate's block: the update
-        # writes (a_k, theta_k, tau_J,k) into it anyway, so (K4) reads its samples from there (no copy)
-        n, m, ns = self.n, self.accel_joints, STATES * self.n
-        self._ring = [np.zeros_like(self._w) for _ in range(self.stiffness.block)]
-        self._direct = m == n  # the buffer's (a, theta, tau_J) are the 3 m signals in order
-        self._sources = ([w[ns + 2 * n:ns + 5 * n] for w in self._ring] if self._direct
-                         else [np.zeros(3 * m) for _ in self._ring])
-        self.stiffness.attach(self._sources)
+        st = self.stiffness
+        self._ring = ([st.sample_row(i) for i in range(st.block)] if self._direct
+                      else [np.zeros_like(self._w) for _ in range(st.block)])
 
     @property
     def K_hat(self) -> np.ndarray:
@@ -465,7 +499,7 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         out = FusedEstimator.update(self, theta, u_prev, tau_j, acc, ddq, acc_usable)
         measured = self._model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
         if fast and self._direct and slot + 1 < st.block:
-            # the 9 of 10 cycles that only store their sample (it is in the ring already): update_attached's
+            # the 9 of 10 cycles that only store their sample (it is in the ring already): update_in_row's
             # bookkeeping inline, the same state changes without its call
             if not measured:
                 st._block_measured = False
@@ -475,9 +509,8 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
             return out
         if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
             m = st.joints
-            src = self._sources[slot]
-            src[:m], src[m:2 * m], src[2 * m:] = out.ddq[:m], theta[:m], tau_j[:m]
-        changed = st.update_attached(measured)  # K_hat moved (checked once per block)
+            st.store_sample(np.concatenate((out.ddq[:m], theta[:m], tau_j[:m])))
+        changed = st.update_in_row(measured)  # K_hat moved (checked once per block)
         if self._pending is not None:
             self._tick()
         elif changed:

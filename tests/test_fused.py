@@ -9,6 +9,8 @@ offset held), and on the FD layout it estimates all six joints."""
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import cantools
@@ -102,6 +104,27 @@ def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) 
                                   prior[6 * n:], prior[5 * n:6 * n])
         want = ref.linear_step("accel", v, a - a_prev, np.concatenate([theta, tau_j, r]))
         assert np.max(np.abs(est.state - want) / (1.0 + np.abs(want))) < 1e-9
+
+
+@pytest.mark.parametrize("mode", ["accel", "model"])
+def test_the_sum_row_is_non_finite_exactly_where_the_new_state_is(kr15, mode: str) -> None:
+    """The cycle's product carries one row more, the column sums (the state's finiteness check
+    without a second product): for a finite input it is the sum of the new state's entries (to
+    rounding), and a NaN or inf in any one slot of the input (the zero columns of the model mode's
+    y3 slots included) makes it non-finite exactly when it makes some entry of the state so."""
+    est = FusedEstimator(kr15, 1e-3, offset_state=True)
+    F = est._fast_w[mode]
+    ns = F.shape[0] - 1
+    w = np.random.default_rng(4).normal(size=F.shape[1])
+    out = F @ w
+    assert abs(out[ns] - out[:ns].sum()) <= 1e-12 * np.abs(out[:ns]).sum()
+    for j in range(len(w)):
+        for bad in (np.nan, np.inf, -np.inf):
+            v = w.copy()
+            v[j] = bad
+            with np.errstate(invalid="ignore", over="ignore"):
+                out = F @ v
+            assert not np.all(np.isfinite(out[:ns])) and not math.isfinite(out[ns])
 
 
 def test_model_matrices_are_the_motor_row_with_d_and_the_sensors_with_the_offset(kr15) -> None:
