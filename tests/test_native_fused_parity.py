@@ -118,7 +118,7 @@ def _check_agree(out: dict, label: str) -> dict:
 
 CASES = [("fused", 3, "classical", 1.0), ("fused_link", 3, "classical", 1.0), ("fused_k", 3, "classical", 1.0),
          ("fused_k", 3, "classical", 1.1), ("fused", 6, "fd", 1.0),
-         # six joints with the link row: the native model q'' by CRBA + the tree pass's n(q, q') + LLT and
+         # six joints with the link row: the native model q'' by the tree pass's M and n(q, q') + Cholesky and
          # the link row's torque M (a - b) + n from them (fused.hpp), against pin.aba and pin.rnea here
          ("fused_link", 6, "fd", 1.0), ("fused_k", 6, "fd", 1.0)]
 

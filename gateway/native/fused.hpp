@@ -151,8 +151,13 @@ inline bool tree_pass_applies(const pinocchio::Model& model) {
 // convention: ov_i = ov_p + S_i q'_i, oa_gf_i = oa_gf_p + ov_p x ov_i (q'' = 0, gravity as an
 // acceleration of the base: oa_gf_0 = -g), as AbaWorldConventionForwardStep1 does; with nle also
 // n(q, q') = S^T f (f_i = I_i oa_gf_i + ov_i x* I_i ov_i summed over the subtree: RNEA at q'' = 0,
-// what pinocchio::nonLinearEffects gives, rounding apart)
-inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, const Vec& dq, bool nle, Vec& n_out) {
+// what pinocchio::nonLinearEffects gives, rounding apart); with M (and nle) also the joint-space
+// inertia matrix by the composite rigid bodies in the world frame, from the same world inertias:
+// Ic_i = sum of I_k over i's subtree (in one frame the sum is plain addition) and
+// M(j, i) = S_j^T Ic_i S_i for i and every j on its support (Featherstone's CRBA; what
+// pinocchio::crba gives, rounding apart, without its second forward kinematics and visitor calls)
+inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, const Vec& dq, bool nle, Vec& n_out,
+                      Mat* M = nullptr) {
   using Motion = pinocchio::Data::Motion;
   const auto nj = static_cast<pinocchio::JointIndex>(model.njoints);
   data.ov[0].setZero();
@@ -164,7 +169,8 @@ inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, cons
     data.ov[i] = data.ov[p] + s * dq[k];
     data.oa_gf[i] = data.oa_gf[p] + data.ov[p].cross(data.ov[i]);
     if (nle) {
-      const auto I = data.oMi[i].act(model.inertias[i]);
+      auto& I = data.oYcrb[i];
+      I = data.oMi[i].act(model.inertias[i]);
       data.of[i] = I * data.oa_gf[i] + data.ov[i].cross(I * data.ov[i]);
     }
   }
@@ -172,8 +178,47 @@ inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, cons
   for (pinocchio::JointIndex i = nj - 1; i > 0; --i) {
     const int k = model.joints[i].idx_v();
     n_out[k] = data.J.col(k).dot(data.of[i].toVector());
+    if (M != nullptr) {  // oYcrb[i] holds i's whole subtree here: its children came before it
+      const auto F = (data.oYcrb[i] * Motion(data.J.col(k))).toVector();
+      for (pinocchio::JointIndex j = i; j > 0; j = model.parents[j]) {
+        const int c = model.joints[j].idx_v();
+        (*M)(c, k) = (*M)(k, c) = data.J.col(c).dot(F);
+      }
+    }
     const pinocchio::JointIndex p = model.parents[i];
-    if (p > 0) data.of[p] += data.of[i];
+    if (p > 0) {
+      data.of[p] += data.of[i];
+      if (M != nullptr) data.oYcrb[p] += data.oYcrb[i];
+    }
+  }
+}
+
+// x <- A^-1 x for a symmetric positive definite A = L L^T (Cholesky, L lower, into L; A kept): plain
+// loops for the few joints of an arm (Eigen's dynamic-size LLT and its two triangular solves took
+// ~0.2 us at 6 joints, mostly their own overhead). A matrix that is not positive definite (not an
+// inertia matrix) gives a NaN pivot, and the state's finiteness check flags the cycle.
+inline void cholesky_solve(const Mat& A, Mat& L, Vec& x) {
+  const Index n = A.rows();
+  for (Index j = 0; j < n; ++j) {
+    double d = A(j, j);
+    for (Index k = 0; k < j; ++k) d -= L(j, k) * L(j, k);
+    const double ljj = std::sqrt(d);
+    L(j, j) = ljj;
+    for (Index i = j + 1; i < n; ++i) {
+      double s = A(i, j);
+      for (Index k = 0; k < j; ++k) s -= L(i, k) * L(j, k);
+      L(i, j) = s / ljj;
+    }
+  }
+  for (Index i = 0; i < n; ++i) {  // L y = x
+    double s = x[i];
+    for (Index k = 0; k < i; ++k) s -= L(i, k) * x[k];
+    x[i] = s / L(i, i);
+  }
+  for (Index i = n - 1; i >= 0; --i) {  // L^T x = y
+    double s = x[i];
+    for (Index k = i + 1; k < n; ++k) s -= L(k, i) * x[k];
+    x[i] = s / L(i, i);
   }
 }
 
@@ -247,14 +292,15 @@ class FusedCore {
     scratch_ = Vec::Zero(n);
     innov_[0] = Vec::Zero(2 * n + r_);
     innov_[1] = Vec::Zero(2 * n);
-    // the model q'' of the joints beyond the accelerometer's by CRBA + n(q, q') + LLT where the link
-    // row's RNEA follows in the same cycle (from the same M and n: cheaper than ABA + RNEA from 6 dof),
-    // and with the tree pass also where it does not: its n(q, q') and (10)'s kinematics come from one
-    // pass over CRBA's placements (6 dof, C++ cycle alone: 3.30 us against 3.68 us by ABA + the pass)
+    // the model q'' of the joints beyond the accelerometer's by M(q), n(q, q') and a Cholesky solve
+    // where the link row's RNEA follows in the same cycle (from the same M and n: cheaper than ABA +
+    // RNEA from 6 dof), and with the tree pass also where it does not: M, n(q, q') and (10)'s
+    // kinematics come from one pass over the world placements (6 dof, C++ cycle alone: 3.30 us
+    // against 3.68 us by ABA + the pass, when M was Pinocchio's CRBA)
     crba_ = n > m_ && (r_ > 0 || tree_);
     M_ = Mat::Zero(n, n);
     nle_ = Vec::Zero(n);
-    llt_ = Eigen::LLT<Mat>(n);
+    chol_ = Mat::Zero(n, n);
     designed_ = true;
   }
 
@@ -370,9 +416,10 @@ class FusedCore {
  private:
   // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA,
   // Pinocchio's world convention: 20 % cheaper than its local one on 6 dof). With crba_ (set_design:
-  // the link row follows in the same cycle, or the tree pass serves): M(q) by CRBA, n(q, q') from the
-  // tree pass over CRBA's placements (else NLE) and a Cholesky solve, M and n kept for link_torque
-  // (CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us, 6 dof)
+  // the link row follows in the same cycle, or the tree pass serves): M(q) and n(q, q') from the tree
+  // pass over computeJointJacobians' placements (else Pinocchio's CRBA and NLE) and a Cholesky solve,
+  // M and n kept for link_torque (CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us, 6
+  // dof; the tree pass's M and the plain Cholesky took 0.2-0.3 us more off the 6-joint cycle)
   void model_ddq(const CMap& tj) {
     tmp_ = tj - o_;
     if (!crba_) {
@@ -380,16 +427,16 @@ class FusedCore {
       placed_ = true;  // data_.oMi and data_.J (world) at q_
       return;
     }
-    M_ = pinocchio::crba(*model_, data_, q_, pinocchio::Convention::WORLD).selfadjointView<Eigen::Upper>();
-    if (tree_) {
-      tree_pass(*model_, data_, dq_, true, nle_);
+    if (tree_) {  // M and n(q, q') from one pass over the world placements and Jacobian columns
+      pinocchio::computeJointJacobians(*model_, data_, q_);
+      tree_pass(*model_, data_, dq_, true, nle_, &M_);
       placed_ = moved_ = true;
     } else {
+      M_ = pinocchio::crba(*model_, data_, q_, pinocchio::Convention::WORLD).selfadjointView<Eigen::Upper>();
       nle_ = pinocchio::nonLinearEffects(*model_, data_, q_, dq_);
     }
-    llt_.compute(M_);
     a_model_ = tmp_ - nle_;
-    llt_.solveInPlace(a_model_);
+    cholesky_solve(M_, chol_, a_model_);
     have_Mn_ = true;
   }
 
@@ -465,7 +512,7 @@ class FusedCore {
   pinocchio::Data::Matrix6x J_;
   RowProduct prior_w_, fast_[2];
   Mat L_[2], H_[2], M0_, SB_, ST_, M_;
-  Eigen::LLT<Mat> llt_;
+  Mat chol_;  // M's Cholesky factor (lower) of this cycle
   Vec nle_, tau_;
   Vec zero_, q_, dq_, a_, a_prev_, a_model_, tmp_, d_, b_, o_, z_, zn_, prior_, w_, y_, res_, innov_[2], scratch_;
   long singular_cycles_ = 0, model_cycles_ = 0;
