@@ -484,6 +484,7 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         st = self.stiffness
         self._ring = ([st.sample_row(i) for i in range(st.block)] if self._direct
                       else [np.zeros_like(self._w) for _ in range(st.block)])
+        self._inline_slots = st.block - 1 if self._direct else 0  # the slots that end no block (update)
 
     @property
     def K_hat(self) -> np.ndarray:
@@ -497,16 +498,14 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         model_before = self._model_cycles
         fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
         out = FusedEstimator.update(self, theta, u_prev, tau_j, acc, ddq, acc_usable)
-        measured = self._model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
-        if fast and self._direct and slot + 1 < st.block:
-            # the 9 of 10 cycles that only store their sample (it is in the ring already): update_in_row's
+        if fast and slot < self._inline_slots and self._pending is None:
+            # the 9 of 10 cycles that only store their sample (it is in its row already): update_in_row's
             # bookkeeping inline, the same state changes without its call
-            if not measured:
-                st._block_measured = False
             st._i = slot + 1
-            if self._pending is not None:
-                self._tick()
+            if self._model_cycles != model_before:  # q'' from the model this cycle, not from (11)
+                st._block_measured = False
             return out
+        measured = self._model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
         if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
             m = st.joints
             st.store_sample(np.concatenate((out.ddq[:m], theta[:m], tau_j[:m])))
