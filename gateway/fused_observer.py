@@ -88,15 +88,15 @@ products over the preallocated input, (11) with the damped least squares, ABA, t
 the finiteness check, the counters) in gateway/native/fused.hpp with the design handed over
 (native_design, bind_native; again after every re-design). Agreement to 1e-9 relative over 10 s closed
 loops: tests/test_native_fused_parity.py. Its routes differ there, for the same quantities (rounding
-apart): the model's q'' (joints beyond the accelerometer's) by M(q) (Pinocchio's world-convention
-CRBA), n(q, q') and a Cholesky solve (this reference: pin.aba), the link row's RNEA(q, q', a - b) then
-M (a - b) + n from them where it follows in the same cycle (fused_link / fused_k on six joints); where
-the model's joints are all 1-dof revolute or prismatic, n(q, q') and (10)'s T_A, W_A (this reference:
-forward kinematics, the frame's classical acceleration, the joint Jacobians) come from one pass over
-the world placements and Jacobian columns that CRBA (or computeJointJacobians, where no model q'' ran)
-left (fused.hpp tree_pass, frame_from_tree), instead of Pinocchio's NLE and a second forward
-kinematics; elsewhere ABA (world convention) and Pinocchio's kinematics (cheaper than the reference's
-calls on 6 dof: bench_fused.py).
+apart): the model's q'' (joints beyond the accelerometer's) by M(q), n(q, q') and a Cholesky solve
+(this reference: pin.aba), the link row's RNEA(q, q', a - b) then M (a - b) + n from them where it
+follows in the same cycle (fused_link / fused_k on six joints); where the model's joints are all 1-dof
+revolute or prismatic, M(q) (composite rigid bodies in the world frame), n(q, q') and (10)'s T_A, W_A
+(this reference: forward kinematics, the frame's classical acceleration, the joint Jacobians) come
+from one pass over the world placements and Jacobian columns of computeJointJacobians (fused.hpp
+tree_pass, frame_from_tree), instead of Pinocchio's CRBA, NLE and a second forward kinematics;
+elsewhere Pinocchio's CRBA and NLE, or ABA (world convention), and its kinematics (cheaper than the
+reference's calls on 6 dof: bench_fused.py).
 
 Discrete form at period T (exact: ZOH for u, first-order hold for q'', as observer.discretize):
     prediction  z-_k = Phi z_{k-1} + Gu u_{k-1} + G0 a_{k-1} + G1 a_k
