@@ -322,8 +322,8 @@ class FusedEstimator:
         SB = np.zeros((n, n)) if self._S_over_B is None else self._S_over_B
         ST = np.zeros((n, n)) if self.S is None else self.S.T
         ns = STATES * n  # the native cycle checks the state's finiteness itself: fast_w without the sum row
-        return (c(self._prior_w), c(self._fast_w["accel"][:ns]), c(self._fast_w["model"][:ns]), c(ga.L), c(ga.H), c(gm.L),
-                c(gm.H), c(self.M0), c(SB), c(ST), self.S is not None, len(self.link_rows["accel"]),
+        return (c(self._prior_w), c(self._fast_w["accel"][:ns]), c(self._fast_w["model"][:ns]), c(ga.L), c(ga.H),
+                c(gm.L), c(gm.H), c(self.M0), c(SB), c(ST), self.S is not None, len(self.link_rows["accel"]),
                 self.accel_joints, self.rest_calibration)
 
     def bind_native(self, native) -> None:
@@ -390,9 +390,11 @@ class FusedEstimator:
             rest = F[:, ns + 4 * n:]
             pad = np.zeros((ns, r - (rest.shape[1] - 2 * n)))
             F = np.hstack([cz, cu, c0 + c1 - cda, cda, rest, pad])
-            # and one row more, the column sums: its product is the sum of the new state's entries, which
-            # is non-finite where an entry is (a NaN or inf input reaches every row, 0 * NaN included):
-            # the state's finiteness check without a second product per cycle
+            # and one row more, the column sums: its product is the sum of the new state's entries (to
+            # rounding), the state's finiteness check without a second product per cycle. A NaN or inf
+            # input reaches every row (0 * NaN and 0 * inf included): flagged in that cycle. A state that
+            # overflows from finite inputs (entries beyond 1e308, opposite infinities may cancel in the
+            # sum) is flagged one cycle later, when it is an input
             self._fast_w[mode] = np.ascontiguousarray(np.vstack([F, F.sum(axis=0)]))
 
     @property

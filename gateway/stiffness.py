@@ -63,9 +63,9 @@ Cost: per cycle nothing but the bookkeeping (fused_k's fused update writes the t
 this estimate's storage row of the cycle: its input buffer is that row); every 10 cycles one product
 (column_map) runs the filters over the block, exactly as per sample, two more and a multiplication
 give the sums of (K4), and the gate follows (_store_rows). Python engine, 3 joints: the block end
-~20 us and the cycle after it ~6 us slower (caches), ~2.5 us a cycle in all
-(tests/benchmarks/bench_fused.py). A re-design (two DAREs, a few ms) happens only when K_hat moved by more
-than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
+~20 us, the cycle after it ~6 us slower (caches) and the next few a little, with the bookkeeping
+~3.5-4 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against fused_link). A re-design
+(two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
 late: a known limit of fused_k, on both engines).
 
 Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
@@ -323,7 +323,7 @@ class StiffnessEstimator:
         """``update`` for a sample the caller wrote into ``sample_row(slot)``."""
         if not self._started:  # the filters start at rest on the first sample (no start-up transient)
             self._started = True
-            self._U[0] = self._U[FILTER_ORDER] / self.filter.c[0]
+            self._U[0] = self._U[FILTER_ORDER + self._i] / self.filter.c[0]
         self._block_measured &= bool(measured)
         self._i += 1
         if self._i < self.block:
@@ -482,8 +482,9 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self._designer: ThreadPoolExecutor | None = None
         self._pending: list | None = None  # [cycles left, future of the design, K_new] of an off-cycle re-design
         st = self.stiffness
+        # (joints beyond the accelerometer's: the signals are copied into the rows, one buffer serves the update)
         self._ring = ([st.sample_row(i) for i in range(st.block)] if self._direct
-                      else [np.zeros_like(self._w) for _ in range(st.block)])
+                      else [np.zeros_like(self._w)] * st.block)
         self._inline_slots = st.block - 1 if self._direct else 0  # the slots that end no block (update)
 
     @property

@@ -9,12 +9,11 @@ offset held), and on the FD layout it estimates all six joints."""
 
 from __future__ import annotations
 
-import math
-
 from pathlib import Path
 
 import cantools
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from drivers.config import ConfigError
@@ -27,7 +26,7 @@ from gateway.fused_observer import (
     STATES, WIRE_LSB, FusedEstimator, designed_eigenvalues, error_map, fused_matrices, noise_figures,
     observability_rank,
 )
-from gateway.observer import AccelerationObserver
+from gateway.observer import AccelerationObserver, initial_state_from_rest
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -107,24 +106,36 @@ def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) 
 
 
 @pytest.mark.parametrize("mode", ["accel", "model"])
-def test_the_sum_row_is_non_finite_exactly_where_the_new_state_is(kr15, mode: str) -> None:
+def test_the_sum_row_is_the_new_states_sum_and_a_nan_reading_is_flagged_in_its_cycle(kr15, mode: str) -> None:
     """The cycle's product carries one row more, the column sums (the state's finiteness check
-    without a second product): for a finite input it is the sum of the new state's entries (to
-    rounding), and a NaN or inf in any one slot of the input (the zero columns of the model mode's
-    y3 slots included) makes it non-finite exactly when it makes some entry of the state so."""
+    without a second product): for a finite input its last output is the sum of the new state's
+    entries (to rounding). In the cycle: at rest, a reading with a NaN encoder or torque value in a
+    cycle that runs that product (the third) is flagged singular in that cycle, and the same cycles
+    without it are not."""
     est = FusedEstimator(kr15, 1e-3, offset_state=True)
     F = est._fast_w[mode]
     ns = F.shape[0] - 1
     w = np.random.default_rng(4).normal(size=F.shape[1])
     out = F @ w
     assert abs(out[ns] - out[:ns].sum()) <= 1e-12 * np.abs(out[:ns]).sum()
-    for j in range(len(w)):
-        for bad in (np.nan, np.inf, -np.inf):
-            v = w.copy()
-            v[j] = bad
-            with np.errstate(invalid="ignore", over="ignore"):
-                out = F @ v
-            assert not np.all(np.isfinite(out[:ns])) and not math.isfinite(out[ns])
+    n = kr15.n
+    xi0 = initial_state_from_rest(kr15.q_initial_rad, kr15.K, kr15.model)
+    tau_rest = np.asarray(pin.computeGeneralizedGravity(kr15.model, kr15.model.createData(), xi0[n:2 * n]))
+    for bad in (None, "theta", "tau_j"):
+        est = FusedEstimator(kr15, 1e-3, offset_state=True)
+        est.reset(xi0)
+        flags = []
+        for k in range(4):
+            theta, tau_j = xi0[:n].copy(), tau_rest.copy()
+            if k == 2 and bad == "theta":
+                theta[1] = np.nan
+            if k == 2 and bad == "tau_j":
+                tau_j[2] = np.nan
+            # a given q'' runs the accel mode's product (measured), no accelerometer the model mode's
+            with np.errstate(invalid="ignore"):
+                got = est.update(theta, np.zeros(n), tau_j, ddq=np.zeros(n) if mode == "accel" else None)
+            flags.append(got.singular)
+        assert flags[:3] == [False, False, bad is not None], (bad, flags)
 
 
 def test_model_matrices_are_the_motor_row_with_d_and_the_sensors_with_the_offset(kr15) -> None:

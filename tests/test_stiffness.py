@@ -202,39 +202,44 @@ def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
     assert abs(x_inf[0] * 20.0 ** 5 - 1.0) < 1e-9 and np.allclose(x_inf[1:], 0.0, atol=1e-12)
 
 
-def test_one_block_is_the_per_sample_recursion_and_its_sums_the_weighted_products_of_K4() -> None:
-    """One block of random filter states and samples (3 joints): the Python path (column_map and the
-    pairs' products, _store_rows) and the native cycle's block map (block_maps) give what running
-    x_(i+1) = Ad x_i + Bd u_i sample by sample gives: the state at the block's end, phi_K and
-    y - D phi_D of (K3) per sample, and (K4)'s sums E = sum w_i phi^2, r = sum w_i phi y,
-    Y = sum w_i y^2 with w_i = lambda^(B-1-i), N the noise's share, each to 1e-12 relative."""
+def test_three_blocks_are_the_per_sample_recursion_and_their_sums_the_forgetting_sums_of_K4() -> None:
+    """Three blocks of random samples from a random filter state (3 joints): the Python path
+    (column_map, the pairs' products and the weighted row sum that forgets and adds, _store_rows)
+    gives what running x_(i+1) = Ad x_i + Bd u_i sample by sample gives: the state at the end, and
+    (K4)'s sums over all samples with the forgetting weights lambda^(N-1-i) across the blocks,
+    E = sum w phi^2, r = sum w phi y, Y = sum w y^2 (phi_K and y - D phi_D of (K3)) and N the
+    noise's share, each to 1e-12 relative; the native cycle's block map (block_maps) gives the first
+    block's end state and readouts."""
     rng = np.random.default_rng(5)
     m, p = 3, 1
     D = np.array([120.0, 80.0, 60.0])
     est = StiffnessEstimator(np.full(m, 1e5), D, 1e-3, np.full(m, 1e-7), np.full(m, 1e-3))
     B, f, lam = est.block, est.filter, est.forgetting
-    x0, U = rng.normal(size=(5, 3 * m)), rng.normal(size=(B, 3 * m))
-    est._started, est._quiet = True, est._settle  # past the start's settling: this block is accumulated
+    x0, U = rng.normal(size=(5, 3 * m)), rng.normal(size=(3 * B, 3 * m))
+    est._started, est._quiet = True, est._settle  # past the start's settling: these blocks are accumulated
     est._x0[...] = x0
     for u in U:
         est.update_stacked(u)
-    x, phi, y = x0.copy(), np.zeros((B, m)), np.zeros((B, m))
+    x, phi, y = x0.copy(), np.zeros((len(U), m)), np.zeros((len(U), m))
     dd, th, tq = slice(0, m), slice(m, 2 * m), slice(2 * m, 3 * m)
-    for i in range(B):  # x[s] = s^s F u per signal column (q'', theta, tau_J of each joint)
+    for i in range(len(U)):  # x[s] = s^s F u per signal column (q'', theta, tau_J of each joint)
         phi[i] = x[p + 2, th] - x[p, dd]
         y[i] = x[p + 2, tq] - D * (x[p + 3, th] - x[p + 1, dd])
         x = f.Ad @ x + np.outer(f.Bd, U[i])
-    w = lam ** np.arange(B - 1, -1, -1.0)
+        if i == B - 1:
+            x_first_block = x.copy()
+    w = lam ** np.arange(len(U) - 1, -1, -1.0)
     want = np.r_[w @ phi**2, w @ (phi * y), w @ y**2]
 
     def close(got, ref):
         return np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(ref))
 
-    assert close(est._x0, x)  # the next block starts from x_B
+    assert close(est._x0, x)  # the next block starts from the last one's end
     assert close(est._sums[:3 * m], want) and close(est._sums[3 * m:], est.noise_var[:m] * w.sum())
-    out = est._map @ np.concatenate([x0.ravel(), U.ravel()])
+    out = est._map @ np.concatenate([x0.ravel(), U[:B].ravel()])
     reads = out[5 * 3 * m:].reshape(B, 2 * m)
-    assert close(out[:5 * 3 * m], x.ravel()) and close(reads[:, :m], phi) and close(reads[:, m:], y)
+    assert close(out[:5 * 3 * m], x_first_block.ravel())
+    assert close(reads[:, :m], phi[:B]) and close(reads[:, m:], y[:B])
 
 
 def test_a_nan_sample_never_reaches_K_hat() -> None:

@@ -11,7 +11,6 @@
 #include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
-#include <Eigen/Cholesky>
 
 #include "dense_avx2.hpp"
 
@@ -19,6 +18,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <iterator>
+#include <limits>
 #include <memory>
 #include <new>
 #include <vector>
@@ -195,14 +195,14 @@ inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, cons
 
 // x <- A^-1 x for a symmetric positive definite A = L L^T (Cholesky, L lower, into L; A kept): plain
 // loops for the few joints of an arm (Eigen's dynamic-size LLT and its two triangular solves took
-// ~0.2 us at 6 joints, mostly their own overhead). A matrix that is not positive definite (not an
-// inertia matrix) gives a NaN pivot, and the state's finiteness check flags the cycle.
+// ~0.2 us at 6 joints, mostly their own overhead). A pivot that is not positive (a matrix that is not
+// an inertia matrix, or a NaN in it) makes x NaN, and the state's finiteness check flags the cycle.
 inline void cholesky_solve(const Mat& A, Mat& L, Vec& x) {
   const Index n = A.rows();
   for (Index j = 0; j < n; ++j) {
     double d = A(j, j);
     for (Index k = 0; k < j; ++k) d -= L(j, k) * L(j, k);
-    const double ljj = std::sqrt(d);
+    const double ljj = d > 0.0 ? std::sqrt(d) : std::numeric_limits<double>::quiet_NaN();
     L(j, j) = ljj;
     for (Index i = j + 1; i < n; ++i) {
       double s = A(i, j);
@@ -548,7 +548,8 @@ class StiffCore {
     Eb_.assign(m, 0.0);
   }
 
-  // update_attached: one sample; true when K_hat changed (at most once per block)
+  // StiffnessEstimator.update (update_stacked / update_in_row): one sample; true when K_hat changed
+  // (at most once per block)
   bool update(const Vec& a, const CMap& theta, const CMap& tj, bool measured) {
     const int m = m_;
     double* u = buf_.data() + nx_ + i_ * cols_;
