@@ -65,8 +65,9 @@ this estimate's storage row of the cycle: its input buffer is that row); every 1
 give the sums of (K4), and the gate follows (_store_rows). Python engine, 3 joints: the block end
 ~20 us, the cycle after it ~6 us slower (caches) and the next few a little, with the bookkeeping
 ~3.5-4 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against fused_link). A re-design
-(two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few times per run, in the cycle that moved it (on a real-time gateway that cycle is
-late: a known limit of fused_k, on both engines).
+(two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few times per run, in the
+cycle that moved it (on a real-time gateway that cycle is late: a known limit of fused_k, on both
+engines).
 
 Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
 and the gate run in the native cycle; this class is its reference (tests/test_native_fused_parity.py)
