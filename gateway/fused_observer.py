@@ -118,6 +118,16 @@ from gateway.least_squares import damped_least_squares
 from gateway.observer import ObserverOutput, discretize
 
 STATES = 7  # theta, q, theta', q', d, b, o (block order: each a block of n)
+
+
+def input_views(w: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
+    """The fused update's input buffer w = (z, u_(k-1), a_(k-1), a_k, theta, tau_J, y3_nl) and views
+    of its parts, made once: (w, z, u_(k-1), a_(k-1), the prior's input (z, u_(k-1), a_(k-1)), a_k,
+    theta, tau_J, y3_nl). Writing into a view made once costs about half of a slice's assignment
+    (the slice object and its parsing, per part and cycle)."""
+    ns = STATES * n
+    return (w, w[:ns], w[ns:ns + n], w[ns + n:ns + 2 * n], w[:ns + 2 * n], w[ns + 2 * n:ns + 3 * n],
+            w[ns + 3 * n:ns + 4 * n], w[ns + 4 * n:ns + 5 * n], w[ns + 5 * n:])
 ACCEL_JOINTS = 3  # the one 3-axis accelerometer serves at most three joints
 MODEL_DDQ_FLOOR_RAD_S2 = 0.3  # q'' error of the model-based q'' beyond the torque noise (mass, S, friction-free link)
 LINK_ROW_FLOOR_NM = 0.5  # y3's error beyond the sensors' noise: W_A and T_A at the estimated q, (M(q) - M0) b
@@ -379,7 +389,7 @@ class FusedEstimator:
         # model mode's y3 columns zero (its slot is zeroed too)
         r = len(self.link_rows["accel"])
         ns = STATES * n
-        self._w = np.zeros(ns + 5 * n + r)
+        self._input = input_views(np.zeros(ns + 5 * n + r), n)
         self._ones = np.ones(ns)  # the first cycle's finiteness check (later cycles: the sum row of _fast_w)
         self._prior_w = np.hstack([self._prior[:, :ns + n], self._prior[:, ns + n:ns + 2 * n]
                                    + self._prior[:, ns + 2 * n:ns + 3 * n]])
@@ -457,12 +467,11 @@ class FusedEstimator:
                 z[6 * n:] = tau_j - np.asarray(pin.computeGeneralizedGravity(self.desc.model, self._data, q))
             dbo = z[4 * n:].copy()
         else:
-            w = self._w
-            ns = STATES * n
-            w[:ns] = z
-            w[ns:ns + n] = u_prev
-            w[ns + n:ns + 2 * n] = a_prev
-            prior = self._prior_w @ w[:ns + 2 * n]
+            w, w_z, w_u, w_a_prev, w_prior, w_a, w_theta, w_tau, w_y3 = self._input
+            w_z[...] = z
+            w_u[...] = u_prev
+            w_a_prev[...] = a_prev
+            prior = self._prior_w @ w_prior
             q, dq, dbo = prior[:n], prior[n:2 * n], prior[2 * n:]
         o = dbo[2 * n:]
         smin, singular, mode = float("inf"), False, "accel"
@@ -490,17 +499,17 @@ class FusedEstimator:
             total = self._ones @ self.state
         else:
             ns = STATES * n
-            w[ns + 2 * n:ns + 3 * n] = a
-            w[ns + 3 * n:ns + 4 * n] = theta
-            w[ns + 4 * n:ns + 5 * n] = tau_j
+            w_a[...] = a
+            w_theta[...] = theta
+            w_tau[...] = tau_j
             if rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
                 tau = pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])
-                if rows == n:  # into its slot, without the slices' views and a temporary
-                    np.subtract(tau_j, tau, out=w[ns + 5 * n:])
+                if rows == n:  # into its slot, without a temporary
+                    np.subtract(tau_j, tau, out=w_y3)
                 else:
-                    np.subtract(tau_j[:rows], tau[:rows], out=w[ns + 5 * n:])
+                    np.subtract(tau_j[:rows], tau[:rows], out=w_y3)
             else:
-                w[ns + 5 * n:] = 0.0
+                w_y3[...] = 0.0
             z_sum = self._fast_w[mode] @ w
             self.state, total = z_sum[:ns], z_sum[ns]
         if not math.isfinite(total):

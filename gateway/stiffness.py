@@ -91,7 +91,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from drivers.robot_description import RobotDescription
-from gateway.fused_observer import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, noise_figures
+from gateway.fused_observer import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, input_views, noise_figures
 from gateway.observer import ObserverOutput
 
 FILTER_ORDER = 5  # all outputs needed (up to s^4 F theta) are states: strictly proper, no feed-through
@@ -275,7 +275,7 @@ class StiffnessEstimator:
 
     def _sum(self, i: int) -> np.ndarray:
         m = self.joints
-        sums = self._native.stiffness_sums() if self._native is not None else self._sums
+        sums = self._native.stiffness_sums() if self._native is not None else np.array(self._S)
         return np.concatenate((sums[i * m:(i + 1) * m], np.zeros(self.n - m)))
 
     def _flag(self, i: int, py: list[bool]) -> np.ndarray:
@@ -324,7 +324,9 @@ class StiffnessEstimator:
         """``update`` for a sample the caller wrote into ``sample_row(slot)``."""
         if not self._started:  # the filters start at rest on the first sample (no start-up transient)
             self._started = True
-            self._U[0] = self._U[FILTER_ORDER + self._i] / self.filter.c[0]
+            x0 = np.zeros((FILTER_ORDER, self._samples.shape[1]))
+            x0[0] = self._samples[self._i] / self.filter.c[0]
+            self.set_filter_state(x0)
         self._block_measured &= bool(measured)
         self._i += 1
         if self._i < self.block:
@@ -338,61 +340,73 @@ class StiffnessEstimator:
         return self._i
 
     def _store_rows(self, rows: np.ndarray, cols: int, row_width: int | None, row_offset: int) -> None:
-        """The block's storage and its products, laid out so that a block end is five numpy calls
-        and a list (each numpy call costs ~3-5 us there: cold caches, every 10th cycle).
+        """The block's storage and its products, laid out so that a block end is four small numpy
+        products and a list (each numpy call costs ~2-5 us there: cold caches, every 10th cycle).
 
-        One array of FILTER_ORDER + block rows: the first rows hold the filters' state x_0 (one column
-        per signal), row FILTER_ORDER + i the signals of sample i (at ``row_offset`` of a row of
-        ``row_width``: a caller's buffer may be that row, sample_row). U, its signal columns, is
-        (x_0; u_0 .. u_(B-1)) per signal, so the filters over the block are one product with the same
-        (FILTER_ORDER + B) matrix for every signal (column_map), whose sample rows carry sqrt(w_i).
-        One more product gives per sample the pairs (phi, phi, y) and (phi, y, y) of each joint; their
-        element-wise products summed with the weights (the square roots' squares) are the block's E, r,
-        Y, and one weighted row sum over (those products; the noise row; the old sums x lambda^B) is
-        (K4)'s update of (E, r, Y, N) at once (the forgetting's multiplication and the addition in
-        one call)."""
+        The samples: one array of ``block`` rows, sample i's signals at ``row_offset`` of a row of
+        ``row_width`` (a caller's buffer may be that row: sample_row). The filters: every signal has
+        the same filter and the readouts are linear in its states, so the block is run in readout
+        space. With Q = (Q_0 .. Q_4), Q_s the readouts' weights on state s of each signal (``rows``
+        split by state, cols x 2 m each), V = (x_0 Q; u_0 Q .. u_(B-1) Q) holds per row what x_0 and
+        each sample contribute to every readout through every state, and
+            sqrt(w_i) (readouts of sample i) = sum_(r, s) column_map[F + i F + s, r] V[r, s-th block]
+        (one product with V's rows split by state: _read_map), while the next block's x_0 Q is
+        column_map[:F] V (_state_map): x_0 Q, not x_0, is all the next block needs. The readouts'
+        Gram matrix Z^T Z then holds the block's E, r and Y of every joint (Z's rows carry sqrt(w_i)),
+        and (K4)'s forgetting and the noise's share are added in plain floats by the gate. V is
+        double-buffered (the next block's x_0 Q is written into the other one: no overlap)."""
         m, B, width = self.joints, self.block, cols if row_width is None else row_width
+        F, R = FILTER_ORDER, 2 * m
         if row_offset < 0 or row_offset + cols > width:
             raise ValueError(f"stiffness estimate: {cols} signals at {row_offset} do not fit a row of {width}")
         self._cols = slice(row_offset, row_offset + cols)
-        self._store = np.zeros((FILTER_ORDER + B, width))
-        self._rows = [self._store[FILTER_ORDER + i] for i in range(B)]
-        self._U = self._store[:, self._cols]  # (x_0; u_0 .. u_(B-1)), one column per signal (a strided view)
-        self._x0 = self._U[:FILTER_ORDER]
-        self._column_map = column_map(self.filter, B, np.sqrt(self._weights))
-        self._X = np.zeros((FILTER_ORDER * (B + 1), cols))  # (x_B; sqrt(w_i) x_i for each sample i)
-        self._x_end = self._X[:FILTER_ORDER]
-        self._Xs = self._X[FILTER_ORDER:].reshape(B, FILTER_ORDER * cols)  # row i: sqrt(w_i) x_i, as rows reads it
-        first = np.r_[0:m, 0:m, m:2 * m]  # phi, phi, y
-        second = np.r_[0:m, m:2 * m, m:2 * m]  # phi, y, y
-        self._pairs_T = np.ascontiguousarray(rows[np.r_[first, second]].T)
-        self._pairs = np.zeros((B, 6 * m))
-        self._firsts, self._seconds = self._pairs[:, :3 * m], self._pairs[:, 3 * m:]
-        # rows 0 .. B-1: the weighted products (E, r, Y terms; N's columns zero), row B: the noise's share of
-        # N, row B + 1: (E, r, Y, N) of the identified joints, updated in place by one row sum
-        self._acc = np.zeros((B + 2, 4 * m))
-        self._acc[B, 3 * m:] = self._noise_block
-        self._products = self._acc[:B, :3 * m]
-        self._acc_weights = np.r_[np.ones(B + 1), self._lam_block]
-        self._sums = self._acc[B + 1]
+        self._store = np.zeros((B, width))
+        self._rows = [self._store[i] for i in range(B)]
+        self._samples = self._store[:, self._cols]  # u_0 .. u_(B-1), one column per signal (a strided view)
+        self._readout_rows = np.ascontiguousarray(np.hstack([rows[:, s * cols:(s + 1) * cols].T for s in range(F)]))
+        C = column_map(self.filter, B, np.sqrt(self._weights))
+        self._state_map = np.ascontiguousarray(C[:F])
+        read = np.zeros((B, (F + B) * F))  # over V reshaped to ((F + B) F, 2 m): row r F + s is V[r, s-th block]
+        for s in range(F):
+            read[:, np.arange(F + B) * F + s] = C[F + s::F][:B]
+        self._read_map = read
+        self._V = [np.zeros((F + B, F * R)) for _ in range(2)]
+        self._V_by_state = [v.reshape((F + B) * F, R) for v in self._V]
+        self._side = 0  # which V holds the running block
+        self._Z = np.zeros((B, R))
+        self._gram = np.zeros((R, R))
+        self._gram_flat = self._gram.reshape(-1)
+        self._S = [0.0] * (4 * m)  # (E, r, Y, N) per joint: S[j], S[m + j], S[2 m + j], S[3 m + j]
+        self._noise_list = self._noise_block.tolist()
+
+    def set_filter_state(self, x0: np.ndarray) -> None:
+        """Start the running block's filters from state x0 (FILTER_ORDER x signals): what the block
+        keeps of it, x0 Q (_store_rows)."""
+        np.matmul(x0, self._readout_rows, out=self._V[self._side][:FILTER_ORDER])
+
+    @property
+    def filter_state_readouts(self) -> np.ndarray:
+        """x_0 Q of the running block: the filters' state as the readouts see it (_store_rows)."""
+        return self._V[self._side][:FILTER_ORDER]
 
     def _end_of_block(self) -> bool:
-        """The block's filters (one product), the sums of (K4) with their forgetting weights (two
-        products and one multiplication: _store_rows), then the gate per joint in plain Python floats
-        and lists (three joints: cheaper than a dozen small numpy calls)."""
-        m = self.joints
-        np.matmul(self._column_map, self._U, out=self._X)
-        self._x0[...] = self._x_end  # the filters' state at the block's end starts the next one
+        """The block's filters in readout space (two products: _store_rows), the next block's start
+        (one), the readouts' Gram matrix (one), then (K4)'s forgetting and the gate per joint in plain
+        Python floats and lists (three joints: cheaper than a dozen small numpy calls)."""
+        m, side = self.joints, self._side
+        V = self._V[side]
+        np.matmul(self._samples, self._readout_rows, out=V[FILTER_ORDER:])
+        np.matmul(self._read_map, self._V_by_state[side], out=self._Z)
+        self._side = 1 - side  # the next block's x_0 Q into the other buffer
+        np.matmul(self._state_map, V, out=self._V[1 - side][:FILTER_ORDER])
         measured, self._block_measured = self._block_measured, True
         self._quiet = self._quiet + 1 if measured else 0
         if self._quiet <= self._settle:
             self._excited = [False] * self.n
             self._streak = [0] * m
             return False
-        np.matmul(self._Xs, self._pairs_T, out=self._pairs)
-        np.multiply(self._firsts, self._seconds, out=self._products)
-        np.matmul(self._acc_weights, self._acc, out=self._sums)  # lambda^B S + the block's terms + noise
-        S = self._sums.tolist()  # (E, r, Y, N) per joint: S[j], S[m + j], S[2 m + j], S[3 m + j]
+        np.matmul(self._Z.T, self._Z, out=self._gram)
+        g, S, lam, noise, R = self._gram_flat.tolist(), self._S, self._lam_block, self._noise_list, 2 * m
         kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
         ring = self._k_ls_ring[self._blocks % self._steady]  # K_ls steady_s ago (where the streak is that long)
         self._blocks += 1
@@ -400,8 +414,12 @@ class StiffnessEstimator:
         K_hat = self._K_hat_list
         changed = False
         for j in range(m):
-            E, r = S[j], S[m + j]
-            if not (E > 0.0 and E >= kappa * S[3 * m + j] and r * r >= fit_min * E * S[2 * m + j]):
+            # (K4): lambda^B (the old sums) + the block's weighted terms (Gram entries) + the noise's share
+            S[j] = E = lam * S[j] + g[j * (R + 1)]
+            S[m + j] = r = lam * S[m + j] + g[j * R + m + j]
+            S[2 * m + j] = Y = lam * S[2 * m + j] + g[(m + j) * (R + 1)]
+            S[3 * m + j] = N = lam * S[3 * m + j] + noise[j]
+            if not (E > 0.0 and E >= kappa * N and r * r >= fit_min * E * Y):
                 self._streak[j] = 0
                 continue
             self._streak[j] += 1
@@ -437,7 +455,7 @@ K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat 
 # move, joint 2's K_hat error at the end: -0.87 % at 5 cycles, -0.97 % at 10, -1.06 % at 20)
 REDESIGN_LAG_CYCLES = 10
 # what FusedEstimator._design_for sets (all of it depends on K): handed over from the thread's copy
-# (the input buffer _w excepted: fused_k's update uses its ring of buffers)
+# (the input buffer _input excepted: fused_k's update uses its ring of buffers)
 DESIGN_ATTRIBUTES = ("K", "A", "Phi", "_transition", "_G1", "design", "H", "R", "gains", "P", "eigenvalues",
                      "_prior", "_posterior", "_fast", "_ones", "_prior_w", "_fast_w")
 
@@ -471,7 +489,7 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         # stiffness estimate's storage row of its slot: the update writes (a_k, theta_k, tau_J,k) there
         # anyway, the 3 m signals in order, so (K4) reads its samples without a copy
         self._direct = m == n
-        rows = dict(row_width=len(self._w), row_offset=ns + 2 * n) if self._direct else {}
+        rows = dict(row_width=len(self._input[0]), row_offset=ns + 2 * n) if self._direct else {}
         self.stiffness = StiffnessEstimator(desc.K, desc.D, period_s, nf.theta_rad, nf.ddq_accel_rad_s2,
                                             self.accel_joints, **rows, **stiffness_kw)
         self.redesigns = 0
@@ -484,9 +502,13 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self._pending: list | None = None  # [cycles left, future of the design, K_new] of an off-cycle re-design
         st = self.stiffness
         # (joints beyond the accelerometer's: the signals are copied into the rows, one buffer serves the update)
-        self._ring = ([st.sample_row(i) for i in range(st.block)] if self._direct
-                      else [np.zeros_like(self._w)] * st.block)
-        self._inline_slots = st.block - 1 if self._direct else 0  # the slots that end no block (update)
+        self._ring = ([input_views(st.sample_row(i), n) for i in range(st.block)] if self._direct
+                      else [input_views(np.zeros_like(self._input[0]), n)] * st.block)
+        self._input = self._ring[0]  # the fused update's input buffer of the next cycle (its slot's row)
+        self._in_row = False  # whether the next cycle's fused update writes its signals into its row
+        # the next sample's slot must stay below this for the short path of update (0: the full path)
+        self._inline_end = 0
+        self._model_mark = self._model_cycles  # model cycles at the running block's start
 
     @property
     def K_hat(self) -> np.ndarray:
@@ -494,29 +516,42 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
 
     def update(self, theta: np.ndarray, u_prev: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None = None,
                ddq: np.ndarray | None = None, acc_usable: bool = True) -> ObserverOutput:
-        st = self.stiffness
-        slot = st._i  # the sample's slot in the running block (StiffnessEstimator.slot)
-        self._w = self._ring[slot]  # the fused update's input buffer of this cycle
-        model_before = self._model_cycles
-        fast = self._a_prev is not None  # the fused update fills its input buffer (FusedEstimator._w)
         out = FusedEstimator.update(self, theta, u_prev, tau_j, acc, ddq, acc_usable)
-        if fast and slot < self._inline_slots and self._pending is None:
-            # the 9 of 10 cycles that only store their sample (it is in its row already): update_in_row's
-            # bookkeeping inline, the same state changes without its call
-            st._i = slot + 1
-            if self._model_cycles != model_before:  # q'' from the model this cycle, not from (11)
-                st._block_measured = False
+        st = self.stiffness
+        slot = st._i + 1  # the next sample's slot (StiffnessEstimator.slot, update_in_row's bookkeeping)
+        if slot < self._inline_end:
+            # the 9 of 10 cycles that end no block: the sample is in its row already (the fused update
+            # wrote it), only the slot moves on; whether the block's q'' was all measured is decided
+            # at its end from the model cycles (_stored)
+            st._i = slot
+            self._input = self._ring[slot]
             return out
-        measured = self._model_cycles == model_before  # q'' from (11) (or given) this cycle, not the model's
-        if not (fast and self._direct):  # the first cycle, or joints beyond the accelerometer's
+        return self._stored(out, theta, tau_j)
+
+    def _stored(self, out: ObserverOutput, theta: np.ndarray, tau_j: np.ndarray) -> ObserverOutput:
+        """``update`` past the fused update where the short path does not serve: the first cycle
+        (its signals are not in the row), joints beyond the accelerometer's (copied), a block's end
+        (K4's sums and the gate) and the cycles of a pending re-design (counted down)."""
+        st = self.stiffness
+        if not (self._in_row and self._direct):
             m = st.joints
             st.store_sample(np.concatenate((out.ddq[:m], theta[:m], tau_j[:m])))
-        changed = st.update_in_row(measured)  # K_hat moved (checked once per block)
+        self._in_row = True
+        # q'' from (11) (or given) in every cycle of the block so far: no model cycle since its start
+        changed = st.update_in_row(self._model_cycles == self._model_mark)  # K_hat moved (once per block)
+        if st.slot == 0:
+            self._model_mark = self._model_cycles
         if self._pending is not None:
             self._tick()
         elif changed:
             self._maybe_redesign(st.K_hat)
+        self._input = self._ring[st.slot]  # (a re-design in the cycle made a new _input)
+        self._inline_end = st.block if self._direct and self._pending is None else 0
         return out
+
+    def reset(self, xi0: np.ndarray, d0: np.ndarray | None = None, o0: np.ndarray | None = None) -> None:
+        super().reset(xi0, d0, o0)
+        self._in_row, self._inline_end = False, 0  # the next cycle is a first one: its signals are copied
 
     def _maybe_redesign(self, K_hat: np.ndarray) -> bool:
         """Re-design for K_hat where it moved beyond K_REDESIGN_TOLERANCE from the design's K (and from

@@ -204,8 +204,9 @@ def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
 
 def test_three_blocks_are_the_per_sample_recursion_and_their_sums_the_forgetting_sums_of_K4() -> None:
     """Three blocks of random samples from a random filter state (3 joints): the Python path
-    (column_map, the pairs' products and the weighted row sum that forgets and adds, _store_rows)
-    gives what running x_(i+1) = Ad x_i + Bd u_i sample by sample gives: the state at the end, and
+    (the block run in readout space, its Gram matrix, the forgetting added in floats: _store_rows)
+    gives what running x_(i+1) = Ad x_i + Bd u_i sample by sample gives: the state at the end (as
+    the readouts see it, x Q), and
     (K4)'s sums over all samples with the forgetting weights lambda^(N-1-i) across the blocks,
     E = sum w phi^2, r = sum w phi y, Y = sum w y^2 (phi_K and y - D phi_D of (K3)) and N the
     noise's share, each to 1e-12 relative; the native cycle's block map (block_maps) gives the first
@@ -217,7 +218,7 @@ def test_three_blocks_are_the_per_sample_recursion_and_their_sums_the_forgetting
     B, f, lam = est.block, est.filter, est.forgetting
     x0, U = rng.normal(size=(5, 3 * m)), rng.normal(size=(3 * B, 3 * m))
     est._started, est._quiet = True, est._settle  # past the start's settling: these blocks are accumulated
-    est._x0[...] = x0
+    est.set_filter_state(x0)
     for u in U:
         est.update_stacked(u)
     x, phi, y = x0.copy(), np.zeros((len(U), m)), np.zeros((len(U), m))
@@ -234,8 +235,9 @@ def test_three_blocks_are_the_per_sample_recursion_and_their_sums_the_forgetting
     def close(got, ref):
         return np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(ref))
 
-    assert close(est._x0, x)  # the next block starts from the last one's end
-    assert close(est._sums[:3 * m], want) and close(est._sums[3 * m:], est.noise_var[:m] * w.sum())
+    assert close(est.filter_state_readouts, x @ est._readout_rows)  # the next block starts from the last one's end
+    sums = np.r_[est.E, est.r, est.Y]
+    assert close(sums, want) and close(est.N, est.noise_var[:m] * w.sum())
     out = est._map @ np.concatenate([x0.ravel(), U[:B].ravel()])
     reads = out[5 * 3 * m:].reshape(B, 2 * m)
     assert close(out[:5 * 3 * m], x_first_block.ravel())
