@@ -7,6 +7,7 @@ low-pass ones; after a re-design for K_hat the error dynamics are the designed o
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +15,14 @@ import pytest
 
 from drivers.robot_description import load_robot_description
 from gateway.estimation import EstimationControl, MoveSpec
+from gateway.observer import initial_state_from_rest
 from gateway.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
 from tests.test_fused import implemented_error_map
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+import bench_fused  # noqa: E402  (its recorded closed-loop stream)
 
 ROBOTS = Path(__file__).resolve().parents[1] / "configs" / "robots"
 K_SCALE = np.array([1.1, 1.1, 1.1])  # the plant's K over the gateway's
@@ -288,3 +293,31 @@ def test_six_joint_fd_fused_k_identifies_joints_1_to_3_and_keeps_K_nom_on_4_to_6
     assert np.array_equal(est.K_hat[3:], desc.K[3:])
     assert np.all(est.stiffness.ever_excited[:3])
     assert np.all(np.abs(est.K_hat[:3] / true.K[:3] - 1.0) < 0.02)  # from 9.1 % off
+
+
+def test_a_cycle_on_the_models_q_dd_inside_a_block_keeps_it_and_the_settling_blocks_out_of_K4() -> None:
+    """(K3) is circular on the model's q'' (computed from tau_J): a block with one such cycle (the
+    accelerometer flagged in its fifth cycle, a cycle that ends no block) adds nothing to (K4)'s
+    sums, nor do the ``_settle`` blocks after it (10 / a for the filters to forget it); from the
+    next block on they accumulate again. The same stream unflagged changes the sums at every block
+    end (forgetting and new terms): the test can tell the two apart."""
+    desc, stream = bench_fused.record(3, 520)  # a closed-loop 30 deg joint-1 move, noise on: (theta, tau_J, acc, u_prev)
+    runs = {}
+    for flagged_at in (None, 304):  # 304: slot 4 of the block that ends in cycle 309
+        est = StiffnessAdaptiveEstimator(desc, 1e-3)
+        est.reset(initial_state_from_rest(stream[0][0], desc.K, desc.model))
+        E = {}
+        for k, (theta, tau_j, acc, u_prev) in enumerate(stream):
+            est.update(theta, u_prev, tau_j, acc=acc, acc_usable=k != flagged_at)
+            if k % est.stiffness.block == est.stiffness.block - 1:
+                E[k] = est.stiffness.E.copy()
+        runs[flagged_at] = (E, est.stiffness._settle)
+    E, settle = runs[304]
+    ends = [299 + 10 * i for i in range(settle + 3)]  # the block before, the flagged one, the settling ones, the next
+    assert settle >= 1 and np.all(E[299] > 0.0)
+    for k in ends[1:-1]:
+        assert np.array_equal(E[k], E[299]), k  # not accumulated (not even forgotten)
+    assert np.all(E[ends[-1]] != E[299])  # accumulated again
+    E_plain, _ = runs[None]
+    assert all(np.all(E_plain[a] != E_plain[b]) for a, b in zip(ends, ends[1:]))
+
