@@ -59,15 +59,14 @@ The band: a = 60 rad/s puts the filters' pass band (|s^3 F| peaks at sqrt(3/2) a
 a = 20 rad/s (the moves' own band) let (11)'s q'' errors in: K_ls 9 % off on joint 2 of the
 three-joint move, noise free.
 
-Cost: per cycle nothing but the bookkeeping (fused_k's fused update writes the three signals into
-this estimate's storage row of the cycle: its input buffer is that row); every 10 cycles one product
-(column_map) runs the filters over the block, exactly as per sample, two more and a multiplication
-give the sums of (K4), and the gate follows (_store_rows). Python engine, 3 joints: the block end
-~20 us, the cycle after it ~6 us slower (caches) and the next few a little, with the bookkeeping
-~3.5-4 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against fused_link). A re-design
-(two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few times per run, in the
-cycle that moved it (on a real-time gateway that cycle is late: a known limit of fused_k, on both
-engines).
+Cost: per cycle nothing but the slot (fused_k's fused update writes the three signals into this
+estimate's storage row of the cycle: its input buffer is that row); every 10 cycles four small
+products run the filters over the block in readout space, exactly as per sample, and give the
+readouts' Gram matrix, and the gate adds (K4)'s forgetting in plain floats (_store_rows). Python
+engine, 3 joints: ~3.5 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against
+fused_link), of it the block end ~17-20 us every 10th cycle and the cycle after it ~6 us slower
+(caches). A re-design (two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few
+times per run, off the cycle in a thread (StiffnessAdaptiveEstimator, REDESIGN_LAG_CYCLES).
 
 Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
 and the gate run in the native cycle; this class is its reference (tests/test_native_fused_parity.py)
@@ -185,8 +184,8 @@ def block_maps(f: RegressorFilter, rows: np.ndarray, cols: int, block: int) -> n
 class StiffnessEstimator:
     """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``.
 
-    Per cycle the samples are only stored; every BLOCK_CYCLES cycles one product runs the regressor
-    filters over the block (column_map: the same per-sample recursion, exactly), the sums of (K4) take
+    Per cycle the samples are only stored; every BLOCK_CYCLES cycles the regressor filters run over
+    the block (column_map, in readout space: the same per-sample recursion, exactly), the sums of (K4) take
     the block with the forgetting weights lambda^(B-1-i), and the gate is checked once: K_hat may
     change every 10 ms (``update`` returns True then)."""
 
