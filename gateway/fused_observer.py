@@ -118,6 +118,10 @@ from gateway.least_squares import damped_least_squares
 from gateway.observer import ObserverOutput, discretize
 
 STATES = 7  # theta, q, theta', q', d, b, o (block order: each a block of n)
+ACCEL_JOINTS = 3  # the one 3-axis accelerometer serves at most three joints
+MODEL_DDQ_FLOOR_RAD_S2 = 0.3  # q'' error of the model-based q'' beyond the torque noise (mass, S, friction-free link)
+LINK_ROW_FLOOR_NM = 0.5  # y3's error beyond the sensors' noise: W_A and T_A at the estimated q, (M(q) - M0) b
+OFFSET_STEP_NM = 2e-3  # random-walk step of the torque sensor's offset per cycle (tuning: about 1 s to settle)
 
 
 def input_views(w: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
@@ -128,10 +132,6 @@ def input_views(w: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
     ns = STATES * n
     return (w, w[:ns], w[ns:ns + n], w[ns + n:ns + 2 * n], w[:ns + 2 * n], w[ns + 2 * n:ns + 3 * n],
             w[ns + 3 * n:ns + 4 * n], w[ns + 4 * n:ns + 5 * n], w[ns + 5 * n:])
-ACCEL_JOINTS = 3  # the one 3-axis accelerometer serves at most three joints
-MODEL_DDQ_FLOOR_RAD_S2 = 0.3  # q'' error of the model-based q'' beyond the torque noise (mass, S, friction-free link)
-LINK_ROW_FLOOR_NM = 0.5  # y3's error beyond the sensors' noise: W_A and T_A at the estimated q, (M(q) - M0) b
-OFFSET_STEP_NM = 2e-3  # random-walk step of the torque sensor's offset per cycle (tuning: about 1 s to settle)
 
 
 def fused_matrices(B: np.ndarray, K: np.ndarray, D: np.ndarray, S: np.ndarray | None = None,
@@ -309,10 +309,16 @@ class FusedEstimator:
         self.link_rows = {"accel": tuple(range(m)) if offset_state else (), "model": ()}
         self.period_s = period_s
         self._design_for(np.asarray(desc.K, dtype=float))
+        # the update's input buffer (its size does not depend on K: a re-design keeps it; fused_k's
+        # update hands it a ring of them)
+        self._input = input_views(np.zeros(STATES * n + 5 * n + len(self.link_rows["accel"])), n)
         self._accelerometer = AccelerometerKinematics(desc.model, desc.accel_frame_id)
         self._data = desc.model.createData()
         self.sigma_min_threshold = sigma_min_threshold
         self.state = np.zeros(STATES * n)
+        # the prior (q, q', d, b, o) of the cycle, one buffer and its views made once (read within the cycle only)
+        prior = np.zeros(5 * n)
+        self._prior_out = (prior, prior[:n], prior[n:2 * n], prior[2 * n:], prior[3 * n:4 * n], prior[4 * n:])
         self._a_prev: np.ndarray | None = None
         self._singular_cycles = 0
         self._model_cycles = 0  # cycles the accelerometer joints ran on encoder and torque alone
@@ -389,7 +395,6 @@ class FusedEstimator:
         # model mode's y3 columns zero (its slot is zeroed too)
         r = len(self.link_rows["accel"])
         ns = STATES * n
-        self._input = input_views(np.zeros(ns + 5 * n + r), n)
         self._ones = np.ones(ns)  # the first cycle's finiteness check (later cycles: the sum row of _fast_w)
         self._prior_w = np.hstack([self._prior[:, :ns + n], self._prior[:, ns + n:ns + 2 * n]
                                    + self._prior[:, ns + 2 * n:ns + 3 * n]])
@@ -466,14 +471,14 @@ class FusedEstimator:
                 z = z.copy()
                 z[6 * n:] = tau_j - np.asarray(pin.computeGeneralizedGravity(self.desc.model, self._data, q))
             dbo = z[4 * n:].copy()
+            b, o = dbo[n:2 * n], dbo[2 * n:]
         else:
             w, w_z, w_u, w_a_prev, w_prior, w_a, w_theta, w_tau, w_y3 = self._input
             w_z[...] = z
             w_u[...] = u_prev
             w_a_prev[...] = a_prev
-            prior = self._prior_w @ w_prior
-            q, dq, dbo = prior[:n], prior[n:2 * n], prior[2 * n:]
-        o = dbo[2 * n:]
+            prior, q, dq, dbo, b, o = self._prior_out
+            np.matmul(self._prior_w, w_prior, out=prior)
         smin, singular, mode = float("inf"), False, "accel"
         if ddq is None:
             # the model's q'' input: the measured torque less the offset estimate
@@ -503,7 +508,7 @@ class FusedEstimator:
             w_theta[...] = theta
             w_tau[...] = tau_j
             if rows:  # y3's linear terms are in the folded product (_folded): only the RNEA part here
-                tau = pin.rnea(self.desc.model, self._data, q, dq, a - dbo[n:2 * n])
+                tau = pin.rnea(self.desc.model, self._data, q, dq, a - b)
                 if rows == n:  # into its slot, without a temporary
                     np.subtract(tau_j, tau, out=w_y3)
                 else:

@@ -61,12 +61,14 @@ three-joint move, noise free.
 
 Cost: per cycle nothing but the slot (fused_k's fused update writes the three signals into this
 estimate's storage row of the cycle: its input buffer is that row); every 10 cycles four small
-products run the filters over the block in readout space, exactly as per sample, and give the
-readouts' Gram matrix, and the gate adds (K4)'s forgetting in plain floats (_store_rows). Python
+products run the filters over the block in readout space (the per-sample recursion, to rounding)
+and give the readouts' Gram matrix, and the gate adds (K4)'s forgetting in plain floats
+(_store_rows). Python
 engine, 3 joints: ~3.5 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against
 fused_link), of it the block end ~17-20 us every 10th cycle and the cycle after it ~6 us slower
 (caches). A re-design (two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few
-times per run, off the cycle in a thread (StiffnessAdaptiveEstimator, REDESIGN_LAG_CYCLES).
+times per run, off the cycle in a thread and applied REDESIGN_LAG_CYCLES later, that cycle waiting
+for it if it is not done (StiffnessAdaptiveEstimator; redesign_lag_cycles=None: in the cycle).
 
 Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
 and the gate run in the native cycle; this class is its reference (tests/test_native_fused_parity.py)
@@ -185,7 +187,7 @@ class StiffnessEstimator:
     """(K3)/(K4) per joint: ``update`` with theta, q'' (from (11)) and tau_J of a cycle; ``K_hat``.
 
     Per cycle the samples are only stored; every BLOCK_CYCLES cycles the regressor filters run over
-    the block (column_map, in readout space: the same per-sample recursion, exactly), the sums of (K4) take
+    the block (column_map, in readout space: the per-sample recursion, to rounding), the sums of (K4) take
     the block with the forgetting weights lambda^(B-1-i), and the gate is checked once: K_hat may
     change every 10 ms (``update`` returns True then)."""
 
@@ -385,25 +387,26 @@ class StiffnessEstimator:
 
     @property
     def filter_state_readouts(self) -> np.ndarray:
-        """x_0 Q of the running block: the filters' state as the readouts see it (_store_rows)."""
-        return self._V[self._side][:FILTER_ORDER]
+        """x_0 Q of the running block: the filters' state as the readouts see it (_store_rows); a copy."""
+        return self._V[self._side][:FILTER_ORDER].copy()
 
     def _end_of_block(self) -> bool:
-        """The block's filters in readout space (two products: _store_rows), the next block's start
-        (one), the readouts' Gram matrix (one), then (K4)'s forgetting and the gate per joint in plain
-        Python floats and lists (three joints: cheaper than a dozen small numpy calls)."""
+        """The block's samples in readout space and the next block's start (two products: _store_rows);
+        where the block counts, its readouts and their Gram matrix (two more), then (K4)'s forgetting and
+        the gate per joint in plain Python floats and lists (three joints: cheaper than a dozen small
+        numpy calls)."""
         m, side = self.joints, self._side
         V = self._V[side]
         np.matmul(self._samples, self._readout_rows, out=V[FILTER_ORDER:])
-        np.matmul(self._read_map, self._V_by_state[side], out=self._Z)
         self._side = 1 - side  # the next block's x_0 Q into the other buffer
         np.matmul(self._state_map, V, out=self._V[1 - side][:FILTER_ORDER])
         measured, self._block_measured = self._block_measured, True
         self._quiet = self._quiet + 1 if measured else 0
-        if self._quiet <= self._settle:
+        if self._quiet <= self._settle:  # the filters ran on; the sums take nothing (nor forget)
             self._excited = [False] * self.n
             self._streak = [0] * m
             return False
+        np.matmul(self._read_map, self._V_by_state[side], out=self._Z)
         np.matmul(self._Z.T, self._Z, out=self._gram)
         g, S, lam, noise, R = self._gram_flat.tolist(), self._S, self._lam_block, self._noise_list, 2 * m
         kappa, fit_min, tol, band = self.excitation_ratio, self.fit_min, self.steady_tolerance, self.deadband
@@ -454,7 +457,6 @@ K_REDESIGN_TOLERANCE = 0.01  # re-derive the fused estimator's gains when K_hat 
 # move, joint 2's K_hat error at the end: -0.87 % at 5 cycles, -0.97 % at 10, -1.06 % at 20)
 REDESIGN_LAG_CYCLES = 10
 # what FusedEstimator._design_for sets (all of it depends on K): handed over from the thread's copy
-# (the input buffer _input excepted: fused_k's update uses its ring of buffers)
 DESIGN_ATTRIBUTES = ("K", "A", "Phi", "_transition", "_G1", "design", "H", "R", "gains", "P", "eigenvalues",
                      "_prior", "_posterior", "_fast", "_ones", "_prior_w", "_fast_w")
 
@@ -544,7 +546,7 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
             self._tick()
         elif changed:
             self._maybe_redesign(st.K_hat)
-        self._input = self._ring[st.slot]  # (a re-design in the cycle made a new _input)
+        self._input = self._ring[st.slot]
         self._inline_end = st.block if self._direct and self._pending is None else 0
         return out
 
@@ -571,6 +573,7 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         shadow = copy.copy(self)  # the design reads only what K does not change (B, D, S, noise, M0)
         future: Future = self._designer.submit(self._design_on, shadow, K_new)
         self._pending = [self.redesign_lag_cycles, future, K_new]
+        self._inline_end = 0  # update's full path while it is pending: each cycle counts it down (_tick)
         if self._native is not None:
             self._native.stop_after(self.redesign_lag_cycles)
 

@@ -295,24 +295,37 @@ def test_six_joint_fd_fused_k_identifies_joints_1_to_3_and_keeps_K_nom_on_4_to_6
     assert np.all(np.abs(est.K_hat[:3] / true.K[:3] - 1.0) < 0.02)  # from 9.1 % off
 
 
-def test_a_cycle_on_the_models_q_dd_inside_a_block_keeps_it_and_the_settling_blocks_out_of_K4() -> None:
+@pytest.fixture(scope="module")
+def stream30():
+    """A closed-loop 30 deg joint-1 move, noise on: (theta, tau_J, acc, u_prev) per cycle."""
+    return bench_fused.record(3, 520)
+
+
+def _fused_k(desc, stream) -> StiffnessAdaptiveEstimator:
+    est = StiffnessAdaptiveEstimator(desc, 1e-3)
+    est.reset(initial_state_from_rest(stream[0][0], desc.K, desc.model))
+    return est
+
+
+@pytest.mark.parametrize("flagged_at", [300, 304, 309])  # slots 0, 4 and 9 of the block that ends in cycle 309
+def test_a_cycle_on_the_models_q_dd_keeps_its_block_and_the_settling_blocks_out_of_K4(stream30, flagged_at) -> None:
     """(K3) is circular on the model's q'' (computed from tau_J): a block with one such cycle (the
-    accelerometer flagged in its fifth cycle, a cycle that ends no block) adds nothing to (K4)'s
-    sums, nor do the ``_settle`` blocks after it (10 / a for the filters to forget it); from the
-    next block on they accumulate again. The same stream unflagged changes the sums at every block
-    end (forgetting and new terms): the test can tell the two apart."""
-    desc, stream = bench_fused.record(3, 520)  # a closed-loop 30 deg joint-1 move, noise on: (theta, tau_J, acc, u_prev)
+    accelerometer flagged in its first, fifth or last cycle; the fifth is one of the cycles that
+    only store their sample) adds nothing to (K4)'s sums, nor do the ``_settle`` blocks after it
+    (10 / a for the filters to forget it); from the next block on they accumulate again. The same
+    stream unflagged changes the sums at every block end (forgetting and new terms): the test can
+    tell the two apart."""
+    desc, stream = stream30
     runs = {}
-    for flagged_at in (None, 304):  # 304: slot 4 of the block that ends in cycle 309
-        est = StiffnessAdaptiveEstimator(desc, 1e-3)
-        est.reset(initial_state_from_rest(stream[0][0], desc.K, desc.model))
+    for flag in (None, flagged_at):
+        est = _fused_k(desc, stream)
         E = {}
         for k, (theta, tau_j, acc, u_prev) in enumerate(stream):
-            est.update(theta, u_prev, tau_j, acc=acc, acc_usable=k != flagged_at)
+            est.update(theta, u_prev, tau_j, acc=acc, acc_usable=k != flag)
             if k % est.stiffness.block == est.stiffness.block - 1:
                 E[k] = est.stiffness.E.copy()
-        runs[flagged_at] = (E, est.stiffness._settle)
-    E, settle = runs[304]
+        runs[flag] = (E, est.stiffness._settle)
+    E, settle = runs[flagged_at]
     ends = [299 + 10 * i for i in range(settle + 3)]  # the block before, the flagged one, the settling ones, the next
     assert settle >= 1 and np.all(E[299] > 0.0)
     for k in ends[1:-1]:
@@ -321,3 +334,32 @@ def test_a_cycle_on_the_models_q_dd_inside_a_block_keeps_it_and_the_settling_blo
     E_plain, _ = runs[None]
     assert all(np.all(E_plain[a] != E_plain[b]) for a, b in zip(ends, ends[1:]))
 
+
+def test_every_cycles_sample_reaches_its_row_through_a_reset_a_redesign_and_a_pending_one(stream30) -> None:
+    """The stiffness estimate reads each cycle's (q'', theta, tau_J) from the row of its slot, which
+    the fused update writes (fused_k's short path only moves the slot on). After every cycle that
+    row holds the cycle's q'' (the one the update used), theta and tau_J, also where the short path
+    could be wrong: the first cycle after a reset in mid-block (its update writes no row: copied),
+    after a re-design between two cycles (a new design, the same rows), and while an off-cycle
+    re-design submitted between cycles is pending, which is applied exactly ``redesign_lag_cycles``
+    cycles later (every cycle counts it down); K_hat (K_nom here) is then 2 % off the design, so the
+    next re-design, back to it, follows as many cycles after."""
+    desc, stream = stream30
+    est = _fused_k(desc, stream)
+    st, m = est.stiffness, est.stiffness.joints
+    applied = []  # the cycles whose update applied a design
+    for k, (theta, tau_j, acc, u_prev) in enumerate(stream[:480]):
+        if k == 203:
+            est.reset(initial_state_from_rest(theta, desc.K, desc.model))
+        if k == 306:
+            est.redesign(est.K * 1.01)
+        if k == 414:
+            est._submit(est.K * 1.02)
+        slot, before = st.slot, est.redesigns
+        out = est.update(theta, u_prev, tau_j, acc=acc)
+        row = st.sample_row(slot)[st._cols]
+        assert np.array_equal(row, np.concatenate((out.ddq[:m], theta[:m], tau_j[:m]))), k
+        if est.redesigns > before:
+            applied.append(k)
+    lag = est.redesign_lag_cycles
+    assert applied == [414 + lag - 1, 414 + 2 * lag - 1] and est.redesigns == 3  # 306's in its call
