@@ -64,7 +64,7 @@ estimate's storage row of the cycle: its input buffer is that row); every 10 cyc
 products run the filters over the block in readout space (the per-sample recursion, to rounding)
 and give the readouts' Gram matrix, and the gate adds (K4)'s forgetting in plain floats
 (_store_rows). Python
-engine, 3 joints: ~3.5 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against
+engine, 3 joints: ~3-4 us a cycle in all (tests/benchmarks/bench_fused.py: fused_k against
 fused_link), of it the block end ~17-20 us every 10th cycle and the cycle after it ~6 us slower
 (caches). A re-design (two DAREs, a few ms) happens only when K_hat moved by more than 1 %: a few
 times per run, off the cycle in a thread and applied REDESIGN_LAG_CYCLES later, that cycle waiting
