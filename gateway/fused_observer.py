@@ -390,9 +390,9 @@ class FusedEstimator:
                                             (np.eye(ns) - gs.L @ gs.H) @ self._G1, gs.L])
                            for mode, gs in self.design.items()}
         self._fast = {mode: self._folded(mode) for mode in self.design}
-        # the same products over one preallocated input w = (z, u_{k-1}, a_{k-1}, a_k, theta, tau_J, y3_nl)
-        # (no concatenation per cycle): a_{k-1}'s two columns and -da's summed, da's moved to a_k; the
-        # model mode's y3 columns zero (its slot is zeroed too)
+        # the same products over the update's preallocated input w = (z, u_{k-1}, a_{k-1}, a_k, theta,
+        # tau_J, y3_nl) (input_views; no concatenation per cycle): a_{k-1}'s two columns and -da's summed,
+        # da's moved to a_k; the model mode's y3 columns zero (its slot is zeroed too)
         r = len(self.link_rows["accel"])
         ns = STATES * n
         self._ones = np.ones(ns)  # the first cycle's finiteness check (later cycles: the sum row of _fast_w)
