@@ -502,9 +502,9 @@ class StiffnessAdaptiveEstimator(FusedEstimator):
         self._designer: ThreadPoolExecutor | None = None
         self._pending: list | None = None  # [cycles left, future of the design, K_new] of an off-cycle re-design
         st = self.stiffness
-        # (joints beyond the accelerometer's: the signals are copied into the rows, one buffer serves the update)
+        # (joints beyond the accelerometer's: the signals are copied into the rows, the update keeps its own buffer)
         self._ring = ([input_views(st.sample_row(i), n) for i in range(st.block)] if self._direct
-                      else [input_views(np.zeros_like(self._input[0]), n)] * st.block)
+                      else [self._input] * st.block)
         self._input = self._ring[0]  # the fused update's input buffer of the next cycle (its slot's row)
         self._in_row = False  # whether the next cycle's fused update writes its signals into its row
         # the next sample's slot must stay below this for the short path of update (0: the full path)
