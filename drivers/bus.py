@@ -27,7 +27,7 @@ from typing import Any, Iterable, Mapping
 import can
 
 from drivers.busload import BusLoadReport, bus_load, check_bus_budget
-from drivers.config import ConfigError, as_block, check_keys, get_number
+from plumbing.validation import ConfigError, as_block, check_keys, get_number
 from drivers.errors import BusConfigError
 from drivers.fast_io import FAST_IO_MODES, FastIOBus, fast_io_bus
 from drivers.frames import FrameDatabase, Layout, layout_by_name

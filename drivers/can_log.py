@@ -2,7 +2,7 @@
 formats, by extension), written by python-can's own writers off the cycle.
 
 ``TappedBus`` hands every frame a node receives or sends to a ``CanLogSink``: the cycle only
-appends to a bounded deque (drivers.sink_worker); the sink's thread writes. A sent frame gets the
+appends to a bounded deque (plumbing.sink_worker); the sink's thread writes. A sent frame gets the
 time it was handed to the bus and ``is_rx = False``, so ASC/BLF show the direction (Tx/Rx).
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 
-from drivers.sink_worker import SinkWorker
+from plumbing.sink_worker import SinkWorker
 
 WRITABLE = (".log", ".asc", ".blf", ".csv", ".trc", ".txt", ".mf4")
 

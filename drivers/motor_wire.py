@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 
 THETA_LSB_RAD = 1e-6
 LOW_BITS = 17

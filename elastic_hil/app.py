@@ -11,9 +11,9 @@ from drivers.bus import open_bus
 from drivers.can_log import CanLogSink, TappedBus
 from drivers.frames import DEFAULT_DBC, FrameDatabase
 from gateway.config import GatewayConfig
-from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
-from gateway.mcap_log import McapLog
-from gateway.runtime import Gateway, gateway_metadata
+from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
+from gateway.sinks.mcap import McapLog
+from gateway.runtime.gateway import Gateway, gateway_metadata
 from virtual_robot.config import RobotConfig
 from virtual_robot.faults import FaultInjector
 from virtual_robot.node import RobotNode
@@ -71,7 +71,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
                       truth_sink)
     zen = None
     if zenoh and gw_cfg.zenoh.enabled:
-        from gateway.zenoh_io import GatewayZenoh
+        from gateway.sinks.zenoh_sink import GatewayZenoh
         zen = GatewayZenoh(gw_cfg.zenoh, gw_cfg.nominal.name, gw_cfg.nominal.n)
     gateway = Gateway(gw_cfg, gb, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
                       lockstep=lockstep)

@@ -57,7 +57,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import yaml
 
-from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from plumbing.validation import ConfigError, check_keys, get_number, load_yaml
 from elastic_hil.scenario import SCENARIOS, KEYS as SCENARIO_KEYS, deep_merge, standard_file
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -491,7 +491,7 @@ def build_scenario(base: Mapping[str, Any], params: Mapping[str, Any], n: int | 
 @functools.lru_cache(maxsize=256)
 def _albu_design(B: float, K: float, D: float, m: float, omega: float, alpha: float) -> tuple[float, ...]:
     """The gateway's own gain search of (14) (seconds per joint), once per worker process and parameters."""
-    from gateway.control import albu_gains_for_bandwidth
+    from gateway.control.controllers import albu_gains_for_bandwidth
     return tuple(albu_gains_for_bandwidth(B, K, D, m, omega, alpha))
 
 
@@ -500,8 +500,8 @@ def gateway_gains_check(gc: Any) -> dict[str, list[float]] | None:
     ((24), (27), (36) and closed-loop stability of the linearized joints for (14); reachability for
     the pole-placed ones). Returns explicit (14) gains to hand the gateway (its search, cached), or None.
     Raises ``UnsafeGainError`` with the gateway's reason."""
-    from drivers.robot_description import mass_matrix
-    from gateway.control import (LinearizedJoints, albu_state_gain, check_albu_schaeffer_gains,
+    from robot_model.dynamics import mass_matrix
+    from gateway.control.controllers import (LinearizedJoints, albu_state_gain, check_albu_schaeffer_gains,
                                  full_state_gains, gravity_stiffness_bound, motor_pd_for_bandwidth)
 
     nom = gc.nominal
@@ -587,7 +587,7 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
     {"key", "status": ok | failed | timeout | refused, "reason", "row": {...}, "wall_s", "mcap": bytes | None}."""
     from elastic_hil.app import run_in_process
     from elastic_hil.report import load_run
-    from gateway.control import UnsafeGainError
+    from gateway.control.controllers import UnsafeGainError
 
     t0, c0 = time.perf_counter(), _cpu_s()
     out: dict[str, Any] = {"key": spec["key"], "status": "ok", "reason": "", "row": {}, "mcap": None}

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from drivers.cli_args import add_can_log_arguments, add_json_argument
+from plumbing.cli_args import add_can_log_arguments, add_json_argument
 
 # Every heavy import (numpy, Pinocchio, python-can, zenoh) happens inside the command that needs it:
 # `elastic-hil --help` and `--version` answer without them.
@@ -18,7 +18,7 @@ DEFAULT_CONFIG = CONFIGS / "default.yaml"
 
 
 def _bus_block(config: Path) -> dict:
-    from drivers.config import load_yaml
+    from plumbing.validation import load_yaml
 
     data = load_yaml(config)
     return data.get("bus", {})
@@ -70,7 +70,7 @@ def cmd_bus_check(args: argparse.Namespace) -> int:
     import can.interfaces
 
     from drivers.bus import bus_settings_from_mapping, close_bus, open_bus
-    from drivers.cli_args import bus_overrides
+    from plumbing.cli_args import bus_overrides
     from drivers.frames import FrameDatabase
 
     settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
@@ -170,7 +170,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
 
 def cmd_robot_modes(args: argparse.Namespace) -> int:
-    from drivers.robot_description import load_robot_description
+    from robot_model.description import load_robot_description
     from virtual_robot.modes import elastic_frequencies, workspace_mode_range
 
     desc = load_robot_description(args.robot, args.joints)
@@ -210,8 +210,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
     if args.realtime and args.interface is None:  # udp_multicast: only inside a private network namespace
-        from drivers.config import ConfigError
-        from elastic_hil import realtime
+        from plumbing.validation import ConfigError
+        from elastic_hil import realtime_run as realtime
         if not realtime.in_private_namespace():
             problem = realtime.namespace_problem()
             if problem:
@@ -315,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.set_defaults(func=cmd_bus_load)
     bc = sub.add_parser("bus-check", help="open the configured bus, listen (never transmit), say what works")
     bc.add_argument("--config", type=Path, default=CONFIGS / "gateway.yaml")
-    from drivers.cli_args import add_bus_arguments
+    from plumbing.cli_args import add_bus_arguments
     add_bus_arguments(bc)
     bc.add_argument("--seconds", type=float, default=1.0, help="how long to listen")
     add_json_argument(bc)
@@ -408,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except Exception as exc:  # a user's mistake is one line and exit 2; anything else is our bug
-        from drivers.config import ConfigError
+        from plumbing.validation import ConfigError
         from drivers.errors import BusConfigError, FrameError
 
         if not isinstance(exc, (ConfigError, BusConfigError, FrameError, ValueError, OSError)):

@@ -17,6 +17,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import butter, lfilter
 
+from robot_model.dynamics import link_position_at_rest
+
 NAIVE_CUTOFF_HZ = 50.0
 NAIVE_FILTER_ORDER = 2
 NAIVE_FILTER = (f"backward difference, then a causal {NAIVE_FILTER_ORDER}nd-order Butterworth low-pass at "
@@ -45,11 +47,8 @@ def static_link_position(theta: np.ndarray, model: pin.Model, K: np.ndarray, ite
     """q = theta - K^-1 g(q) per sample (the deflection under gravity alone), by fixed-point passes."""
     data = model.createData()
     out = np.empty_like(theta)
-    for i, th in enumerate(theta):
-        q = th.copy()
-        for _ in range(iterations):  # a contraction: |dg/dq / K| is a few per cent here
-            q = th - pin.computeGeneralizedGravity(model, data, q) / K
-        out[i] = q
+    for i, th in enumerate(theta):  # a contraction: |dg/dq / K| is a few per cent here
+        out[i] = link_position_at_rest(model, K, th, tol=0.0, max_iter=iterations, data=data)
     return out
 
 

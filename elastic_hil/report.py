@@ -11,9 +11,9 @@ import numpy as np
 from mcap.reader import make_reader
 from scipy.signal import butter, filtfilt
 
-from drivers.robot_description import RobotDescription
+from robot_model.description import RobotDescription
 from elastic_hil.naive import naive_with_torque_sensor, naive_without_torque_sensor
-from gateway.estimation import MoveSpec
+from gateway.runtime.update import MoveSpec
 
 
 @dataclass
@@ -166,15 +166,15 @@ def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: flo
     ``link``: observer.kind fused_link (the torque-offset state on the link row, rest calibration);
     ``stiffness``: observer.kind fused_k (fused_link with the online K estimate; the result also holds
     K_hat, excitation E / N and re-designs at the end of the run)."""
-    from gateway.control import FrictionCompensation
-    from gateway.estimation import accelerometer_at_full_scale
-    from gateway.fused_observer import estimator_for_layout
-    from gateway.observer import initial_state_from_rest
-    from gateway.assembler import SampleFlag
+    from gateway.control.controllers import FrictionCompensation
+    from gateway.runtime.update import accelerometer_at_full_scale
+    from gateway.estimation.fused import estimator_for_layout
+    from gateway.estimation.observer import initial_state_from_rest
+    from gateway.runtime.assembler import SampleFlag
 
     n = nominal.n
     if stiffness:
-        from gateway.stiffness import stiffness_estimator_for_layout
+        from gateway.estimation.stiffness import stiffness_estimator_for_layout
         est = stiffness_estimator_for_layout(nominal, period_s, layout)
     else:
         est = estimator_for_layout(nominal, period_s, layout, offset_state=link, rest_calibration=link)

@@ -59,7 +59,7 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
                  stop=None, foxglove=None, can_log: Path | None = None, realtime: bool = False,
                  figures: bool = True) -> dict[str, Any]:
     """Run one scenario into ``out``: run.mcap, metrics.json, report.md, PNG figures. Returns the result.
-    ``foxglove`` (gateway.foxglove_io.FoxgloveSettings) with ``live`` serves the run to Foxglove too;
+    ``foxglove`` (gateway.sinks.foxglove_bridge.FoxgloveSettings) with ``live`` serves the run to Foxglove too;
     ``can_log`` writes the bus as a candump/ASC/BLF file as well; ``realtime``: two real-time processes;
     ``figures=False``: no PNGs (matplotlib's import and drawing are most of a short run's time)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -67,8 +67,8 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
     gc = sc.gateway_config()
     rc = sc.robot_config()
     cycles = int(round(sc.run_s * gc.bus.cycle_hz))
-    if realtime:  # two processes against the wall clock (elastic_hil.realtime)
-        from elastic_hil.realtime import run_realtime_processes
+    if realtime:  # two processes against the wall clock (elastic_hil.realtime_run)
+        from elastic_hil.realtime_run import run_realtime_processes
         stats = run_realtime_processes(sc, out, cycles, interface, channel, _gateway_args(foxglove, can_log))
     elif interface is not None:
         stats = _run_two_processes(sc.with_bus(interface=interface, channel=channel), out, cycles, foxglove, can_log)
@@ -291,7 +291,7 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
     same recorded runs (the fused estimator shadows the loop, which runs on (12)); the goals:
     fused <= 0.5x the better of the two on RMS q' error, <= 0.7x on RMS torsion error."""
     lines = ["## Fused estimator (issue 12): encoder + torque sensor + accelerometer", "",
-             "The loop ran on observer (12); the fused estimator (observer.kind: fused, gateway/fused_observer.py) "
+             "The loop ran on observer (12); the fused estimator (observer.kind: fused, gateway/estimation/fused.py) "
              "was replayed on the same recorded measurements and torque inputs, so all three estimates come from "
              "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion). "
              "K floor: the RMS torsion error |K / K_nom - 1| RMS(delta) of any estimate that reads the torsion "
@@ -299,7 +299,7 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
              "for an estimator with the nominal K (fused_k estimates K online).", "",
              "fused_link: the same with the torque sensor's offset estimated on the link row of (1) and a rest "
              "calibration at start-up (it needs the link model right: a link-mass error is read as offset). "
-             "fused_k: fused_link with the online stiffness estimate (gateway/stiffness.py) as its spring model.", "",
+             "fused_k: fused_link with the online stiffness estimate (gateway/estimation/stiffness.py) as its spring model.", "",
              "| scenario | K mismatch | joint | estimator | RMS err q' [rad/s]: fused / (12) / naive TS | ratio | "
              "RMS err torsion [mrad]: fused / (12) / naive TS | ratio | K floor | goals met |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -327,7 +327,7 @@ def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_
                              f"{_f(tors[3], 1, '.2f')} | {_f(floor, 1, '.2f')} | {'yes' if ok else 'no'} |")
     stiff = [(name, by[name]["metrics"]["stiffness"]) for name in names
              if name in by and "stiffness" in by[name]["metrics"]]
-    if stiff:  # fused_k's online K (gateway/stiffness.py) at the end of each run against the plant's
+    if stiff:  # fused_k's online K (gateway/estimation/stiffness.py) at the end of each run against the plant's
         lines += ["", "fused_k: the online stiffness estimate at the end of the run, K_hat / K of the plant per joint "
                   "(K_nom / K where it was never excited or stayed within the 5 % dead band), the excitation "
                   "E / N (threshold 1000) and the re-designs of the gains:", ""]

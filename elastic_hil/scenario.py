@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_block, get_int, get_number, get_path, get_str, load_yaml
+from plumbing.validation import ConfigError, check_keys, get_block, get_int, get_number, get_path, get_str, load_yaml
 from gateway.config import GatewayConfig, gateway_config_from_mapping
 from virtual_robot.config import RobotConfig, robot_config_from_mapping
 

@@ -35,7 +35,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from drivers.config import ConfigError, check_keys, get_number, load_yaml
+from plumbing.validation import ConfigError, check_keys, get_number, load_yaml
 from elastic_hil.campaign import (CAMPAIGNS, CONTROLLER_KEYS, GAIN_KEYS, Campaign, ResultStore, build_scenario,
                                   campaign_from_mapping, gateway_gains_check, local_cluster, run_spec)
 from elastic_hil.scenario import standard_file
@@ -165,7 +165,7 @@ def trial_controller(t: Tuning, values: Mapping[str, Any], n: int,
 
 def precheck(t: Tuning, ctrl: Mapping[str, Any]) -> str:
     """'' when the gateway would accept this controller, else its reason (the trial is pruned)."""
-    from gateway.control import UnsafeGainError
+    from gateway.control.controllers import UnsafeGainError
     sc = build_scenario(t.campaign.base, {"controller": dict(ctrl)}, t.campaign.joints)
     try:
         gateway_gains_check(sc.gateway_config())

@@ -8,11 +8,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
-from drivers import realtime
-from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
+from plumbing import rt_hygiene as realtime
+from plumbing.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
 
 if TYPE_CHECKING:
-    from gateway.foxglove_io import FoxgloveSettings
+    from gateway.sinks.foxglove_bridge import FoxgloveSettings
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml"
 
@@ -43,7 +43,7 @@ def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def foxglove_settings(args: argparse.Namespace) -> "FoxgloveSettings":
-    from gateway.foxglove_io import FoxgloveSettings
+    from gateway.sinks.foxglove_bridge import FoxgloveSettings
 
     return FoxgloveSettings(live=bool(getattr(args, "foxglove", False)),
                             host=getattr(args, "foxglove_host", "127.0.0.1"),
@@ -59,9 +59,9 @@ def run(args: argparse.Namespace) -> int:
     from drivers.errors import BusConfigError
     from drivers.frames import DEFAULT_DBC, FrameDatabase
     from gateway.config import load_gateway_config
-    from gateway.foxglove_io import FoxgloveBridge, fan_out, run_files
-    from gateway.mcap_log import McapLog, check_log_path
-    from gateway.runtime import Gateway, gateway_metadata
+    from gateway.sinks.foxglove_bridge import FoxgloveBridge, fan_out, run_files
+    from gateway.sinks.mcap import McapLog, check_log_path
+    from gateway.runtime.gateway import Gateway, gateway_metadata
 
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
     try:
         if cfg.zenoh.enabled and not args.no_zenoh:
-            from gateway.zenoh_io import GatewayZenoh
+            from gateway.sinks.zenoh_sink import GatewayZenoh
             zen = GatewayZenoh(cfg.zenoh, cfg.nominal.name, cfg.nominal.n)
         if mcap is not None or fox_settings.live:
             fox = FoxgloveBridge(cfg.nominal, cfg.bus.cycle_hz, fox_settings, mcap)
@@ -143,9 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="elastic-hil gateway", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     from drivers.errors import BusConfigError
-    from gateway.control import UnsafeGainError
+    from gateway.control.controllers import UnsafeGainError
 
     try:
         return run(args)

@@ -11,13 +11,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.engines import ENGINES
+from plumbing.engines import ENGINES
 from drivers.motor_wire import check_description_on_layout
-from drivers.config import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
+from plumbing.validation import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
                             get_vector, load_yaml)
-from drivers.robot_description import RobotDescription, load_robot_description, scaled_description
-from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.estimation import (CONTROLLERS, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
+from robot_model.description import RobotDescription, load_robot_description, scaled_description
+from plumbing.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
+from gateway.runtime.update import (CONTROLLERS, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
                                 move_violations, resolve_engine)
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
@@ -48,7 +48,7 @@ class SafetySettings:
 
 @dataclass(frozen=True)
 class AuthoritySettings:
-    """One controlling client at a time (gateway.authority): its lease, and whether a client must hold
+    """One controlling client at a time (gateway.runtime.authority): its lease, and whether a client must hold
     control to command at all."""
 
     lease_s: float = 1.0
@@ -75,7 +75,7 @@ class GatewayConfig:
     flush_s: float = 0.5
     gain_scheduling: bool = False
     authority: AuthoritySettings = AuthoritySettings()
-    observer_kind: str = "deluca"  # (12), "fused", "fused_link" or "fused_k" (issue 12: gateway/fused_observer.py, stiffness.py)
+    observer_kind: str = "deluca"  # (12), "fused", "fused_link" or "fused_k" (issue 12: gateway/estimation/fused.py, stiffness.py)
     extra: dict[str, Any] = field(default_factory=dict)
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)

@@ -20,8 +20,8 @@ from drivers.bus import open_bus
 from drivers.errors import FrameError
 from drivers.frames import ALIVE_MODULO, Accel, FrameDatabase, JointTorque, MotorPosition, Sync
 from gateway.config import load_gateway_config
-from gateway.requests import from_key, parse_payload
-from gateway.runtime import Gateway, State
+from gateway.runtime.requests import from_key, parse_payload
+from gateway.runtime.gateway import Gateway, State
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 KEYS = ("mode", "setpoint", "gains", "torque", "bogus")

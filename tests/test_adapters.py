@@ -17,7 +17,7 @@ import pytest
 from drivers.bus import BusSettings, open_bus
 from drivers.frames import FrameDatabase
 from elastic_hil.app import run_in_process
-from gateway.runtime import Gateway, State
+from gateway.runtime.gateway import Gateway, State
 from tests.slcan_device import SlcanDevice
 from tests.test_gateway_runtime import _configs
 

@@ -1,5 +1,5 @@
 """Command authority: Zenoh's own access control and authentication decide who may talk to the
-gateway; gateway.authority decides which one of those commands (one controlling client at a time)."""
+gateway; gateway.runtime.authority decides which one of those commands (one controlling client at a time)."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.config import ConfigError
-from drivers.zenoh_session import open_session, zenoh_settings_from_mapping
+from plumbing.validation import ConfigError
+from plumbing.zenoh_session import open_session, zenoh_settings_from_mapping
 from elastic_hil.app import run_in_process
-from gateway.authority import ControlAuthority
+from gateway.runtime.authority import ControlAuthority
 from gateway.config import AuthoritySettings, load_gateway_config
-from gateway.runtime import State
+from gateway.runtime.gateway import State
 from tests.test_gateway_runtime import _read
 from virtual_robot.config import load_robot_config
 
@@ -194,7 +194,7 @@ def test_only_an_authenticated_operator_can_arm_or_command_torque(tmp_path) -> N
         if k == 200:
             send("operator", 40.0)
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and len(gateway.requests) < 4:
+            while time.monotonic() < deadline and len(gateway.runtime.requests) < 4:
                 time.sleep(0.01)  # the robot waits for the operator's requests, not a guess at Zenoh's speed
 
     try:
@@ -238,8 +238,8 @@ def test_over_mutual_tls_only_the_operator_certificate_reaches_the_gateway(tmp_p
     gateway's request queue, the operator's do."""
     from drivers.bus import open_bus
     from drivers.frames import FrameDatabase
-    from gateway.runtime import Gateway
-    from gateway.zenoh_io import GatewayZenoh
+    from gateway.runtime.gateway import Gateway
+    from gateway.sinks.zenoh_sink import GatewayZenoh
 
     _openssl_certificates(tmp_path)
     port = _free_port()

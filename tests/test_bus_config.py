@@ -9,7 +9,7 @@ import can
 import pytest
 
 from drivers.bus import BusSettings, bus_settings_from_mapping, open_bus, python_can_kwargs
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from drivers.errors import BusConfigError
 from drivers.frames import FrameDatabase, Sync
 

@@ -12,7 +12,7 @@ import pinocchio as pin
 import pytest
 import yaml
 
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from elastic_hil.campaign import (bus_faults, execute_run, load_campaign, local_cluster, plant_description,
                                   run_campaign)
 

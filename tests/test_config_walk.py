@@ -13,8 +13,8 @@ from typing import Any, Iterator
 import pytest
 import yaml
 
-from drivers.config import ConfigError
-from drivers.robot_description import load_robot_description
+from plumbing.validation import ConfigError
+from robot_model.description import load_robot_description
 from elastic_hil.scenario import SCENARIOS, load_scenario
 from gateway.config import gateway_config_from_mapping
 from virtual_robot.config import robot_config_from_mapping

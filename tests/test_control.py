@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.robot_description import load_robot_description, scaled_description
-from gateway.control import (
+from robot_model.description import load_robot_description, scaled_description
+from gateway.control.controllers import (
     AlbuSchaefferController, ControlInput, UnsafeGainError, albu_gains_for_bandwidth, albu_state_gain,
     bandwidth, check_albu_schaeffer_gains, closed_loop_poles, full_state_gains, gravity_stiffness_bound,
     lyapunov_18, min_damping, motor_pd_for_bandwidth,
 )
-from gateway.estimation import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque, rest_state
 from virtual_robot.sensors import SensorModel
 
@@ -162,7 +162,7 @@ def test_implementable_observer_errors_on_the_joint1_moves(kr15, amplitude_deg: 
 
 def test_gain_schedule_keeps_bandwidth_and_passivity_over_the_inertia_range(lwr) -> None:
     """Fig. 7: as m_ii varies 10.277 .. 0.1 kg m^2, the scheduled gains keep the bandwidth and (36)."""
-    from gateway.control import design_gain_schedule
+    from gateway.control.controllers import design_gain_schedule
     B, K, D = lwr.B, lwr.K, lwr.D
     alpha = 105.1 * 1.05
     sched = design_gain_schedule(B, K, D, np.array([0.1]), np.array([10.277]), 15.0, alpha, points=4)
@@ -182,7 +182,7 @@ def test_gain_schedule_keeps_bandwidth_and_passivity_over_the_inertia_range(lwr)
 
 def test_stiffness_parameterization_gives_the_requested_link_stiffness() -> None:
     """(14) as a stiffness controller: a static link torque f deflects the link by f / k_s."""
-    from gateway.control import stiffness_controller_kp, joint_state_space
+    from gateway.control.controllers import stiffness_controller_kp, joint_state_space
     B, K, D, m = 4.44, 1.4e4, 0.1075, 10.277
     kT, kD = 2e4, 800.0
     kS = kT * D / K
@@ -200,7 +200,7 @@ def test_stiffness_parameterization_gives_the_requested_link_stiffness() -> None
 def test_run_time_gain_changes_are_checked_like_start_up_gains(lwr, kr15) -> None:
     """A gain change is refused with the condition and its numbers ((36) here), or when it leaves
     the linearized joint unstable; the controller keeps its old gains. Safe changes take effect."""
-    from gateway.estimation import build_controller
+    from gateway.runtime.update import build_controller
 
     albu = build_controller("albu_schaeffer", lwr, lwr.q_initial_rad, 15.0)
     before = albu.gains
@@ -233,7 +233,7 @@ def test_moves_are_planned_off_the_cycle_and_start_on_their_cycle(kr15) -> None:
     """The first cycle only holds the rest reference while INVDYN is planned in a thread; from the
     move's start cycle on, the reference is the full plan (the same values as planning in the cycle);
     a run-time move starts PLAN_LEAD_S after its request, from where the reference is then."""
-    from gateway.estimation import PLAN_LEAD_S, reference_for_move
+    from gateway.runtime.update import PLAN_LEAD_S, reference_for_move
 
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
     ec = EstimationControl(kr15, 1e-3, "full_state", move=move)

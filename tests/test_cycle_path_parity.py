@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers.frames import FrameDatabase, Sync
 from gateway.config import load_gateway_config
-from gateway.runtime import Gateway, LogHistogram, State
+from gateway.runtime.gateway import Gateway, LogHistogram, State
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DB = FrameDatabase()

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from drivers.robot_description import load_robot_description
+from robot_model.description import load_robot_description
 from elastic_hil.app import run_in_process
 from elastic_hil.report import load_run
 from elastic_hil.scenario import load_scenario
-from gateway.estimation import accelerometer_at_full_scale, model_link_acceleration
-from gateway.observer import initial_state_from_rest
+from gateway.runtime.update import accelerometer_at_full_scale, model_link_acceleration
+from gateway.estimation.observer import initial_state_from_rest
 
 KR15 = Path(__file__).resolve().parents[1] / "configs" / "robots" / "kr15_2.yaml"
 

@@ -21,9 +21,9 @@ from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_fram
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from drivers.bus import BusSettings, TxMessages, bus_settings_from_mapping, open_bus
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from drivers.fast_io import NATIVE_MISSING, FastIOBus, fast_io_bus
-from elastic_hil import realtime as namespaces
+from elastic_hil import realtime_run as namespaces
 
 ROOT = Path(__file__).resolve().parents[1]
 native = pytest.mark.skipif(bool(NATIVE_MISSING), reason=NATIVE_MISSING or "built")

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from elastic_hil.app import run_in_process
 from elastic_hil.scenario import load_scenario
-from gateway.foxglove_io import EST_BASE_OFFSET_M, FoxgloveSettings, arrow_pose
+from gateway.sinks.foxglove_bridge import EST_BASE_OFFSET_M, FoxgloveSettings, arrow_pose
 
 CYCLES = 400
 

@@ -16,17 +16,17 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from drivers.frames import DEFAULT_DBC
-from drivers.robot_description import load_robot_description
+from robot_model.description import load_robot_description
 from gateway.config import gateway_config_from_mapping
-from gateway.estimation import EstimationControl, MoveSpec
-from drivers.robot_description import mass_matrix
-from gateway.fused_observer import (
+from gateway.runtime.update import EstimationControl, MoveSpec
+from robot_model.dynamics import mass_matrix
+from gateway.estimation.fused import (
     STATES, WIRE_LSB, FusedEstimator, designed_eigenvalues, error_map, fused_matrices, noise_figures,
     observability_rank,
 )
-from gateway.observer import AccelerationObserver, initial_state_from_rest
+from gateway.estimation.observer import AccelerationObserver, initial_state_from_rest
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -241,7 +241,7 @@ def test_the_rest_calibration_gives_the_offset_from_the_first_sample(kr15) -> No
     (initial_state_from_rest: q_hat = theta - K^-1 g(q_hat), exact at rest with the plant's K), the
     first update's offset is tau_J,meas - g(q_hat) = o, on every joint, before any y3 averaging;
     without the calibration it starts at zero and needs the filter's settling time."""
-    from gateway.observer import initial_state_from_rest
+    from gateway.estimation.observer import initial_state_from_rest
     from virtual_robot.plant import rest_state
 
     n = kr15.n

@@ -13,7 +13,7 @@ from drivers.bus import send_keeps_nothing
 from drivers.can_log import TappedBus
 from drivers.frames import FrameDatabase, TorqueCommand
 from gateway.config import load_gateway_config
-from gateway.runtime import Gateway
+from gateway.runtime.gateway import Gateway
 from tests.keeping_bus import KeepingBus
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

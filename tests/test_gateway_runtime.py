@@ -17,10 +17,10 @@ import pytest
 from mcap.reader import make_reader
 
 from elastic_hil.app import run_in_process
-from gateway.assembler import SampleFlag
+from gateway.runtime.assembler import SampleFlag
 from gateway.config import load_gateway_config
 from gateway.replay import replay
-from gateway.runtime import State
+from gateway.runtime.gateway import State
 from virtual_robot.config import load_robot_config
 from virtual_robot.faults import Fault
 
@@ -374,7 +374,7 @@ def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_
 def test_a_setpoint_sent_before_the_first_cycle_is_applied_once_the_reference_exists(tmp_path) -> None:
     """A client may publish a setpoint while the gateway still waits for the robot: the move is
     planned in cycle 1 (from the reference cycle 0 set up), not refused, and it moves the arm."""
-    from gateway.estimation import PLAN_LEAD_S
+    from gateway.runtime.update import PLAN_LEAD_S
 
     rc, gc = _configs()
     gc = replace(gc, move=replace(gc.move, amplitude_rad=0.0))
@@ -415,7 +415,7 @@ def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> Non
 def test_a_dead_mcap_writer_is_reported_and_never_hangs_the_gateway(tmp_path, capsys) -> None:
     """The writer process killed mid-run (a disk-full or OOM stand-in): logging goes on without
     blocking, close() returns, and one line on stderr says the log is incomplete."""
-    from gateway.mcap_log import McapLog
+    from gateway.sinks.mcap import McapLog
 
     log = McapLog(tmp_path / "dead.mcap", poll_s=0.001)
     for i in range(100):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.zenoh_session import ZenohSettings
+from plumbing.zenoh_session import ZenohSettings
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
 from virtual_robot.config import load_robot_config
@@ -30,7 +30,7 @@ def _free_port() -> int:
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from drivers.zenoh_session import ZenohSettings, open_session
+    from plumbing.zenoh_session import ZenohSettings, open_session
     port, seconds, slow = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
     s = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
     got = []
@@ -101,7 +101,7 @@ def test_slow_subscriber_leaves_cycle_timing_unchanged(tmp_path) -> None:
 
 OPERATOR = textwrap.dedent("""
     import json, sys, time, zenoh
-    from drivers.zenoh_session import ZenohSettings, open_session
+    from plumbing.zenoh_session import ZenohSettings, open_session
     port = int(sys.argv[1])
     s = open_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",)))
     time.sleep(1.5)
@@ -124,7 +124,7 @@ OPERATOR = textwrap.dedent("""
 
 
 def test_status_queryable_and_estop_over_zenoh(tmp_path) -> None:
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
     port = _free_port()
     rc = load_robot_config(CONFIGS / "robot.yaml")
     rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=0.1))

@@ -15,7 +15,7 @@ import can
 
 from drivers.frames import FrameDatabase
 from elastic_hil.app import run_in_process
-from gateway.runtime import Gateway, State
+from gateway.runtime.gateway import Gateway, State
 from tests.test_gateway_runtime import _configs
 
 CYCLES = 200

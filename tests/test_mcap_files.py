@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.mcap_log import McapFileError, McapLog, read_mcap
+from gateway.sinks.mcap import McapFileError, McapLog, read_mcap
 
 ROOT = Path(__file__).resolve().parents[1]
 

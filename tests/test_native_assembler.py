@@ -1,5 +1,5 @@
-"""The native cycle assembler (gateway/native/assembler.cpp through gateway.native_assembler) against
-the reference, gateway.assembler.CycleAssembler: both fed the same frames give the same samples
+"""The native cycle assembler (gateway/native/assembler.cpp through gateway.runtime.native_assembler) against
+the reference, gateway.runtime.assembler.CycleAssembler: both fed the same frames give the same samples
 (every field, the arrays bit for bit), the same error counters and the same attributes after every
 frame, on normal streams of both layouts and on seeded fuzzed ones; the reference's own behaviour
 tests run on the native class too. Real python-can Messages through the real DBC codec."""
@@ -20,9 +20,9 @@ from drivers.frames import (
     MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, FdTorqueCommand, WatchdogState,
 )
 from drivers.motor_wire import ABS_PERIOD_CYCLES, ABS_PHASES, COARSE_LSB_RAD, abs_joint_for_cycle, max_unwrap_speed_rad_s
-from gateway.assembler import RESYNC_RUN, CycleAssembler, Sample, SampleFlag
+from gateway.runtime.assembler import RESYNC_RUN, CycleAssembler, Sample, SampleFlag
 
-native_assembler = pytest.importorskip("gateway.native_assembler", reason="gateway._native not built (.ci/setup)")
+native_assembler = pytest.importorskip("gateway.runtime.native_assembler", reason="gateway._native not built (.ci/setup)")
 NativeCycleAssembler = native_assembler.NativeCycleAssembler
 
 DB = FrameDatabase()
@@ -422,7 +422,7 @@ def test_the_native_engine_s_gateway_uses_the_native_assembler_and_the_python_en
     from pathlib import Path
 
     from gateway.config import load_gateway_config
-    from gateway.runtime import Gateway
+    from gateway.runtime.gateway import Gateway
 
     gc = load_gateway_config(Path(__file__).resolve().parents[1] / "configs" / "gateway.yaml")
     for engine, cls in (("native", NativeCycleAssembler), ("python", CycleAssembler)):

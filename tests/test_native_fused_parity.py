@@ -1,7 +1,7 @@
 """The fused estimators on the two engines agree (issue 10 item 4, issue 12's cost goal): the native
 cycle (gateway/native/fused.hpp in GatewayCycle: the fused update, fused_k's stiffness estimate, the
 controller and friction (4) in one call per cycle) against the Python reference
-(gateway/fused_observer.py FusedEstimator.update, gateway/stiffness.py), in closed loops of 10 s on
+(gateway/estimation/fused.py FusedEstimator.update, gateway/estimation/stiffness.py), in closed loops of 10 s on
 the virtual robot.
 
 The loop is closed as in tests/test_native_parity.py (its module doc says why): the plant is driven by
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.robot_description import load_robot_description
-from gateway.estimation import EstimationControl, MoveSpec
+from robot_model.description import load_robot_description
+from gateway.runtime.update import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -166,7 +166,7 @@ def test_a_flagged_accelerometer_behaves_the_same_on_both_engines(kind: str) -> 
 @pytest.mark.parametrize("kind", ["fused", "fused_k"])
 def test_a_nan_torque_reading_flags_singular_and_a_non_finite_command_on_both_engines(kind: str) -> None:
     """A NaN joint-torque reading: the state goes non-finite, the cycle is flagged singular and the
-    command is non-finite on both engines (the gateway faults on a non-finite torque: gateway/runtime.py,
+    command is non-finite on both engines (the gateway faults on a non-finite torque: gateway/runtime/gateway.py,
     before anything is sent); the cycles before agree to 1e-9."""
     out = fused_shadow_loop(kind, seconds=0.6, nan_at=500)
     fig, n = out["figures"], out["n"]

@@ -21,12 +21,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.robot_description import load_robot_description, mass_matrix, scaled_description
-from gateway.control import (
+from robot_model.description import load_robot_description, scaled_description
+from robot_model.dynamics import mass_matrix
+from gateway.control.controllers import (
     AlbuSchaefferController, FullStateController, GainSchedule, MotorPD, check_albu_schaeffer_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
-from gateway.estimation import EstimationControl, MoveSpec, inertia_range, native_module, resolve_engine
+from gateway.runtime.update import EstimationControl, MoveSpec, inertia_range, native_module, resolve_engine
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -171,7 +172,7 @@ def test_native_and_python_engines_agree_over_a_10_s_closed_loop(robot, joints, 
 # ---- the engine switch: config, MCAP metadata, replay -----------------------------------------
 
 def test_the_engine_is_a_config_key_checked_on_load(tmp_path) -> None:
-    from drivers.config import ConfigError, load_yaml
+    from plumbing.validation import ConfigError, load_yaml
     from gateway.config import gateway_config_from_mapping
 
     base = Path(__file__).resolve().parents[1] / "configs"
@@ -225,7 +226,7 @@ def test_without_the_extension_the_python_engine_runs_and_says_so_once() -> None
 
     # a process in which gateway._native cannot be imported (as where it was never built)
     code = ("import sys; sys.modules['gateway._native'] = None\n"
-            "from gateway.estimation import resolve_engine\n"
+            "from gateway.runtime.update import resolve_engine\n"
             "print(resolve_engine('native'), resolve_engine('native'), resolve_engine('python'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parents[1])

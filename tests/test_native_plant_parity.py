@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from drivers.robot_description import load_robot_description
+from robot_model.description import load_robot_description
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
 from virtual_robot.config import load_robot_config
@@ -184,7 +184,7 @@ def test_closed_loop_through_the_gateway_agrees_for_ten_seconds() -> None:
 
 
 def test_engine_key_is_checked_and_a_missing_extension_falls_back_with_one_line(monkeypatch, capsys) -> None:
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     from virtual_robot import plant as plant_module
     from virtual_robot.config import robot_config_from_mapping
 

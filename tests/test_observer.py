@@ -9,8 +9,8 @@ import pinocchio as pin
 import pytest
 from scipy.signal import place_poles
 
-from drivers.robot_description import load_robot_description
-from gateway.observer import (
+from robot_model.description import load_robot_description
+from gateway.estimation.observer import (
     AccelerationObserver, char_poly_coefficients, default_observer_eigenvalues, gain_matrix,
     initial_state_from_rest, observer_matrices, remark3_gains,
 )
@@ -156,7 +156,7 @@ def test_implementable_observer_flags_the_singular_pose_and_stays_bounded() -> N
 def test_float_least_squares_equals_the_damped_svd_pseudo_inverse(cols: int) -> None:
     """(11)'s solve in plain floats: sigma_min and the (damped) T^+ r match numpy's SVD, also
     within a hair of a singularity, where the damping bounds |x| by |r| / (2 lambda)."""
-    from gateway.least_squares import damped_least_squares
+    from gateway.estimation.least_squares import damped_least_squares
 
     rng = np.random.default_rng(cols)
     thr = 0.05
@@ -183,7 +183,7 @@ def test_float_least_squares_equals_the_damped_svd_pseudo_inverse(cols: int) -> 
 def test_accelerometer_kinematics_satisfy_10_at_random_states(robot: str) -> None:
     """(10): y2' = T_A(q) q'' + W_A(q, q') equals the specific force (9) of the sensor model at any
     (q, q', q''), evaluated in any order (the cached rotation follows every new placement)."""
-    from drivers.robot_description import AccelerometerKinematics
+    from robot_model.accelerometer import AccelerometerKinematics
 
     desc = load_robot_description(KR15.parent / f"{robot}.yaml")
     kin = AccelerometerKinematics(desc.model, desc.accel_frame_id)

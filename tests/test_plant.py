@@ -11,9 +11,10 @@ import pinocchio as pin
 import pytest
 from scipy.linalg import expm
 
-from drivers.robot_description import load_robot_description, mass_matrix
+from robot_model.description import load_robot_description
+from robot_model.dynamics import mass_matrix
 from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
-from drivers.engines import ENGINES
+from plumbing.engines import ENGINES
 from virtual_robot.plant import ElasticJointPlant, PlantState, first_zero_crossing, friction_torque, joint_torque, \
     rest_state, static_link_position
 from virtual_robot.sensors import SensorModel

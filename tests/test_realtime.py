@@ -19,8 +19,8 @@ from drivers.bus import (
     UDP_MULTICAST, UDP_MULTICAST_GROUP, BusSettings, namespace_interfaces, open_bus, udp_multicast_refusal,
 )
 from drivers.errors import BusConfigError
-from drivers.realtime import pick_cpu
-from elastic_hil import realtime as namespaces
+from plumbing.rt_hygiene import pick_cpu
+from elastic_hil import realtime_run as namespaces
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -106,7 +106,7 @@ def test_robot_and_gateway_pick_different_cores_where_there_are_two():
 
 HYGIENE_PROBE = """
 import gc, json, os, threading
-from drivers.realtime import Hygiene
+from plumbing.rt_hygiene import Hygiene
 h = Hygiene("gateway", fifo_priority=10)
 lines = h.apply()
 later = {}
@@ -198,7 +198,7 @@ def test_run_realtime_two_processes_in_their_own_namespace_record_every_cycle(tm
         assert f"{role} realtime: cpu affinity" in log and f"{role} realtime: garbage collector" in log
     assert f"robot: {n} cycles" in log and f"gateway: {n} cycles" in log
     # both processes leave nothing alive at exit: the frozen collector is unfrozen after the cycles
-    # (drivers/realtime.py exit_line) and the robot's fault subscriber undeclared (it held the node)
+    # (plumbing/rt_hygiene.py exit_line) and the robot's fault subscriber undeclared (it held the node)
     assert "nanobind: leaked" not in log + r.stderr, log
 
 
@@ -245,7 +245,7 @@ def _lockstep_run(tmp_path, cycles: int, monkeypatch, stages: bool):
 
 
 def test_stage_times_cover_every_cycle_and_add_up_to_no_more_than_the_cycle(tmp_path, monkeypatch):
-    from gateway import stage_times as stg
+    from gateway.runtime import stages as stg
 
     run, _ = _lockstep_run(tmp_path, 300, monkeypatch, stages=True)
     st = run.gateway.stages
@@ -262,7 +262,7 @@ def test_stage_times_cover_every_cycle_and_add_up_to_no_more_than_the_cycle(tmp_
     # the periodic heartbeat is timed in its cycles only (k % 10 == 5, no event heartbeat in them)
     periodic = np.nonzero(t[:, stg.PERIODIC_HB])[0]
     assert len(periodic) and all(k % 10 == 5 for k in periodic)
-    from drivers.stage_times import parse_summary
+    from plumbing.stage_table import parse_summary
 
     figures = parse_summary(st.summary_line())
     assert set(figures) == set(stg.STAGES) | {"own work"}
@@ -306,7 +306,7 @@ def test_the_command_goes_out_before_the_periodic_heartbeat_and_after_an_event_o
 def test_own_frames_are_remembered_long_enough_to_tell_a_lagging_echo_from_a_second_master():
     """udp_multicast loops our frames back; a gateway whose receive queue lags behind a host stall
     sees its own frame again much later: remembered ~1 s (RECENT_TX_FRAMES), not 16 frames."""
-    from gateway.runtime import RECENT_TX_FRAMES, RecentFrames
+    from gateway.runtime.gateway import RECENT_TX_FRAMES, RecentFrames
 
     r = RecentFrames(RECENT_TX_FRAMES)
     r.add(0x0B0, b"first")
@@ -323,7 +323,7 @@ def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
     """A cycle that never closes stops no sink: the worker goes on after HOLD_OFF_MAX_S at the latest."""
     import time as _time
 
-    from drivers import sink_worker as sw
+    from plumbing import sink_worker as sw
 
     got = []
     sw.CYCLE_GATE.busy = True

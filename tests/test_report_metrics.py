@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.robot_description import load_robot_description, scaled_description
+from robot_model.description import load_robot_description, scaled_description
 from elastic_hil.naive import filtered_difference, naive_with_torque_sensor, static_link_position
 from elastic_hil.report import mismatch_text, model_mismatch, step_metrics
 

@@ -18,8 +18,8 @@ from drivers.can_log import TappedBus
 from drivers.frames import (
     CLASSICAL, FD, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode,
 )
-from drivers.robot_description import load_robot_description
-from drivers.stage_times import StageTable, parse_summary
+from robot_model.description import load_robot_description
+from plumbing.stage_table import StageTable, parse_summary
 from virtual_robot.faults import FaultInjector, fault_from_mapping
 from virtual_robot.node import ROBOT_STAGES, NodeConfig, RobotNode
 from tests.keeping_bus import KeepingBus
@@ -185,7 +185,7 @@ def test_the_stage_table_times_a_real_time_cycle_and_names_every_stage() -> None
 def test_the_command_window_is_range_checked_by_name_and_sets_how_long_a_cycle_waits() -> None:
     """node.command_window_us: checked against the period at load; a robot with no gateway waits out its
     window every cycle, so the wait stage follows the setting (1 ms vs the default 60 % = 3 ms at 200 Hz)."""
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     from virtual_robot.config import node_config_from_mapping
 
     assert node_config_from_mapping({"command_window_us": 850}, 1000.0, "node").command_window_us == 850.0
@@ -215,7 +215,7 @@ def test_the_command_window_is_range_checked_by_name_and_sets_how_long_a_cycle_w
 
 
 def test_spin_us_is_range_checked_by_name_and_a_spinning_robot_keeps_its_cycles() -> None:
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     from virtual_robot.config import node_config_from_mapping
 
     assert node_config_from_mapping({"spin_us": 80}, 1000.0, "node").spin_us == 80.0

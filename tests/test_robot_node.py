@@ -12,7 +12,7 @@ import pytest
 
 from drivers.bus import BusSettings, open_bus
 from drivers.frames import CLASSICAL, FrameDatabase, RobotFault, RobotMode, RobotStatus, WatchdogState
-from drivers.robot_description import load_robot_description
+from robot_model.description import load_robot_description
 from tests.responder import Responder
 from virtual_robot.faults import Fault, FaultInjector, fault_from_mapping
 from virtual_robot.node import NodeConfig, RobotNode
@@ -156,7 +156,7 @@ def test_corrupt_crc_and_bad_counter_faults_on_the_wire(kr15) -> None:
 
 
 def test_a_fault_on_a_frame_the_robot_does_not_send_is_named() -> None:
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     with pytest.raises(ConfigError, match="frame the robot sends.*got 'ROBOT_ACEL'"):
         fault_from_mapping({"kind": "drop_frame", "frame": "ROBOT_ACEL"})
     with pytest.raises(ConfigError, match="offset"):
@@ -164,7 +164,7 @@ def test_a_fault_on_a_frame_the_robot_does_not_send_is_named() -> None:
 
 
 def test_unknown_fault_kind_is_named() -> None:
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     with pytest.raises(ConfigError, match="unknown fault 'explode'"):
         fault_from_mapping({"kind": "explode"})
 
@@ -173,7 +173,7 @@ def test_a_fault_missing_what_its_cycle_reads_is_refused_by_name(kr15) -> None:
     """accel_saturation without its range, a glitch without joint or counts, a bias without its value, a
     joint the robot does not simulate, a per-joint bias of the wrong length: refused when loaded (or
     injected), not found missing in the middle of a run (the robot's cycle read them unchecked)."""
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     cases = [({"kind": "accel_saturation"}, "accel_saturation needs range_mps2"),
              ({"kind": "encoder_glitch", "joint": 2}, "encoder_glitch needs counts"),
              ({"kind": "encoder_glitch", "counts": 5}, "encoder_glitch needs joint"),

@@ -15,9 +15,9 @@ from drivers.bus import open_bus
 from drivers.frames import (CLASSICAL, Accel, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition, RobotMode, Sync,
                             TorqueCommand)
 from elastic_hil.app import run_in_process
-from gateway.assembler import CycleAssembler, SampleFlag
+from gateway.runtime.assembler import CycleAssembler, SampleFlag
 from gateway.config import load_gateway_config
-from gateway.runtime import State
+from gateway.runtime.gateway import State
 from virtual_robot.config import load_robot_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

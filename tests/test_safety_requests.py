@@ -1,6 +1,6 @@
 """Issue 14.2: nothing a request carries gets past the safety layer. Validation at the edge
-(gateway.requests), the E-stop latch, a queue that keeps the safety requests, FAULT that an arm
-cannot overwrite, and gain changes checked on the sampled closed loop (gateway.sampled_loop)."""
+(gateway.runtime.requests), the E-stop latch, a queue that keeps the safety requests, FAULT that an arm
+cannot overwrite, and gain changes checked on the sampled closed loop (gateway.control.sampled_loop)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ from mcap.reader import make_reader
 
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
-from gateway.control import joint_state_space
-from gateway.requests import MAX_DEPTH, MAX_PAYLOAD_BYTES, from_key, parse_payload, validate
-from gateway.runtime import State
-from gateway.sampled_loop import sampled_spectral_radius, zero_order_hold
+from gateway.control.controllers import joint_state_space
+from gateway.runtime.requests import MAX_DEPTH, MAX_PAYLOAD_BYTES, from_key, parse_payload, validate
+from gateway.runtime.gateway import State
+from gateway.control.sampled_loop import sampled_spectral_radius, zero_order_hold
 from virtual_robot.config import load_robot_config
 from virtual_robot.faults import Fault
 
@@ -149,7 +149,7 @@ def test_gains_x1000_are_refused_by_the_sampled_loop_and_the_bound(tmp_path, rat
 
 
 def test_the_latency_histogram_has_fixed_memory_and_percentiles_within_one_percent() -> None:
-    from gateway.runtime import LogHistogram
+    from gateway.runtime.gateway import LogHistogram
     rng = np.random.default_rng(3)
     v = rng.lognormal(np.log(80.0), 0.6, 200_000)
     h = LogHistogram()
@@ -165,7 +165,7 @@ def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
     """A 300 s move took 2.4 s to plan and held that cycle; now the reference holds, the move
     starts whole once planned (its k0 shifted by the cycles it was late)."""
     from drivers.bus import open_bus
-    from gateway.runtime import Gateway
+    from gateway.runtime.gateway import Gateway
 
     _, gc = _configs()
     gc = replace(gc, move=replace(gc.move, duration_s=0.01, total_s=0.26))  # the configured move: short, done first

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.zenoh_session import ZenohSettings, open_session
+from plumbing.zenoh_session import ZenohSettings, open_session
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
-from gateway.runtime import State
+from gateway.runtime.gateway import State
 from virtual_robot.config import load_robot_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -52,7 +52,7 @@ def test_hostile_payloads_on_every_key_are_refused_over_zenoh(tmp_path) -> None:
             for key, payload in HOSTILE:
                 s.put(f"elastic-hil/kr15_2/gateway/cmd/{key}", payload)
             deadline = time.monotonic() + 30.0  # until every refusal is in the queue (generous: a shared host)
-            while time.monotonic() < deadline and len(gateway.requests) < len(HOSTILE):
+            while time.monotonic() < deadline and len(gateway.runtime.requests) < len(HOSTILE):
                 time.sleep(0.01)
         if k == 40:
             seen["refused"] = gateway.stats.requests_refused

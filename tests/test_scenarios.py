@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from elastic_hil.scenario import SCENARIOS, STANDARD_SET, load_scenario
 
 
@@ -65,7 +65,7 @@ def test_nominal_scale_per_joint_and_scalar(tmp_path: Path) -> None:
     """Issue 11.5: K, B, D, friction, link mass and S scale per joint; a scalar means all joints."""
     import numpy as np
 
-    from drivers.robot_description import load_robot_description
+    from robot_model.description import load_robot_description
     from gateway.config import gateway_config_from_mapping
 
     robots = SCENARIOS.parent / "robots"

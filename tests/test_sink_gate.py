@@ -1,4 +1,4 @@
-"""The sinks' cycle gate (drivers.sink_worker.CycleGate): a held-off worker blocks on an event, woken
+"""The sinks' cycle gate (plumbing.sink_worker.CycleGate): a held-off worker blocks on an event, woken
 by the gate's opening (not by a poll, not only by its timeout); the cycle pays for a wake-up only when
 a worker waits. Real threads; every wait has a margin of seconds (a loaded host)."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 import time
 
-from drivers.sink_worker import HOLD_OFF_MAX_S, CycleGate, SinkWorker
+from plumbing.sink_worker import HOLD_OFF_MAX_S, CycleGate, SinkWorker
 
 
 def _waiter(gate: CycleGate, timeout_s: float, out: list[float]) -> threading.Thread:
@@ -48,7 +48,7 @@ def test_an_open_gate_does_not_hold_off_and_opening_without_waiters_signals_noth
 
 
 def test_a_worker_held_off_by_the_module_gate_runs_its_items_once_the_gate_opens() -> None:
-    from drivers import sink_worker as sw
+    from plumbing import sink_worker as sw
 
     got: list[int] = []
     sw.CYCLE_GATE.busy = True

@@ -1,4 +1,4 @@
-"""The sinks' hand-off (gateway.sink_records): the cycle hands one tuple, the sinks make the dicts later.
+"""The sinks' hand-off (gateway.sinks.records): the cycle hands one tuple, the sinks make the dicts later.
 A real lock-step run with a real MCAP writer: what the file holds, made in the serializer's thread
 after the cycle went on, is what a publish made from the same cycle at once; a sent frame handed as
 (id, data, fd) is recorded as its Message was."""
@@ -10,11 +10,11 @@ import json
 import can
 import numpy as np
 
-from drivers.jsonenc import dumps
+from plumbing.jsonenc import dumps
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
-from gateway.mcap_log import frame_record, read_mcap
-from gateway.sink_records import CYCLE_NAMES, cycle_publisher, cycle_records
+from gateway.sinks.mcap import frame_record, read_mcap
+from gateway.sinks.records import CYCLE_NAMES, cycle_publisher, cycle_records
 from virtual_robot.config import load_robot_config
 
 KEYS = {"measurement": {"cycle", "theta", "tau_j", "acc", "flags"},

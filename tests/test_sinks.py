@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.jsonenc import dumps
-from drivers.sink_worker import SinkWorker
+from plumbing.jsonenc import dumps
+from plumbing.sink_worker import SinkWorker
 
 
 @pytest.mark.parametrize("drop_oldest", [False, True])

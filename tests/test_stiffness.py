@@ -1,4 +1,4 @@
-"""The online stiffness estimate (gateway/stiffness.py, observer.kind fused_k).
+"""The online stiffness estimate (gateway/estimation/stiffness.py, observer.kind fused_k).
 
 On a noise-free plant whose K is 1.1 K_nom the estimate converges to the plant's K during a move;
 at rest (no excitation, with the sensors' noise) K_hat stays at K_nom exactly; a constant
@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.robot_description import load_robot_description
-from gateway.estimation import EstimationControl, MoveSpec
-from gateway.observer import initial_state_from_rest
-from gateway.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
+from robot_model.description import load_robot_description
+from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.estimation.observer import initial_state_from_rest
+from gateway.estimation.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
 from tests.test_fused import implemented_error_map
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
@@ -172,7 +172,7 @@ def test_an_off_cycle_redesign_is_applied_at_its_fixed_offset_and_equals_the_in_
     """The re-design off the cycle (a thread; REDESIGN_LAG_CYCLES): nothing changes for 9 cycles after
     the request, in the 10th the thread's design is applied, bit for bit the design and the torsion's
     rescaling that redesign() makes in the cycle."""
-    from gateway.stiffness import REDESIGN_LAG_CYCLES
+    from gateway.estimation.stiffness import REDESIGN_LAG_CYCLES
 
     n = kr15.n
     now = StiffnessAdaptiveEstimator(kr15, 1e-3, redesign_lag_cycles=None)

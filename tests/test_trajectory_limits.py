@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivers.config import ConfigError
-from drivers.robot_description import load_robot_description
+from plumbing.validation import ConfigError
+from robot_model.description import load_robot_description
 from elastic_hil.app import run_in_process
 from gateway.config import gateway_config_from_mapping, load_gateway_config
-from gateway.estimation import PLAN_LEAD_S, move_of, move_violations, reference_for_move
-from gateway.trajectory import BLEND_PEAK_SLOPE, blend
+from gateway.runtime.update import PLAN_LEAD_S, move_of, move_violations, reference_for_move
+from gateway.control.trajectory import BLEND_PEAK_SLOPE, blend
 from virtual_robot.config import load_robot_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -114,7 +114,7 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     import threading
     import time
 
-    from drivers.zenoh_session import ZenohSettings, open_session
+    from plumbing.zenoh_session import ZenohSettings, open_session
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -139,7 +139,7 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     def send_before_the_first_cycle(k, robot, gateway, stop) -> None:
         if k == 0:  # a put before the sessions are connected is lost: repeat until the gateway holds it
             deadline = time.monotonic() + 30.0
-            while not gateway.requests and time.monotonic() < deadline:
+            while not gateway.runtime.requests and time.monotonic() < deadline:
                 client.put("elastic-hil/kr15_2/gateway/cmd/setpoint", json.dumps(bad))
                 time.sleep(0.2)
 
@@ -153,7 +153,7 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     refused = [e for e in got if e["kind"] == "setpoint_refused"]
     assert refused and all(e["kind"] == "setpoint_refused" for e in got)
     assert "joint 2: the move ends at +60.0 deg, past its upper position limit +35.0 deg" in refused[0]["payload"]["reason"]
-    from gateway.requests import quote
+    from gateway.runtime.requests import quote
     assert refused[0]["payload"]["requested"] == quote(bad)  # quoted (bounded) as every refusal quotes
 
 
@@ -163,7 +163,7 @@ def test_the_hold_is_the_static_equilibrium_each_feedforward_reaches_at_rest(rob
     way: a 2 ms move of amplitude 0), and both against the statics of model (2): K (theta - q) = g(q) = tau_d."""
     import pinocchio as pin
 
-    from gateway.estimation import MoveSpec, rest_reference
+    from gateway.runtime.update import MoveSpec, rest_reference
 
     desc = load_robot_description(ROBOTS / robot, joints)
     rng = np.random.default_rng(7)
@@ -186,7 +186,7 @@ def test_the_hold_is_the_static_equilibrium_each_feedforward_reaches_at_rest(rob
 
 def test_a_paced_plan_calls_its_pace_every_few_samples_and_is_the_same_table() -> None:
     """The planner thread's yield to the cycle (HoldOff at the gate) changes when the table is built, not what."""
-    from gateway.trajectory import PACE_SAMPLES
+    from gateway.control.trajectory import PACE_SAMPLES
 
     desc = load_robot_description(ROBOTS / "kr15_2.yaml", 3)
     move = move_of(np.deg2rad([10.0, -5.0, 5.0]), 0.3)

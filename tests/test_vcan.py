@@ -135,7 +135,7 @@ def test_the_controllers_error_frames_reach_the_gateway_through_its_filters() ->
 
 def test_robot_node_runs_lockstep_over_socketcan() -> None:
     from tests.test_robot_node import KR15, run_node
-    from drivers.robot_description import load_robot_description
+    from robot_model.description import load_robot_description
     db = FrameDatabase()
     desc = load_robot_description(KR15)
     node, resp, applied = run_node(desc, db, 20, interface="socketcan", channel="vcan0")
@@ -160,7 +160,7 @@ def test_an_adapter_that_goes_down_faults_the_gateway_once_and_it_recovers_the_b
     import subprocess
 
     from elastic_hil.app import run_in_process
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
     from tests.test_gateway_runtime import _read
 
     rc, gc = _configs_on_vcan0(lockstep_timeout_s=0.2)

@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.config import ConfigError
+from plumbing.validation import ConfigError
 from drivers.frames import (
     CLASSICAL, FD, MOTOR_COARSE_SHIFT, MOTOR_LSB_RAD, Accel, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition,
     Sync,
@@ -21,7 +21,7 @@ from drivers.motor_wire import (
     THETA_LSB_RAD, UNWRAP_BRIDGE_CYCLES, WRAP_RAD, abs_joint_for_cycle, coarse_counts, low_counts, max_unwrap_speed_rad_s,
     micro_counts, reference, unwrap,
 )
-from gateway.assembler import MISSING, CycleAssembler, FrameErrorCounts, SampleFlag
+from gateway.runtime.assembler import MISSING, CycleAssembler, FrameErrorCounts, SampleFlag
 from gateway.config import gateway_config_from_mapping, load_gateway_config
 from virtual_robot.config import robot_config_from_mapping
 
@@ -193,7 +193,7 @@ def test_at_start_up_no_theta_until_every_joint_is_referenced_and_a_late_absolut
 
 def test_the_gateway_neither_estimates_nor_arms_before_the_first_absolute_frame(tmp_path) -> None:
     from elastic_hil.app import run_in_process
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
     from tests.test_gateway_runtime import _configs, _read
     from virtual_robot.faults import Fault
 
@@ -280,7 +280,7 @@ def _real_time_start_up(cycles: int, estop_at: int | None = None, listen_only: b
     import can
 
     from drivers.frames import Heartbeat, TorqueCommand
-    from gateway.runtime import Gateway
+    from gateway.runtime.gateway import Gateway
     from tests.test_gateway_runtime import _configs
     from virtual_robot.faults import FaultInjector
     from virtual_robot.node import RobotNode
@@ -315,7 +315,7 @@ def test_a_real_time_gateway_answers_every_cycle_from_the_first_with_the_safe_co
     cycle on the controller's. A cycle without an answer is a deadline miss to a real-time robot
     (bench_realtime counted 7 of them at every start-up before)."""
     from drivers.frames import ALIVE_MODULO
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
 
     flags, commands, _, gw = _real_time_start_up(12)
     unreferenced = [k for k, f in flags.items() if f & SampleFlag.POSITION_UNREFERENCED]
@@ -329,7 +329,7 @@ def test_a_real_time_gateway_answers_every_cycle_from_the_first_with_the_safe_co
 def test_an_inactive_real_time_gateway_stays_silent_before_and_after_the_first_position() -> None:
     """A gateway that does not arm itself (auto_arm off), or listens only, sends no command in real time:
     it may sit on a bus another master drives (the README's INACTIVE), with a position or without."""
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
 
     for kwargs in ({"auto_arm": False}, {"listen_only": True}):
         flags, commands, _, gw = _real_time_start_up(12, **kwargs)
@@ -340,7 +340,7 @@ def test_an_inactive_real_time_gateway_stays_silent_before_and_after_the_first_p
 def test_an_estop_before_the_first_position_reaches_the_robot_at_once() -> None:
     """E-stop requested in cycle 2 (no position until cycle 7): FAULT, the safe command from that cycle on
     and the E-stop heartbeat in the first cycle with room for an event (3), not from cycle 7."""
-    from gateway.runtime import State
+    from gateway.runtime.gateway import State
 
     flags, commands, heartbeats, gw = _real_time_start_up(12, estop_at=2, auto_arm=False)
     assert [k for k, _ in commands] == list(range(2, 12)) and not any(c.enable for _, c in commands)

@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from drivers import realtime
-from drivers.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
+from plumbing import rt_hygiene as realtime
+from plumbing.cli_args import add_bus_arguments, add_can_log_arguments, bus_overrides
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "robot.yaml"
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
     from drivers.frames import FrameDatabase
-    from drivers.zenoh_session import NonBlockingPublisher, open_session
+    from plumbing.zenoh_session import NonBlockingPublisher, open_session
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector
     from virtual_robot.node import RobotNode, stages_from_environment
@@ -156,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="elastic-hil robot", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
-    from drivers.config import ConfigError
+    from plumbing.validation import ConfigError
     from drivers.errors import BusConfigError
 
     try:

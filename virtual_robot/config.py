@@ -7,11 +7,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
-from drivers.engines import ENGINES
+from plumbing.engines import ENGINES
 from drivers.motor_wire import check_description_on_layout
-from drivers.config import ConfigError, as_block, check_keys, get_int, get_number, get_path, load_yaml
-from drivers.robot_description import RobotDescription, load_robot_description
-from drivers.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
+from plumbing.validation import ConfigError, as_block, check_keys, get_int, get_number, get_path, load_yaml
+from robot_model.description import RobotDescription, load_robot_description
+from plumbing.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from virtual_robot.faults import Fault, fault_from_mapping
 from virtual_robot.node import NodeConfig
 

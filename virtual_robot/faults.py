@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Mapping
 
-from drivers.config import ConfigError, check_keys, get_int, get_number, get_vector
+from plumbing.validation import ConfigError, check_keys, get_int, get_number, get_vector
 from drivers.frames import ALIVE_MODULO, FrameDatabase
 
 FAULT_KINDS = {

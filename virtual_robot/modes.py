@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.robot_description import RobotDescription, gravity_jacobian, mass_matrix
+from robot_model.description import RobotDescription
+from robot_model.dynamics import gravity_jacobian, mass_matrix
 
 
 def linearized_matrices(desc: RobotDescription, q0: np.ndarray, gravity: bool = True) -> tuple[np.ndarray, np.ndarray]:

@@ -28,8 +28,8 @@ from drivers.frames import (
     MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
 )
 from drivers.motor_wire import abs_joint_for_cycle
-from drivers.robot_description import RobotDescription
-from drivers.stage_times import StageTable
+from robot_model.description import RobotDescription
+from plumbing.stage_table import StageTable
 from virtual_robot.faults import FaultInjector
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import Readings, SensorModel, Truth
@@ -40,7 +40,7 @@ COMMAND_WINDOW = 0.6
 FIRST_COMMAND_TIMEOUT_S = 300.0  # a lock-step robot waits this long for its gateway to come up
 STOP_POLL_S = 0.05  # a waiting robot looks at its stop request this often (Ctrl-C within 0.5 s)
 
-# the real-time cycle's stages (ELASTIC_HIL_ROBOT_STAGES=1, drivers/stage_times.py): "command wait" is the
+# the real-time cycle's stages (ELASTIC_HIL_ROBOT_STAGES=1, plumbing/stage_table.py): "command wait" is the
 # time in recv() for the command (the gateway's), "wake-up lateness" how late the sleep to the next
 # cycle returned; the rest is the robot's own work
 ROBOT_STAGES = ("sensors + faults", "truth hand-off", "frame encode", "send", "command wait", "command decode",

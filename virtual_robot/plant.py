@@ -62,8 +62,9 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from drivers.engines import EngineChoice
-from drivers.robot_description import Friction, RobotDescription, mass_matrix
+from plumbing.engines import EngineChoice
+from robot_model.description import Friction, RobotDescription
+from robot_model.dynamics import link_position_at_rest, mass_matrix, motor_position_at_rest
 
 # Pinocchio's ABA with the spatial quantities in the world frame: the same recursion as LOCAL (the
 # default) to rounding, 20-25 % fewer ns per call on these 3- and 6-joint chains (measured in C++
@@ -92,7 +93,7 @@ _ENGINE = EngineChoice("virtual robot: the native plant engine (virtual_robot._n
 
 def resolve_engine(engine: str) -> str:
     """The engine that will run: ``native`` falls back to ``python`` where the extension is not
-    built, with one line on stderr (once per process) saying so (drivers.engines)."""
+    built, with one line on stderr (once per process) saying so (plumbing.engines)."""
     return _ENGINE.resolve(engine, lambda: native_module() is not None)
 
 
@@ -144,25 +145,14 @@ def stiffest_mode_rad_s(desc: RobotDescription, samples: int = 200, seed: int = 
 
 def static_link_position(desc: RobotDescription, theta: np.ndarray, q_guess: np.ndarray | None = None,
                          tol: float = 1e-12, max_iter: int = 100) -> np.ndarray:
-    """Link position at rest for motor position theta: q = theta - K^-1 g(q) (Albu-Schaeffer (17)).
-
-    Fixed-point iteration (the iterative algorithm De Luca et al. cite from [7]); it contracts
-    when ||K^-1 dg/dq|| < 1, which the stiffness check of Albu-Schaeffer (27) also requires.
-    """
-    data = desc.model.createData()
-    q = theta.copy() if q_guess is None else q_guess.copy()
-    for _ in range(max_iter):
-        q_new = theta - pin.computeGeneralizedGravity(desc.model, data, q) / desc.K
-        if np.max(np.abs(q_new - q)) < tol:
-            return q_new
-        q = q_new
-    return q
+    """Link position at rest for motor position theta: q = theta - K^-1 g(q) (Albu-Schaeffer (17);
+    robot_model.dynamics.link_position_at_rest on the description's model and K)."""
+    return link_position_at_rest(desc.model, desc.K, theta, q_guess, tol, max_iter)
 
 
 def rest_state(desc: RobotDescription, q: np.ndarray) -> PlantState:
     """The equilibrium with link position q: theta = q + K^-1 g(q) (Albu-Schaeffer (17))."""
-    data = desc.model.createData()
-    theta = q + pin.computeGeneralizedGravity(desc.model, data, q) / desc.K
+    theta = motor_position_at_rest(desc.model, desc.K, q)
     z = np.zeros(desc.n)
     return PlantState(q.copy(), theta, z.copy(), z.copy())
 

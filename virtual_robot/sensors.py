@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.robot_description import AccelerometerKinematics, AccelerometerSpec, RobotDescription
+from robot_model.accelerometer import AccelerometerKinematics
+from robot_model.description import AccelerometerSpec, RobotDescription
 from virtual_robot.plant import ElasticJointPlant, joint_torque, native_module, resolve_engine
 
 

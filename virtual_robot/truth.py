@@ -8,8 +8,8 @@ Faults are injected at run time on ``<prefix>/<robot>/faults`` (see ``virtual_ro
 
 from __future__ import annotations
 
-from drivers.jsonenc import dumps
-from drivers.zenoh_session import NonBlockingPublisher
+from plumbing.jsonenc import dumps
+from plumbing.zenoh_session import NonBlockingPublisher
 from virtual_robot.sensors import Truth
 
 

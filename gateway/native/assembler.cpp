@@ -1,6 +1,6 @@
 // gateway._native.CycleAssemblerCore: the gateway's per-frame path (issue 10), what
-// gateway/assembler.py's CycleAssembler.feed / poll / _close do, for both layouts, tested against it
-// frame by frame (tests/test_native_assembler.py). gateway/assembler.py's NativeCycleAssembler is the
+// gateway/runtime/assembler.py's CycleAssembler.feed / poll / _close do, for both layouts, tested against it
+// frame by frame (tests/test_native_assembler.py). gateway/runtime/assembler.py's NativeCycleAssembler is the
 // Python face of this class.
 //
 // Nothing of the bus contract is written here: the frame IDs, lengths, flags, signal places, scales,
@@ -372,7 +372,7 @@ class CycleAssemblerCore {
   double timeout_s = 0.0;
   int64_t sync_rejects_in_row = 0;
   std::string last_sync_rejection, last_position_loss;
-  nb::object errors;  // a gateway.assembler.FrameErrorCounts, shared with Python (errors.foreign += 1)
+  nb::object errors;  // a gateway.runtime.assembler.FrameErrorCounts, shared with Python (errors.foreign += 1)
 
  private:
   enum Counter : int {

@@ -1,11 +1,11 @@
 // gateway._native: the gateway's cycle, observer (12) + controller + friction compensation (4), as
 // ONE call per cycle that releases the GIL and allocates nothing. It mirrors, operation for
 // operation where it can, the Python reference engine it is tested against (tests/test_native_parity.py):
-//   gateway/observer.py       AccelerationObserver.update, ddq_from_accelerometer (De Luca et al. (11), (12))
-//   gateway/least_squares.py  damped_least_squares (sigma_min and the damped solve of (11))
-//   gateway/control.py        FrictionCompensation ((4)), MotorPD / FullStateController ((13)),
+//   gateway/estimation/observer.py       AccelerationObserver.update, ddq_from_accelerometer (De Luca et al. (11), (12))
+//   gateway/estimation/least_squares.py  damped_least_squares (sigma_min and the damped solve of (11))
+//   gateway/control/controllers.py        FrictionCompensation ((4)), MotorPD / FullStateController ((13)),
 //                             AlbuSchaefferController ((6)/(14), the Fig. 7 schedule GainSchedule.at)
-//   gateway/estimation.py     EstimationControl.step (what is fed back from one cycle to the next)
+//   gateway/runtime/update.py     EstimationControl.step (what is fed back from one cycle to the next)
 // The design (observer gains, the exact discretization, pole placement, the gain search) stays in
 // Python: the matrices it computes are passed in.
 // This is the gateway's side of the bus: nothing here may call the plant's kernels (virtual_robot/native).
@@ -280,7 +280,7 @@ class GatewayCycle {
   long model_cycles() const { return fused_ ? fused_->model_cycles() : 0; }
   bool fused() const { return static_cast<bool>(fused_); }
 
-  // fused_k: StiffnessEstimator's block map and gate parameters (gateway/stiffness.py)
+  // fused_k: StiffnessEstimator's block map and gate parameters (gateway/estimation/stiffness.py)
   void set_stiffness(const In2& block_map, int joints, int block, double c0, const In1& weights, double lam_block,
                      const In1& noise_block, const In1& K_nom, const In1& lo, const In1& hi, double kappa,
                      double fit_min, double tol, double deadband, int settle, int steady) {

@@ -1,5 +1,5 @@
-// The fused estimator of issue 12 (gateway/fused_observer.py FusedEstimator.update) and the online
-// stiffness estimate of fused_k (gateway/stiffness.py StiffnessEstimator, (K3)/(K4) and its gate),
+// The fused estimator of issue 12 (gateway/estimation/fused.py FusedEstimator.update) and the online
+// stiffness estimate of fused_k (gateway/estimation/stiffness.py StiffnessEstimator, (K3)/(K4) and its gate),
 // per cycle, for GatewayCycle (cycle.cpp includes this after its least-squares helpers). The design
 // (the DAREs, the folded matrices _prior_w / _fast_w, the block map of the regressor filters) stays
 // in Python and is handed in; here only the per-cycle products, the Pinocchio calls and the gate,
@@ -518,7 +518,7 @@ class FusedCore {
   long singular_cycles_ = 0, model_cycles_ = 0;
 };
 
-// StiffnessEstimator (gateway/stiffness.py): samples (q'', theta, tau_J of the identified joints)
+// StiffnessEstimator (gateway/estimation/stiffness.py): samples (q'', theta, tau_J of the identified joints)
 // stored per cycle; every block the filters over the block (block_maps, one product), the sums of
 // (K4) with their forgetting weights, and the gate (excitation, fit, steady ring, dead band, clamp)
 class StiffCore {

@@ -20,8 +20,9 @@ import pinocchio as pin
 
 from drivers.busload import classical_frame_bits_worst
 from drivers.frames import FrameDatabase, MotorPosition
-from drivers.robot_description import AccelerometerKinematics, load_robot_description
-from gateway.estimation import EstimationControl, MoveSpec
+from robot_model.accelerometer import AccelerometerKinematics
+from robot_model.description import load_robot_description
+from gateway.runtime.update import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -154,8 +155,8 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     from drivers.bus import open_bus
     from drivers.frames import ALIVE_MODULO, FrameDatabase, TorqueCommand
     from gateway.config import load_gateway_config
-    from gateway.mcap_log import McapLog
-    from gateway.runtime import Gateway, gateway_metadata
+    from gateway.sinks.mcap import McapLog
+    from gateway.runtime.gateway import Gateway, gateway_metadata
 
     cycles = int(seconds * 1000)
     frames = robot_frames_at_rest(cycles)

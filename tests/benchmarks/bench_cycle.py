@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.robot_description import load_robot_description
-from gateway.estimation import EstimationControl, MoveSpec
+from robot_model.description import load_robot_description
+from gateway.runtime.update import EstimationControl, MoveSpec
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import SensorModel
 
@@ -49,15 +49,15 @@ def per_cycle_us(ec: EstimationControl, r, cycles: int, repeats: int) -> float:
 
 def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None, stages: bool = False) -> float:
     """CPU time of the cycle thread per cycle of ``Gateway.run`` on frames queued beforehand; ``stages``:
-    also print the run's per-stage table (gateway.stage_times; its timer costs are in the figure then)."""
+    also print the run's per-stage table (gateway.runtime.stages; its timer costs are in the figure then)."""
     import can
     import yaml
 
     from drivers.frames import FrameDatabase
     from gateway.config import load_gateway_config
-    from gateway.foxglove_io import FoxgloveBridge, FoxgloveSettings
-    from gateway.mcap_log import McapLog
-    from gateway.runtime import Gateway
+    from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings
+    from gateway.sinks.mcap import McapLog
+    from gateway.runtime.gateway import Gateway
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector
     from virtual_robot.node import RobotNode
@@ -75,7 +75,7 @@ def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None, stages: bool = Fal
             robot_bus.send(m)
     mcap = McapLog(mcap_path) if mcap_path is not None else None
     fox = FoxgloveBridge(gc.nominal, gc.bus.cycle_hz, FoxgloveSettings(), mcap) if mcap is not None else None
-    from gateway.stage_times import StageTimes
+    from gateway.runtime.stages import StageTimes
 
     gw = Gateway(gc, gw_bus, db, mcap, fox.publish if fox else None, stage_times=StageTimes() if stages else None)
     try:
@@ -178,8 +178,8 @@ def _schedule_around(desc, ctrl):
     """A gain schedule of Fig. 7 on 5 inertias over the workspace, k_P and k_D growing as sqrt(m_ii)
     from the design (the design of a schedule by the gain search finds no gains at 30 rad/s for
     every inertia of the KR15/2's joints; the cycle's cost does not depend on the values)."""
-    from gateway.control import GainSchedule, check_albu_schaeffer_gains
-    from gateway.estimation import inertia_range
+    from gateway.control.controllers import GainSchedule, check_albu_schaeffer_gains
+    from gateway.runtime.update import inertia_range
 
     lo, hi = inertia_range(desc, samples=100)
     grid = np.vstack([np.geomspace(lo[i], hi[i], 5) for i in range(desc.n)])
@@ -193,7 +193,7 @@ def _schedule_around(desc, ctrl):
 
 def _twin(ctrl, schedule=None):
     """A second controller object with the same design (each engine keeps its own state)."""
-    from gateway.control import AlbuSchaefferController, FullStateController, MotorPD
+    from gateway.control.controllers import AlbuSchaefferController, FullStateController, MotorPD
 
     if isinstance(ctrl, MotorPD):
         return MotorPD(ctrl.kp, ctrl.kd, ctrl.joints)

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.jsonenc import dumps
-from gateway.authority import ControlAuthority
-from gateway.mcap_log import read_mcap
+from plumbing.jsonenc import dumps
+from gateway.runtime.authority import ControlAuthority
+from gateway.sinks.mcap import read_mcap
 
 ROOT = Path(__file__).resolve().parents[2]
 

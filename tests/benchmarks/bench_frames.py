@@ -38,10 +38,10 @@ from drivers.frames import (  # noqa: E402
     RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
 )
 from drivers.motor_wire import ABS_PERIOD_CYCLES, ABS_PHASES # noqa: E402
-from gateway.assembler import CycleAssembler # noqa: E402
+from gateway.runtime.assembler import CycleAssembler # noqa: E402
 
 try:
-    from gateway.native_assembler import NativeCycleAssembler  # noqa: E402
+    from gateway.runtime.native_assembler import NativeCycleAssembler  # noqa: E402
 except ImportError:  # gateway._native not built: the native column is left out
     NativeCycleAssembler = None  # type: ignore[assignment,misc]
 

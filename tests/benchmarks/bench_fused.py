@@ -4,7 +4,7 @@ Cost per cycle of the fused estimator (issue 12) against observer (12) on the sa
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
 wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and fused_link
 (with the link row y3: one RNEA more per cycle) and fused_k (fused_link with the online stiffness
-estimate, gateway/stiffness.py: samples stored per cycle, its filters and (K4) once per 10-cycle
+estimate, gateway/estimation/stiffness.py: samples stored per cycle, its filters and (K4) once per 10-cycle
 block; a re-design of the gains, when K_hat moves, is a cycle of its own, a few ms). They run interleaved in blocks, so a stall of the shared
 host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
 host: the robust one there) and of the medians (goal: each kind <= 1.3x (12); ``--runs`` repeats the whole comparison, the summary gives the
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.robot_description import load_robot_description
-from gateway.estimation import EstimationControl, MoveSpec
-from gateway.fused_observer import estimator_for_layout
-from gateway.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
-from gateway.stiffness import stiffness_estimator_for_layout
+from robot_model.description import load_robot_description
+from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.estimation.fused import estimator_for_layout
+from gateway.estimation.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
+from gateway.estimation.stiffness import stiffness_estimator_for_layout
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 

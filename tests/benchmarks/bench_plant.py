@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.robot_description import load_robot_description
+from robot_model.description import load_robot_description
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import SensorModel
 

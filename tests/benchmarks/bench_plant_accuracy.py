@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from drivers.robot_description import RobotDescription, load_robot_description  # noqa: E402
+from robot_model.description import RobotDescription, load_robot_description  # noqa: E402
 from tests.test_plant import _pd_move, _trajectory_error  # noqa: E402  (the tests' move and error measure)
 
 ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"

@@ -1,6 +1,6 @@
 """Real time, two processes (not a test; prints a table): `python tests/benchmarks/bench_realtime.py [--seconds S]`.
 
-Every run is two processes on one bus, each with its real-time hygiene (drivers/realtime.py: its own
+Every run is two processes on one bus, each with its real-time hygiene (plumbing/rt_hygiene.py: its own
 core, SCHED_FIFO, memory locked, GC frozen). The bus is python-can's udp_multicast in a private network
 namespace this script makes (it starts itself again under `unshare --net`; needs root), or the CAN
 bus named by -i/-c (vcan0 on a Linux box with vcan).
@@ -16,7 +16,7 @@ bus named by -i/-c (vcan0 on a Linux box with vcan).
   (auto: fast I/O, the default; --fast-io off: python-can's, for the before/after in one session).
 - with --without-hygiene: the floor and the gateway (MCAP + Zenoh on) again, neither process with
   its hygiene (what a plain `python -m gateway` gets without it).
-- gateway, MCAP + Zenoh on, stages timed: the same with ELASTIC_HIL_STAGES=1 (gateway.stage_times): the
+- gateway, MCAP + Zenoh on, stages timed: the same with ELASTIC_HIL_STAGES=1 (gateway.runtime.stages): the
   per-stage p50/p99 table of where the cycle spends its wall time (a few us of timer cost; its latency row
   is not the goal's). Each gateway's own line adds its CPU time per cycle (whole process and cycle thread).
 - --switch-interval S (repeatable): the gateway with MCAP + Zenoh again at that GIL switch interval.
@@ -63,11 +63,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from drivers import realtime  # noqa: E402
+from plumbing import rt_hygiene as realtime  # noqa: E402
 from drivers.bus import bus_settings_from_mapping, open_bus  # noqa: E402
 from drivers.fast_io import io_name  # noqa: E402
 from drivers.frames import ALIVE_MODULO, FdTorqueCommand, FrameDatabase, Heartbeat, GatewayState, TorqueCommand  # noqa: E402
-from elastic_hil import realtime as namespaces  # noqa: E402
+from elastic_hil import realtime_run as namespaces  # noqa: E402
 
 CONFIGS = ROOT / "configs"
 HELLO_TIMEOUT_S = 300.0  # the gateway imports Pinocchio and Zenoh and designs its gains first
@@ -377,8 +377,8 @@ def gateway_line(log: str) -> str:
 
 
 def stage_table(log: str) -> list[str]:
-    """The gateway's per-stage p50/p99 (gateway.stage_times) as table rows."""
-    from drivers.stage_times import parse_summary
+    """The gateway's per-stage p50/p99 (gateway.runtime.stages) as table rows."""
+    from plumbing.stage_table import parse_summary
 
     lines = [ln for ln in log.splitlines() if ln.startswith("gateway: stages")]
     if not lines:
@@ -543,7 +543,7 @@ def fd_robot_line(label: str, rg6: dict[str, Any], fd_floor: dict[str, Any]) -> 
     print(f"  gateway: {gateway_line(rg6['gateway_log'])}")
     st = [ln for ln in rg6["robot_log"].splitlines() if ln.startswith("robot: stages")]
     if st:
-        from drivers.stage_times import parse_summary
+        from plumbing.stage_table import parse_summary
 
         print("  the robot's cycle per stage (ELASTIC_HIL_ROBOT_STAGES=1), from the first command on:")
         print("  | stage | p50 us | p99 us |")

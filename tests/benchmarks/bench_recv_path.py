@@ -33,7 +33,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from elastic_hil import realtime as namespaces  # noqa: E402
+from elastic_hil import realtime_run as namespaces  # noqa: E402
 
 
 def main() -> None:
@@ -52,7 +52,7 @@ def main() -> None:
     import tests.benchmarks.bench_realtime as br
     from drivers.bus import bus_settings_from_mapping, open_bus
     from drivers.frames import FrameDatabase
-    from gateway.assembler import CycleAssembler
+    from gateway.runtime.assembler import CycleAssembler
 
     db = FrameDatabase()
     tmp = Path(tempfile.mkdtemp())

@@ -26,7 +26,7 @@ from drivers.fast_frames import FastFrames  # noqa: E402
 from drivers.frames import (  # noqa: E402
     FD, Accel, FdSensors, FdTorqueCommand, FrameDatabase, JointTorque, MotorPosition, Sync, TorqueCommand,
 )
-from drivers.robot_description import load_robot_description  # noqa: E402
+from robot_model.description import load_robot_description  # noqa: E402
 from virtual_robot.node import NodeConfig, RobotNode  # noqa: E402
 
 

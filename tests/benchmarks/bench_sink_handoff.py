@@ -3,7 +3,7 @@ real MCAP log (writer process) and a real Zenoh publisher (loopback), two ways i
 
 - dicts on the cycle (main 0297ae9's ``Gateway._emit``, copied here): four dicts from numpy slices,
   each handed to the MCAP log and to Zenoh (eight hand-offs);
-- one tuple (``Gateway._emit`` now, gateway.sink_records): the sinks' threads make the dicts.
+- one tuple (``Gateway._emit`` now, gateway.sinks.records): the sinks' threads make the dicts.
 
 Each timed call runs with the cycle gate closed (the sinks wait, as during a real cycle); between
 batches the gate opens and the sinks drain. Figures: the cycle thread's wall time per call (min and
@@ -18,7 +18,7 @@ GAP_S each, the GIL released, as in recv) with WORK_S of work after each (a spin
 the cycle's records off, opens the gate and sleeps to the next period. Figures: the hand-off's wall
 time (p50, p99), the cycle's lateness (the open part's wall time past its nominal 4 x (GAP_S + WORK_S),
 p50 and p99: what held-off workers that wake and ask for the GIL cost it), and the sinks' CPU per cycle.
-Compare two trees (drivers/sink_worker.py's gate) by running it in each, interleaved.
+Compare two trees (plumbing/sink_worker.py's gate) by running it in each, interleaved.
 """
 
 from __future__ import annotations
@@ -37,12 +37,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from drivers.sink_worker import CYCLE_GATE  # noqa: E402
-from drivers.zenoh_session import ZenohSettings  # noqa: E402
+from plumbing.sink_worker import CYCLE_GATE  # noqa: E402
+from plumbing.zenoh_session import ZenohSettings  # noqa: E402
 from gateway.config import load_gateway_config  # noqa: E402
-from gateway.mcap_log import McapLog  # noqa: E402
-from gateway.runtime import Gateway  # noqa: E402
-from gateway.zenoh_io import GatewayZenoh  # noqa: E402
+from gateway.sinks.mcap import McapLog  # noqa: E402
+from gateway.runtime.gateway import Gateway  # noqa: E402
+from gateway.sinks.zenoh_sink import GatewayZenoh  # noqa: E402
 
 BATCH = 50
 GAP_S, WORK_S = 50e-6, 30e-6  # --periodic: the wait for each of a cycle's 4 frames, the work after it
@@ -94,7 +94,7 @@ def measure(gw: Gateway, emit, cycles: int, args_of) -> tuple[float, float, floa
 
 def measure_periodic(gw: Gateway, cycles: int, args_of) -> tuple[float, float, float, float, float]:
     """(hand-off p50, p99, lateness p50, p99 in us, sinks' CPU us per cycle) over ``cycles`` 1 ms periods."""
-    from gateway.runtime import GIL_SWITCH_INTERVAL_S
+    from gateway.runtime.gateway import GIL_SWITCH_INTERVAL_S
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as Gateway.run sets it
     # as the cycle opens it (a tree whose gate has no open(): the plain flag its workers poll)

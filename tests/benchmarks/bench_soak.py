@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from drivers.zenoh_session import ZenohSettings  # noqa: E402
+from plumbing.zenoh_session import ZenohSettings  # noqa: E402
 from elastic_hil.app import run_in_process  # noqa: E402
 from gateway.config import load_gateway_config  # noqa: E402
 from virtual_robot.config import load_robot_config  # noqa: E402

@@ -19,7 +19,7 @@ namespace elastic_hil::plant {
 using Vec = Eigen::VectorXd;
 using Mat = Eigen::MatrixXd;
 
-// Albu-Schaeffer (4) parameters per joint, link-side units (drivers.robot_description.Friction).
+// Albu-Schaeffer (4) parameters per joint, link-side units (robot_model.description.Friction).
 struct Friction {
   Vec coulomb_nm, torque_coeff, viscous_nms_per_rad, stiction_nm, stribeck_velocity_rad_s;
 };

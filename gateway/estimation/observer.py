@@ -32,8 +32,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import expm
 
-from drivers.robot_description import AccelerometerKinematics
-from gateway.least_squares import damped_least_squares
+from robot_model.accelerometer import AccelerometerKinematics
+from robot_model.dynamics import link_position_at_rest
+from gateway.estimation.least_squares import damped_least_squares
 
 
 def char_poly_coefficients(eigenvalues: np.ndarray) -> np.ndarray:
@@ -206,14 +207,8 @@ class AccelerationObserver:
 
 def initial_state_from_rest(theta: np.ndarray, K: np.ndarray, model: pin.Model, tol: float = 1e-12,
                             max_iter: int = 100) -> np.ndarray:
-    """xi(0) at rest: xi1 = theta, xi2 from q = theta - K^-1 g(q) by fixed-point iteration, velocities 0."""
-    data = model.createData()
-    q = theta.copy()
-    for _ in range(max_iter):
-        q_new = theta - pin.computeGeneralizedGravity(model, data, q) / K
-        if np.max(np.abs(q_new - q)) < tol:
-            q = q_new
-            break
-        q = q_new
+    """xi(0) at rest: xi1 = theta, xi2 = q from q = theta - K^-1 g(q) (Albu-Schaeffer (17),
+    robot_model.dynamics.link_position_at_rest), velocities 0."""
+    q = link_position_at_rest(model, K, theta, tol=tol, max_iter=max_iter)
     z = np.zeros_like(theta)
     return np.concatenate([theta, q, z, z])

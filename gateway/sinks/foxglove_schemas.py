@@ -1,6 +1,6 @@
 """Foxglove's message shapes for the topics the Foxglove bridge adds, as JSON Schemas under
 Foxglove's schema names (with JSON encoding the *name* tells Foxglove what a topic is). Kept apart
-from gateway.foxglove_io so the MCAP writer process can register them without loading Pinocchio."""
+from gateway.sinks.foxglove_bridge so the MCAP writer process can register them without loading Pinocchio."""
 
 from __future__ import annotations
 

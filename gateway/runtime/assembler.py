@@ -13,7 +13,7 @@ cycle's sample is complete when all sensor frames of the layout arrived; it is c
 (with the missing frames flagged) when the next SYNC arrives or ``timeout_s`` after its SYNC.
 
 CycleAssembler is the readable reference and the python engine's assembler; the native engine runs
-gateway.native_assembler.NativeCycleAssembler (this per-frame path in C++), tested against it frame
+gateway.runtime.native_assembler.NativeCycleAssembler (this per-frame path in C++), tested against it frame
 by frame (tests/test_native_assembler.py): a change here is a change there.
 """
 

@@ -10,7 +10,7 @@ subscribed (requests; applied between cycles, never inside one):
   .../cmd/mode      {"mode": "arm" | "disarm" | "estop" | "reset" | "release", "client": "<id>"}
                     (E-stop latches: only reset clears it, then arm; E-stop, disarm and reset are never
                     dropped by a full queue; arm with a client id takes control: one controlling client
-                    at a time, see gateway.authority; release gives it up)
+                    at a time, see gateway.runtime.authority; release gives it up)
   .../cmd/heartbeat {"client": "<id>"}   (renews the holder's lease; any of its requests does too)
   .../cmd/setpoint  {"joint": 1, "amplitude_deg": 10, "duration_s": 1.0}, or all joints at once
                     {"amplitude_deg": [10, -5, 3], "duration_s": 1.0}   (a new rest-to-rest move,
@@ -38,10 +38,10 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from drivers.jsonenc import dumps
-from drivers.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
-from gateway.requests import MAX_PAYLOAD_BYTES, from_key, parse_payload
-from gateway.sink_records import cycle_records
+from plumbing.jsonenc import dumps
+from plumbing.zenoh_session import NonBlockingPublisher, ZenohSettings, open_session
+from gateway.runtime.requests import MAX_PAYLOAD_BYTES, from_key, parse_payload
+from gateway.sinks.records import cycle_records
 
 MAX_MESSAGE_BYTES = 16 * MAX_PAYLOAD_BYTES  # 64 KiB: the truth record of 6 joints is ~1 kB, a request <= 4 KiB
 
@@ -89,7 +89,7 @@ class GatewayZenoh:
             return
         key = str(sample.key_expr)
         kind = key.rsplit("/", 1)[-1]
-        # size and nesting depth bounded before parsing; NaN, Infinity, 1e309 refused (gateway.requests)
+        # size and nesting depth bounded before parsing; NaN, Infinity, 1e309 refused (gateway.runtime.requests)
         payload, why = parse_payload(sample.payload.to_bytes())
         if not why:
             req, why = from_key(kind, payload, self.joints)

@@ -22,6 +22,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import lfilter
 
+from robot_model.dynamics import motor_position_at_rest
+
 PACE_SAMPLES = 8  # samples between two calls of a table builder's pace (~100 us of Pinocchio calls)
 # s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
 _BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -63,7 +65,7 @@ class ReferenceTable:
 
 def _paced(N: int, pace: Callable[[], None] | None) -> Iterator[int]:
     """0 .. N-1, with ``pace`` called before every PACE_SAMPLES-th (the move planner's wait at the gateway's
-    cycle gate, drivers.sink_worker.HoldOff: a plan computed beside real-time cycles takes the GIL mostly
+    cycle gate, plumbing.sink_worker.HoldOff: a plan computed beside real-time cycles takes the GIL mostly
     between them; it returns at once where the gate is never closed, lock-step and offline). None: no calls."""
     for i in range(N):
         if pace is not None and i % PACE_SAMPLES == 0:
@@ -144,7 +146,7 @@ def rigid_reference(model: pin.Model, B: np.ndarray, K: np.ndarray, derivs: list
     theta = np.zeros((N, n))
     for i in _paced(N, pace):
         tau_d[i] = pin.rnea(model, data, q[i], dq[i], ddq[i]) + B * ddq[i]
-        theta[i] = q[i] + pin.computeGeneralizedGravity(model, data, q[i]) / K
+        theta[i] = motor_position_at_rest(model, K, q[i], data)
     x_d = np.hstack([theta, q, dq, dq])
     return ReferenceTable(period_s, x_d, tau_d, tau_d - B * ddq, q)
 

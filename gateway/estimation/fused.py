@@ -42,7 +42,7 @@ What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A 
   the motor row, (u - B theta'' + friction error) / K_nom: the same K error plus its friction bias,
   which can partly cancel it (it does on joint 2 of the 30 deg move at -10 %). 0.7x the better of
   the two is then out of reach wherever the floor exceeds 0.7x of it (it does on every joint of
-  the K +-10 % scenarios). observer.kind fused_k estimates K online (gateway/stiffness.py).
+  the K +-10 % scenarios). observer.kind fused_k estimates K online (gateway/estimation/stiffness.py).
 
 Two kinds (observer.kind): ``fused``, the previous design (offset_state and rest_calibration
 False: o held at zero, the outputs y1, y2 only), and ``fused_link``, with both: better wherever the
@@ -113,9 +113,11 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import solve_discrete_are
 
-from drivers.robot_description import AccelerometerKinematics, RobotDescription, mass_matrix
-from gateway.least_squares import damped_least_squares
-from gateway.observer import ObserverOutput, discretize
+from robot_model.accelerometer import AccelerometerKinematics
+from robot_model.description import RobotDescription
+from robot_model.dynamics import mass_matrix
+from gateway.estimation.least_squares import damped_least_squares
+from gateway.estimation.observer import ObserverOutput, discretize
 
 STATES = 7  # theta, q, theta', q', d, b, o (block order: each a block of n)
 ACCEL_JOINTS = 3  # the one 3-axis accelerometer serves at most three joints

@@ -1,7 +1,7 @@
 """Command authority: one controlling client at a time, as libfranka has it.
 
 Who may talk to the gateway at all is Zenoh's job (access control, user/password, TLS; see
-``drivers.zenoh_session``). Among the clients that may, this module decides which one commands:
+``plumbing.zenoh_session``). Among the clients that may, this module decides which one commands:
 
 - a client takes control with its id: ``cmd/mode {"mode": "arm", "client": "<id>"}``;
 - while it holds control, ``arm``, ``setpoint``, ``gains`` and ``torque`` from any other client

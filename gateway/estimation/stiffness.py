@@ -91,9 +91,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from drivers.robot_description import RobotDescription
-from gateway.fused_observer import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, input_views, noise_figures
-from gateway.observer import ObserverOutput
+from robot_model.description import RobotDescription
+from gateway.estimation.fused import STATES, WIRE_LSB, FusedEstimator, NoiseFigures, input_views, noise_figures
+from gateway.estimation.observer import ObserverOutput
 
 FILTER_ORDER = 5  # all outputs needed (up to s^4 F theta) are states: strictly proper, no feed-through
 FILTER_POLE_RAD_S = 60.0  # a: the band (peak of s^3 F near 2 a / 3 ... a) around the joint modes (9-11 Hz)

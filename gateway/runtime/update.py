@@ -16,18 +16,19 @@ from typing import Callable, NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from drivers.engines import EngineChoice
-from drivers.robot_description import RobotDescription, mass_matrix
-from drivers.sink_worker import HoldOff
-from gateway.control import (
+from plumbing.engines import EngineChoice
+from robot_model.description import RobotDescription
+from robot_model.dynamics import mass_matrix
+from plumbing.sink_worker import HoldOff
+from gateway.control.controllers import (
     AlbuSchaefferController, ControlInput, FullStateController, LinearizedJoints, MotorPD, albu_gains_for_bandwidth,
     FrictionCompensation, check_albu_schaeffer_gains, design_gain_schedule, full_state_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
-from gateway.fused_observer import estimator_for_layout
-from gateway.stiffness import stiffness_estimator_for_layout
-from gateway.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
-from gateway.trajectory import (
+from gateway.estimation.fused import estimator_for_layout
+from gateway.estimation.stiffness import stiffness_estimator_for_layout
+from gateway.estimation.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
+from gateway.control.trajectory import (
     JointLimits, ReferenceTable, elastic_inverse_dynamics, gravity_reference, move_kinematic_violations,
     reference_violations, rest_to_rest, rigid_reference,
 )
@@ -45,8 +46,8 @@ class _PlannedMove:
 
 
 # (12), the fused estimator of issue 12, or it with the torque-offset state on the link row of (1)
-# (fused_link: needs the link model right, gateway/fused_observer.py), or that with the online
-# stiffness estimate as its spring model (fused_k, gateway/stiffness.py)
+# (fused_link: needs the link model right, gateway/estimation/fused.py), or that with the online
+# stiffness estimate as its spring model (fused_k, gateway/estimation/stiffness.py)
 OBSERVER_KINDS = ("deluca", "fused", "fused_link", "fused_k")
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
@@ -157,7 +158,7 @@ _ENGINE = EngineChoice("gateway: engine native is not built (gateway._native mis
 
 def resolve_engine(requested: str = "native") -> str:
     """The engine that will run: ``requested``, or python where the native core is not built
-    (said once per process, on stderr; drivers.engines)."""
+    (said once per process, on stderr; plumbing.engines)."""
     return _ENGINE.resolve(requested, lambda: native_module() is not None)
 
 
@@ -239,7 +240,7 @@ class EstimationControl:
                  gains: dict | None = None, sigma_min_threshold: float = 0.05,
                  feedforward: str | None = None, gain_scheduling: bool = False, observer_kind: str = "deluca",
                  wire_layout: str | None = None, engine: str = "native") -> None:
-        from gateway.observer import default_observer_eigenvalues
+        from gateway.estimation.observer import default_observer_eigenvalues
 
         self.engine = resolve_engine(engine)
         self.nominal = nominal
@@ -247,9 +248,9 @@ class EstimationControl:
         if observer_kind not in OBSERVER_KINDS:
             raise ValueError(f"observer kind {observer_kind!r}: expected one of {OBSERVER_KINDS}")
         self.observer_kind = observer_kind
-        if observer_kind == "fused_k":  # fused_link with the online stiffness estimate (gateway/stiffness.py)
+        if observer_kind == "fused_k":  # fused_link with the online stiffness estimate (gateway/estimation/stiffness.py)
             self.observer = stiffness_estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold)
-        elif observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/fused_observer.py)
+        elif observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/estimation/fused.py)
             link = observer_kind == "fused_link"
             self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold, link, link)
         else:
@@ -574,7 +575,7 @@ class EstimationControl:
         return CycleResult(out[5 * n:6 * n], est, x_d, x_d[n:2 * n])
 
     _acc_zero = np.zeros(3)
-    stage_times = None  # a gateway.stage_times.StageTimes while the gateway times its stages
+    stage_times = None  # a gateway.runtime.stages.StageTimes while the gateway times its stages
 
     @property
     def singular_cycles(self) -> int:

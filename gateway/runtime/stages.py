@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import time
 
-from drivers.stage_times import StageTable
+from plumbing.stage_table import StageTable
 
 STAGES = ("receive", "decode + assembly", "rx frame hand-off", "requests + hold", "estimation glue",
           "native call", "limits + safety", "event heartbeat", "command encode + send", "stats + sink hand-off",
@@ -29,12 +29,12 @@ def from_environment() -> "StageTimes | None":
 
 
 class StageTimes(StageTable):
-    """drivers.stage_times.StageTable with the gateway's stages, its receive latency and the native
+    """plumbing.stage_table.StageTable with the gateway's stages, its receive latency and the native
     call split out of the glue."""
 
     def __init__(self, capacity: int = 200_000) -> None:
         super().__init__(STAGES, capacity)
-        self.native_ns = 0  # set by the engine around its native call (gateway.estimation)
+        self.native_ns = 0  # set by the engine around its native call (gateway.runtime.update)
 
     def frame(self, kernel_timestamp_s: float | None) -> None:
         """A frame came out of recv(): its receive latency; the cycle's own clock restarts here."""

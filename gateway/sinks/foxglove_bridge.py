@@ -16,7 +16,7 @@ in Foxglove's own schemas so its 3D panel shows the arm without any configuratio
 Transforms and the arrow are made at ``rate_hz`` (default 50 Hz: what a 3D view needs); live, the
 gateway's own JSON topics (/estimate, /measurement, /command, /diagnostics, /truth) are forwarded at
 the same rate, while the MCAP keeps every cycle of them. All of it runs in the bridge's own thread:
-the cycle only hands records over (a bounded deque, see drivers.sink_worker).
+the cycle only hands records over (a bounded deque, see plumbing.sink_worker).
 
 FrameTransforms carry one extra field, ``cycle``: the robot cycle of the state they show (Foxglove
 reads the fields it knows and ignores it), so a recording can be checked against the states.
@@ -36,10 +36,10 @@ from typing import Any, Callable
 import numpy as np
 import pinocchio as pin
 
-from drivers.robot_description import ACCEL_FRAME, RobotDescription
-from drivers.sink_worker import SinkWorker
-from gateway.foxglove_schemas import FOXGLOVE_SCHEMAS, schema_for, stamp
-from gateway.sink_records import cycle_publisher, cycle_records
+from robot_model.description import ACCEL_FRAME, RobotDescription
+from plumbing.sink_worker import SinkWorker
+from gateway.sinks.foxglove_schemas import FOXGLOVE_SCHEMAS, schema_for, stamp
+from gateway.sinks.records import cycle_publisher, cycle_records
 
 TREES = {"truth": "true/", "estimate": "est/"}
 EST_BASE_OFFSET_M = (0.0, 1.5, 0.0)  # the two arms side by side, not one inside the other
@@ -175,7 +175,7 @@ class FoxgloveBridge:
             self._put((name, time.time_ns(), rec))
 
     def publish_cycle(self, cycle: tuple) -> None:
-        """One cycle's records (gateway.sink_records) as one hand-off, made into dicts in the bridge's thread."""
+        """One cycle's records (gateway.sinks.records) as one hand-off, made into dicts in the bridge's thread."""
         if cycle[0] % self.every == 0:
             self._put(("<cycle>", time.time_ns(), cycle))
 
@@ -282,7 +282,7 @@ def fan_out(*publishers: Callable[[str, Any], None] | None) -> Callable[[str, An
             p(name, rec)
     cycle_sinks = [cycle_publisher(p) for p in sinks]
 
-    def publish_cycle(cycle: tuple) -> None:  # gateway.sink_records: each sink makes its dicts itself
+    def publish_cycle(cycle: tuple) -> None:  # gateway.sinks.records: each sink makes its dicts itself
         for p in cycle_sinks:
             p(cycle)
     publish.publish_cycle = publish_cycle  # type: ignore[attr-defined]

@@ -1,5 +1,5 @@
 """``elastic-hil run --realtime``: robot and gateway as two processes against the wall clock (1 kHz),
-each with its real-time hygiene (``drivers.realtime``), writing what a lock-step run writes.
+each with its real-time hygiene (``plumbing.rt_hygiene``), writing what a lock-step run writes.
 
 The bus: a CAN bus when one is named (``-i socketcan -c vcan0`` on a Linux box with vcan), else
 python-can's ``udp_multicast`` in a private network namespace that has only ``lo``: this module starts

@@ -1,11 +1,11 @@
-"""The native engine's cycle assembler (issue 10): gateway.assembler.CycleAssembler's per-frame path
+"""The native engine's cycle assembler (issue 10): gateway.runtime.assembler.CycleAssembler's per-frame path
 in C++ (gateway/native/assembler.cpp, in gateway._native), the reference's samples, counters and
 words frame by frame (tests/test_native_assembler.py).
 
 Nothing of the bus contract is written in C++: ``assembler_plan`` hands it the frame IDs, lengths,
 flags, signal places, scales, offsets, signedness and enum member sets of the same compiled DBC
 codecs the reference decodes with (drivers/frames.py MessageCodec / SignalLayout), the CRC-8 table
-of drivers/crc.py and the constants of drivers/motor_wire.py and gateway/assembler.py. What C++
+of drivers/crc.py and the constants of drivers/motor_wire.py and gateway/runtime/assembler.py. What C++
 knows is what each frame's fields mean (the role of ROBOT_SYNC, ROBOT_MOTOR_POS, ...) in the field
 order of drivers/frames.py's ``_FIELD_SIGNALS``.
 
@@ -33,7 +33,7 @@ from drivers.motor_wire import (
     ABS_MISMATCH_LIMIT, COARSE_LSB_RAD, COARSE_SHIFT, THETA_LSB_RAD, WRAP_COUNTS, MotorUnwrapper,
 )
 from gateway import _native
-from gateway.assembler import RESYNC_RUN, FrameErrorCounts, Sample, SampleFlag
+from gateway.runtime.assembler import RESYNC_RUN, FrameErrorCounts, Sample, SampleFlag
 
 # the roles of gateway/native/assembler.cpp (enum Role): what a frame's fields mean there
 _ROLES: dict[type, int] = {Sync: 1, MotorPosition: 2, JointTorque: 3, Accel: 4, MotorAbsolute: 5, RobotStatus: 6,
@@ -110,7 +110,7 @@ def _sample_fields() -> list[str]:
     generated __init__ does where there is no __post_init__, no slots and no frozen."""
     params = Sample.__dataclass_params__  # type: ignore[attr-defined]
     if hasattr(Sample, "__post_init__") or hasattr(Sample, "__slots__") or params.frozen or not params.init:
-        raise TypeError("gateway.assembler.Sample is no longer a plain dataclass: build it by its __init__")
+        raise TypeError("gateway.runtime.assembler.Sample is no longer a plain dataclass: build it by its __init__")
     return [f.name for f in dataclasses.fields(Sample)]
 
 

@@ -18,9 +18,9 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
-from drivers.config import ConfigError, as_block, check_keys, get_bool, get_int, get_str
-from drivers.jsonenc import dumps
-from drivers.sink_worker import SinkWorker
+from plumbing.validation import ConfigError, as_block, check_keys, get_bool, get_int, get_str
+from plumbing.jsonenc import dumps
+from plumbing.sink_worker import SinkWorker
 
 ZENOH_KEYS = frozenset({"enabled", "prefix", "mode", "listen", "connect", "queue_size", "access_control", "auth",
                         "tls"})
@@ -143,7 +143,7 @@ class NonBlockingPublisher:
 
     def put_expanded(self, expand: Callable[[Any], Iterable[tuple[str, Any]]], obj: Any) -> None:
         """Hand over ``obj`` whole; the worker publishes each (key, payload) of ``expand(obj)``: the
-        cycle thread hands one item where there are several samples (gateway.sink_records)."""
+        cycle thread hands one item where there are several samples (gateway.sinks.records)."""
         self._worker.put((expand, obj))
 
     def _publish(self, item: tuple[Any, Any]) -> None:

@@ -22,7 +22,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.signal import place_poles
 
-from drivers.robot_description import Friction, gravity_jacobian
+from robot_model.description import Friction
+from robot_model.dynamics import gravity_jacobian
 
 
 class UnsafeGainError(ValueError):

@@ -27,17 +27,17 @@ from drivers.fast_frames import FastFrames
 from drivers.frames import (
     ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, TorqueCommand,
 )
-from gateway.assembler import MISSING, CycleAssembler, Sample, SampleFlag
-from gateway.authority import ControlAuthority
+from gateway.runtime.assembler import MISSING, CycleAssembler, Sample, SampleFlag
+from gateway.runtime.authority import ControlAuthority
 from gateway.config import GatewayConfig
-from gateway.control import UnsafeGainError
-from gateway.estimation import EstimationControl, mass_matrix
-from gateway.mcap_log import McapLog
-from gateway.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
-from gateway.sink_records import cycle_publisher
-from gateway.sampled_loop import sampled_gain_refusal, state_rows
-from drivers.sink_worker import CYCLE_GATE
-from gateway import stage_times as stg
+from gateway.control.controllers import UnsafeGainError
+from gateway.runtime.update import EstimationControl, mass_matrix
+from gateway.sinks.mcap import McapLog
+from gateway.runtime.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
+from gateway.sinks.records import cycle_publisher
+from gateway.control.sampled_loop import sampled_gain_refusal, state_rows
+from plumbing.sink_worker import CYCLE_GATE
+from gateway.runtime import stages as stg
 
 HEARTBEAT_PHASE = 5
 # the flags as plain ints: an IntFlag operation costs microseconds, a cycle tests three
@@ -53,7 +53,7 @@ MAX_PENDING_SAFETY = 1000  # E-stop, disarm, reset beyond the ordinary ones; pas
 GIL_SWITCH_INTERVAL_S = float(os.environ.get("ELASTIC_HIL_SWITCH_INTERVAL_S", "5e-5"))
 BUS_RETRY_S = 0.01  # a failed receive: wait this long before the next try
 REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)  # a lost adapter: waits between attempts to reopen it
-__all__ = ["Gateway", "State", "Request", "MODES", "PAYLOAD_REQUESTS"]  # the request kinds live in gateway.requests
+__all__ = ["Gateway", "State", "Request", "MODES", "PAYLOAD_REQUESTS"]  # the request kinds live in gateway.runtime.requests
 
 
 def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
@@ -196,7 +196,7 @@ class Gateway:
                  reopen_bus: Callable[[], can.BusABC] | None = None,
                  stage_times: stg.StageTimes | None = None) -> None:
         self.cfg = config
-        # per-stage timing of each cycle (gateway.stage_times): given, or ELASTIC_HIL_STAGES=1; else off
+        # per-stage timing of each cycle (gateway.runtime.stages): given, or ELASTIC_HIL_STAGES=1; else off
         self.stages = stage_times if stage_times is not None else stg.from_environment()
         # listen-only (a bus another master drives, a log played back): never a frame out, never ACTIVE
         self.listen_only = listen_only
@@ -221,7 +221,7 @@ class Gateway:
         # the native engine assembles in C++ (gateway/native/assembler.cpp: the reference's samples and
         # counters, tests/test_native_assembler.py); the python engine keeps the readable reference
         if config.engine == "native":
-            from gateway.native_assembler import NativeCycleAssembler
+            from gateway.runtime.native_assembler import NativeCycleAssembler
             assembler_type: type = NativeCycleAssembler
         else:
             assembler_type = CycleAssembler
@@ -297,7 +297,7 @@ class Gateway:
 
     # ---- outside requests (thread-safe: only enqueued here) ---------------------------------
     def request(self, kind: str, payload: dict[str, Any] | None = None) -> bool:
-        """Queue one request (any thread); True if it was queued. Validated here (gateway.requests):
+        """Queue one request (any thread); True if it was queued. Validated here (gateway.runtime.requests):
         a bad one is queued as a refusal, logged by the cycle. A full queue refuses the newest
         ordinary requests (counted, one event) and keeps E-stop, disarm and reset."""
         if kind == "refused":  # the Zenoh side could not read it: its reason is the payload
@@ -431,7 +431,7 @@ class Gateway:
                         self._send_command(s.cycle, np.zeros(self.n), enable=False)
                         stats.cycles += 1
                 self._busy_until_s = clock()  # silence counts from the end of our own work
-            # the sinks' threads wait while a cycle is open (drivers.sink_worker): none holds the GIL when
+            # the sinks' threads wait while a cycle is open (plumbing.sink_worker): none holds the GIL when
             # the cycle's next frame arrives; they run once its command is out. Real time only: lock-step
             # has no deadline, and its lossless MCAP hand-off waits for the sinks
             if gated and assembler.current is not None:
@@ -543,7 +543,7 @@ class Gateway:
             self._send_heartbeat(k)
             if st is not None:
                 st.mark(stg.PERIODIC_HB)
-        # the command is out and the cycle's own work done: the sinks may run (drivers.sink_worker). Not
+        # the command is out and the cycle's own work done: the sinks may run (plumbing.sink_worker). Not
         # at the send: a sink thread woken then takes the GIL from the hand-off, for a switch interval
         CYCLE_GATE.open()
         if st is not None:
@@ -922,7 +922,7 @@ class Gateway:
 
     def _emit(self, k, s, theta, tau_j, acc, res, tau, latency, compute) -> None:
         """One tuple of the cycle's own objects to each sink: the dicts and JSON are made in the sinks'
-        threads (gateway.sink_records), not on the cycle."""
+        threads (gateway.sinks.records), not on the cycle."""
         if self.publish is not self._publish_for:
             self._publish_for = self.publish
             self._publish_cycle = cycle_publisher(self.publish) if self.publish is not None else None

@@ -1,5 +1,5 @@
 """Per-stage wall time of a real-time cycle, for either side of the bus (the robot's cycle uses it;
-gateway/stage_times.py builds the gateway's on it, with its receive-latency stage).
+gateway/runtime/stages.py builds the gateway's on it, with its receive-latency stage).
 
 Each stage boundary is one ``perf_counter_ns`` (~60 ns): the time since the previous boundary goes to
 the stage that just ended. Rows go into a preallocated array (the last ``capacity`` cycles), so the

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-from gateway.control import joint_state_space
+from gateway.control.controllers import joint_state_space
 
 SPECTRAL_RADIUS_MAX = 0.999  # the designs here: 0.972-0.996 at 1 kHz; gains x1000: 138-332
 
@@ -42,7 +42,7 @@ def sampled_spectral_radius(B: float, K: float, D: float, m: float, k_state: np.
 
 def state_rows(controller: object) -> np.ndarray | None:
     """The per-joint state gains (n x 4, tau = -rows . x) of a linear controller, None for others."""
-    from gateway.control import AlbuSchaefferController, albu_state_gain
+    from gateway.control.controllers import AlbuSchaefferController, albu_state_gain
     if isinstance(controller, AlbuSchaefferController):
         return np.asarray(albu_state_gain(controller.K, controller.kP, controller.kD, controller.kT, controller.kS)).T
     rows = getattr(controller, "k_rows", None)

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-# cmd/mode; reset is the only way out of a latched E-stop; release gives up control (gateway.authority)
+# cmd/mode; reset is the only way out of a latched E-stop; release gives up control (gateway.runtime.authority)
 MODES = ("arm", "disarm", "estop", "reset", "release")
 SAFETY_KINDS = frozenset({"estop", "disarm", "reset"})  # never dropped by a full queue
 COMMANDING = ("setpoint", "gains", "torque")  # requests that command the arm

@@ -10,7 +10,7 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
   /truth             {cycle, theta, q, dtheta, dq, ddq, tau_j}  (the virtual robot's, via Zenoh)
   /events            {cycle, kind, payload}                   arm/disarm/E-stop/setpoints/gains as applied,
                                                              faults, CAN controller state changes
-  /tf, /accelerometer, /log, /robot_description             Foxglove's schemas (gateway.foxglove_io)
+  /tf, /accelerometer, /log, /robot_description             Foxglove's schemas (gateway.sinks.foxglove_bridge)
 Attachments: the files the run was configured with (configs, DBC, URDF), when given.
 Written by a separate process (``McapLog``): chunks flushed every ``flush_s`` (default 0.5 s);
 SIGINT/SIGTERM of the gateway finalize the file, and so does a hard kill of the gateway (the writer
@@ -42,10 +42,10 @@ from typing import Any, Callable
 import orjson
 from mcap.writer import CompressionType, Writer
 
-from drivers.jsonenc import dumps
-from drivers.sink_worker import SinkWorker
-from gateway.foxglove_schemas import schema_for
-from gateway.sink_records import cycle_records
+from plumbing.jsonenc import dumps
+from plumbing.sink_worker import SinkWorker
+from gateway.sinks.foxglove_schemas import schema_for
+from gateway.sinks.records import cycle_records
 
 _CYCLE = "<cycle>"  # the topic of a hand-off that is one cycle's four records (McapLog.log_cycle)
 
@@ -119,7 +119,7 @@ LOSSLESS_QUEUE = 10_000  # records: 1 s of a lock-step run's records ahead of th
 
 class McapLog:
     """Non-blocking MCAP sink. ``log(topic, t_ns, obj)`` only appends to a hand-off; a thread here
-    serializes (orjson) and pipes batches to a writer *process* (``python -m gateway.mcap_log``)
+    serializes (orjson) and pipes batches to a writer *process* (``python -m gateway.sinks.mcap``)
     that owns the file.
 
     Why a process: the MCAP writer costs about 8 us of Python per message and a cycle logs about
@@ -144,7 +144,7 @@ class McapLog:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])  # the writer imports this package, installed or not
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self._proc = subprocess.Popen([sys.executable, "-m", "gateway.mcap_log", str(self.path), repr(flush_s)],
+        self._proc = subprocess.Popen([sys.executable, "-m", "gateway.sinks.mcap", str(self.path), repr(flush_s)],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, start_new_session=True)
         self.failure: str | None = None  # why the file stopped being written (the writer's own words)
         self.serialize_errors = 0  # records dropped alone because they could not be serialized
@@ -175,7 +175,7 @@ class McapLog:
 
     def log_cycle(self, t_ns: int, cycle: tuple) -> None:
         """One cycle's /measurement, /estimate, /command and /diagnostics as one hand-off: the tuple of
-        gateway.sink_records, made into the four records by this log's thread (one item of the queue)."""
+        gateway.sinks.records, made into the four records by this log's thread (one item of the queue)."""
         self._worker.put((_CYCLE, t_ns, cycle))
 
     def _pack(self, item: tuple[str, int, Any]) -> None:
