@@ -19,7 +19,7 @@ The reference stays the judge: anything the fast path does not take as valid (an
 length, a CRC that does not match, an enum value outside its members, a value to encode beyond its
 range or NaN, a tuple of the wrong length) goes to ``FrameDatabase.decode``/``encode``, which raises
 (or saturates) exactly as it always did. So every error is classified, worded and counted by the
-reference, and tests/test_fast_frames.py checks that the fast path returns the same frames and bytes
+reference, and tests/unit/test_fast_frames.py checks that the fast path returns the same frames and bytes
 as the reference for every frame type of both layouts over random payloads and the golden frames.
 Only the gateway's strict mode is generated (CRC checked, exact length); other modes use the reference.
 
@@ -27,7 +27,7 @@ The packers that the per-cycle senders call (``packers``: the robot's SYNC and s
 torque command) are drivers._native's FramePacker where the extension is built (drivers/native/frame_pack.cpp):
 the generated packer's fast path in C (the same range checks, double arithmetic, round half to even, bits
 and CRC), the generated packer itself for any argument it does not take (an enum, NaN, a value beyond its
-range, a numpy scalar); tests/test_fast_frames.py checks the two give the same bytes or the same error. The
+range, a numpy scalar); tests/unit/test_fast_frames.py checks the two give the same bytes or the same error. The
 FD sensor frame packs in 0.8 us against 23 us (tests/benchmarks/bench_robot_frames.py).
 """
 

@@ -30,7 +30,7 @@ ALIVE_MODULO = 16
 # ROBOT_MOTOR_POS carries positions modulo its signals' range (drivers/motor_wire.py): encoding keeps
 # the low bits of the raw value instead of saturating
 WRAPPING_FRAMES = frozenset({"ROBOT_MOTOR_POS"})
-MOTOR_LSB_RAD = 1e-6  # = drivers.motor_wire.THETA_LSB_RAD (tests/test_wire.py checks it against the DBC)
+MOTOR_LSB_RAD = 1e-6  # = drivers.motor_wire.THETA_LSB_RAD (tests/unit/test_wire.py checks it against the DBC)
 MOTOR_COARSE_SHIFT = 13
 WRAP_LIMIT = 1e6  # a wrapping signal keeps the low bits of any |value| below this; beyond it saturates
 

@@ -1,5 +1,5 @@
 """A seeded fuzzer of the gateway's inputs (CAN frames and Zenoh request payloads), shared by
-tests/test_fuzz_safety.py (1e5 frames) and tests/benchmarks/bench_fuzz.py (1e6 frames, 1e5 requests).
+tests/safety/test_fuzz_safety.py (1e5 frames) and tests/benchmarks/bench_fuzz.py (1e6 frames, 1e5 requests).
 
 The gateway runs its real cycle (assembler -> observer -> controller -> limits -> python-can virtual
 bus) as replay drives it; a second real bus on the channel reads every command back. Invariants:

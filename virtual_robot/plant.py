@@ -37,7 +37,7 @@ Over the move above with friction on, 1 / 2 / 3 substeps stay within 0.020 / 0.0
 encoder counts, 0.008 / 0.0005 / 0.0002 of the torque noise and 0.03 / 0.002 / 0.0004 of the
 accelerometer noise of 32 event substeps (held: 10 / 19 / 8 counts); the held scheme at 32 / 128 /
 512 / 1024 substeps approaches that same trajectory (1.2 / 0.13 / 0.08 / 0.02 counts), so both
-discretize the same motion (tests/test_plant.py, tests/benchmarks/bench_plant_accuracy.py). A located
+discretize the same motion (tests/unit/test_plant.py, tests/benchmarks/bench_plant_accuracy.py). A located
 event costs two RK4 steps (the step that found it, and the step to it); the move has 8 a second over
 all six joints, so 2 substeps cost 2.016 RK4 steps a cycle. Candidates argued
 against: evaluating sliding friction in every stage without splitting at reversals (tried: 2.3
@@ -49,7 +49,7 @@ under harder moves), and 3 joints keep 2.
 
 Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
 per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
-native engine is tested against: tests/test_native_plant_parity.py).
+native engine is tested against: tests/parity/test_native_plant_parity.py).
 """
 
 from __future__ import annotations

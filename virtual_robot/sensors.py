@@ -10,7 +10,7 @@ noise as a row index into the block the kernel holds.
 The noise is drawn ``NOISE_BLOCK_CYCLES`` cycles at a time (one call of the Generator instead of
 two per cycle): row k of a block is cycle k's 3 accelerometer values, then its n torque values,
 which is the order in which one cycle at a time has always drawn them, so a seed gives the same
-numbers bit for bit whatever the block size (tests/test_plant.py checks it across a block edge).
+numbers bit for bit whatever the block size (tests/unit/test_plant.py checks it across a block edge).
 """
 
 from __future__ import annotations
@@ -201,7 +201,7 @@ class SensorModel:
         """``sample`` of the plant's present state, tau_J the state's (what the robot node samples).
         Native engine on both: the kernel reads the plant's last cycle output in place (two arrays
         cross into C++, it and the output, instead of eleven; ``ElasticJointPlant.cycle_buffer``); the
-        same bits as ``sample`` (tests/test_native_plant_parity.py). Otherwise it is ``sample``."""
+        same bits as ``sample`` (tests/parity/test_native_plant_parity.py). Otherwise it is ``sample``."""
         buf = plant.cycle_buffer() if self._kernel is not None else None
         s = plant.state
         if buf is None:

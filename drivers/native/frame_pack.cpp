@@ -7,7 +7,7 @@
 // within its plan's [lo, hi] (NaN is not). Anything else (an enum, a numpy scalar as a scalar field, a
 // value out of range, a wrong length) calls the generated Python packer with the same arguments, which
 // goes on to the reference FrameDatabase.encode exactly as before: so every result is the generated
-// packer's, byte for byte (tests/test_fast_frames.py), and every error is raised by the same code.
+// packer's, byte for byte (tests/unit/test_fast_frames.py), and every error is raised by the same code.
 #include <nanobind/nanobind.h>
 #include <nanobind/stl/tuple.h>
 #include <nanobind/stl/vector.h>

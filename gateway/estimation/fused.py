@@ -23,7 +23,7 @@ M(q_initial): the design stays linear and time invariant; the b error enters thr
 off otherwise). It exists only where q'' comes from the accelerometer (or is given): with q'' from
 the model driven by the measured torque it is zero by construction.
 
-What is observable (tests/test_fused.py checks the ranks; PBH test on (A, H), A continuous):
+What is observable (tests/unit/test_fused.py checks the ranks; PBH test on (A, H), A continuous):
 - without y3 (the previous design), per joint rank 6 of 7: o is not observable, only d + o and
   K delta + o are (at rest u + d = K delta and y2 = K delta + o: (delta + e, d + K e, o - K e)
   gives the same outputs for every e). Any method on theta and tau_J alone reads o / K as torsion.
@@ -87,7 +87,7 @@ Engines: ``update`` is the reference; the native engine runs the same cycle (the
 products over the preallocated input, (11) with the damped least squares, ABA, the link row's RNEA,
 the finiteness check, the counters) in gateway/native/fused.hpp with the design handed over
 (native_design, bind_native; again after every re-design). Agreement to 1e-9 relative over 10 s closed
-loops: tests/test_native_fused_parity.py. Its routes differ there, for the same quantities (rounding
+loops: tests/parity/test_native_fused_parity.py. Its routes differ there, for the same quantities (rounding
 apart): the model's q'' (joints beyond the accelerometer's) by M(q), n(q, q') and a Cholesky solve
 (this reference: pin.aba), the link row's RNEA(q, q', a - b) then M (a - b) + n from them where it
 follows in the same cycle (fused_link / fused_k on six joints); where the model's joints are all 1-dof
@@ -573,7 +573,7 @@ class FusedEstimator:
         return self._live_state()[6 * self.n:]
 
 
-# The wire's resolution per layout (configs/elastic_hil.dbc; tests/test_fused.py checks them against it):
+# The wire's resolution per layout (configs/elastic_hil.dbc; tests/unit/test_fused.py checks them against it):
 # (theta rad, tau_J N m, acceleration m/s^2) per least significant bit.
 WIRE_LSB = {"classical": (1e-6, 0.25, 0.0048), "fd": (1e-6, 0.1, 0.0012)}
 

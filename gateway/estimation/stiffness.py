@@ -71,7 +71,7 @@ times per run, off the cycle in a thread and applied REDESIGN_LAG_CYCLES later, 
 for it if it is not done (StiffnessAdaptiveEstimator; redesign_lag_cycles=None: in the cycle).
 
 Engines: on the native engine (gateway/native/fused.hpp, StiffCore) the samples, the block's product
-and the gate run in the native cycle; this class is its reference (tests/test_native_fused_parity.py)
+and the gate run in the native cycle; this class is its reference (tests/parity/test_native_fused_parity.py)
 and reads its K_hat, sums and flags from there once bound (bind_native). The re-design stays in Python
 (StiffnessAdaptiveEstimator.native_block_end): the native cycle stops before its controller, Python
 derives the new gains and hands them and the shifted state back, then the cycle finishes.

@@ -1,6 +1,6 @@
 // gateway._native.CycleAssemblerCore: the gateway's per-frame path (issue 10), what
 // gateway/runtime/assembler.py's CycleAssembler.feed / poll / _close do, for both layouts, tested against it
-// frame by frame (tests/test_native_assembler.py). gateway/runtime/assembler.py's NativeCycleAssembler is the
+// frame by frame (tests/parity/test_native_assembler.py). gateway/runtime/assembler.py's NativeCycleAssembler is the
 // Python face of this class.
 //
 // Nothing of the bus contract is written here: the frame IDs, lengths, flags, signal places, scales,

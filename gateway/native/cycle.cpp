@@ -1,6 +1,6 @@
 // gateway._native: the gateway's cycle, observer (12) + controller + friction compensation (4), as
 // ONE call per cycle that releases the GIL and allocates nothing. It mirrors, operation for
-// operation where it can, the Python reference engine it is tested against (tests/test_native_parity.py):
+// operation where it can, the Python reference engine it is tested against (tests/parity/test_native_parity.py):
 //   gateway/estimation/observer.py       AccelerationObserver.update, ddq_from_accelerometer (De Luca et al. (11), (12))
 //   gateway/estimation/least_squares.py  damped_least_squares (sigma_min and the damped solve of (11))
 //   gateway/control/controllers.py        FrictionCompensation ((4)), MotorPD / FullStateController ((13)),

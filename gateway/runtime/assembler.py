@@ -14,7 +14,7 @@ cycle's sample is complete when all sensor frames of the layout arrived; it is c
 
 CycleAssembler is the readable reference and the python engine's assembler; the native engine runs
 gateway.runtime.native_assembler.NativeCycleAssembler (this per-frame path in C++), tested against it frame
-by frame (tests/test_native_assembler.py): a change here is a change there.
+by frame (tests/parity/test_native_assembler.py): a change here is a change there.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ class CycleAssembler:
     errors: FrameErrorCounts = field(default_factory=FrameErrorCounts)
     robot_status: RobotStatus | None = None
     # decode with the per-ID generated decoders (drivers.fast_frames: the reference's frames and errors,
-    # tests/test_fast_frames.py); False: FrameDatabase.decode itself (the benchmark's comparison)
+    # tests/unit/test_fast_frames.py); False: FrameDatabase.decode itself (the benchmark's comparison)
     fast_decode: bool = True
 
     def __post_init__(self) -> None:

@@ -219,7 +219,7 @@ class Gateway:
         self._publish_cycle: Callable[[tuple], None] | None = None
         self.clock = clock
         # the native engine assembles in C++ (gateway/native/assembler.cpp: the reference's samples and
-        # counters, tests/test_native_assembler.py); the python engine keeps the readable reference
+        # counters, tests/parity/test_native_assembler.py); the python engine keeps the readable reference
         if config.engine == "native":
             from gateway.runtime.native_assembler import NativeCycleAssembler
             assembler_type: type = NativeCycleAssembler
@@ -229,7 +229,7 @@ class Gateway:
                                         config.safety.max_sync_gap)
         self._own_ids = frozenset(self.db.codecs_by_name[name].frame_id for name in self.db.sent_by("GATEWAY"))
         self._recent_tx = RecentFrames(RECENT_TX_FRAMES)  # to tell our echoes from a second master
-        # the frame path's generated codec (drivers.fast_frames: the reference's bytes, tests/test_fast_frames.py)
+        # the frame path's generated codec (drivers.fast_frames: the reference's bytes, tests/unit/test_fast_frames.py)
         self._frames = FastFrames.of(self.db)
         self._fd_ids = frozenset(cid for cid, c in self.db.codecs_by_id.items() if c.is_fd)
         self._tx = TxMessages(self._fd_ids)

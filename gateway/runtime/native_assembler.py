@@ -1,6 +1,6 @@
 """The native engine's cycle assembler (issue 10): gateway.runtime.assembler.CycleAssembler's per-frame path
 in C++ (gateway/native/assembler.cpp, in gateway._native), the reference's samples, counters and
-words frame by frame (tests/test_native_assembler.py).
+words frame by frame (tests/parity/test_native_assembler.py).
 
 Nothing of the bus contract is written in C++: ``assembler_plan`` hands it the frame IDs, lengths,
 flags, signal places, scales, offsets, signedness and enum member sets of the same compiled DBC

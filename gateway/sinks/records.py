@@ -3,7 +3,7 @@
 The cycle thread builds one tuple of objects that already exist (``CycleTuple``, about 0.3 us);
 the MCAP serializer, the Zenoh publisher and the Foxglove bridge call ``cycle_records`` in their own
 threads. What each topic and key carries is what the gateway built on the cycle before (the four
-dicts of ``cycle_records``; tests/test_sink_records.py holds them to it).
+dicts of ``cycle_records``; tests/unit/test_sink_records.py holds them to it).
 
 A sink that wants the tuple offers ``publish_cycle``; any other ``publish(name, rec)`` callable (a
 replay's collector, a test's) is served the four dicts through ``cycle_publisher``, on the caller's

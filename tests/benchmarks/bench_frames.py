@@ -2,7 +2,7 @@
 
 The gateway's frame path in one process, no bus: the reference codec (drivers/frames.py,
 ``FrameDatabase.decode``/``encode``) against the generated per-ID codec (drivers/fast_frames.py) that
-the gateway runs, which returns the same frames and bytes (tests/test_fast_frames.py). Rows:
+the gateway runs, which returns the same frames and bytes (tests/unit/test_fast_frames.py). Rows:
 
 - decode, per frame: each frame the gateway receives on either layout, from a python-can Message's
   bytearray to the typed frame (the reference gets ``bytes(data)``, as the assembler gave it);
@@ -12,7 +12,7 @@ the gateway runs, which returns the same frames and bytes (tests/test_fast_frame
   JOINT_TORQUE, ACCEL, with STATUS and MOTOR_ABS on their slots; FD: SYNC, FD_SENSORS, STATUS):
   ``CycleAssembler`` with the reference decoder (``fast_decode=False``), with the fast one (what the
   python engine runs), and ``NativeCycleAssembler`` (gateway/native/assembler.cpp: what the native
-  engine runs; the same samples, tests/test_native_assembler.py), each building its Samples.
+  engine runs; the same samples, tests/parity/test_native_assembler.py), each building its Samples.
 
 Each figure is the best of ``--repeats`` runs (the least disturbed by other load), the codecs
 interleaved run by run; each ratio is between two figures of the same run (the per-frame rows:

@@ -3,7 +3,7 @@ reference, per substeps (virtual_robot/plant.py, "Substeps").
 
     python tests/benchmarks/bench_plant_accuracy.py [--joints 6] [--ref 32]
 
-The move (tests/test_plant.py ``_pd_move``): KR15/2, 1 s at 1 kHz, motor PD (30 rad/s, zeta 0.7) with
+The move (tests/unit/test_plant.py ``_pd_move``): KR15/2, 1 s at 1 kHz, motor PD (30 rad/s, zeta 0.7) with
 gravity compensation about sinusoids of 0.3-0.15 rad at 0.4-0.9 Hz, plus a 5 N m torque step on every
 motor for 60 ms that rings the wrist modes; friction (4) on, the native engine. Per run the worst
 over the second and the joints of |theta - theta_ref| in encoder counts, |tau_J - tau_J,ref| in units
@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from robot_model.description import RobotDescription, load_robot_description  # noqa: E402
-from tests.test_plant import _pd_move, _trajectory_error  # noqa: E402  (the tests' move and error measure)
+from tests.unit.test_plant import _pd_move, _trajectory_error  # noqa: E402  (the tests' move and error measure)
 
 ROBOT = Path(__file__).resolve().parents[2] / "configs" / "robots" / "kr15_2.yaml"
 

@@ -1,7 +1,7 @@
 // The virtual robot's plant cycle in C++17 on Pinocchio's C++ API: the mirror of
 // virtual_robot/plant.py (ElasticJointPlant.step_cycle) and of the deterministic part of
 // virtual_robot/sensors.py (SensorModel.sample). The Python code stays the readable reference;
-// every formula here carries the number it has there, and tests/test_native_plant_parity.py holds
+// every formula here carries the number it has there, and tests/parity/test_native_plant_parity.py holds
 // the two engines to 1e-9 relative.
 //
 // Robot side only: nothing in here knows the gateway (the HIL boundary is the CAN bus).
