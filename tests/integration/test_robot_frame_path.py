@@ -88,7 +88,7 @@ def test_a_lockstep_run_with_faults_and_bad_commands_is_the_same_with_either_cod
     desc = load_robot_description(KR15)
     runs = {}
     for reference in (False, True):
-        from tests import test_robot_node as t
+        from tests.integration import test_robot_node as t
 
         orig = t.RobotNode
         t.RobotNode = lambda *a, **kw: orig(*a, reference_codec=reference, **kw)  # type: ignore[misc]

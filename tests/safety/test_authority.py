@@ -194,7 +194,7 @@ def test_only_an_authenticated_operator_can_arm_or_command_torque(tmp_path) -> N
         if k == 200:
             send("operator", 40.0)
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and len(gateway.runtime.requests) < 4:
+            while time.monotonic() < deadline and len(gateway.requests) < 4:
                 time.sleep(0.01)  # the robot waits for the operator's requests, not a guess at Zenoh's speed
 
     try:

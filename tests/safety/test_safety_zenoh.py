@@ -52,7 +52,7 @@ def test_hostile_payloads_on_every_key_are_refused_over_zenoh(tmp_path) -> None:
             for key, payload in HOSTILE:
                 s.put(f"elastic-hil/kr15_2/gateway/cmd/{key}", payload)
             deadline = time.monotonic() + 30.0  # until every refusal is in the queue (generous: a shared host)
-            while time.monotonic() < deadline and len(gateway.runtime.requests) < len(HOSTILE):
+            while time.monotonic() < deadline and len(gateway.requests) < len(HOSTILE):
                 time.sleep(0.01)
         if k == 40:
             seen["refused"] = gateway.stats.requests_refused

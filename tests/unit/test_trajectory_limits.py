@@ -139,7 +139,7 @@ def test_a_refused_setpoint_over_zenoh_comes_back_as_a_setpoint_refused_event(tm
     def send_before_the_first_cycle(k, robot, gateway, stop) -> None:
         if k == 0:  # a put before the sessions are connected is lost: repeat until the gateway holds it
             deadline = time.monotonic() + 30.0
-            while not gateway.runtime.requests and time.monotonic() < deadline:
+            while not gateway.requests and time.monotonic() < deadline:
                 client.put("elastic-hil/kr15_2/gateway/cmd/setpoint", json.dumps(bad))
                 time.sleep(0.2)
 
