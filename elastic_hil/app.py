@@ -4,16 +4,18 @@ or real time), the way ``elastic-hil run`` and the tests use them. The bus is th
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from drivers.bus import open_bus
 from drivers.can_log import CanLogSink, TappedBus
-from drivers.frames import DEFAULT_DBC, FrameDatabase
+from drivers.frames import FrameDatabase
+from gateway.app import SinkSettings, build_gateway
 from gateway.config import GatewayConfig
-from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
+from gateway.runtime.gateway import Gateway
+from gateway.sinks.foxglove_bridge import FoxgloveSettings
 from gateway.sinks.mcap import McapLog
-from gateway.runtime.gateway import Gateway, gateway_metadata
 from virtual_robot.config import RobotConfig
 from virtual_robot.faults import FaultInjector
 from virtual_robot.node import RobotNode
@@ -50,33 +52,19 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     robot_meta = {"robot": {"description": robot_cfg.description.name, "engine": robot_engine(node_cfg.engine),
                             "substeps": str(node_cfg.substeps), "seed": str(node_cfg.seed),
                             "noise": str(node_cfg.noise), "friction": str(node_cfg.friction)}}
-    mcap = McapLog(mcap_path, metadata={**gateway_metadata(gw_cfg), **robot_meta}, lossless=lockstep,
-                   attachments=run_files(gw_cfg.path, gw_cfg.nominal, DEFAULT_DBC)) if mcap_path else None
-    fox = None
-    if mcap is not None or (foxglove is not None and foxglove.live):
-        fox = FoxgloveBridge(gw_cfg.nominal, gw_cfg.bus.cycle_hz, foxglove or FoxgloveSettings(), mcap)
+    app = build_gateway(gw_cfg, gb, db, SinkSettings(mcap_path, extra_metadata=robot_meta, zenoh=zenoh, foxglove=foxglove),
+                        lockstep=lockstep)
+    gateway, mcap = app.gateway, app.mcap
     truth_sink = None
-    if (mcap is not None or fox is not None) and truth_to_mcap:
+    if (mcap is not None or app.foxglove is not None) and truth_to_mcap:
         n = gw_cfg.nominal.n
 
         def truth_sink(t) -> None:  # the in-process stand-in for the robot's Zenoh truth stream
-            import time
             rec = {"cycle": t.cycle, "theta": t.theta[:n], "q": t.q[:n], "dtheta": t.dtheta[:n], "dq": t.dq[:n],
                    "ddq": t.ddq[:n], "tau_j": t.tau_j[:n]}
-            if mcap is not None:
-                mcap.log("/truth", time.time_ns(), rec)
-            if fox is not None:
-                fox.truth(rec)
+            app.truth(rec, time.time_ns())
     robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
                       truth_sink)
-    zen = None
-    if zenoh and gw_cfg.zenoh.enabled:
-        from gateway.sinks.zenoh_sink import GatewayZenoh
-        zen = GatewayZenoh(gw_cfg.zenoh, gw_cfg.nominal.name, gw_cfg.nominal.n)
-    gateway = Gateway(gw_cfg, gb, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
-                      lockstep=lockstep)
-    if zen is not None:
-        zen.attach(gateway, mcap, fox.truth if fox else None)
     stop = threading.Event()
     t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)
     t.start()
@@ -92,12 +80,7 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     finally:
         stop.set()
         t.join(5)
-        if zen is not None:
-            zen.close()
-        if fox is not None:
-            fox.close()  # before the log: its last records go into the file
-        if mcap is not None:
-            mcap.close()
+        app.close()
         rb.shutdown()
         gb.shutdown()
         if can_sink is not None:

@@ -13,7 +13,7 @@ from scipy.signal import butter, filtfilt
 
 from robot_model.description import RobotDescription
 from elastic_hil.naive import naive_with_torque_sensor, naive_without_torque_sensor
-from gateway.runtime.update import MoveSpec
+from gateway.control.moves import MoveSpec
 
 
 @dataclass

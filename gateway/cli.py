@@ -57,11 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
-    from drivers.frames import DEFAULT_DBC, FrameDatabase
+    from drivers.frames import FrameDatabase
+    from gateway.app import SinkSettings, build_gateway
     from gateway.config import load_gateway_config
-    from gateway.sinks.foxglove_bridge import FoxgloveBridge, fan_out, run_files
-    from gateway.sinks.mcap import McapLog, check_log_path
-    from gateway.runtime.gateway import Gateway, gateway_metadata
+    from gateway.sinks.mcap import check_log_path
 
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))
@@ -85,26 +84,17 @@ def run(args: argparse.Namespace) -> int:
         return TappedBus(b, can_log) if can_log is not None else b
 
     bus = open_gateway_bus()
-    gw = None
-    mcap = McapLog(log_path, cfg.flush_s, metadata=gateway_metadata(cfg), lossless=args.lockstep,
-                   attachments=run_files(cfg.path, cfg.nominal, DEFAULT_DBC)) if log_path else None
-    fox_settings = foxglove_settings(args)
-    zen = fox = hygiene = None
+    app = gw = hygiene = None
     stop = {"flag": False}
     signal.signal(signal.SIGINT, lambda *_: stop.__setitem__("flag", True))
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("flag", True))
     try:
-        if cfg.zenoh.enabled and not args.no_zenoh:
-            from gateway.sinks.zenoh_sink import GatewayZenoh
-            zen = GatewayZenoh(cfg.zenoh, cfg.nominal.name, cfg.nominal.n)
-        if mcap is not None or fox_settings.live:
-            fox = FoxgloveBridge(cfg.nominal, cfg.bus.cycle_hz, fox_settings, mcap)
-            if fox.port is not None:
-                print(f"gateway: Foxglove on ws://{fox_settings.host}:{fox.port}", flush=True)
-        gw = Gateway(cfg, bus, db, mcap, fan_out(zen.publish if zen else None, fox.publish if fox else None),
-                     lockstep=args.lockstep, listen_only=args.listen_only, reopen_bus=open_gateway_bus)
-        if zen:
-            zen.attach(gw, mcap, fox.truth if fox else None)
+        sinks = SinkSettings(log_path, cfg.flush_s, zenoh=not args.no_zenoh, foxglove=foxglove_settings(args))
+        app = build_gateway(cfg, bus, db, sinks, lockstep=args.lockstep, listen_only=args.listen_only,
+                            reopen_bus=open_gateway_bus)
+        gw = app.gateway
+        if app.foxglove is not None and app.foxglove.port is not None:
+            print(f"gateway: Foxglove on ws://{sinks.foxglove.host}:{app.foxglove.port}", flush=True)
         print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
         hygiene = None if args.lockstep else realtime.from_arguments("gateway", args)
@@ -125,12 +115,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if hygiene is not None:  # a failed run's way out too (exit_line did it on the good one)
             hygiene.restore_gc()
-        if zen is not None:
-            zen.close()
-        if fox is not None:
-            fox.close()
-        if mcap is not None:
-            mcap.close()
+        if app is not None:
+            app.close()
         error = close_bus(gw.bus if gw is not None else bus)  # the gateway may have reopened it
         if error:
             print(f"gateway: closing the bus on {cfg.bus.interface}:{cfg.bus.channel}: {error}", file=sys.stderr)

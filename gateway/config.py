@@ -17,8 +17,10 @@ from plumbing.validation import (ConfigError, check_keys, get_block, get_bool, g
                             get_vector, load_yaml)
 from robot_model.description import RobotDescription, load_robot_description, scaled_description
 from plumbing.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.runtime.update import (CONTROLLERS, FEEDFORWARDS, OBSERVER_KINDS, MoveSpec, is_tracking, move_of,
-                                move_violations, resolve_engine)
+from gateway.control.design import CONTROLLERS
+from gateway.control.moves import FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
+from gateway.estimation.registry import OBSERVER_KINDS
+from gateway.engine import resolve_engine
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
                  "zenoh", "log", "authority", "engine"})

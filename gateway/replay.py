@@ -28,7 +28,7 @@ import can
 from drivers.frames import FrameDatabase
 from plumbing.jsonenc import dumps
 from gateway.config import GatewayConfig, gateway_config_from_mapping
-from gateway.runtime.update import resolve_engine
+from gateway.engine import resolve_engine
 from gateway.sinks.mcap import McapFileError, read_mcap
 from gateway.runtime.gateway import Gateway
 

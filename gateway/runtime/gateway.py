@@ -31,7 +31,8 @@ from gateway.runtime.assembler import MISSING, CycleAssembler, Sample, SampleFla
 from gateway.runtime.authority import ControlAuthority
 from gateway.config import GatewayConfig
 from gateway.control.controllers import UnsafeGainError
-from gateway.runtime.update import EstimationControl, mass_matrix
+from gateway.runtime.update import EstimationControl
+from robot_model.dynamics import mass_matrix
 from gateway.sinks.mcap import McapLog
 from gateway.runtime.requests import COMMANDING, MODES, PAYLOAD_REQUESTS, SAFETY_KINDS, Request, quote, validate
 from gateway.sinks.records import cycle_publisher

@@ -9,108 +9,20 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
-from plumbing.engines import EngineChoice
+from gateway.control.controllers import AlbuSchaefferController, ControlInput, FrictionCompensation
+from gateway.control.design import build_controller
+from gateway.control.moves import FEEDFORWARDS, PLAN_LEAD_S, MoveSpec
+from gateway.control.planner import MovePlanner
+from gateway.control.trajectory import ReferenceTable
+from gateway.engine import native_module, resolve_engine
+from gateway.estimation.observer import ObserverOutput, initial_state_from_rest
+from gateway.estimation.registry import OBSERVER_KINDS, ObserverSettings, make_observer
 from robot_model.description import RobotDescription
-from robot_model.dynamics import mass_matrix
-from plumbing.sink_worker import HoldOff
-from gateway.control.controllers import (
-    AlbuSchaefferController, ControlInput, FullStateController, LinearizedJoints, MotorPD, albu_gains_for_bandwidth,
-    FrictionCompensation, check_albu_schaeffer_gains, design_gain_schedule, full_state_gains,
-    gravity_stiffness_bound, motor_pd_for_bandwidth,
-)
-from gateway.estimation.fused import estimator_for_layout
-from gateway.estimation.stiffness import stiffness_estimator_for_layout
-from gateway.estimation.observer import AccelerationObserver, ObserverOutput, initial_state_from_rest
-from gateway.control.trajectory import (
-    JointLimits, ReferenceTable, elastic_inverse_dynamics, gravity_reference, move_kinematic_violations,
-    reference_violations, rest_to_rest, rigid_reference,
-)
-
-@dataclass
-class _PlannedMove:
-    """A move being planned or waiting for its start cycle."""
-
-    k_switch: int
-    k0: int
-    future: "Future[tuple[ReferenceTable, list[str]]]"
-    move: "MoveSpec"
-    tag: object = None  # what the requester sent (reported back with the decision)
-    decided: bool = False
-
-
-# (12), the fused estimator of issue 12, or it with the torque-offset state on the link row of (1)
-# (fused_link: needs the link model right, gateway/estimation/fused.py), or that with the online
-# stiffness estimate as its spring model (fused_k, gateway/estimation/stiffness.py)
-OBSERVER_KINDS = ("deluca", "fused", "fused_link", "fused_k")
-CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
-PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
-
-
-@dataclass(frozen=True)
-class MoveSpec:
-    """A rest-to-rest move relative to the start pose: of one joint (1-based) by ``amplitude_rad``,
-    or of several at once by ``amplitudes_rad`` (one per joint; then ``joint`` and ``amplitude_rad``
-    name the joint that moves most, for reports)."""
-
-    joint: int = 1
-    amplitude_rad: float = np.deg2rad(30.0)
-    duration_s: float = 1.0
-    start_s: float = 0.2
-    total_s: float = 3.0
-    amplitudes_rad: tuple[float, ...] | None = None
-
-    def delta(self, n: int) -> np.ndarray:
-        """The move's change of link position per joint (n joints)."""
-        if self.amplitudes_rad is not None:
-            return np.asarray(self.amplitudes_rad, dtype=float)[:n].copy()
-        out = np.zeros(n)
-        if 1 <= self.joint <= n:
-            out[self.joint - 1] = self.amplitude_rad
-        return out
-
-
-def move_of(amplitudes_rad: np.ndarray, duration_s: float, start_s: float = 0.0) -> MoveSpec:
-    """A multi-joint MoveSpec (total_s: the move and 50 ms of rest after it)."""
-    a = np.asarray(amplitudes_rad, dtype=float)
-    j = int(np.argmax(np.abs(a)))
-    return MoveSpec(j + 1, float(a[j]), duration_s, start_s, start_s + duration_s + 0.05, tuple(a.tolist()))
-
-
-def joint_limits(nominal: RobotDescription) -> JointLimits:
-    return JointLimits(nominal.q_lower_rad, nominal.q_upper_rad, np.asarray(nominal.model.velocityLimit, dtype=float),
-                       nominal.torque_limit_nm)
-
-
-def is_tracking(controller_kind: str, feedforward: str) -> bool:
-    """A tracked reference (its velocity and INVDYN torque matter), or a set point a regulator follows."""
-    return controller_kind in ("full_state", "motor_pd") and feedforward in ("elastic", "rigid")
-
-
-def move_violations(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
-                    tracking: bool = True, planned: ReferenceTable | None = None,
-                    pace: Callable[[], None] | None = None) -> list[str]:
-    """Every limit a move breaks (empty: feasible). Tracked moves: positions, velocities and the
-    elastic INVDYN torque demand; set points (a regulator's reference): positions and g(q_d).
-    ``planned``: the move's table if already planned with the same feedforward as the check needs;
-    ``pace``: the planning's yield to the cycle (reference_for_move)."""
-    if not np.any(move.delta(nominal.n)):
-        return []
-    limits = joint_limits(nominal)
-    out = move_kinematic_violations(q_start, move.delta(nominal.n), move.duration_s, limits, velocity=tracking)
-    if out:
-        return out  # no planning for a move already refused
-    table = planned if planned is not None else reference_for_move(
-        nominal, q_start, move, period_s, "elastic" if tracking else "gravity", pace)
-    if pace is not None:
-        pace()
-    return reference_violations(table, limits, velocity=tracking)
 
 
 class CycleResult(NamedTuple):
@@ -138,99 +50,6 @@ def model_link_acceleration(model, data, xi: np.ndarray, K: np.ndarray, D: np.nd
     return np.asarray(pin.aba(model, data, q, dq, tau_j)).copy()
 
 
-FEEDFORWARDS = ("elastic", "rigid", "gravity")
-
-
-def native_module():
-    """gateway._native (built by .ci/setup), or None where it is not built."""
-    try:
-        from gateway import _native
-    except ImportError:
-        return None
-    if not hasattr(_native, "CycleAssemblerCore"):  # built from older sources than these (the assembler came last)
-        return None
-    return _native
-
-
-_ENGINE = EngineChoice("gateway: engine native is not built (gateway._native missing or older than these sources; "
-                       "bash .ci/setup builds it): running the python engine")
-
-
-def resolve_engine(requested: str = "native") -> str:
-    """The engine that will run: ``requested``, or python where the native core is not built
-    (said once per process, on stderr; plumbing.engines)."""
-    return _ENGINE.resolve(requested, lambda: native_module() is not None)
-
-
-def reference_for_move(nominal: RobotDescription, q_start: np.ndarray, move: MoveSpec, period_s: float,
-                       feedforward: str = "elastic", pace: Callable[[], None] | None = None) -> ReferenceTable:
-    """The move's reference: elastic INVDYN (for (13)), the rigid-model one (an industrial motor PD),
-    or gravity only (Tomei's PD / a regulator following the set point). ``pace``: called every few
-    samples while the table is built (the planner thread's wait at the cycle gate; None: no waits)."""
-    n = nominal.n
-    if pace is not None:  # the blend below is one vectorized stretch of the GIL: an open cycle goes first
-        pace()
-    t = np.arange(int(round(move.total_s / period_s)) + 1) * period_s - move.start_s
-    q_end = q_start + move.delta(n)
-    derivs = rest_to_rest(t, move.duration_s, q_start, q_end)
-    if feedforward == "rigid":
-        return rigid_reference(nominal.model, nominal.B, nominal.K, derivs, period_s, pace)
-    if feedforward == "gravity":
-        return gravity_reference(nominal.model, nominal.K, derivs, period_s, pace)
-    return elastic_inverse_dynamics(nominal.model, nominal.B, nominal.K, nominal.D, nominal.S, derivs, period_s,
-                                    pace=pace)
-
-
-def rest_reference(nominal: RobotDescription, q: np.ndarray, period_s: float) -> ReferenceTable:
-    """Rest at q: the static equilibrium each feedforward reduces to when q_d is constant (all its
-    derivatives zero): tau_J,d = g(q), theta_d = q + K^-1 g(q) (model (2) at rest; Albu-Schaeffer (17)),
-    tau_d = g(q), no velocity. In closed form, one gravity call: INVDYN on a constant trajectory gives the
-    same to rounding (tests/unit/test_trajectory_limits.py) after ~1 ms of numpy, in the first estimated cycle."""
-    return gravity_reference(nominal.model, nominal.K, [np.asarray(q, dtype=float)[None, :]], period_s)
-
-
-def inertia_range(nominal: RobotDescription, samples: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """min and max of each m_ii(q) over the joint limits (sampled)."""
-    rng = np.random.default_rng(seed)
-    data = nominal.model.createData()
-    diag = np.array([np.diag(mass_matrix(nominal.model, data, q))
-                     for q in rng.uniform(nominal.q_lower_rad, nominal.q_upper_rad, size=(samples, nominal.n))])
-    return diag.min(axis=0), diag.max(axis=0)
-
-
-def build_controller(kind: str, nominal: RobotDescription, q_start: np.ndarray, bandwidth_rad_s: float,
-                     torque_source: str = "observer", gains: dict | None = None, gain_scheduling: bool = False):
-    """Controller of ``kind`` designed on the nominal model linearized at q_start (m_ii(q_start))."""
-    if kind not in CONTROLLERS:
-        raise ValueError(f"controller kind {kind!r}: expected one of {CONTROLLERS}")
-    n = nominal.n
-    M = mass_matrix(nominal.model, nominal.model.createData(), q_start)
-    m = np.diag(M)
-    B, K, D = nominal.B, nominal.K, nominal.D
-    joints = LinearizedJoints(B, K, D, m)
-    if kind == "full_state":
-        rows = np.vstack([full_state_gains(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)])
-        return FullStateController(rows, joints)
-    if kind == "motor_pd":
-        pd = [motor_pd_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s) for i in range(n)]
-        return MotorPD(np.array([p[0] for p in pd]), np.array([p[1] for p in pd]), joints)
-    if kind == "albu_schaeffer":
-        alpha = gravity_stiffness_bound(nominal.model, nominal.q_lower_rad, nominal.q_upper_rad, 500)
-        if gains:
-            kP, kD, kT, kS = (np.asarray(gains[k], dtype=float) for k in ("kP", "kD", "kT", "kS"))
-        else:
-            g = [albu_gains_for_bandwidth(B[i], K[i], D[i], m[i], bandwidth_rad_s, alpha) for i in range(n)]
-            kP, kD, kT, kS = (np.array([x[j] for x in g]) for j in range(4))
-        check_albu_schaeffer_gains(K, D, kP, kD, kT, kS, alpha)
-        schedule = None
-        if gain_scheduling:
-            lo, hi = inertia_range(nominal)
-            schedule = design_gain_schedule(B, K, D, lo, hi, bandwidth_rad_s, alpha)
-        return AlbuSchaefferController(nominal.model, K, kP, kD, kT, kS, torque_source, schedule=schedule,
-                                       alpha=alpha, D=D)
-    return None
-
-
 class EstimationControl:
     """Observer (12) + one controller + the reference of the active move."""
 
@@ -240,23 +59,12 @@ class EstimationControl:
                  gains: dict | None = None, sigma_min_threshold: float = 0.05,
                  feedforward: str | None = None, gain_scheduling: bool = False, observer_kind: str = "deluca",
                  wire_layout: str | None = None, engine: str = "native") -> None:
-        from gateway.estimation.observer import default_observer_eigenvalues
-
         self.engine = resolve_engine(engine)
         self.nominal = nominal
         self.period_s = period_s
-        if observer_kind not in OBSERVER_KINDS:
-            raise ValueError(f"observer kind {observer_kind!r}: expected one of {OBSERVER_KINDS}")
         self.observer_kind = observer_kind
-        if observer_kind == "fused_k":  # fused_link with the online stiffness estimate (gateway/estimation/stiffness.py)
-            self.observer = stiffness_estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold)
-        elif observer_kind != "deluca":  # issue 12: encoder, torque sensor and accelerometer (gateway/estimation/fused.py)
-            link = observer_kind == "fused_link"
-            self.observer = estimator_for_layout(nominal, period_s, wire_layout, sigma_min_threshold, link, link)
-        else:
-            self.observer = AccelerationObserver(
-                nominal.B, nominal.K, nominal.D, period_s, default_observer_eigenvalues(observer_omega_rad_s),
-                nominal.S, nominal.model, nominal.accel_frame_id, sigma_min_threshold)
+        self.observer = make_observer(observer_kind, nominal, ObserverSettings(
+            period_s, wire_layout, sigma_min_threshold, observer_omega_rad_s))
         self.kind = controller_kind
         self.bandwidth = bandwidth_rad_s
         self.torque_source = torque_source
@@ -271,14 +79,7 @@ class EstimationControl:
             raise ValueError(f"feedforward {self.feedforward!r}: expected one of {FEEDFORWARDS}")
         self.controller = None
         self._designed = False
-        self._planner: ThreadPoolExecutor | None = None
-        self._pending: list[_PlannedMove] = []  # in start order
-        self._busy_until: int | None = None  # the cycle the last accepted move ends in
-        self._decisions: list[tuple[_PlannedMove, str]] = []
-        self.plan_wait_s: float | None = None  # how long a cycle may wait for a late plan (None: for ever, offline)
-        self.plans_deferred = 0  # cycles a move started late because its plan was not done
-        self.reference: ReferenceTable | None = None
-        self.k0: int | None = None
+        self.planner = MovePlanner(nominal, period_s, controller_kind, self.feedforward)
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
@@ -354,139 +155,46 @@ class EstimationControl:
         q0 = xi0[n:2 * n]
         if not self._designed:
             self.design(q0)
-        self.reference, self.k0 = rest_reference(self.nominal, q0, self.period_s), k  # rest where it is
-        self._schedule(k + int(round(self.move.start_s / self.period_s)), k, q0, self.move)
+        self.planner.rest(k, q0)  # rest where it is
+        self.planner.schedule(k + int(round(self.move.start_s / self.period_s)), k, q0, self.move)
 
+    # the reference and the moves: the planner's (gateway.control.planner)
     def plan_move(self, k: int, joint: int, amplitude_rad: float, duration_s: float,
                   lead_s: float = PLAN_LEAD_S, amplitudes_rad: np.ndarray | None = None, tag: object = None) -> int:
-        """A rest-to-rest move of ``joint`` by ``amplitude_rad`` (or of every joint by its entry of
-        ``amplitudes_rad``) from where the reference rests; it starts ``lead_s`` from now, and the
-        reference runs on unchanged until then. Returns the cycle the move starts in.
-
-        Checked before it is accepted (ValueError naming joint, figure and limit): the end pose
-        against the position limits and the blend's peak velocity against the velocity limits now;
-        the INVDYN torque demand once planned (off the cycle): a move that asks too much is then
-        refused (``take_decisions``, which also reports it accepted, with ``tag``) and never starts. One move at a time: a move requested while
-        another is planned or running is refused, never queued behind it or silently replacing it."""
-        if self.reference is None or self.k0 is None:
-            raise ValueError("no reference yet: a move can be planned from the first cycle on")
-        n = self.nominal.n
-        if amplitudes_rad is None:
-            if not 1 <= joint <= n:
-                raise ValueError(f"joint {joint}: expected 1 .. {n}")
-            delta = np.zeros(n)
-            delta[joint - 1] = amplitude_rad
-        else:
-            delta = np.asarray(amplitudes_rad, dtype=float)
-            if delta.shape != (n,):
-                raise ValueError(f"a multi-joint move has one amplitude per joint ({n}), got {len(delta)}")
-        if not (np.all(np.isfinite(delta)) and np.isfinite(duration_s) and duration_s > 0):
-            raise ValueError(f"a move needs a finite amplitude and a duration > 0 s, got {delta.tolist()} rad, "
-                             f"{duration_s} s")
-        if self._busy_until is not None and k < self._busy_until:
-            raise ValueError(f"busy: the move in progress runs until cycle {self._busy_until} (one move at a time; "
-                             f"send this one again after it)")
-        k_start = k + int(round(lead_s / self.period_s))
-        table, k0 = self._table_for(k_start)
-        q_start = table.at(k_start - k0)[0][n:2 * n].copy()
-        move = move_of(delta, duration_s)
-        refused = move_kinematic_violations(q_start, delta, duration_s, joint_limits(self.nominal),
-                                            velocity=is_tracking(self.kind, self.feedforward))
-        if refused:
-            raise ValueError("; ".join(refused))
-        self._schedule(k_start, k_start, q_start, move, tag)
-        return k_start
+        """A rest-to-rest move from where the reference rests (MovePlanner.plan_move)."""
+        return self.planner.plan_move(k, joint, amplitude_rad, duration_s, lead_s, amplitudes_rad, tag)
 
     def take_decisions(self) -> list[tuple[MoveSpec, object, int, str]]:
-        """Moves decided since the last call, once planned and checked: (move, tag, start cycle,
-        reason refused or ''). A plan done early is decided at once; otherwise at the latest in the
-        cycle it would start (a refused one never starts; the reference rests where it is)."""
-        for entry in list(self._pending):
-            if not entry.decided and entry.future.done():
-                self._decide(entry)
-        out, self._decisions = self._decisions, []
-        return [(e.move, e.tag, e.k_switch, reason) for e, reason in out]
-
-    def _decide(self, entry: _PlannedMove) -> bool:
-        """Record the check's outcome once; drop a refused move. True if accepted."""
-        refused = entry.future.result()[1]
-        if not entry.decided:
-            entry.decided = True
-            self._decisions.append((entry, "; ".join(refused)))
-        if refused:
-            if entry in self._pending:
-                self._pending.remove(entry)
-            self._busy_until = max((self._end_cycle(p.k_switch, p.move) for p in self._pending), default=None)
-        return not refused
+        return self.planner.take_decisions()
 
     def reference_at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x_d, tau_d) of cycle k: the present reference, or from its start cycle on a planned one.
-        A plan not done by its start cycle is waited for at most ``plan_wait_s`` (0 in real time: the
-        cycle never waits for a plan); then the present reference holds and the move starts whole
-        in a later cycle (issue 14: a 300 s move held one cycle for 2.4 s)."""
-        while self._pending and k >= self._pending[0].k_switch:
-            entry = self._pending[0]
-            if not entry.future.done():
-                try:
-                    entry.future.result(timeout=self.plan_wait_s)
-                except TimeoutError:
-                    entry.k0 += k + 1 - entry.k_switch
-                    entry.k_switch = k + 1
-                    self.plans_deferred += 1
-                    # the move still runs whole, later: busy as long (a request meanwhile is refused as busy,
-                    # never planned from this plan's table while the cycle would wait for it, _table_for)
-                    self._busy_until = max(self._busy_until or 0, self._end_cycle(entry.k_switch, entry.move))
-                    break
-            if self._decide(entry):
-                self._pending.pop(0)
-                self.k0, self.reference = entry.k0, entry.future.result()[0]
-        return self.reference.at(k - self.k0)
+        return self.planner.reference_at(k)
 
     def wait_planned(self) -> None:
-        """Block until every planned move is computed (benchmarks; the cycle never needs to)."""
-        for entry in self._pending:
-            entry.future.result()
+        self.planner.wait_planned()
 
-    def _table_for(self, k: int) -> tuple[ReferenceTable, int]:
-        """The table (and its k0) that will serve cycle k, without switching to it."""
-        table, k0 = self.reference, self.k0
-        for p in self._pending:
-            if k >= p.k_switch and not p.future.result()[1]:
-                table, k0 = p.future.result()[0], p.k0
-        return table, k0
+    def start_planner(self):
+        return self.planner.start_planner()
 
-    def _schedule(self, k_switch: int, k0: int, q_start: np.ndarray, move: MoveSpec, tag: object = None) -> None:
-        """Plan ``move`` (tens of milliseconds of INVDYN: many cycles) and check it against the
-        limits (move_violations) in the planner thread; it starts in cycle k_switch unless refused."""
-        if not np.any(move.delta(self.nominal.n)):
-            return
-        future = self.start_planner().submit(self._plan_checked, q_start, move)
-        self._pending.append(_PlannedMove(k_switch, k0, future, move, tag))
-        self._busy_until = self._end_cycle(k_switch, move)
+    @property
+    def reference(self) -> ReferenceTable | None:
+        return self.planner.reference
 
-    def _end_cycle(self, k_switch: int, move: MoveSpec) -> int:
-        """The cycle a move starting in cycle k_switch ends in (the busy window's end)."""
-        return k_switch + int(round(move.duration_s / self.period_s))
+    @property
+    def k0(self) -> int | None:
+        return self.planner.k0
 
-    def start_planner(self) -> ThreadPoolExecutor:
-        """The planner thread, started now if not yet. A real-time gateway starts it before its first cycle:
-        started by the first cycle's move, the thread's start-up (and its first hold of the GIL) fell in that
-        cycle. Lock-step and offline start it with the first move (no deadline there)."""
-        if self._planner is None:
-            self._planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="move-planner")
-            self._planner.submit(lambda: None).result()  # its one thread running, waiting for work
-        return self._planner
+    @property
+    def plans_deferred(self) -> int:
+        return self.planner.plans_deferred
 
-    def _plan_checked(self, q_start: np.ndarray, move: MoveSpec) -> tuple[ReferenceTable, list[str]]:
-        """The planner thread's work: it waits at the cycle gate every few samples and between the stages of
-        the plan (HoldOff: in real time most of the plan's ~10 ms of Python take the GIL between the cycles;
-        lock-step and offline never close the gate, so it never waits there)."""
-        pace = HoldOff()
-        table = reference_for_move(self.nominal, q_start, move, self.period_s, self.feedforward, pace)
-        tracking = is_tracking(self.kind, self.feedforward)
-        same = self.feedforward == ("elastic" if tracking else "gravity")
-        return table, move_violations(self.nominal, q_start, move, self.period_s, tracking, table if same else None,
-                                      pace)
+    @property
+    def plan_wait_s(self) -> float | None:
+        return self.planner.plan_wait_s
+
+    @plan_wait_s.setter
+    def plan_wait_s(self, value: float | None) -> None:
+        self.planner.plan_wait_s = value
 
     def step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
              ddq: np.ndarray | None = None, tau_applied_prev: np.ndarray | None = None,

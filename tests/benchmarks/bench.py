@@ -22,7 +22,8 @@ from drivers.busload import classical_frame_bits_worst
 from drivers.frames import FrameDatabase, MotorPosition
 from robot_model.accelerometer import AccelerometerKinematics
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import SensorModel
 
@@ -179,7 +180,7 @@ def _schedule_around(desc, ctrl):
     from the design (the design of a schedule by the gain search finds no gains at 30 rad/s for
     every inertia of the KR15/2's joints; the cycle's cost does not depend on the values)."""
     from gateway.control.controllers import GainSchedule, check_albu_schaeffer_gains
-    from gateway.runtime.update import inertia_range
+    from gateway.control.design import inertia_range
 
     lo, hi = inertia_range(desc, samples=100)
     grid = np.vstack([np.geomspace(lo[i], hi[i], 5) for i in range(desc.n)])

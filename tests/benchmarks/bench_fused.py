@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from gateway.estimation.fused import estimator_for_layout
 from gateway.estimation.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
 from gateway.estimation.stiffness import stiffness_estimator_for_layout

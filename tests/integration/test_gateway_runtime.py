@@ -374,7 +374,7 @@ def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_
 def test_a_setpoint_sent_before_the_first_cycle_is_applied_once_the_reference_exists(tmp_path) -> None:
     """A client may publish a setpoint while the gateway still waits for the robot: the move is
     planned in cycle 1 (from the reference cycle 0 set up), not refused, and it moves the arm."""
-    from gateway.runtime.update import PLAN_LEAD_S
+    from gateway.control.moves import PLAN_LEAD_S
 
     rc, gc = _configs()
     gc = replace(gc, move=replace(gc.move, amplitude_rad=0.0))

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 

@@ -27,7 +27,10 @@ from gateway.control.controllers import (
     AlbuSchaefferController, FullStateController, GainSchedule, MotorPD, check_albu_schaeffer_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
-from gateway.runtime.update import EstimationControl, MoveSpec, inertia_range, native_module, resolve_engine
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
+from gateway.control.design import inertia_range
+from gateway.engine import native_module, resolve_engine
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
 
@@ -226,7 +229,7 @@ def test_without_the_extension_the_python_engine_runs_and_says_so_once() -> None
 
     # a process in which gateway._native cannot be imported (as where it was never built)
     code = ("import sys; sys.modules['gateway._native'] = None\n"
-            "from gateway.runtime.update import resolve_engine\n"
+            "from gateway.engine import resolve_engine\n"
             "print(resolve_engine('native'), resolve_engine('native'), resolve_engine('python'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parents[2])

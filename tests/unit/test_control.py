@@ -13,7 +13,8 @@ from gateway.control.controllers import (
     bandwidth, check_albu_schaeffer_gains, closed_loop_poles, full_state_gains, gravity_stiffness_bound,
     lyapunov_18, min_damping, motor_pd_for_bandwidth,
 )
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque, rest_state
 from virtual_robot.sensors import SensorModel
 
@@ -200,7 +201,7 @@ def test_stiffness_parameterization_gives_the_requested_link_stiffness() -> None
 def test_run_time_gain_changes_are_checked_like_start_up_gains(lwr, kr15) -> None:
     """A gain change is refused with the condition and its numbers ((36) here), or when it leaves
     the linearized joint unstable; the controller keeps its old gains. Safe changes take effect."""
-    from gateway.runtime.update import build_controller
+    from gateway.control.design import build_controller
 
     albu = build_controller("albu_schaeffer", lwr, lwr.q_initial_rad, 15.0)
     before = albu.gains
@@ -233,7 +234,7 @@ def test_moves_are_planned_off_the_cycle_and_start_on_their_cycle(kr15) -> None:
     """The first cycle only holds the rest reference while INVDYN is planned in a thread; from the
     move's start cycle on, the reference is the full plan (the same values as planning in the cycle);
     a run-time move starts PLAN_LEAD_S after its request, from where the reference is then."""
-    from gateway.runtime.update import PLAN_LEAD_S, reference_for_move
+    from gateway.control.moves import PLAN_LEAD_S, reference_for_move
 
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
     ec = EstimationControl(kr15, 1e-3, "full_state", move=move)

@@ -20,7 +20,8 @@ from plumbing.validation import ConfigError
 from drivers.frames import DEFAULT_DBC
 from robot_model.description import load_robot_description
 from gateway.config import gateway_config_from_mapping
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from robot_model.dynamics import mass_matrix
 from gateway.estimation.fused import (
     STATES, WIRE_LSB, FusedEstimator, designed_eigenvalues, error_map, fused_matrices, noise_figures,

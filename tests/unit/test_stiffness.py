@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl, MoveSpec
+from gateway.runtime.update import EstimationControl
+from gateway.control.moves import MoveSpec
 from gateway.estimation.observer import initial_state_from_rest
 from gateway.estimation.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
 from tests.unit.test_fused import implemented_error_map

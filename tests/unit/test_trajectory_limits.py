@@ -16,7 +16,7 @@ from plumbing.validation import ConfigError
 from robot_model.description import load_robot_description
 from elastic_hil.app import run_in_process
 from gateway.config import gateway_config_from_mapping, load_gateway_config
-from gateway.runtime.update import PLAN_LEAD_S, move_of, move_violations, reference_for_move
+from gateway.control.moves import PLAN_LEAD_S, move_of, move_violations, reference_for_move
 from gateway.control.trajectory import BLEND_PEAK_SLOPE, blend
 from virtual_robot.config import load_robot_config
 
@@ -163,7 +163,7 @@ def test_the_hold_is_the_static_equilibrium_each_feedforward_reaches_at_rest(rob
     way: a 2 ms move of amplitude 0), and both against the statics of model (2): K (theta - q) = g(q) = tau_d."""
     import pinocchio as pin
 
-    from gateway.runtime.update import MoveSpec, rest_reference
+    from gateway.control.moves import MoveSpec, rest_reference
 
     desc = load_robot_description(ROBOTS / robot, joints)
     rng = np.random.default_rng(7)
