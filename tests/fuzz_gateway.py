@@ -68,7 +68,7 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
     reader = open_bus(replace(gc.bus, channel=channel))
     gw = Gateway(gc, bus, db, lockstep=True, clock=lambda: 0.0)
     res = FuzzResult()
-    limit = np.asarray(gw._torque_limit)
+    limit = np.asarray(gw.supervisor.torque_limit_nm)
     rate = gc.safety.torque_rate_limit_nm_per_cycle
     theta = tuple(float(x) for x in gc.nominal.q_initial_rad[:3])
     last_tau = np.zeros(3)
@@ -84,9 +84,9 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
         t += 1e-4
         before = gw.assembler.errors.total()
         try:
-            if msg.arbitration_id in gw._own_ids and (msg.arbitration_id, bytes(msg.data)) not in gw._recent_tx:
+            if msg.arbitration_id in gw.port.own_ids and (msg.arbitration_id, bytes(msg.data)) not in gw.port.recent_tx:
                 gw.assembler.errors.foreign += 1
-                gw._second_master("fuzzed frame with the gateway's ID")
+                gw.port.second_master("fuzzed frame with the gateway's ID")
             for s in gw.assembler.poll(t) + gw.assembler.feed(msg, t):
                 gw.process(s)
                 state_of[s.cycle % ALIVE_MODULO] = gw.state.value
@@ -102,7 +102,7 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
     def drain() -> None:
         nonlocal last_tau
         while (m := reader.recv(0)) is not None:
-            if m.arbitration_id != gw.db.frame_id(gw._cmd_type):
+            if m.arbitration_id != gw.db.frame_id(gw.port.cmd_type):
                 continue
             cmd = db.decode(m.arbitration_id, bytes(m.data))
             tau = np.asarray(cmd.tau_m_nm[:3])
@@ -117,7 +117,7 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
     while res.frames < n_frames:
         a = k % ALIVE_MODULO
         tau_j = tuple(rng.uniform(-400, 400) for _ in range(3))
-        fresh = gw._sent_cycle == k - 1 if rng.random() > 0.001 else rng.random() < 0.5  # the truth, seldom forged
+        fresh = gw.port.sent_cycle == k - 1 if rng.random() > 0.001 else rng.random() < 0.5  # the truth, seldom forged
         frames = [Sync(a, k % 65536, rng.random() < 0.9, fresh), MotorPosition(a, theta),
                   JointTorque(a, tau_j), Accel(a, (0.0, 0.0, 9.81))]
         for f in frames:
@@ -130,7 +130,7 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
                                   data=bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 8))))
                 try:
                     db.decode(msg.arbitration_id, bytes(msg.data))
-                    bad = msg.arbitration_id in gw._own_ids
+                    bad = msg.arbitration_id in gw.port.own_ids
                 except FrameError:
                     bad = True
             elif r < 0.06:  # a bit flip: the CRC catches it
@@ -152,7 +152,7 @@ def fuzz(n_frames: int, n_requests: int, seed: int = 0, channel: str = "fuzz") -
                 continue  # dropped
             feed(msg, bad)
         if rng.random() < 0.003:  # a second master's command
-            cid, data = db.encode(gw._cmd_type(a, (1400.0, 1400.0, 1400.0), True))
+            cid, data = db.encode(gw.port.cmd_type(a, (1400.0, 1400.0, 1400.0), True))
             feed(can.Message(arbitration_id=cid, data=data, is_extended_id=False), True)
         if k % 500 == 250:  # an operator re-arms now and then, so ACTIVE cycles are fuzzed too
             gw.request("reset")

@@ -70,8 +70,8 @@ def emit_dicts(gw: Gateway, k, s, theta, tau_j, acc, res, tau, latency, compute)
         gw.publish(name, rec)
 
 
-def emit_tuple(gw: Gateway, *args) -> None:
-    gw._emit(*args)
+def emit_tuple(gw: Gateway, k, s, theta, tau_j, acc, *rest) -> None:
+    gw._emit(k, s, (theta, tau_j, acc), *rest)
 
 
 def measure(gw: Gateway, emit, cycles: int, args_of) -> tuple[float, float, float]:
@@ -115,7 +115,7 @@ def measure_periodic(gw: Gateway, cycles: int, args_of) -> tuple[float, float, f
                 pass
         late[k] = time.perf_counter_ns() - t_open - nominal_ns
         t0 = time.perf_counter_ns()
-        gw._emit(*args[k])
+        emit_tuple(gw, *args[k])
         handoff[k] = time.perf_counter_ns() - t0
         open_gate()
         t_next += 1e-3

@@ -38,13 +38,13 @@ def test_commands_go_out_as_the_reference_s_bytes_through_one_reused_message_on_
         gw = Gateway(gc, tx)
         n = gw.n
         for k, tau, enable in _commands():
-            gw._send_command(k, np.array(tau[:n]), enable)
+            gw.port.send_command(k, np.array(tau[:n]), enable)
             msg = rx.recv(5.0)
             assert msg is not None
             cid, data = DB.encode(TorqueCommand(k % 16, tau[:n] + (0.0,) * (3 - n), enable))
             assert (msg.arbitration_id, bytes(msg.data), msg.dlc, msg.is_fd) == (cid, data, len(data), False)
-            assert (cid, data) in gw._recent_tx  # its echo is known as ours
-        assert list(gw._tx.reused) == [cid]  # one Message for the command ID, its data replaced per send
+            assert (cid, data) in gw.port.recent_tx  # its echo is known as ours
+        assert list(gw.port.tx.reused) == [cid]  # one Message for the command ID, its data replaced per send
     finally:
         tx.shutdown()
         rx.shutdown()
@@ -63,7 +63,7 @@ def test_a_bus_that_keeps_what_it_is_sent_gets_a_fresh_message_each_time() -> No
     n = gw.n
     cmds = _commands()
     for k, tau, enable in cmds:
-        gw._send_command(k, np.array(tau[:n]), enable)
-    assert len({id(m) for m in bus.sent}) == len(cmds) and not gw._tx.reused
+        gw.port.send_command(k, np.array(tau[:n]), enable)
+    assert len({id(m) for m in bus.sent}) == len(cmds) and not gw.port.tx.reused
     for msg, (k, tau, enable) in zip(bus.sent, cmds):  # every kept Message still holds its own frame
         assert bytes(msg.data) == DB.encode(TorqueCommand(k % 16, tau[:n] + (0.0,) * (3 - n), enable))[1]

@@ -306,7 +306,7 @@ def test_the_command_goes_out_before_the_periodic_heartbeat_and_after_an_event_o
 def test_own_frames_are_remembered_long_enough_to_tell_a_lagging_echo_from_a_second_master():
     """udp_multicast loops our frames back; a gateway whose receive queue lags behind a host stall
     sees its own frame again much later: remembered ~1 s (RECENT_TX_FRAMES), not 16 frames."""
-    from gateway.runtime.gateway import RECENT_TX_FRAMES, RecentFrames
+    from gateway.runtime.stats import RECENT_TX_FRAMES, RecentFrames
 
     r = RecentFrames(RECENT_TX_FRAMES)
     r.add(0x0B0, b"first")

@@ -18,7 +18,8 @@ import numpy as np
 
 from drivers.frames import FrameDatabase, Sync
 from gateway.config import load_gateway_config
-from gateway.runtime.gateway import Gateway, LogHistogram, State
+from gateway.runtime.gateway import Gateway, State
+from gateway.runtime.stats import LogHistogram
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 DB = FrameDatabase()
@@ -93,23 +94,23 @@ def _run(frames: list[can.Message], reference: bool) -> dict[str, Any]:
         # done later, which would make the commands depend on the host's load, not on the frame path
         gw.core.plan_wait_s = None
         if reference:
-            gw._send_heartbeat(None, rearm=gw._rearm_pending)  # as run() starts
+            gw.hello()  # as run() starts
             for msg in frames:  # Gateway._run's per-frame path as main 0e1abab had it, in its order
                 t = msg.timestamp
                 samples = gw.assembler.poll(t)
-                if msg.arbitration_id in gw._own_ids and not gw._recent_tx.seen(msg.arbitration_id, bytes(msg.data)):
+                if msg.arbitration_id in gw.port.own_ids and not gw.port.recent_tx.seen(msg.arbitration_id, bytes(msg.data)):
                     gw.assembler.errors.foreign += 1
-                    gw._second_master("frames with the gateway's own IDs that it did not send")
+                    gw.port.second_master("frames with the gateway's own IDs that it did not send")
                 samples += gw.assembler.feed(msg, t)
                 if gw.assembler.sync_rejects_in_row == gw.cfg.safety.stale_cycles:
-                    gw._fault(f"{gw.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
+                    gw.supervisor.fault(f"{gw.assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
                               f"{gw.assembler.last_sync_rejection}")
                 alive = gw.assembler.last_rejected_alive
                 if alive is not None:
                     gw.assembler.last_rejected_alive = None
                     if gw.state is State.FAULT:
-                        gw._send(gw._cmd_type(alive, (0.0,) * gw.layout.joints, False))
-                        gw._safe_alives.add(alive)
+                        gw.port.send(gw.port.cmd_type(alive, (0.0,) * gw.layout.joints, False))
+                        gw.port.safe_alives.add(alive)
                 for s in samples:
                     gw.process(s)
         else:
@@ -118,12 +119,12 @@ def _run(frames: list[can.Message], reference: bool) -> dict[str, Any]:
             gw.run(lambda: bus.queue.qsize() == 0)
         sent = []
         while (m := reader.recv(0)) is not None:
-            if m.arbitration_id in gw._own_ids:
+            if m.arbitration_id in gw.port.own_ids:
                 sent.append((m.arbitration_id, bytes(m.data)))
         summary = {k: v for k, v in gw.stats.summary().items() if "latency" not in k and "compute" not in k
                    and "cpu" not in k}
         return {"sent": sent, "stats": summary, "errors": dict(vars(gw.assembler.errors)), "state": gw.state.value,
-                "causes": list(gw._fault_causes), "records": records}
+                "causes": list(gw.supervisor.fault_causes), "records": records}
     finally:
         for b in (robot, bus, reader):
             b.shutdown()

@@ -149,7 +149,7 @@ def test_gains_x1000_are_refused_by_the_sampled_loop_and_the_bound(tmp_path, rat
 
 
 def test_the_latency_histogram_has_fixed_memory_and_percentiles_within_one_percent() -> None:
-    from gateway.runtime.gateway import LogHistogram
+    from gateway.runtime.stats import LogHistogram
     rng = np.random.default_rng(3)
     v = rng.lognormal(np.log(80.0), 0.6, 200_000)
     h = LogHistogram()
@@ -177,7 +177,7 @@ def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
         core.reference_at(399)  # past the configured move: one move at a time, so the next may come
         deferred_before = core.plans_deferred
         k_start = core.plan_move(400, 1, np.deg2rad(10.0), 300.0)
-        future = core._pending[-1].future
+        future = core.planner._pending[-1].future
         x, _ = core.reference_at(k_start)
         assert not future.done() and core.plans_deferred == deferred_before + 1
         assert np.array_equal(x, core.reference.at(k_start - core.k0)[0])

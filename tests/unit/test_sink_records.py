@@ -14,7 +14,7 @@ from plumbing.jsonenc import dumps
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
 from gateway.sinks.mcap import frame_record, read_mcap
-from gateway.sinks.records import CYCLE_NAMES, cycle_publisher, cycle_records
+from gateway.sinks.records import CYCLE_NAMES, CycleRecord, cycle_publisher, cycle_records
 from virtual_robot.config import load_robot_config
 
 KEYS = {"measurement": {"cycle", "theta", "tau_j", "acc", "flags"},
@@ -58,8 +58,8 @@ def test_the_records_made_later_are_the_ones_made_at_hand_off(tmp_path) -> None:
 def test_a_plain_publish_gets_the_four_records_in_order() -> None:
     n = 2
     xi = np.arange(4 * n, dtype=float)
-    c = (7, xi[:n], None, None, 3, xi, np.zeros(n), float("nan"), False, np.ones(n), np.zeros(n), "ACTIVE",
-         "motor_pd", np.zeros(n), 120.0, 80.0, 1, 0, n)
+    c = CycleRecord(7, xi[:n], None, None, 3, xi, np.zeros(n), float("nan"), False, np.ones(n), np.zeros(n), "ACTIVE",
+                    "motor_pd", np.zeros(n), 120.0, 80.0, 1, 0, n)
     got: list[tuple[str, dict]] = []
     cycle_publisher(lambda name, rec: got.append((name, rec)))(c)
     assert [name for name, _ in got] == list(CYCLE_NAMES) == [name for name, _ in cycle_records(c)]
