@@ -15,7 +15,7 @@ from gateway.app import SinkSettings, build_gateway
 from gateway.config import GatewayConfig
 from gateway.runtime.gateway import Gateway
 from gateway.sinks.foxglove_bridge import FoxgloveSettings
-from gateway.sinks.mcap import McapLog
+from gateway.sinks.mcap_client import McapLog
 from virtual_robot.config import RobotConfig
 from virtual_robot.faults import FaultInjector
 from virtual_robot.node import RobotNode

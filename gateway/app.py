@@ -16,8 +16,10 @@ import can
 from drivers.frames import DEFAULT_DBC, FrameDatabase
 from gateway.config import GatewayConfig
 from gateway.runtime.gateway import Gateway, gateway_metadata
-from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings, fan_out, run_files
-from gateway.sinks.mcap import McapLog
+from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings
+from gateway.sinks.base import fan_out
+from gateway.sinks.mcap_client import run_files
+from gateway.sinks.mcap_client import McapLog
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.frames import FrameDatabase
     from gateway.app import SinkSettings, build_gateway
     from gateway.config import load_gateway_config
-    from gateway.sinks.mcap import check_log_path
+    from gateway.sinks.mcap_client import check_log_path
 
     cfg = load_gateway_config(args.config)
     cfg = replace(cfg, bus=cfg.bus.with_overrides(**bus_overrides(args, cfg.bus.options)))

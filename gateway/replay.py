@@ -11,7 +11,7 @@ either, a cycle ends when it is complete or when the next SYNC arrives (LOG_SAMP
 complete cycle closes as it did live whatever the recording host's timing was; ``sample_timeout_s``
 sets the live deadline instead (a frame later than it is then late, as it was live).
 
-An MCAP is read with every CRC checked (``gateway.sinks.mcap.read_mcap``): a corrupt chunk or a file
+An MCAP is read with every CRC checked (``gateway.sinks.mcap_reader.read_mcap``): a corrupt chunk or a file
 cut short is one ``McapFileError`` naming where, before anything is replayed.
 """
 
@@ -29,7 +29,7 @@ from drivers.frames import FrameDatabase
 from plumbing.jsonenc import dumps
 from gateway.config import GatewayConfig, gateway_config_from_mapping
 from gateway.engine import resolve_engine
-from gateway.sinks.mcap import McapFileError, read_mcap
+from gateway.sinks.mcap_reader import McapFileError, read_mcap
 from gateway.runtime.gateway import Gateway
 
 LOG_SAMPLE_TIMEOUT_S = 60.0  # a CAN log's cycle ends when complete or at the next SYNC, not at a deadline
@@ -217,7 +217,7 @@ def _run(config: GatewayConfig, frames: list[tuple[float, can.Message]], events:
 
     mcap = None
     if out is not None:
-        from gateway.sinks.mcap import McapLog
+        from gateway.sinks.mcap_client import McapLog
         from gateway.runtime.gateway import gateway_metadata
         mcap = McapLog(out, metadata=gateway_metadata(config), lossless=True)  # offline: nothing may drop
     bus = _DiscardBus()

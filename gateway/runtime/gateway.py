@@ -31,8 +31,9 @@ from gateway.runtime.requests import MODES, PAYLOAD_REQUESTS, Request
 from gateway.runtime.stats import Stats
 from gateway.runtime.supervisor import WIRE_STATE, State, Supervisor
 from gateway.runtime.update import CycleResult, EstimationControl
-from gateway.sinks.mcap import McapLog
-from gateway.sinks.records import CycleRecord, cycle_publisher
+from gateway.sinks.mcap_client import McapLog
+from gateway.sinks.records import CycleRecord
+from gateway.sinks.base import cycle_publisher
 from plumbing.sink_worker import CYCLE_GATE
 
 HEARTBEAT_PHASE = 5  # the periodic heartbeat goes out in cycles k with k % 10 == HEARTBEAT_PHASE

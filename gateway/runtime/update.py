@@ -21,7 +21,7 @@ from gateway.control.planner import MovePlanner
 from gateway.control.trajectory import ReferenceTable
 from gateway.engine import native_module, resolve_engine
 from gateway.estimation.observer import ObserverOutput, initial_state_from_rest
-from gateway.estimation.registry import OBSERVER_KINDS, ObserverSettings, make_observer
+from gateway.estimation.registry import ObserverSettings, make_observer
 from robot_model.description import RobotDescription
 
 

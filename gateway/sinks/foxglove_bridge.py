@@ -39,7 +39,7 @@ import pinocchio as pin
 from robot_model.description import ACCEL_FRAME, RobotDescription
 from plumbing.sink_worker import SinkWorker
 from gateway.sinks.foxglove_schemas import FOXGLOVE_SCHEMAS, schema_for, stamp
-from gateway.sinks.records import cycle_publisher, cycle_records
+from gateway.sinks.records import cycle_records
 
 TREES = {"truth": "true/", "estimate": "est/"}
 EST_BASE_OFFSET_M = (0.0, 1.5, 0.0)  # the two arms side by side, not one inside the other
@@ -267,32 +267,3 @@ def _jsonable(rec: dict[str, Any]) -> dict[str, Any]:
             v = None
         out[k] = v
     return out
-
-
-def fan_out(*publishers: Callable[[str, Any], None] | None) -> Callable[[str, Any], None] | None:
-    """One ``publish`` for the gateway that hands each record to every sink given."""
-    sinks = [p for p in publishers if p is not None]
-    if not sinks:
-        return None
-    if len(sinks) == 1:
-        return sinks[0]
-
-    def publish(name: str, rec: Any) -> None:
-        for p in sinks:
-            p(name, rec)
-    cycle_sinks = [cycle_publisher(p) for p in sinks]
-
-    def publish_cycle(cycle: tuple) -> None:  # gateway.sinks.records: each sink makes its dicts itself
-        for p in cycle_sinks:
-            p(cycle)
-    publish.publish_cycle = publish_cycle  # type: ignore[attr-defined]
-    return publish
-
-
-def run_files(gateway_config_path: Path, desc: RobotDescription, dbc_path: Path) -> list[Path]:
-    """The files a run was configured with, to attach to its MCAP (what a reader needs to redo it)."""
-    # a scenario's gateway config is named "<scenario file> (gateway)": the file is the scenario
-    files = [Path(str(gateway_config_path).split(" (")[0]), Path(desc.source), Path(dbc_path)]
-    if desc.urdf_path is not None:
-        files.append(Path(desc.urdf_path))
-    return [f for f in files if f.is_file()]

@@ -1,19 +1,17 @@
-"""One cycle's records, handed to the sinks as one tuple and made into their dicts off the cycle.
+"""One cycle's records, handed to the sinks as one record and made into their dicts off the cycle.
 
 The cycle thread builds one record of objects that already exist (``CycleRecord``);
 the MCAP serializer, the Zenoh publisher and the Foxglove bridge call ``cycle_records`` in their own
 threads. What each topic and key carries is what the gateway built on the cycle before (the four
 dicts of ``cycle_records``; tests/unit/test_sink_records.py holds them to it).
 
-A sink that wants the tuple offers ``publish_cycle``; any other ``publish(name, rec)`` callable (a
-replay's collector, a test's) is served the four dicts through ``cycle_publisher``, on the caller's
-thread, as before.
+How a sink takes a record: gateway.sinks.base.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -58,18 +56,3 @@ def cycle_records(c: CycleRecord) -> tuple[tuple[str, dict[str, Any]], ...]:
         ("diagnostics", {"cycle": c.cycle, "latency_us": c.latency_us, "compute_us": c.compute_us,
                          "overruns": c.overruns, "frame_errors": c.frame_errors, "state": c.mode}),
     )
-
-
-def cycle_publisher(publish: Callable[[str, Any], None]) -> Callable[[CycleRecord], None]:
-    """How to hand ``publish`` one cycle: its sink's own ``publish_cycle`` (the dicts are made in the
-    sink's thread), else the four dicts made here and published one by one."""
-    own = getattr(publish, "publish_cycle", None)
-    if own is None:
-        own = getattr(getattr(publish, "__self__", None), "publish_cycle", None)
-    if own is not None:
-        return own
-
-    def expand(c: CycleRecord) -> None:
-        for name, rec in cycle_records(c):
-            publish(name, rec)
-    return expand

@@ -156,7 +156,7 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     from drivers.bus import open_bus
     from drivers.frames import ALIVE_MODULO, FrameDatabase, TorqueCommand
     from gateway.config import load_gateway_config
-    from gateway.sinks.mcap import McapLog
+    from gateway.sinks.mcap_client import McapLog
     from gateway.runtime.gateway import Gateway, gateway_metadata
 
     cycles = int(seconds * 1000)

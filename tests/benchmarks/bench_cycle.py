@@ -57,7 +57,7 @@ def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None, stages: bool = Fal
     from drivers.frames import FrameDatabase
     from gateway.config import load_gateway_config
     from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings
-    from gateway.sinks.mcap import McapLog
+    from gateway.sinks.mcap_client import McapLog
     from gateway.runtime.gateway import Gateway
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector

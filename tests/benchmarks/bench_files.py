@@ -19,7 +19,7 @@ import numpy as np
 
 from plumbing.jsonenc import dumps
 from gateway.runtime.authority import ControlAuthority
-from gateway.sinks.mcap import read_mcap
+from gateway.sinks.mcap_reader import read_mcap
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 from plumbing.sink_worker import CYCLE_GATE  # noqa: E402
 from plumbing.zenoh_session import ZenohSettings  # noqa: E402
 from gateway.config import load_gateway_config  # noqa: E402
-from gateway.sinks.mcap import McapLog  # noqa: E402
+from gateway.sinks.mcap_client import McapLog  # noqa: E402
 from gateway.runtime.gateway import Gateway  # noqa: E402
 from gateway.sinks.zenoh_sink import GatewayZenoh  # noqa: E402
 

@@ -415,7 +415,7 @@ def test_hard_kill_of_the_gateway_still_leaves_a_finalized_mcap(tmp_path) -> Non
 def test_a_dead_mcap_writer_is_reported_and_never_hangs_the_gateway(tmp_path, capsys) -> None:
     """The writer process killed mid-run (a disk-full or OOM stand-in): logging goes on without
     blocking, close() returns, and one line on stderr says the log is incomplete."""
-    from gateway.sinks.mcap import McapLog
+    from gateway.sinks.mcap_client import McapLog
 
     log = McapLog(tmp_path / "dead.mcap", poll_s=0.001)
     for i in range(100):

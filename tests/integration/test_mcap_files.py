@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from gateway.sinks.mcap import McapFileError, McapLog, read_mcap
+from gateway.sinks.mcap_reader import McapFileError, read_mcap
+from gateway.sinks.mcap_client import McapLog
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -13,8 +13,10 @@ import numpy as np
 from plumbing.jsonenc import dumps
 from elastic_hil.app import run_in_process
 from gateway.config import load_gateway_config
-from gateway.sinks.mcap import frame_record, read_mcap
-from gateway.sinks.records import CYCLE_NAMES, CycleRecord, cycle_publisher, cycle_records
+from gateway.sinks.mcap_format import frame_record
+from gateway.sinks.mcap_reader import read_mcap
+from gateway.sinks.records import CYCLE_NAMES, CycleRecord, cycle_records
+from gateway.sinks.base import cycle_publisher
 from virtual_robot.config import load_robot_config
 
 KEYS = {"measurement": {"cycle", "theta", "tau_j", "acc", "flags"},
