@@ -1,4 +1,4 @@
-# The native cycle core (issue 10): one small extension per side of the bus, sources next to the
+# The native cycle core: one small extension per side of the bus, sources next to the
 # Python they mirror. Built by scikit-build-core as part of `pip install -e .` (.ci/setup).
 #   gateway/native/        -> gateway._native        (observer (12), controllers, friction (4))
 #   virtual_robot/native/  -> virtual_robot._native  (the plant's kernels; added on its own branch)

@@ -1,6 +1,6 @@
 """The frame path's fast codec: one decoder and one encoder per frame ID, generated once at start from
 the same compiled DBC codecs (``drivers.frames.MessageCodec``) that the reference ``FrameDatabase``
-uses, for the gateway's cycle (issue 10: decode + assembly was the largest stage of its own work).
+uses, for the gateway's cycle (decode + assembly was the largest stage of its own work).
 
 What makes the reference slow per frame is generic work: a dict of signal values, a dict of keyword
 arguments, a converter look-up per field, the CRC as a loop over the ID and data bytes. Here each

@@ -1,5 +1,5 @@
 """Motor position on the classical layout: the low bits of the position at 1e-6 rad every cycle,
-unwrapped at the gateway, and the coarse absolute position in a slow frame (issue 12, item 3).
+unwrapped at the gateway, and the coarse absolute position in a slow frame.
 
 The wire (configs/elastic_hil.dbc):
 - ROBOT_MOTOR_POS, every cycle: ``u mod 2**17`` per joint, with ``u = round(theta / 1e-6)`` the

@@ -159,7 +159,7 @@ def torsion_floor_from_k(run: RunData, nominal: RobotDescription, truth: RobotDe
 def fused_shadow_estimate(run: RunData, nominal: RobotDescription, period_s: float, layout: str | None,
                           friction_compensation: bool = True, link: bool = False,
                           stiffness: bool = False) -> dict[str, np.ndarray]:
-    """The fused estimator (issue 12) on a recorded run, beside the loop: the same measurements
+    """The fused estimator on a recorded run, beside the loop: the same measurements
     (theta, tau_J, accelerometer, sample flags) and the same torque input the loop's observer (12)
     had (the applied command of the last cycle minus the friction compensation the loop computed
     from its own estimate). The loop itself ran on (12): a comparison from one run, not two.
@@ -267,7 +267,7 @@ def plot_observer(run: RunData, joint: int, title: str, path: Path, nominal: Rob
         if naive_ts is not None and k in ("q", "dq"):
             ax.plot(run.t_s, naive_ts[k][:, j], ":", label="naive, torque sensor", lw=1.2)
         if fused is not None:
-            ax.plot(run.t_s, fused[k][:, j], "-", label="fused (issue 12)", lw=0.9, alpha=0.8)
+            ax.plot(run.t_s, fused[k][:, j], "-", label="fused", lw=0.9, alpha=0.8)
         ax.set_ylabel(label)
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
@@ -280,7 +280,7 @@ def plot_observer(run: RunData, joint: int, title: str, path: Path, nominal: Rob
         axes[4].plot(run.t_s, (naive_nt["theta"] - naive_nt["q"])[:, j] * 1e3, "-.",
                      label="naive without torque sensor: g(q) / K", lw=1.0)
     if fused is not None:
-        axes[4].plot(run.t_s, (fused["theta"] - fused["q"])[:, j] * 1e3, "-", label="fused (issue 12)", lw=0.9,
+        axes[4].plot(run.t_s, (fused["theta"] - fused["q"])[:, j] * 1e3, "-", label="fused", lw=0.9,
                      alpha=0.8)
     axes[4].set_ylabel("torsion theta - q [mrad]")
     axes[4].set_xlabel("time [s]")

@@ -287,10 +287,10 @@ def _facts(by: dict[str, dict[str, Any]]) -> list[str]:
 
 
 def fused_section(by: dict[str, dict[str, Any]], names: tuple[str, ...] = FUSED_SET) -> list[str]:
-    """Issue 12.4: fused vs (12) and the naive estimate (torque sensor), per observed joint, from the
+    """Fused vs (12) and the naive estimate (torque sensor), per observed joint, from the
     same recorded runs (the fused estimator shadows the loop, which runs on (12)); the goals:
     fused <= 0.5x the better of the two on RMS q' error, <= 0.7x on RMS torsion error."""
-    lines = ["## Fused estimator (issue 12): encoder + torque sensor + accelerometer", "",
+    lines = ["## Fused estimator: encoder + torque sensor + accelerometer", "",
              "The loop ran on observer (12); the fused estimator (observer.kind: fused, gateway/estimation/fused.py) "
              "was replayed on the same recorded measurements and torque inputs, so all three estimates come from "
              "one run. Ratio: fused / the better of (12) and naive TS; goals <= 0.5 (q') and <= 0.7 (torsion). "

@@ -36,7 +36,7 @@ KEYS = frozenset({"name", "title", "kind", "robot_config", "gateway_config", "ro
                   "bandwidth_rad_s", "feedforward", "trajectory", "noise", "seed", "faults", "run_s", "clock", "bus"})
 SCENARIOS = Path(__file__).resolve().parents[1] / "configs" / "scenarios"
 # each a different run (test_scenarios checks it): the 30 deg observer figure is control_long_fullstate's
-# issue 12.4, the estimators compared: matched and K off by 10 %, on the 30 deg and a three-joint move
+# the estimators compared: matched and K off by 10 %, on the 30 deg and a three-joint move
 FUSED_SET = ("fused_30deg", "fused_30deg_k10", "fused_3joint", "fused_3joint_k10")
 STANDARD_SET = ("observer_short", "control_long_fullstate", "control_long_fullstate_rigid", "control_long_pd_elastic",
                 "control_long_pd", "lwr_axis2_pd", "lwr_axis2_statefeedback") + FUSED_SET

@@ -77,7 +77,7 @@ class GatewayConfig:
     flush_s: float = 0.5
     gain_scheduling: bool = False
     authority: AuthoritySettings = AuthoritySettings()
-    observer_kind: str = "deluca"  # (12), "fused", "fused_link" or "fused_k" (issue 12: gateway/estimation/fused.py, stiffness.py)
+    observer_kind: str = "deluca"  # (12), "fused", "fused_link" or "fused_k" (gateway/estimation/fused.py, stiffness.py)
     extra: dict[str, Any] = field(default_factory=dict)
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)

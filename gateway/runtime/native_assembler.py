@@ -1,4 +1,4 @@
-"""The native engine's cycle assembler (issue 10): gateway.runtime.assembler.CycleAssembler's per-frame path
+"""The native engine's cycle assembler: gateway.runtime.assembler.CycleAssembler's per-frame path
 in C++ (gateway/native/assembler.cpp, in gateway._native), the reference's samples, counters and
 words frame by frame (tests/parity/test_native_assembler.py).
 

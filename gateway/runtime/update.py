@@ -85,7 +85,7 @@ class EstimationControl:
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
         self._model_data = nominal.model.createData()
         self.acc_flagged_cycles = 0
-        # the native cycle runs observer (12) or the fused estimators (issue 12: gateway/native/fused.hpp,
+        # the native cycle runs observer (12) or the fused estimators (gateway/native/fused.hpp,
         # fused_k's stiffness estimate included), with the controller, in one call per cycle
         self._fused = observer_kind != "deluca"
         self._native = self._native_cycle() if self.engine == "native" else None

@@ -1,7 +1,7 @@
 """Benchmark (prints figures, not pass/fail): the gateway's cycle, observer (12) + each controller,
 3 joints, as called from Python (``EstimationControl.step``), on the python and native engines;
 and the bare Pinocchio C++ calls the cycle needs, timed in the native harness of the same run
-(``GatewayCycle.time_pinocchio_ns``). Goals (issue 10): native <= 15 us and <= 3x the bare calls.
+(``GatewayCycle.time_pinocchio_ns``). Goals: native <= 15 us and <= 3x the bare calls.
 
     .venv/bin/python tests/benchmarks/bench_cycle.py [--cycles N] [--repeats R]
 

@@ -1,4 +1,4 @@
-"""The fault matrix of issue 14: each injected fault or probe -> the gateway's state, the cycles from
+"""The fault matrix: each injected fault or probe -> the gateway's state, the cycles from
 the injection to the first safe command (zero torque, enable off) and what was logged.
 
     .venv/bin/python tests/benchmarks/bench_faults.py

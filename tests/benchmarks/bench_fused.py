@@ -1,6 +1,6 @@
 """Benchmark that prints figures (not a test): `python tests/benchmarks/bench_fused.py [--cycles N]`.
 
-Cost per cycle of the fused estimator (issue 12) against observer (12) on the same engine (numpy +
+Cost per cycle of the fused estimator against observer (12) on the same engine (numpy +
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
 wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and fused_link
 (with the link row y3: one RNEA more per cycle) and fused_k (fused_link with the online stiffness
@@ -130,7 +130,7 @@ def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[
     return t12, tfu, tf0, tfk
 
 
-GOAL = 1.3  # issue 12: the fused estimator's cost per cycle within 1.3x of (12)'s on the same engine
+GOAL = 1.3  # the fused estimator's cost per cycle within 1.3x of (12)'s on the same engine
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Fuzz figures of issue 14: N fuzzed frames and M fuzzed requests through the gateway's real cycle
+"""Fuzz figures: N fuzzed frames and M fuzzed requests through the gateway's real cycle
 (tests/fuzz_gateway.py). Prints crashes, limit violations and the share of bad inputs counted.
 
     .venv/bin/python tests/benchmarks/bench_fuzz.py --frames 1000000 --requests 100000

@@ -17,7 +17,7 @@ chunks of cycles (``best_rtf``: the fastest chunk of each variant counts; this h
 the fastest chunk is the least disturbed); "vs 6/held/8" is the native row's ratio to that row, in
 this one run. The Python engine (the reference) is timed too, with fewer cycles per chunk.
 
-Goals (issue 10): >= 50x real time for 3 joints, >= 20x for 6 joints. Also the bare native calls
+Goals: >= 50x real time for 3 joints, >= 20x for 6 joints. Also the bare native calls
 (the two kernels without the Python around them).
 """
 

@@ -1,4 +1,4 @@
-"""Memory soak of issue 14: lock-step robot and gateway in one process, MCAP and Zenoh (loopback)
+"""Memory soak: lock-step robot and gateway in one process, MCAP and Zenoh (loopback)
 on, for --minutes; prints the RSS after the first minute and at the end, the growth and its
 extrapolation to one hour (goal: <= 20 MB over 1 h after the first minute).
 

@@ -1,6 +1,6 @@
 """Benchmark that prints figures (not a test): `python tests/benchmarks/bench_wire.py [--cycles N]`.
 
-Observer (12)'s q' error on joints 1-3 over three wires, same robot and run (issue 12 goal: the
+Observer (12)'s q' error on joints 1-3 over three wires, same robot and run (goal: the
 classical layout within 1.5x of the FD layout's, same estimator):
 
 - classical, 5e-5 rad (before): the old ROBOT_MOTOR_POS, emulated exactly on the new wire: the robot

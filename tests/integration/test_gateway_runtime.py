@@ -385,7 +385,7 @@ def test_a_setpoint_sent_before_the_first_cycle_is_applied_once_the_reference_ex
 
     run = run_in_process(rc, gc, 700, tmp_path / "p.mcap", channel=f"rt-{next(_ch)}", robot_hook=early_client)
     events = _read(tmp_path / "p.mcap")["/events"]
-    moves = [e for e in events if "setpoint" in e["kind"]]  # accepted once planned and checked (issue 11.3)
+    moves = [e for e in events if "setpoint" in e["kind"]]  # accepted once planned and checked
     assert [e["kind"] for e in moves] == ["setpoint"] and moves[0]["payload"]["start_cycle"] == 1 + round(PLAN_LEAD_S * 1000)
     assert 1 <= moves[0]["cycle"] <= moves[0]["payload"]["start_cycle"]
     q2 = run.robot.plant.state.q[1] - rc.description.q_initial_rad[1]

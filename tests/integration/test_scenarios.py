@@ -62,7 +62,7 @@ def test_no_standard_scenario_is_another_under_a_second_name() -> None:
 
 
 def test_nominal_scale_per_joint_and_scalar(tmp_path: Path) -> None:
-    """Issue 11.5: K, B, D, friction, link mass and S scale per joint; a scalar means all joints."""
+    """K, B, D, friction, link mass and S scale per joint; a scalar means all joints."""
     import numpy as np
 
     from robot_model.description import load_robot_description

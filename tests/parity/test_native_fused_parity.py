@@ -1,4 +1,4 @@
-"""The fused estimators on the two engines agree (issue 10 item 4, issue 12's cost goal): the native
+"""The fused estimators on the two engines agree: the native
 cycle (gateway/native/fused.hpp in GatewayCycle: the fused update, fused_k's stiffness estimate, the
 controller and friction (4) in one call per cycle) against the Python reference
 (gateway/estimation/fused.py FusedEstimator.update, gateway/estimation/stiffness.py), in closed loops of 10 s on

@@ -1,4 +1,4 @@
-"""The gateway's two engines agree (issue 10): the native cycle (gateway/native, one call per cycle)
+"""The gateway's two engines agree: the native cycle (gateway/native, one call per cycle)
 against the Python reference it mirrors, in closed loops of 10 s on the virtual robot.
 
 How the loop is closed: the plant is driven by the native engine's command; both engines get the

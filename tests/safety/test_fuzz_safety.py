@@ -1,4 +1,4 @@
-"""Issue 14.5: 1e5 fuzzed frames and fuzzed requests on every Zenoh key through the real cycle
+"""1e5 fuzzed frames and fuzzed requests on every Zenoh key through the real cycle
 (tests/fuzz_gateway.py): no exception escapes, every bad input is counted or refused, no command
 exceeds a limit or the rate limit, none is enabled unless ACTIVE."""
 

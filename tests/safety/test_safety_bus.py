@@ -1,4 +1,4 @@
-"""Issue 14.3: the bus cannot be used to get past the gateway. SYNC counter supervision (a jump, a
+"""The bus cannot be used to get past the gateway. SYNC counter supervision (a jump, a
 repeat, a restart are counted and rejected; persisting, a FAULT), frame flags as the DBC says, and a
 second master on the bus (a frame with the gateway's own ID it did not send) detected and reported."""
 

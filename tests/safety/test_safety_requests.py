@@ -1,4 +1,4 @@
-"""Issue 14.2: nothing a request carries gets past the safety layer. Validation at the edge
+"""Nothing a request carries gets past the safety layer. Validation at the edge
 (gateway.runtime.requests), the E-stop latch, a queue that keeps the safety requests, FAULT that an arm
 cannot overwrite, and gain changes checked on the sampled closed loop (gateway.control.sampled_loop)."""
 

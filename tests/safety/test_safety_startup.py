@@ -1,4 +1,4 @@
-"""Issue 11.1-11.2: the start-up transient. The robot applies torque from cycle 0 and says so in each
+"""The start-up transient. The robot applies torque from cycle 0 and says so in each
 SYNC (PrevApplied, PrevFresh); the gateway's observer integrates exactly that torque, and the
 torque-rate limit holds from the first command on, and again on every re-arm."""
 
@@ -17,7 +17,7 @@ from elastic_hil.scenario import STANDARD_SET, load_scenario
 
 _ch = itertools.count()
 START_CYCLES = 200  # 0.2 s at 1 kHz: every standard scenario rests until its move starts at 0.2 s
-# peak q' error bound over the first 0.2 s (issue 11: 0.05 rad/s). The KR15 full-state runs carry a
+# peak q' error bound over the first 0.2 s (0.05 rad/s). The KR15 full-state runs carry a
 # steady ~20 Hz oscillation of the joint-3 estimate at rest (K -5 %, masses +5 %), 0.073 rad/s over
 # cycles 100-200 before this change as after it: not the start-up, so their bound is that floor.
 # Before the accounting fix the start-up peak was 0.50 rad/s, past both bounds.

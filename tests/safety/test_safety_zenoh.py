@@ -1,4 +1,4 @@
-"""Issue 14.2 over a real Zenoh session (loopback, multicast scouting off): hostile payloads on
+"""Requests over a real Zenoh session (loopback, multicast scouting off): hostile payloads on
 every cmd/ key are refused with an event each, none reaches the torque, and a payload past what
 the keys need is stopped by Zenoh's max_message_size before the gateway holds it."""
 

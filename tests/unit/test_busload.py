@@ -47,7 +47,7 @@ def test_over_budget_is_refused_with_the_numbers(db) -> None:
 
 
 def test_the_absolute_position_frame_does_not_make_the_busiest_cycle_busier(db) -> None:
-    """ROBOT_MOTOR_ABS (issue 12) takes cycles an event heartbeat could have taken, and is no longer
+    """ROBOT_MOTOR_ABS takes cycles an event heartbeat could have taken, and is no longer
     than one: the worst case stays 690 of 1000 bit times; without the frame it is the same."""
     from dataclasses import replace
 

@@ -1,4 +1,4 @@
-"""The robot's fault bits reach the estimate (issue 11.4): a saturated accelerometer flags the sample,
+"""The robot's fault bits reach the estimate: a saturated accelerometer flags the sample,
 and observer (12) takes q'' from the link row of model (1) instead of the clipped reading in (11)."""
 
 from __future__ import annotations

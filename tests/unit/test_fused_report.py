@@ -1,4 +1,4 @@
-"""The fused estimator in the report (issue 12.4): replayed beside the loop on the recorded run, it
+"""The fused estimator in the report: replayed beside the loop on the recorded run, it
 reproduces what it computes when it runs in the loop itself; the report states it per joint."""
 
 from __future__ import annotations

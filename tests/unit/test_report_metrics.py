@@ -1,4 +1,4 @@
-"""Report metrics (issue 11.6): a synthetic step response with a known overshoot and a known superposed
+"""Report metrics: a synthetic step response with a known overshoot and a known superposed
 vibration gives both back to 1 %; the naive estimate (11.7) is what its formula says."""
 
 from __future__ import annotations

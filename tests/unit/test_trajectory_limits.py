@@ -1,4 +1,4 @@
-"""Moves checked before they are accepted (issue 11.3): position and velocity limits of the blend,
+"""Moves checked before they are accepted: position and velocity limits of the blend,
 the INVDYN torque demand, one move at a time; config moves refused at load, run-time setpoints by a
 `setpoint_refused` event naming joint, figure and limit."""
 

@@ -1,4 +1,4 @@
-"""The classical wire carries the encoder's resolution (issue 12, item 3): positions modulo
+"""The classical wire carries the encoder's resolution: positions modulo
 0.131072 rad at 1e-6 rad every cycle, unwrapped at the gateway, referenced and checked by the coarse
 absolute frame ROBOT_MOTOR_ABS. Real frames through the real codec and the gateway's assembler."""
 
