@@ -28,7 +28,7 @@ torque command) are drivers._native's FramePacker where the extension is built (
 the generated packer's fast path in C (the same range checks, double arithmetic, round half to even, bits
 and CRC), the generated packer itself for any argument it does not take (an enum, NaN, a value beyond its
 range, a numpy scalar); tests/unit/test_fast_frames.py checks the two give the same bytes or the same error. The
-FD sensor frame packs in 0.8 us against 23 us (tests/benchmarks/bench_robot_frames.py).
+speed-up is measured by tests/benchmarks/bench_robot_frames.py.
 """
 
 from __future__ import annotations

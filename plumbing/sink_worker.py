@@ -10,7 +10,7 @@ The cycle gate: while a cycle is open (its SYNC in, its command not yet out), th
 otherwise a worker that took the GIL in a gap between two of the cycle's frames holds it when the next
 frame arrives, and the cycle waits for it. The work is the same; it moves to the idle part of the period.
 A held-off worker blocks on an event that the gate's opening sets (no GIL while it waits), where a poll
-every 100 us woke it, and had it ask for the GIL, about three times in a typical open cycle (CycleGate).
+would wake it, and have it ask for the GIL, several times in an open cycle (CycleGate).
 """
 
 from __future__ import annotations

@@ -67,8 +67,7 @@ from robot_model.description import Friction, RobotDescription
 from robot_model.dynamics import link_position_at_rest, mass_matrix, motor_position_at_rest
 
 # Pinocchio's ABA with the spatial quantities in the world frame: the same recursion as LOCAL (the
-# default) to rounding, 20-25 % fewer ns per call on these 3- and 6-joint chains (measured in C++
-# against libpinocchio_default, 3 joints 0.94-1.12 us against 1.19-1.21). Both engines use it, so
+# default) to rounding, and cheaper on these 3- and 6-joint chains (tests/benchmarks/bench_plant.py). Both engines use it, so
 # they run the same algorithm; gateway/native/fused.hpp does the same.
 ABA_CONVENTION = pin.Convention.WORLD
 

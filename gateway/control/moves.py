@@ -102,5 +102,5 @@ def rest_reference(nominal: RobotDescription, q: np.ndarray, period_s: float) ->
     """Rest at q: the static equilibrium each feedforward reduces to when q_d is constant (all its
     derivatives zero): tau_J,d = g(q), theta_d = q + K^-1 g(q) (model (2) at rest; Albu-Schaeffer (17)),
     tau_d = g(q), no velocity. In closed form, one gravity call: INVDYN on a constant trajectory gives the
-    same to rounding (tests/unit/test_trajectory_limits.py) after ~1 ms of numpy, in the first estimated cycle."""
+    same to rounding (tests/unit/test_trajectory_limits.py), but costs a table's worth of numpy in the first estimated cycle."""
     return gravity_reference(nominal.model, nominal.K, [np.asarray(q, dtype=float)[None, :]], period_s)

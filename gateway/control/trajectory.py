@@ -24,7 +24,7 @@ from scipy.signal import lfilter
 
 from robot_model.dynamics import motor_position_at_rest
 
-PACE_SAMPLES = 8  # samples between two calls of a table builder's pace (~100 us of Pinocchio calls)
+PACE_SAMPLES = 8  # samples between two calls of a table builder's pace (a few Pinocchio calls each)
 # s(tau) = 126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9: s(0)=0, s(1)=1, derivatives 1..4 zero at both ends
 _BLEND = np.array([70.0, -315.0, 540.0, -420.0, 126.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 

@@ -1,8 +1,8 @@
 """Damped least squares for the small systems of observer (12), in plain floats.
 
 (11) solves y2' - W_A = T_A q'' for q'' with T_A a 3 x n matrix (n <= 3 observed joints). Through
-numpy each call on a 3-vector costs about a microsecond, and an SVD of a 3 x 3 matrix 16 us; the
-same numbers in plain Python floats cost a few microseconds for the whole solve. Both paths use
+numpy each call on a 3-vector has a fixed overhead larger than the arithmetic, and an SVD of a
+3 x 3 matrix more still; in plain Python floats the whole solve costs less than one SVD. Both paths use
 the normal equations N = T^T T:
 
 - sigma_min(T)^2 is N's smallest eigenvalue: closed form for n = 1, 2 and the trigonometric

@@ -49,7 +49,7 @@ class SampleFlag(enum.IntFlag):
     POSITION_UNREFERENCED = 1024  # classical layout: no absolute frame has referenced every joint yet
 
 
-# the flags the per-frame path tests as plain ints: an IntFlag operation is a Python-level call (~1 us)
+# the flags the per-frame path tests as plain ints: an IntFlag operation is a Python-level call
 _FAULT_BITS_ACCEL = int(RobotFault.ACCEL_SATURATED)
 _UNREFERENCED = int(SampleFlag.POSITION_UNREFERENCED)
 RESYNC_RUN = 20  # rejected SYNCs counting up by 1 among themselves: the robot restarted, follow it

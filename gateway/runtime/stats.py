@@ -53,7 +53,7 @@ class LogHistogram:
     LO, RATIO, BINS = 0.1, 1.01, 2084
 
     def __init__(self) -> None:
-        # a list of Python ints, counted into by add (a numpy element's get and set cost ~0.2 us each,
+        # a list of Python ints, counted into by add (a numpy element's get and set are Python-level calls,
         # twice a cycle); ``counts`` is the same as an array
         self._counts = [0] * (self.BINS + 1)  # the last bin: everything below LO
         self.n = 0

@@ -14,7 +14,7 @@ Topics (SI units; arrays over the observed joints in joint order; ``cycle`` is t
 Attachments: the files the run was configured with (configs, DBC, URDF), when given.
 Written by a separate process (``McapLog``): chunks flushed every ``flush_s`` (default 0.5 s);
 SIGINT/SIGTERM of the gateway finalize the file, and so does a hard kill of the gateway (the writer
-sees its pipe close), which loses only the records not yet handed over (about 2 ms).
+sees its pipe close), which loses only the records not yet handed over (the last few cycles).
 
 A disk that fails (full, a file-size limit, an I/O error): the writer cuts the file back to the end
 of its last complete chunk, says so in one stderr line and exits; the gateway keeps running (its
@@ -79,10 +79,10 @@ class McapLog:
     serializes (orjson) and pipes batches to a writer *process* (``python -m gateway.sinks.mcap_writer``)
     that owns the file.
 
-    Why a process: the MCAP writer costs about 8 us of Python per message and a cycle logs about
-    ten; in a thread that time competes for the GIL with the cycle itself. Out of process, the
+    Why a process: the MCAP writer's Python per message, times the ten messages a cycle logs,
+    would in a thread compete for the GIL with the cycle itself. Out of process, the
     file also survives a hard kill of the gateway: the writer sees its stdin close, writes what
-    it got and finalizes (summary and index), so a crash loses only the last hand-off (2 ms).
+    it got and finalizes (summary and index), so a crash loses only the last hand-off.
     The writer runs in its own session and ignores SIGINT/SIGTERM: a Ctrl-C to the terminal's
     process group reaches the gateway, which then closes the log in order.
     """

@@ -10,7 +10,6 @@ set_target_properties(virtual_robot_native PROPERTIES OUTPUT_NAME _native
 target_link_libraries(virtual_robot_native PRIVATE pinocchio::pinocchio_default Boost::serialization)
 install(TARGETS virtual_robot_native LIBRARY DESTINATION virtual_robot)
 # nanobind_add_module builds for size (-Os) unless told otherwise; for Eigen and Pinocchio code that
-# means calls where there should be inlined loops: a 3-joint plant cycle took 202 us instead of 8 us
-# (tests/benchmarks/bench_plant.py, busy host). The hot
+# means calls where there should be inlined loops, many times slower (tests/benchmarks/bench_plant.py). The hot
 # translation unit gets -O2 back (the last -O wins; the bindings and the model loading stay small).
 set_source_files_properties(plant_kernel.cpp PROPERTIES COMPILE_OPTIONS "-O2")
