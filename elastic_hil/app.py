@@ -29,7 +29,7 @@ class InProcessRun:
     mcap: McapLog | None
 
 
-def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None,
+def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, mcap_path: Path | None = None, *,
                    lockstep: bool = True, channel: str | None = None, truth_to_mcap: bool = True,
                    progress=None, zenoh: bool = False, should_stop=None, robot_hook=None,
                    foxglove: FoxgloveSettings | None = None, can_log: Path | None = None) -> InProcessRun:

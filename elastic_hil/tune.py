@@ -204,7 +204,7 @@ def _trial_cost(t: Tuning, results: list[Mapping[str, Any]]) -> tuple[float | No
 
 def write_gains(t: Tuning, ctrl: Mapping[str, Any], cost: float, out: Path) -> tuple[Path, Path]:
     """gains.yaml: the gateway config's ``controller`` block; gateway.yaml: a complete gateway config with it."""
-    from elastic_hil.campaign import _resolve_portable
+    from elastic_hil.campaign.schema import _resolve_portable
     from elastic_hil.scenario import deep_merge
 
     block = {"kind": ctrl["kind"]}

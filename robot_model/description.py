@@ -101,6 +101,45 @@ def _vec6(block: dict, key: str, where: str, full: int, n: int, **kw: Any) -> np
     return np.asarray(get_vector(block, key, where, full, **kw)[:n])
 
 
+def _coupling(data: dict, w: str, n: int, nfull: int) -> np.ndarray:
+    """S of De Luca (2) from the file's sparse ``coupling`` entries (strictly upper triangular)."""
+    S = np.zeros((n, n))
+    coupling = data.get("coupling") or []
+    if not isinstance(coupling, list):
+        raise ConfigError(f"{w}.coupling: expected a list of {{row, col, value_kgm2}}, got {coupling!r}")
+    for i, entry in enumerate(coupling):
+        cw = f"{w}: coupling[{i}]"
+        check_keys(entry, {"row", "col", "value_kgm2"}, cw, required={"row", "col", "value_kgm2"})
+        r, c = get_int(entry, "row", cw), get_int(entry, "col", cw)
+        if not 1 <= r < c <= nfull:
+            raise ConfigError(f"{cw}: S is strictly upper triangular (De Luca (2)): need 1 <= row < col <= {nfull}")
+        if c <= n:
+            S[r - 1, c - 1] = get_number(entry, "value_kgm2", cw)
+    return S
+
+
+def _accelerometer(ab: dict, aw: str, model: pin.Model, urdf_name: str) -> tuple[AccelerometerSpec, int]:
+    """The accelerometer's spec, and its frame added to ``model`` on its link (the mount's rpy, xyz)."""
+    check_keys(ab, ACCEL_KEYS, aw, required=ACCEL_KEYS)
+    acc = AccelerometerSpec(
+        link=str(ab["link"]), xyz_m=np.asarray(get_vector(ab, "xyz_m", aw, 3)),
+        rpy_rad=np.asarray(get_vector(ab, "rpy_rad", aw, 3)),
+        range_mps2=get_number(ab, "range_mps2", aw, positive=True),
+        noise_density_ug_per_sqrt_hz=get_number(ab, "noise_density_ug_per_sqrt_hz", aw, minimum=0),
+        bias_mps2=np.asarray(get_vector(ab, "bias_mps2", aw, 3)),
+        sample_rate_hz=get_number(ab, "sample_rate_hz", aw, positive=True),
+        resolution_bits=int(get_number(ab, "resolution_bits", aw, minimum=4, maximum=32)),
+    )
+    if not model.existFrame(acc.link):
+        raise ConfigError(f"{aw}.link: no link {acc.link!r} in {urdf_name}")
+    parent = model.getFrameId(acc.link)
+    pf = model.frames[parent]
+    mount = pin.SE3(pin.rpy.rpyToMatrix(*acc.rpy_rad), acc.xyz_m)
+    accel_frame_id = model.addFrame(pin.Frame(ACCEL_FRAME, pf.parentJoint, parent, pf.placement * mount,
+                                              pin.FrameType.OP_FRAME))
+    return acc, accel_frame_id
+
+
 def load_robot_description(path: str | Path, joints_simulated: int | None = None) -> RobotDescription:
     """Load and validate a robot description YAML; errors name the file and field."""
     path = Path(path)
@@ -143,38 +182,9 @@ def load_robot_description(path: str | Path, joints_simulated: int | None = None
     if np.any(fr.stiction_nm < fr.coulomb_nm):
         raise ConfigError(f"{fw}: stiction_nm must be >= coulomb_nm per joint")
 
-    S = np.zeros((n, n))
-    coupling = data.get("coupling") or []
-    if not isinstance(coupling, list):
-        raise ConfigError(f"{w}.coupling: expected a list of {{row, col, value_kgm2}}, got {coupling!r}")
-    for i, entry in enumerate(coupling):
-        cw = f"{w}: coupling[{i}]"
-        check_keys(entry, {"row", "col", "value_kgm2"}, cw, required={"row", "col", "value_kgm2"})
-        r, c = get_int(entry, "row", cw), get_int(entry, "col", cw)
-        if not 1 <= r < c <= nfull:
-            raise ConfigError(f"{cw}: S is strictly upper triangular (De Luca (2)): need 1 <= row < col <= {nfull}")
-        if c <= n:
-            S[r - 1, c - 1] = get_number(entry, "value_kgm2", cw)
+    S = _coupling(data, w, n, nfull)
 
-    ab = data["accelerometer"]
-    aw = f"{w}: accelerometer"
-    check_keys(ab, ACCEL_KEYS, aw, required=ACCEL_KEYS)
-    acc = AccelerometerSpec(
-        link=str(ab["link"]), xyz_m=np.asarray(get_vector(ab, "xyz_m", aw, 3)),
-        rpy_rad=np.asarray(get_vector(ab, "rpy_rad", aw, 3)),
-        range_mps2=get_number(ab, "range_mps2", aw, positive=True),
-        noise_density_ug_per_sqrt_hz=get_number(ab, "noise_density_ug_per_sqrt_hz", aw, minimum=0),
-        bias_mps2=np.asarray(get_vector(ab, "bias_mps2", aw, 3)),
-        sample_rate_hz=get_number(ab, "sample_rate_hz", aw, positive=True),
-        resolution_bits=int(get_number(ab, "resolution_bits", aw, minimum=4, maximum=32)),
-    )
-    if not model.existFrame(acc.link):
-        raise ConfigError(f"{aw}.link: no link {acc.link!r} in {urdf.name}")
-    parent = model.getFrameId(acc.link)
-    pf = model.frames[parent]
-    mount = pin.SE3(pin.rpy.rpyToMatrix(*acc.rpy_rad), acc.xyz_m)
-    accel_frame_id = model.addFrame(pin.Frame(ACCEL_FRAME, pf.parentJoint, parent, pf.placement * mount,
-                                              pin.FrameType.OP_FRAME))
+    acc, accel_frame_id = _accelerometer(data["accelerometer"], f"{w}: accelerometer", model, urdf.name)
 
     tb = data["torque_sensor"]
     tw = f"{w}: torque_sensor"

@@ -60,6 +60,34 @@ def _inject(sample, injector, node) -> None:
         print(f"robot: ignored fault request: {exc}", file=sys.stderr, flush=True)
 
 
+def _say_summary(node: Any, seconds: float) -> None:
+    """The run's closing lines: the robot's counters, and its stage table where timed."""
+    st = node.stats
+    print(f"robot: {st.cycles} cycles in {seconds:.1f} s; commands fresh {st.commands_fresh}, "
+          f"missed {st.commands_missed} ({st.commands_missed_before_first} before the first), "
+          f"bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; watchdog trips {st.watchdog_trips}; "
+          f"overruns {st.overruns} ({st.overruns_before_first_command} before the first command); "
+          f"bus errors rx {st.rx_errors} tx {st.tx_errors}", flush=True)
+    if node.stage_times is not None:
+        for line in node.stage_summary():
+            print(line, flush=True)
+
+
+def _close_zenoh(publisher: Any, faults_sub: Any, session: Any, targets: dict[str, Any]) -> None:
+    """The truth publisher, the fault subscriber and the session, in that order; a fault request from
+    then on finds no node (``targets`` emptied: _inject_into)."""
+    if publisher is not None:
+        publisher.close()
+    targets.clear()
+    if faults_sub is not None:
+        try:
+            faults_sub.undeclare()
+        except Exception:  # a session already closed underneath: nothing left to undeclare
+            pass
+    if session is not None:
+        session.close()
+
+
 def run(args: argparse.Namespace) -> int:
     # imported here, not at the top: `--help` must not wait for numpy, Pinocchio and python-can
     from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
@@ -123,27 +151,11 @@ def run(args: argparse.Namespace) -> int:
         node.run(limit, lambda: stop["flag"])
         if hygiene is not None:
             hygiene.exit_line()
-        st = node.stats
-        print(f"robot: {st.cycles} cycles in {time.monotonic() - t0:.1f} s; commands fresh {st.commands_fresh}, "
-              f"missed {st.commands_missed} ({st.commands_missed_before_first} before the first), bad CRC {st.commands_bad_crc}, stale {st.commands_stale}; "
-              f"watchdog trips {st.watchdog_trips}; overruns {st.overruns} ({st.overruns_before_first_command} before the first command); bus errors rx {st.rx_errors} "
-              f"tx {st.tx_errors}", flush=True)
-        if node.stage_times is not None:
-            for line in node.stage_summary():
-                print(line, flush=True)
+        _say_summary(node, time.monotonic() - t0)
     finally:
         if hygiene is not None:  # a failed run's way out too (exit_line did it on the good one)
             hygiene.restore_gc()
-        if publisher is not None:
-            publisher.close()
-        targets.clear()  # a fault request from now on finds no node (_inject_into)
-        if faults_sub is not None:
-            try:
-                faults_sub.undeclare()
-            except Exception:  # a session already closed underneath: nothing left to undeclare
-                pass
-        if session is not None:
-            session.close()
+        _close_zenoh(publisher, faults_sub, session, targets)
         error = close_bus(bus)
         if error:
             print(f"robot: closing the bus on {bus_settings.interface}:{bus_settings.channel}: {error}", file=sys.stderr)
