@@ -27,6 +27,8 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -234,137 +236,170 @@ def write_gains(t: Tuning, ctrl: Mapping[str, Any], cost: float, out: Path) -> t
     return gains_file, gateway_file
 
 
+class _TuningRun:
+    """One tuning's ask-and-tell loop: trials asked from the Optuna study, each trial's runs on the
+    Dask client (started at the first safe trial: a tuning whose trials are all pruned runs nothing),
+    told back as they complete, every trial recorded in trials.jsonl."""
+
+    def __init__(self, t: Tuning, out: Path, study: Any, design: Any, scheduler: str | None, workers: int | None,
+                 client: Any, progress: bool) -> None:
+        from tqdm import tqdm
+
+        self.t, self.out, self.study, self.design = t, out, study, design
+        self.scheduler, self.workers, self.client, self.cluster = scheduler, workers, client, None
+        self.store = ResultStore(out)
+        self.n = t.campaign.joints
+        self.log = (out / "trials.jsonl").open("w")
+        self.bar = tqdm(total=t.trials, desc=t.name, file=sys.stderr, disable=not progress, unit="trial")
+        self.asked = self.pruned = self.failed = self.runs = 0
+        self.inflight: dict[int, dict[str, Any]] = {}
+        self.owner: dict[str, tuple[int, dict[str, Any]]] = {}  # future key -> (trial, run spec)
+        self.ac: Any = None  # made with the client (it needs one)
+
+    def get_client(self) -> Any:
+        from distributed import Client
+
+        if self.client is None:
+            if self.scheduler:
+                self.client = Client(self.scheduler)
+            else:
+                self.cluster = local_cluster(self.workers)
+                self.client = Client(self.cluster)
+        return self.client
+
+    def parallel(self, given_client: bool) -> int:
+        """Trials in flight at once: the tuning's own figure, the cluster's workers, or the CPUs."""
+        if self.t.parallel:
+            return self.t.parallel
+        if given_client or self.scheduler:
+            return max(1, len(self.get_client().scheduler_info().get("workers", {})))
+        return self.workers or len(os.sched_getaffinity(0))
+
+    def record(self, trial: Any, state: str, ctrl: Mapping[str, Any], cost: float | None, reason: str) -> None:
+        self.log.write(json.dumps({"trial": trial.number, "state": state, "controller": ctrl, "cost": cost,
+                                   "reason": reason}, default=float) + "\n")
+        self.log.flush()
+        self.bar.update(1)
+
+    def finish(self, num: int) -> None:
+        from optuna.trial import TrialState
+
+        f = self.inflight.pop(num)
+        cost, why = _trial_cost(self.t, [f["results"][s["key"]] for s in f["specs"]])
+        if cost is None:
+            self.failed += 1
+            self.study.tell(f["trial"], state=TrialState.FAIL)
+            self.record(f["trial"], "failed", f["ctrl"], None, why)
+        else:
+            self.study.tell(f["trial"], cost)
+            self.record(f["trial"], "complete", f["ctrl"], cost, "")
+
+    def launch(self) -> None:
+        """Ask one trial: pruned at once if its gains are unsafe, else its runs submitted (or found
+        in the store from an earlier, stopped tuning)."""
+        from distributed import as_completed
+        from optuna.trial import TrialState
+
+        from elastic_hil.campaign import execute_run
+
+        t = self.t
+        trial = self.study.ask()
+        self.asked += 1
+        ctrl = trial_controller(t, suggest(trial, t.search, self.n), self.n, self.design)
+        why = precheck(t, ctrl)
+        if why:  # unsafe: pruned before any simulation
+            self.pruned += 1
+            self.study.tell(trial, state=TrialState.PRUNED)
+            self.record(trial, "pruned", ctrl, None, why)
+            return
+        specs = [run_spec(t.campaign, dict(p, controller=ctrl), keep_mcap=False) for p in t.campaign.runs]
+        entry = {"trial": trial, "ctrl": ctrl, "specs": specs, "results": {}}
+        self.inflight[trial.number] = entry
+        for s in specs:
+            done = self.store.load(s["key"])
+            if done is not None:  # the same run in an earlier (stopped) tuning: not run again
+                entry["results"][s["key"]] = done
+                continue
+            if self.ac is None:
+                self.get_client()
+                self.ac = as_completed()
+            fut = self.client.submit(execute_run, s, key=f"elastic-hil-run-{s['key']}-t{trial.number}", pure=False)
+            self.owner[fut.key] = (trial.number, s)
+            self.ac.add(fut)
+            self.runs += 1
+        if len(entry["results"]) == len(specs):
+            self.finish(trial.number)
+
+    def collect_one(self) -> None:
+        """The next run to complete, into the store and its trial (told once all its runs are in)."""
+        fut = next(self.ac)
+        num, s = self.owner.pop(fut.key)
+        try:
+            res = fut.result()
+        except Exception as e:
+            res = {"key": s["key"], "status": "failed", "reason": f"worker lost: {type(e).__name__}: {e}", "row": {},
+                   "mcap": None, "wall_s": None}
+        self.store.write(s, res)
+        fut.release()
+        entry = self.inflight[num]
+        entry["results"][s["key"]] = res
+        if len(entry["results"]) == len(entry["specs"]):
+            self.finish(num)
+
+    def loop(self, parallel: int) -> None:
+        while self.asked < self.t.trials or self.inflight:
+            while self.asked < self.t.trials and len(self.inflight) < parallel:
+                self.launch()
+            if self.inflight:
+                self.collect_one()
+
+    def close(self, own_client: bool) -> None:
+        self.bar.close()
+        self.log.close()
+        if own_client and self.client is not None:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+
+
+def _first_trial(t: Tuning, n: int) -> dict[str, float]:
+    """The gateway's own design as trial 0 (every relative factor 1): the tuned gains are never worse
+    on this cost."""
+    first: dict[str, float] = {}
+    for k, sp in t.search.items():
+        if isinstance(sp, Mapping) and sp.get("relative") and sp["low"] <= 1.0 <= sp["high"]:
+            first.update({f"{k}_j{j + 1}": 1.0 for j in range(n)} if sp.get("per_joint") else {k: 1.0})
+    return first
+
+
 def tune(t: Tuning, out: Path, scheduler: str | None = None, workers: int | None = None, progress: bool = True,
          client: Any = None) -> TuneOutcome:
     import optuna
-    from distributed import Client, as_completed
     from optuna.trial import TrialState
-    from tqdm import tqdm
-
-    from elastic_hil.campaign import execute_run
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    store = ResultStore(out)
     n = t.campaign.joints
     relative = any(isinstance(s, Mapping) and s.get("relative") for s in t.search.values())
     design = design_gains(t) if relative else None
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=t.seed),
                                 study_name=t.name)
-    if relative:  # the gateway's own design is trial 0: the tuned gains are never worse on this cost
-        first: dict[str, float] = {}
-        for k, sp in t.search.items():
-            if isinstance(sp, Mapping) and sp.get("relative") and sp["low"] <= 1.0 <= sp["high"]:
-                first.update({f"{k}_j{j + 1}": 1.0 for j in range(n)} if sp.get("per_joint") else {k: 1.0})
-        if first:
-            study.enqueue_trial(first, skip_if_exists=True)
+    first = _first_trial(t, n) if relative else {}
+    if first:
+        study.enqueue_trial(first, skip_if_exists=True)
     own = client is None
-    cluster = None
-
-    def get_client() -> Any:  # started at the first safe trial: a tuning whose trials are all pruned runs nothing
-        nonlocal client, cluster
-        if client is None:
-            if scheduler:
-                client = Client(scheduler)
-            else:
-                cluster = local_cluster(workers)
-                client = Client(cluster)
-        return client
-
-    if t.parallel:
-        parallel = t.parallel
-    elif client is not None or scheduler:
-        parallel = max(1, len(get_client().scheduler_info().get("workers", {})))
-    else:
-        import os
-        parallel = workers or len(os.sched_getaffinity(0))
-    log = (out / "trials.jsonl").open("w")
-    bar = tqdm(total=t.trials, desc=t.name, file=__import__("sys").stderr, disable=not progress, unit="trial")
-    asked = pruned = failed = runs = 0
-    inflight: dict[int, dict[str, Any]] = {}
-    owner: dict[str, tuple[int, dict[str, Any]]] = {}  # future key -> (trial, run spec)
-    ac: Any = None  # made with the client (it needs one)
-
-    def record(trial: Any, state: str, ctrl: Mapping[str, Any], cost: float | None, reason: str) -> None:
-        log.write(json.dumps({"trial": trial.number, "state": state, "controller": ctrl, "cost": cost,
-                              "reason": reason}, default=float) + "\n")
-        log.flush()
-        bar.update(1)
-
-    def finish(num: int) -> None:
-        nonlocal failed
-        f = inflight.pop(num)
-        cost, why = _trial_cost(t, [f["results"][s["key"]] for s in f["specs"]])
-        if cost is None:
-            failed += 1
-            study.tell(f["trial"], state=TrialState.FAIL)
-            record(f["trial"], "failed", f["ctrl"], None, why)
-        else:
-            study.tell(f["trial"], cost)
-            record(f["trial"], "complete", f["ctrl"], cost, "")
-
-    def launch() -> None:
-        nonlocal asked, pruned, runs, ac
-        trial = study.ask()
-        asked += 1
-        ctrl = trial_controller(t, suggest(trial, t.search, n), n, design)
-        why = precheck(t, ctrl)
-        if why:  # unsafe: pruned before any simulation
-            pruned += 1
-            study.tell(trial, state=TrialState.PRUNED)
-            record(trial, "pruned", ctrl, None, why)
-            return
-        specs = [run_spec(t.campaign, dict(p, controller=ctrl), keep_mcap=False) for p in t.campaign.runs]
-        entry = {"trial": trial, "ctrl": ctrl, "specs": specs, "results": {}}
-        inflight[trial.number] = entry
-        for s in specs:
-            done = store.load(s["key"])
-            if done is not None:  # the same run in an earlier (stopped) tuning: not run again
-                entry["results"][s["key"]] = done
-                continue
-            if ac is None:
-                get_client()
-                ac = as_completed()
-            fut = client.submit(execute_run, s, key=f"elastic-hil-run-{s['key']}-t{trial.number}", pure=False)
-            owner[fut.key] = (trial.number, s)
-            ac.add(fut)
-            runs += 1
-        if len(entry["results"]) == len(specs):
-            finish(trial.number)
-
+    run = _TuningRun(t, out, study, design, scheduler, workers, client, progress)
     try:
-        while asked < t.trials or inflight:
-            while asked < t.trials and len(inflight) < parallel:
-                launch()
-            if not inflight:
-                continue
-            fut = next(ac)
-            num, s = owner.pop(fut.key)
-            try:
-                res = fut.result()
-            except Exception as e:
-                res = {"key": s["key"], "status": "failed", "reason": f"worker lost: {type(e).__name__}: {e}", "row": {},
-                       "mcap": None, "wall_s": None}
-            store.write(s, res)
-            fut.release()
-            entry = inflight[num]
-            entry["results"][s["key"]] = res
-            if len(entry["results"]) == len(entry["specs"]):
-                finish(num)
+        run.loop(run.parallel(given_client=not own))
     finally:
-        bar.close()
-        log.close()
-        if own and client is not None:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+        run.close(own)
     done = [tr for tr in study.trials if tr.state == TrialState.COMPLETE]
     if not done:
-        raise ValueError(f"tune {t.path}: no trial completed ({pruned} pruned before any run by the stability "
-                         f"conditions, {failed} failed); see {out / 'trials.jsonl'}")
+        raise ValueError(f"tune {t.path}: no trial completed ({run.pruned} pruned before any run by the stability "
+                         f"conditions, {run.failed} failed); see {out / 'trials.jsonl'}")
     best = study.best_trial
     best_ctrl = trial_controller(t, suggest(optuna.trial.FixedTrial(best.params), t.search, n), n, design)
     gains_file, gateway_file = write_gains(t, best_ctrl, float(best.value), out)
-    return TuneOutcome(float(best.value), best.number, best_ctrl, asked, pruned, failed, runs, gains_file,
-                       gateway_file, time.perf_counter() - t0)
+    return TuneOutcome(float(best.value), best.number, best_ctrl, run.asked, run.pruned, run.failed, run.runs,
+                       gains_file, gateway_file, time.perf_counter() - t0)
