@@ -50,9 +50,9 @@ def _absolute(mapping: dict[str, Any], base: Path) -> dict[str, Any]:
 
 
 def _feedforward(gc) -> str:
-    if gc.controller == "albu_schaeffer":
+    if gc.controller.kind == "albu_schaeffer":
         return "gravity g(q_d) (regulator (6))"
-    return gc.feedforward or ("rigid" if gc.controller == "motor_pd" else "elastic")
+    return gc.controller.feedforward or ("rigid" if gc.controller.kind == "motor_pd" else "elastic")
 
 
 def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel: str | None = None,
@@ -80,11 +80,11 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
                  "fault": r.gateway.fault_reason, "frame_errors": r.gateway.assembler.errors.__dict__}
     run = load_run(mcap, gc.bus.cycle_hz)
     period = 1.0 / gc.bus.cycle_hz
-    fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation)
-    fused_link = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation, link=True)
-    fused_k = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation, stiffness=True)
+    fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.controller.friction_compensation)
+    fused_link = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.controller.friction_compensation, link=True)
+    fused_k = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.controller.friction_compensation, stiffness=True)
     m = metrics(run, gc.move, gc.nominal, rc.description, sc.is_step(), period, fused, fused_link, fused_k)
-    result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller,
+    result = {"scenario": sc.name, "title": sc.title, "kind": sc.kind, "controller": gc.controller.kind,
               "feedforward": _feedforward(gc), "step": sc.is_step(), "metrics": m, "run": stats}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     figs: dict[str, str] = {}
@@ -93,7 +93,7 @@ def run_scenario(sc: Scenario, out: Path, interface: str | None = None, channel:
                                                                  else f"{sc.name}_observer.png")
         plot_observer(run, gc.move.joint, sc.title, out / figs[next(iter(figs))], gc.nominal, period, fused)
         if sc.kind == "control":
-            plot_comparison({gc.controller: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
+            plot_comparison({gc.controller.kind: run}, gc.move.joint, sc.title, out / f"{sc.name}.png")
             figs[f"{sc.name}: response"] = f"{sc.name}.png"
     (out / "report.md").write_text(_report([result], figs, f"Run: {sc.title}",
                                            "\n".join(fused_section({sc.name: result}, (sc.name,)))))

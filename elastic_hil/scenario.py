@@ -77,7 +77,7 @@ class Scenario:
         """A set-point step: the reference is faster than the closed loop (duration x bandwidth < 1),
         so the response is a step response, not the tracking of a move."""
         g = self.gateway_config()
-        return g.move.duration_s * g.bandwidth_rad_s < 1.0
+        return g.move.duration_s * g.controller.bandwidth_rad_s < 1.0
 
     def with_bus(self, **bus: Any) -> "Scenario":
         from dataclasses import replace

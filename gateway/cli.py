@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         gw = app.gateway
         if app.foxglove is not None and app.foxglove.port is not None:
             print(f"gateway: Foxglove on ws://{sinks.foxglove.host}:{app.foxglove.port}", flush=True)
-        print(f"gateway: {cfg.controller} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
+        print(f"gateway: {cfg.controller.kind} on {cfg.bus.interface}:{cfg.bus.channel} ({cfg.bus.layout}), "
               f"{cfg.nominal.n} joints, log {log_path or 'off'}", flush=True)
         hygiene = None if args.lockstep else realtime.from_arguments("gateway", args)
         if hygiene is not None:

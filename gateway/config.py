@@ -17,9 +17,9 @@ from plumbing.validation import (ConfigError, check_keys, get_block, get_bool, g
                             get_vector, load_yaml)
 from robot_model.description import RobotDescription, load_robot_description, scaled_description
 from plumbing.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
-from gateway.control.design import CONTROLLERS
+from gateway.control.design import CONTROLLERS, ControllerSettings
 from gateway.control.moves import FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
-from gateway.estimation.registry import OBSERVER_KINDS
+from gateway.estimation.registry import OBSERVER_KINDS, ObserverSettings
 from gateway.engine import resolve_engine
 
 TOP = frozenset({"robot", "joints_observed", "nominal_scale", "bus", "observer", "controller", "move", "safety",
@@ -62,22 +62,14 @@ class GatewayConfig:
     path: Path
     nominal: RobotDescription
     bus: BusSettings
-    observer_omega_rad_s: float
-    sigma_min_threshold: float
-    controller: str
-    bandwidth_rad_s: float
-    torque_source: str
-    friction_compensation: bool
-    feedforward: str | None
-    gains: dict | None
+    observer: ObserverSettings
+    controller: ControllerSettings
     move: MoveSpec
     safety: SafetySettings
     zenoh: ZenohSettings
     mcap_path: Path | None = None
     flush_s: float = 0.5
-    gain_scheduling: bool = False
     authority: AuthoritySettings = AuthoritySettings()
-    observer_kind: str = "deluca"  # (12), "fused", "fused_link" or "fused_k" (gateway/estimation/fused.py, stiffness.py)
     extra: dict[str, Any] = field(default_factory=dict)
     # the mapping this config was made from, the robot path made absolute: what an MCAP embeds so a
     # replay runs with exactly this configuration (gateway_config_from_mapping(resolved, ...) rebuilds it)
@@ -92,23 +84,18 @@ def nominal_scale(block: Mapping[str, Any], key: str, where: str, n: int) -> flo
     return get_number(block, key, where, positive=True)
 
 
-def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
-    check_keys(data, TOP, where, required={"robot"})
-    n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
-    desc = load_robot_description(get_path(data, "robot", where, base), n)
-    sc = get_block(data, "nominal_scale", where)
-    check_keys(sc, SCALE, f"{where}: nominal_scale")
-    desc = scaled_description(desc, **{k: nominal_scale(sc, k, f"{where}: nominal_scale", desc.n) for k in sc})
-    bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
-    if desc.n > bus.bus_layout.joints:
-        raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
-    check_description_on_layout(desc, bus.bus_layout.fd, bus.cycle_hz, where)  # the classical wire's unwrap speed
-    ob = get_block(data, "observer", where)
-    check_keys(ob, OBSERVER, f"{where}: observer")
-    if ob.get("kind", "deluca") not in OBSERVER_KINDS:
-        raise ConfigError(f"{where}: observer.kind: {ob['kind']!r}; expected one of {list(OBSERVER_KINDS)}")
-    cb = get_block(data, "controller", where)
-    cw = f"{where}: controller"
+def observer_settings(ob: Mapping[str, Any], ow: str) -> ObserverSettings:
+    """The ``observer`` block."""
+    check_keys(ob, OBSERVER, ow)
+    kind = ob.get("kind", "deluca")
+    if kind not in OBSERVER_KINDS:
+        raise ConfigError(f"{ow}.kind: {kind!r}; expected one of {list(OBSERVER_KINDS)}")
+    return ObserverSettings(str(kind), get_number(ob, "omega_rad_s", ow, 250.0, positive=True),
+                            get_number(ob, "sigma_min_threshold", ow, 0.05, positive=True))
+
+
+def controller_settings(cb: Mapping[str, Any], cw: str, n: int) -> ControllerSettings:
+    """The ``controller`` block (``n``: the observed joints, one gain each)."""
     check_keys(cb, CONTROLLER, cw)
     kind = cb.get("kind", "full_state")
     if kind not in KINDS:
@@ -122,7 +109,25 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     gains = cb.get("gains")
     if gains is not None:
         check_keys(gains, {"kP", "kD", "kT", "kS"}, f"{cw}.gains", required={"kP", "kD", "kT", "kS"})
-        gains = {k: get_vector(gains, k, f"{cw}.gains", desc.n) for k in gains}
+        gains = {k: get_vector(gains, k, f"{cw}.gains", n) for k in gains}
+    return ControllerSettings(kind, get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts,
+                              get_bool(cb, "friction_compensation", cw, True), ff, gains,
+                              get_bool(cb, "gain_scheduling", cw, False))
+
+
+def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
+    check_keys(data, TOP, where, required={"robot"})
+    n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
+    desc = load_robot_description(get_path(data, "robot", where, base), n)
+    sc = get_block(data, "nominal_scale", where)
+    check_keys(sc, SCALE, f"{where}: nominal_scale")
+    desc = scaled_description(desc, **{k: nominal_scale(sc, k, f"{where}: nominal_scale", desc.n) for k in sc})
+    bus = bus_settings_from_mapping(data.get("bus"), f"{where}: bus")
+    if desc.n > bus.bus_layout.joints:
+        raise ConfigError(f"{where}: {desc.n} observed joints but bus layout {bus.layout!r} carries {bus.bus_layout.joints}")
+    check_description_on_layout(desc, bus.bus_layout.fd, bus.cycle_hz, where)  # the classical wire's unwrap speed
+    observer = observer_settings(get_block(data, "observer", where), f"{where}: observer")
+    controller = controller_settings(get_block(data, "controller", where), f"{where}: controller", desc.n)
     mb = get_block(data, "move", where)
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
@@ -149,6 +154,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True),
         get_int(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100),
         get_number(sb, "max_gain_ratio", sw, 10.0, minimum=1.0, maximum=1e6))
+    kind, ff = controller.kind, controller.feedforward
     kind_ff = ff or ("rigid" if kind == "motor_pd" else "elastic")
     refused = move_violations(desc, desc.q_initial_rad, move, 1.0 / bus.cycle_hz, is_tracking(kind, kind_ff))
     if refused:  # planned from the configured initial pose, as the gateway will (it rests there)
@@ -165,16 +171,12 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     engine = data.get("engine", "native")
     if engine not in ENGINES:
         raise ConfigError(f"{where}: engine: expected one of {list(ENGINES)}, got {engine!r}")
-    observer_kind = str(ob.get("kind", "deluca"))
     engine = resolve_engine(engine)  # the native cycle runs (12) and the fused kinds (gateway/native/fused.hpp)
     return GatewayConfig(
-        Path(where), desc, bus, get_number(ob, "omega_rad_s", f"{where}: observer", 250.0, positive=True),
-        get_number(ob, "sigma_min_threshold", f"{where}: observer", 0.05, positive=True), kind,
-        get_number(cb, "bandwidth_rad_s", cw, 30.0, positive=True), ts, get_bool(cb, "friction_compensation", cw, True),
-        ff, gains, move, safety, zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
+        Path(where), desc, bus, observer, controller, move, safety,
+        zenoh_settings_from_mapping(data.get("zenoh", {"enabled": False}), f"{where}: zenoh"),
         Path(lb["mcap"]) if lb.get("mcap") else None, get_number(lb, "flush_s", f"{where}: log", 0.5, positive=True),
-        get_bool(cb, "gain_scheduling", cw, False), authority, observer_kind,
-        resolved=resolved_mapping(data, base), engine=engine)
+        authority, resolved=resolved_mapping(data, base), engine=engine)
 
 
 def resolved_mapping(data: Mapping[str, Any], base: Path) -> dict[str, Any]:

@@ -98,8 +98,8 @@ def execute_run(spec: Mapping[str, Any]) -> dict[str, Any]:
         except UnsafeGainError as e:
             out.update(status="refused", reason=f"gains refused before the run: {e}")
             return out
-        if gains is not None and not gc.gains:
-            gc = replace(gc, gains={k: np.asarray(v) for k, v in gains.items()})
+        if gains is not None and not gc.controller.gains:
+            gc = replace(gc, controller=replace(gc.controller, gains={k: np.asarray(v) for k, v in gains.items()}))
         deadline = time.monotonic() + float(spec["timeout_s"])
         mcap = tmp / "run.mcap"
         r = run_in_process(rc, gc, cycles, mcap, lockstep=sc.lockstep, should_stop=lambda: time.monotonic() > deadline)

@@ -193,23 +193,23 @@ def gateway_gains_check(gc: Any) -> dict[str, list[float]] | None:
     nom = gc.nominal
     B, K, D = nom.B, nom.K, nom.D
     m = np.diag(mass_matrix(nom.model, nom.model.createData(), nom.q_initial_rad))
-    if gc.controller == "albu_schaeffer":
+    if gc.controller.kind == "albu_schaeffer":
         alpha = gravity_stiffness_bound(nom.model, nom.q_lower_rad, nom.q_upper_rad, 500)
-        if gc.gains:
-            kP, kD, kT, kS = (np.asarray(gc.gains[k], dtype=float) for k in GAIN_KEYS)
-        elif gc.gain_scheduling:
+        if gc.controller.gains:
+            kP, kD, kT, kS = (np.asarray(gc.controller.gains[k], dtype=float) for k in GAIN_KEYS)
+        elif gc.controller.gain_scheduling:
             return None
         else:
-            g = [_albu_design(float(B[i]), float(K[i]), float(D[i]), float(m[i]), float(gc.bandwidth_rad_s), alpha)
+            g = [_albu_design(float(B[i]), float(K[i]), float(D[i]), float(m[i]), float(gc.controller.bandwidth_rad_s), alpha)
                  for i in range(nom.n)]
             kP, kD, kT, kS = (np.array([x[j] for x in g]) for j in range(4))
         check_albu_schaeffer_gains(K, D, kP, kD, kT, kS, alpha)
         LinearizedJoints(B, K, D, m).check_stable(albu_state_gain(K, kP, kD, kT, kS).T, "(14)")
         return {"kP": kP.tolist(), "kD": kD.tolist(), "kT": kT.tolist(), "kS": kS.tolist()}
-    if gc.controller == "full_state":
+    if gc.controller.kind == "full_state":
         for i in range(nom.n):
-            full_state_gains(B[i], K[i], D[i], m[i], gc.bandwidth_rad_s)
-    elif gc.controller == "motor_pd":
+            full_state_gains(B[i], K[i], D[i], m[i], gc.controller.bandwidth_rad_s)
+    elif gc.controller.kind == "motor_pd":
         for i in range(nom.n):
-            motor_pd_for_bandwidth(B[i], K[i], D[i], m[i], gc.bandwidth_rad_s)
+            motor_pd_for_bandwidth(B[i], K[i], D[i], m[i], gc.controller.bandwidth_rad_s)
     return None

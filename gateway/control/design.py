@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from gateway.control.controllers import (
@@ -14,6 +16,22 @@ from robot_model.description import RobotDescription
 from robot_model.dynamics import mass_matrix
 
 CONTROLLERS = ("full_state", "motor_pd", "albu_schaeffer", "none")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The gateway config's ``controller`` block: the kind (or ``external``: torque from a client),
+    the slowest closed-loop poles, the torque that (6) feeds back, friction compensation (4), the
+    feedforward (None: rigid for the motor PD, elastic INVDYN otherwise), given gains (else designed)
+    and gain scheduling over m_ii(q)."""
+
+    kind: str = "full_state"
+    bandwidth_rad_s: float = 30.0
+    torque_source: str = "observer"
+    friction_compensation: bool = True
+    feedforward: str | None = None
+    gains: dict | None = None
+    gain_scheduling: bool = False
 
 
 def inertia_range(nominal: RobotDescription, samples: int = 300, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

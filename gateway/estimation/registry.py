@@ -24,34 +24,42 @@ from robot_model.description import RobotDescription
 
 @dataclass(frozen=True)
 class ObserverSettings:
-    """What every kind may need: the cycle, the wire (its quantization sets the fused kinds' noise
-    figures), the damped solve's threshold on sigma_min(T_A) and (12)'s bandwidth."""
+    """The gateway config's ``observer`` block: the kind, (12)'s bandwidth (|lambda| of its four
+    eigenvalues per joint, De Luca et al. Sec. V.A) and the damped solve's threshold on sigma_min(T_A)."""
+
+    kind: str = "deluca"
+    omega_rad_s: float = 250.0
+    sigma_min_threshold: float = 0.05
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """What every kind needs of the loop: its period and its wire (the wire's quantization sets the
+    fused kinds' noise figures; None: the sensors' own)."""
 
     period_s: float
     wire_layout: str | None = None
-    sigma_min_threshold: float = 0.05
-    omega_rad_s: float = 250.0
 
 
-def _deluca(nominal: RobotDescription, s: ObserverSettings) -> AccelerationObserver:
-    return AccelerationObserver(nominal.B, nominal.K, nominal.D, s.period_s, default_observer_eigenvalues(s.omega_rad_s),
+def _deluca(nominal: RobotDescription, s: ObserverSettings, c: Cycle) -> AccelerationObserver:
+    return AccelerationObserver(nominal.B, nominal.K, nominal.D, c.period_s, default_observer_eigenvalues(s.omega_rad_s),
                                 nominal.S, nominal.model, nominal.accel_frame_id, s.sigma_min_threshold)
 
 
-def _fused(nominal: RobotDescription, s: ObserverSettings) -> Any:
-    return estimator_for_layout(nominal, s.period_s, s.wire_layout, s.sigma_min_threshold)
+def _fused(nominal: RobotDescription, s: ObserverSettings, c: Cycle) -> Any:
+    return estimator_for_layout(nominal, c.period_s, c.wire_layout, s.sigma_min_threshold)
 
 
-def _fused_link(nominal: RobotDescription, s: ObserverSettings) -> Any:
-    return estimator_for_layout(nominal, s.period_s, s.wire_layout, s.sigma_min_threshold, offset_state=True,
+def _fused_link(nominal: RobotDescription, s: ObserverSettings, c: Cycle) -> Any:
+    return estimator_for_layout(nominal, c.period_s, c.wire_layout, s.sigma_min_threshold, offset_state=True,
                                 rest_calibration=True)
 
 
-def _fused_k(nominal: RobotDescription, s: ObserverSettings) -> Any:
-    return stiffness_estimator_for_layout(nominal, s.period_s, s.wire_layout, s.sigma_min_threshold)
+def _fused_k(nominal: RobotDescription, s: ObserverSettings, c: Cycle) -> Any:
+    return stiffness_estimator_for_layout(nominal, c.period_s, c.wire_layout, s.sigma_min_threshold)
 
 
-OBSERVERS: dict[str, Callable[[RobotDescription, ObserverSettings], Any]] = {
+OBSERVERS: dict[str, Callable[[RobotDescription, ObserverSettings, Cycle], Any]] = {
     "deluca": _deluca,
     "fused": _fused,
     "fused_link": _fused_link,
@@ -60,8 +68,8 @@ OBSERVERS: dict[str, Callable[[RobotDescription, ObserverSettings], Any]] = {
 OBSERVER_KINDS = tuple(OBSERVERS)
 
 
-def make_observer(kind: str, nominal: RobotDescription, settings: ObserverSettings) -> Any:
-    """The estimator of ``kind`` on the nominal model (ValueError naming the kinds for another name)."""
-    if kind not in OBSERVERS:
-        raise ValueError(f"observer kind {kind!r}: expected one of {OBSERVER_KINDS}")
-    return OBSERVERS[kind](nominal, settings)
+def make_observer(nominal: RobotDescription, settings: ObserverSettings, cycle: Cycle) -> Any:
+    """The estimator of ``settings.kind`` on the nominal model (ValueError naming the kinds for another name)."""
+    if settings.kind not in OBSERVERS:
+        raise ValueError(f"observer kind {settings.kind!r}: expected one of {OBSERVER_KINDS}")
+    return OBSERVERS[settings.kind](nominal, settings, cycle)

@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from typing import Any, Callable
 
 import can
@@ -30,7 +31,7 @@ from gateway.runtime.request_desk import GainCheck, RequestQueue, apply_requests
 from gateway.runtime.requests import MODES, PAYLOAD_REQUESTS, Request
 from gateway.runtime.stats import Stats
 from gateway.runtime.supervisor import WIRE_STATE, State, Supervisor
-from gateway.runtime.update import CycleResult, EstimationControl
+from gateway.runtime.update import CycleResult, EstimationControl, EstimationSettings
 from gateway.sinks.mcap_client import McapLog
 from gateway.sinks.records import CycleRecord
 from gateway.sinks.base import cycle_publisher
@@ -49,7 +50,7 @@ def gateway_metadata(cfg: GatewayConfig) -> dict[str, dict[str, str]]:
     live value, after any lock-step override) and resolved_config (the configuration, as JSON)."""
     import json
 
-    return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller,
+    return {"gateway": {"config": str(cfg.path), "robot": cfg.nominal.name, "controller": cfg.controller.kind,
                         "layout": cfg.bus.layout, "cycle_hz": str(cfg.bus.cycle_hz),
                         "sample_timeout_s": repr(cfg.safety.sample_timeout_s), "engine": cfg.engine,
                         "resolved_config": json.dumps(cfg.resolved, sort_keys=True, default=str)}}
@@ -111,12 +112,10 @@ class Gateway:
             assembler_type = CycleAssembler
         self.assembler = assembler_type(self.db, self.layout, n, config.safety.sample_timeout_s,
                                         config.safety.max_sync_gap)
-        kind = config.controller if config.controller != "external" else "none"
-        self.core = EstimationControl(config.nominal, 1.0 / config.bus.cycle_hz, kind, config.bandwidth_rad_s,
-                                      config.observer_omega_rad_s, config.friction_compensation, config.torque_source,
-                                      config.move, config.gains, config.sigma_min_threshold, config.feedforward,
-                                      config.gain_scheduling, config.observer_kind, config.bus.layout,
-                                      engine=config.engine)
+        ctl = config.controller  # an external controller's torque comes from a client: no design here
+        ctl = replace(ctl, kind="none") if ctl.kind == "external" else ctl
+        self.core = EstimationControl(config.nominal, EstimationSettings(
+            1.0 / config.bus.cycle_hz, ctl, config.observer, config.move, config.bus.layout, config.engine))
         self.core.design(config.nominal.q_initial_rad)  # now, not in the first cycle
         if not lockstep:  # its thread's start would fall in the first estimated cycle (the first move's plan)
             self.core.start_planner()
@@ -170,7 +169,7 @@ class Gateway:
     def status(self) -> dict[str, Any]:
         sup = self.supervisor
         return {"state": sup.state.value, "fault_reason": sup.fault_reason, "fault_causes": list(sup.fault_causes),
-                "controller": self.cfg.controller, "can_controller": self.port.can_controller.value,
+                "controller": self.cfg.controller.kind, "can_controller": self.port.can_controller.value,
                 "robot": self.cfg.nominal.name, "joints": self.n, "layout": self.layout.name,
                 "frame_errors": self.assembler.errors.__dict__, "gains": self._gains(),
                 "control": self.authority.status(self._open_cycle()) if self.authority else None, **self.stats.summary()}
@@ -350,7 +349,7 @@ class Gateway:
         """Cycle k's command through the limits and the lifecycle onto the bus, then the sinks."""
         st, sup = self.stages, self.supervisor
         tau = res.tau_cmd
-        if self.cfg.controller == "external":
+        if self.cfg.controller.kind == "external":
             tau = self._external_torque()
         tau_list = tau.tolist()  # the limits on plain floats: numpy's per-call overhead is most of their cost
         if not all(map(math.isfinite, tau_list)):
@@ -493,7 +492,7 @@ class Gateway:
         est = res.estimate
         theta, tau_j, acc = measured  # as the estimate saw them (missing values held)
         c = CycleRecord(k, theta, tau_j, acc, int(s.flags), est.xi, est.ddq, est.sigma_min, res.acc_flagged, tau,
-                        res.q_d, self.supervisor.state.value, self.cfg.controller, self._applied_prev, latency, compute,
+                        res.q_d, self.supervisor.state.value, self.cfg.controller.kind, self._applied_prev, latency, compute,
                         self.stats.overruns, self.assembler.errors.total(), self.n)
         if self.mcap is not None:
             self.mcap.log_cycle(self._t_ns(), c)

@@ -87,7 +87,7 @@ class GainCheck:
         """Apply a run-time gain change to the active controller; the reason it was refused, or ''."""
         ctrl = gw.core.controller
         if ctrl is None:
-            return f"no controller takes gains (controller {gw.cfg.controller!r})"  # designed before the first cycle
+            return f"no controller takes gains (controller {gw.cfg.controller.kind!r})"  # designed before the first cycle
         if not isinstance(payload, dict):
             return f"gains must be a JSON object of gain name to per-joint values, got {payload!r}"
         old = ctrl.gains

@@ -9,19 +9,20 @@ friction estimate, and the command carries the compensation (Albu-Schaeffer (6)'
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from gateway.control.controllers import AlbuSchaefferController, ControlInput, FrictionCompensation
-from gateway.control.design import build_controller
+from gateway.control.design import ControllerSettings, build_controller
 from gateway.control.moves import FEEDFORWARDS, PLAN_LEAD_S, MoveSpec
 from gateway.control.planner import MovePlanner
 from gateway.control.trajectory import ReferenceTable
 from gateway.engine import native_module, resolve_engine
 from gateway.estimation.observer import ObserverOutput, initial_state_from_rest
-from gateway.estimation.registry import ObserverSettings, make_observer
+from gateway.estimation.registry import Cycle, ObserverSettings, make_observer
 from robot_model.description import RobotDescription
 
 
@@ -50,36 +51,46 @@ def model_link_acceleration(model, data, xi: np.ndarray, K: np.ndarray, D: np.nd
     return np.asarray(pin.aba(model, data, q, dq, tau_j)).copy()
 
 
-class EstimationControl:
-    """Observer (12) + one controller + the reference of the active move."""
+@dataclass(frozen=True)
+class EstimationSettings:
+    """What one cycle's estimation and control is built from: the loop's period, the observer and
+    controller blocks of the gateway config, the configured move (None: rest), the wire (its
+    quantization sets the fused kinds' noise figures) and the engine."""
 
-    def __init__(self, nominal: RobotDescription, period_s: float, controller_kind: str = "full_state",
-                 bandwidth_rad_s: float = 30.0, observer_omega_rad_s: float = 250.0,
-                 friction_comp: bool = True, torque_source: str = "observer", move: MoveSpec | None = None,
-                 gains: dict | None = None, sigma_min_threshold: float = 0.05,
-                 feedforward: str | None = None, gain_scheduling: bool = False, observer_kind: str = "deluca",
-                 wire_layout: str | None = None, engine: str = "native") -> None:
-        self.engine = resolve_engine(engine)
+    period_s: float
+    controller: ControllerSettings = ControllerSettings()
+    observer: ObserverSettings = ObserverSettings()
+    move: MoveSpec | None = None
+    wire_layout: str | None = None
+    engine: str = "native"
+
+
+class EstimationControl:
+    """Observer (12) (or a fused kind) + one controller + the reference of the active move."""
+
+    def __init__(self, nominal: RobotDescription, settings: EstimationSettings) -> None:
+        s, ctl = settings, settings.controller
+        self.settings = settings
+        self.engine = resolve_engine(s.engine)
         self.nominal = nominal
-        self.period_s = period_s
-        self.observer_kind = observer_kind
-        self.observer = make_observer(observer_kind, nominal, ObserverSettings(
-            period_s, wire_layout, sigma_min_threshold, observer_omega_rad_s))
-        self.kind = controller_kind
-        self.bandwidth = bandwidth_rad_s
-        self.torque_source = torque_source
-        self.gains = gains
-        self.friction_comp = friction_comp
-        self.gain_scheduling = gain_scheduling
-        self.move = move or MoveSpec(amplitude_rad=0.0)
+        self.period_s = s.period_s
+        self.observer_kind = s.observer.kind
+        self.observer = make_observer(nominal, s.observer, Cycle(s.period_s, s.wire_layout))
+        self.kind = ctl.kind
+        self.bandwidth = ctl.bandwidth_rad_s
+        self.torque_source = ctl.torque_source
+        self.gains = ctl.gains
+        self.friction_comp = ctl.friction_compensation
+        self.gain_scheduling = ctl.gain_scheduling
+        self.move = s.move or MoveSpec(amplitude_rad=0.0)
         # the motor-only PD knows no elasticity beyond static deflection (an industrial controller);
         # full-state control (13) gets De Luca's elastic INVDYN
-        self.feedforward = feedforward or ("rigid" if controller_kind == "motor_pd" else "elastic")
+        self.feedforward = ctl.feedforward or ("rigid" if ctl.kind == "motor_pd" else "elastic")
         if self.feedforward not in FEEDFORWARDS:
             raise ValueError(f"feedforward {self.feedforward!r}: expected one of {FEEDFORWARDS}")
         self.controller = None
         self._designed = False
-        self.planner = MovePlanner(nominal, period_s, controller_kind, self.feedforward)
+        self.planner = MovePlanner(nominal, s.period_s, ctl.kind, self.feedforward)
         self._u_obs_prev = np.zeros(nominal.n)
         self._tau_f_prev = np.zeros(nominal.n)
         self._friction_law = FrictionCompensation(nominal.friction, nominal.K)
@@ -87,7 +98,7 @@ class EstimationControl:
         self.acc_flagged_cycles = 0
         # the native cycle runs observer (12) or the fused estimators (gateway/native/fused.hpp,
         # fused_k's stiffness estimate included), with the controller, in one call per cycle
-        self._fused = observer_kind != "deluca"
+        self._fused = self.observer_kind != "deluca"
         self._native = self._native_cycle() if self.engine == "native" else None
         self._native_xi: np.ndarray | None = None  # the native cycle's last estimate (q'' of a flagged sample)
         self._bound_revision = -1

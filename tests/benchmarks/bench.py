@@ -22,7 +22,8 @@ from drivers.busload import classical_frame_bits_worst
 from drivers.frames import FrameDatabase, MotorPosition
 from robot_model.accelerometer import AccelerometerKinematics
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
 from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
@@ -72,7 +73,7 @@ def bench_gateway_math(cycles: int) -> None:
     ta_us = (time.perf_counter() - t0) / cycles * 1e6
     print(f"pinocchio floor: bare calls {pin_us:.1f} us/cycle; as T_A, W_A (10) and g {ta_us:.1f} us/cycle")
     for kind in ("full_state", "motor_pd", "albu_schaeffer"):
-        ec = EstimationControl(desc, 1e-3, kind, move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0))
+        ec = EstimationControl(desc, EstimationSettings(1e-3, ControllerSettings(kind), move=MoveSpec(1, 0.5, 0.6, 0.2, 1.0)))
         zero = np.zeros(3)  # the robot is held: constant measurements, no applied torque
         ec.step(0, r.theta, r.tau_j, r.acc, tau_applied_prev=zero)
         ec.wait_planned()  # the move's INVDYN runs in the planner thread: not part of a cycle

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
 from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant
 from virtual_robot.sensors import SensorModel
@@ -131,7 +132,7 @@ def main() -> None:
     for kind, scheduled in KINDS:
         us = {}
         for engine in ("python", "native"):
-            ec = EstimationControl(desc, 1e-3, kind, move=move, engine=engine)
+            ec = EstimationControl(desc, EstimationSettings(1e-3, ControllerSettings(kind), move=move, engine=engine))
             if kind not in designs:  # the same design for both engines (the gain search takes seconds)
                 ec.design(desc.q_initial_rad)
                 designs[kind] = _twin(ec.controller)  # before a cycle changes its state

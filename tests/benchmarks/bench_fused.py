@@ -26,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
+from gateway.estimation.registry import ObserverSettings
 from gateway.control.moves import MoveSpec
 from gateway.estimation.fused import estimator_for_layout
 from gateway.estimation.observer import AccelerationObserver, default_observer_eigenvalues, initial_state_from_rest
@@ -43,7 +45,7 @@ def record(joints: int, cycles: int) -> tuple[object, list[tuple[np.ndarray, ...
     plant = ElasticJointPlant(desc, substeps=2 if joints <= 3 else 8)
     sensors = SensorModel(desc, seed=1)
     move = MoveSpec(1, np.deg2rad(30.0 if joints <= 3 else 10.0), 0.6, 0.1, cycles / 1000.0)
-    ec = EstimationControl(desc, 1e-3, "full_state", move=move)
+    ec = EstimationControl(desc, EstimationSettings(1e-3, move=move))
     out = []
     for k in range(cycles):
         s = plant.state
@@ -59,8 +61,8 @@ def record(joints: int, cycles: int) -> tuple[object, list[tuple[np.ndarray, ...
 def native_engine(desc, kind: str, layout: str, theta0: np.ndarray):
     """The native cycle of observer.kind ``kind`` (controller none, friction compensation off: the
     estimator alone) and a step function over the recorded stream."""
-    ec = EstimationControl(desc, 1e-3, "none", friction_comp=False, observer_kind=kind, wire_layout=layout,
-                           engine="native")
+    ec = EstimationControl(desc, EstimationSettings(1e-3, ControllerSettings("none", friction_compensation=False), ObserverSettings(kind),
+                                               wire_layout=layout, engine="native"))
     assert ec.engine == "native"
     ec.start(0, theta0)
     nat, n = ec._native, desc.n
@@ -96,8 +98,8 @@ def native_cycle_alone(joints: int, layout: str, reps: int = 20000, tries: int =
     n = desc.n
     out = {}
     for kind in ("deluca", "fused", "fused_link", "fused_k"):
-        ec = EstimationControl(desc, 1e-3, "none", friction_comp=False, observer_kind=kind, wire_layout=layout,
-                               engine="native")
+        ec = EstimationControl(desc, EstimationSettings(1e-3, ControllerSettings("none", friction_compensation=False), ObserverSettings(kind),
+                                                   wire_layout=layout, engine="native"))
         ec.start(0, stream[0][0])
         out[kind] = min(ec._native.time_step_ns(theta, tau_j, acc, np.zeros(4 * n), np.zeros(n), reps)
                         for _ in range(tries))

@@ -58,7 +58,7 @@ def one_run(controller: str, friction: bool, tmp: Path) -> list[str]:
     gc = sc.gateway_config()
     period = 1.0 / gc.bus.cycle_hz
     run = load_run(tmp / name / "run.mcap", gc.bus.cycle_hz)
-    fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.friction_compensation)
+    fused = fused_shadow_estimate(run, gc.nominal, period, gc.bus.layout, gc.controller.friction_compensation)
     rows = []
     for j in range(3):
         est, true, fu = run.est["dq"][REST, j], run.truth["dq"][REST, j], fused["dq"][REST, j]

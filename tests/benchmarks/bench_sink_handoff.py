@@ -60,7 +60,7 @@ def emit_dicts(gw: Gateway, k, s, theta, tau_j, acc, res, tau, latency, compute)
                      "ddq": res.estimate.ddq, "sigma_min": sig if np.isfinite(sig) else -1.0,
                      "acc_flagged": res.acc_flagged},
         "command": {"cycle": k, "tau_m": tau, "q_d": res.q_d, "mode": gw.state.value,
-                    "controller": gw.cfg.controller, "tau_applied": gw._applied_prev},
+                    "controller": gw.cfg.controller.kind, "tau_applied": gw._applied_prev},
         "diagnostics": {"cycle": k, "latency_us": latency, "compute_us": compute, "overruns": gw.stats.overruns,
                         "frame_errors": gw.assembler.errors.total(), "state": gw.state.value},
     }

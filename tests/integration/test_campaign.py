@@ -213,18 +213,18 @@ def test_tuning_writes_gains_the_gateway_loads(tmp_path: Path) -> None:
     res = tune(load_tuning(f), tmp_path / "out", workers=1, progress=False)
     assert res.trials == 2 and res.pruned == 0 and res.runs == 2
     gc = load_gateway_config(res.gateway_file)
-    assert gc.controller == "albu_schaeffer"
-    assert gc.gains["kD"] == [res.best_controller["gains"]["kD"][0]]
-    assert 800.0 <= gc.gains["kD"][0] <= 1000.0 and gc.gains["kP"] == [LWR_GAINS["kP"]]
+    assert gc.controller.kind == "albu_schaeffer"
+    assert gc.controller.gains["kD"] == [res.best_controller["gains"]["kD"][0]]
+    assert 800.0 <= gc.controller.gains["kD"][0] <= 1000.0 and gc.controller.gains["kP"] == [LWR_GAINS["kP"]]
     block = yaml.safe_load(res.gains_file.read_text())["controller"]
-    assert block["gains"] == {k: [float(v[0])] for k, v in gc.gains.items()}
+    assert block["gains"] == {k: [float(v[0])] for k, v in gc.controller.gains.items()}
 
 
 def test_any_scenario_key_is_an_axis_through_the_scenario_loader(tmp_path: Path) -> None:
     from elastic_hil.campaign import build_scenario
     c = load_campaign(_write(tmp_path, "c", {"base": "observer_short",
                                              "grid": {"scenario.gateway.observer.omega_rad_s": [200, 300]}}))
-    got = [build_scenario(c.base, r, c.joints).gateway_config().observer_omega_rad_s for r in c.runs]
+    got = [build_scenario(c.base, r, c.joints).gateway_config().observer.omega_rad_s for r in c.runs]
     assert got == [200.0, 300.0]
     with pytest.raises(ConfigError, match="omega_rad_s"):
         load_campaign(_write(tmp_path, "d", {"base": "observer_short",

@@ -275,7 +275,7 @@ def test_estop_disarm_and_rearm_through_the_request_queue(tmp_path) -> None:
 
 def test_external_controller_torques_are_forwarded_under_the_limits(tmp_path) -> None:
     rc, gc = _configs()
-    gc = replace(gc, controller="external")
+    gc = replace(gc, controller=replace(gc.controller, kind="external"))
     big = [5000.0, -300.0, 100.0]
 
     def external(k, robot, gateway, stop) -> None:
@@ -294,7 +294,7 @@ def test_external_controller_torques_are_forwarded_under_the_limits(tmp_path) ->
 
 def test_malformed_external_torques_are_refused_and_the_last_good_one_stays(tmp_path) -> None:
     rc, gc = _configs()
-    gc = replace(gc, controller="external")
+    gc = replace(gc, controller=replace(gc.controller, kind="external"))
     good = [10.0, -20.0, 5.0]
     bad = [{"tau_m": [1.0, 2.0]}, {"tau_m": "fast"}, {"tau": good}, {"tau_m": [1.0, True, 2.0]}]
 
@@ -316,7 +316,7 @@ def test_malformed_external_torques_are_refused_and_the_last_good_one_stays(tmp_
 
 def test_external_controller_that_goes_silent_faults_the_gateway(tmp_path) -> None:
     rc, gc = _configs()
-    gc = replace(gc, controller="external")
+    gc = replace(gc, controller=replace(gc.controller, kind="external"))
 
     def external(k, robot, gateway, stop) -> None:
         if 20 <= k < 60:
@@ -348,7 +348,7 @@ def test_replay_from_a_candump_log(tmp_path, closed_loop) -> None:
 
 def test_gain_changes_over_the_request_path_are_checked_and_refusals_logged(tmp_path) -> None:
     rc, gc = _configs()
-    gc = replace(gc, controller="motor_pd")
+    gc = replace(gc, controller=replace(gc.controller, kind="motor_pd"))
     seen = {}
 
     def tuner(k, robot, gateway, stop) -> None:

@@ -14,7 +14,7 @@ def test_the_standard_set_loads_and_validates() -> None:
     for name in STANDARD_SET:
         sc = load_scenario(SCENARIOS / f"{name}.yaml")
         assert sc.name == name
-        assert sc.gateway_config().controller in ("full_state", "motor_pd", "albu_schaeffer")
+        assert sc.gateway_config().controller.kind in ("full_state", "motor_pd", "albu_schaeffer")
 
 
 def test_unknown_scenario_key_is_named(tmp_path: Path) -> None:

@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
+from gateway.estimation.registry import ObserverSettings
 from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
@@ -48,8 +50,7 @@ def fused_shadow_loop(kind: str, joints: int = 3, layout: str = "classical", k_s
     n, cycles = joints, int(round(seconds * 1000))
     amplitude = np.deg2rad(30.0 if joints <= 3 else 10.0)
     move = MoveSpec(1, amplitude, 0.6, 0.2, seconds)
-    engines = [EstimationControl(nominal, 1e-3, "full_state", move=move, observer_kind=kind, wire_layout=layout,
-                                 engine=e) for e in ("native", "python")]
+    engines = [EstimationControl(nominal, EstimationSettings(1e-3, ControllerSettings("full_state"), ObserverSettings(kind), move, layout, e)) for e in ("native", "python")]
     assert [ec.engine for ec in engines] == ["native", "python"]
     plant = ElasticJointPlant(truth, substeps=2 if joints <= 3 else 8)
     sensors = SensorModel(truth, seed=3, noise=True)
@@ -210,7 +211,7 @@ def test_the_mcap_records_the_engine_of_a_fused_kind_and_replays_bit_for_bit(tmp
     gm.setdefault("observer", {})["kind"] = "fused_k"
     sc = replace(sc, gateway_mapping=gm, run_s=0.6)
     gc, rc = sc.gateway_config(), sc.robot_config()
-    assert gc.observer_kind == "fused_k" and gc.engine == "native"  # the fused kinds run native by default now
+    assert gc.observer.kind == "fused_k" and gc.engine == "native"  # the fused kinds run native by default now
     assert load_gateway_config(Path(__file__).resolve().parents[2] / "configs" / "gateway.yaml").engine == "native"
     for engine in ("python", "native"):
         path = tmp_path / f"{engine}.mcap"

@@ -27,7 +27,8 @@ from gateway.control.controllers import (
     AlbuSchaefferController, FullStateController, GainSchedule, MotorPD, check_albu_schaeffer_gains,
     gravity_stiffness_bound, motor_pd_for_bandwidth,
 )
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
 from gateway.control.moves import MoveSpec
 from gateway.control.design import inertia_range
 from gateway.engine import native_module, resolve_engine
@@ -67,7 +68,7 @@ def _controller_twins(kind: str, nominal, schedule: bool, torque_source: str):
     """The same design twice (one controller object per engine: each keeps its own state)."""
     m = np.diag(mass_matrix(nominal.model, nominal.model.createData(), nominal.q_initial_rad))
     if kind in ("motor_pd", "full_state"):
-        ec = EstimationControl(nominal, 1e-3, kind, engine="python")
+        ec = EstimationControl(nominal, EstimationSettings(1e-3, ControllerSettings(kind), engine="python"))
         ec.design(nominal.q_initial_rad)
         c = ec.controller
         if kind == "motor_pd":
@@ -106,7 +107,7 @@ def shadow_loop(robot: str, joints: int, kind: str, schedule: bool = False, torq
     desc = load_robot_description(ROBOTS / f"{robot}.yaml", joints)
     nominal = scaled_description(desc, link_mass=1.05, stiffness=0.95, friction=0.8)  # as configs/gateway.yaml
     move = MoveSpec(1, np.deg2rad(20.0), 0.8, 0.2, seconds)
-    engines = [EstimationControl(nominal, 1e-3, kind, move=move, engine=e, torque_source=torque_source)
+    engines = [EstimationControl(nominal, EstimationSettings(1e-3, ControllerSettings(kind, torque_source=torque_source), move=move, engine=e))
                for e in ("native", "python")]
     for ec, ctrl in zip(engines, _controller_twins(kind, nominal, schedule, torque_source)):
         ec.set_controller(ctrl)

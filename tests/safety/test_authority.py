@@ -83,7 +83,7 @@ def test_required_authority_refuses_requests_of_a_client_without_control() -> No
 def test_torque_from_a_client_without_control_never_reaches_the_robot(tmp_path) -> None:
     rc = load_robot_config(CONFIGS / "robot.yaml")
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    gc = replace(gc, controller="external", safety=replace(gc.safety, auto_arm=False),
+    gc = replace(gc, controller=replace(gc.controller, kind="external"), safety=replace(gc.safety, auto_arm=False),
                  authority=AuthoritySettings(lease_s=0.05))
     applied: dict[int, np.ndarray] = {}
     status: dict[int, dict] = {}
@@ -158,7 +158,7 @@ def test_only_an_authenticated_operator_can_arm_or_command_torque(tmp_path) -> N
     rc = load_robot_config(CONFIGS / "robot.yaml")
     rc = replace(rc, node=replace(rc.node, lockstep_timeout_s=1.0))
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    gc = replace(gc, controller="external", safety=replace(gc.safety, auto_arm=False, external_timeout_cycles=1000),
+    gc = replace(gc, controller=replace(gc.controller, kind="external"), safety=replace(gc.safety, auto_arm=False, external_timeout_cycles=1000),
                  zenoh=zenoh_settings_from_mapping(_secure_block(tmp_path, port)))
     connect = [f"tcp/127.0.0.1:{port}"]
     creds = {"anonymous": None, "viewer": ("viewer", "viewer-secret"), "operator": ("operator", "op-secret")}

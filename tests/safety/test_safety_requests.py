@@ -143,7 +143,7 @@ def test_gains_x1000_are_refused_by_the_sampled_loop_and_the_bound(tmp_path, rat
             seen["after"] = gateway.core.controller.k_rows
 
     run_in_process(rc, gc, 110, tmp_path / "g.mcap", channel=f"sr-{next(_ch)}", robot_hook=tuner)
-    assert gc.controller == "full_state" and np.array_equal(seen["after"], seen["design"])
+    assert gc.controller.kind == "full_state" and np.array_equal(seen["after"], seen["design"])
     refused = [e for e in _events(tmp_path / "g.mcap") if e["kind"] == "gains_refused"]
     assert len(refused) == 1 and phrase in refused[0]["payload"]["reason"]
 

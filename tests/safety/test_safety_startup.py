@@ -58,7 +58,7 @@ def test_at_rest_start_the_observer_knows_the_applied_torque_from_cycle_0(name: 
     assert cycles[0] == 0 and len(cycles) >= START_CYCLES - 1
     # the estimate of cycle k is taken from the measurements of cycle k: the truth of the same cycle
     err = np.array([np.abs(np.subtract(est[k]["dq"], truth[k]["dq"])) for k in cycles])
-    bound = FULL_STATE_Q_DOT_ERROR_BOUND if gc.controller == "full_state" else 0.05
+    bound = FULL_STATE_Q_DOT_ERROR_BOUND if gc.controller.kind == "full_state" else 0.05
     assert err.max(axis=0).max() <= bound, f"peak q' error per joint {err.max(axis=0)} rad/s"
     rate = gc.safety.torque_rate_limit_nm_per_cycle
     assert _max_command_step(rec["/command"]) <= rate + 1e-9

@@ -39,7 +39,7 @@ def test_hostile_payloads_on_every_key_are_refused_over_zenoh(tmp_path) -> None:
     port = _free_port()
     rc = load_robot_config(CONFIGS / "robot.yaml")
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    gc = replace(gc, controller="external",
+    gc = replace(gc, controller=replace(gc.controller, kind="external"),
                  zenoh=replace(gc.zenoh, enabled=True, listen=(f"tcp/127.0.0.1:{port}",), connect=()))
     seen: dict[str, object] = {}
 

@@ -13,7 +13,8 @@ from gateway.control.controllers import (
     bandwidth, check_albu_schaeffer_gains, closed_loop_poles, full_state_gains, gravity_stiffness_bound,
     lyapunov_18, min_damping, motor_pd_for_bandwidth,
 )
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.control.design import ControllerSettings
 from gateway.control.moves import MoveSpec
 from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque, rest_state
 from virtual_robot.sensors import SensorModel
@@ -103,7 +104,7 @@ def test_albu_schaeffer_lyapunov_function_never_increases_and_q_converges(lwr, s
 def _closed_loop(kind: str, desc, nominal, move: MoveSpec, seed: int = 1):
     plant = ElasticJointPlant(desc)
     sensors = SensorModel(desc, seed=seed, noise=True)
-    ec = EstimationControl(nominal, 1e-3, kind, move=move)
+    ec = EstimationControl(nominal, EstimationSettings(1e-3, ControllerSettings(kind), move=move))
     rec = {k: [] for k in ("q", "q_d", "x", "xi", "torsion")}
     for k in range(int(move.total_s * 1000)):
         s = plant.state
@@ -237,7 +238,7 @@ def test_moves_are_planned_off_the_cycle_and_start_on_their_cycle(kr15) -> None:
     from gateway.control.moves import PLAN_LEAD_S, reference_for_move
 
     move = MoveSpec(1, np.deg2rad(30.0), 0.6, 0.2, 1.0)
-    ec = EstimationControl(kr15, 1e-3, "full_state", move=move)
+    ec = EstimationControl(kr15, EstimationSettings(1e-3, move=move))
     ec.design(kr15.q_initial_rad)
     plant = ElasticJointPlant(kr15)
     ec.start(0, plant.state.theta)

@@ -25,11 +25,11 @@ def test_the_replayed_fused_estimate_equals_the_one_the_gateway_ran(tmp_path: Pa
     gm.setdefault("observer", {})["kind"] = kind
     sc = replace(sc, gateway_mapping=gm, run_s=0.5)
     gc, rc = sc.gateway_config(), sc.robot_config()
-    assert gc.observer_kind == kind
+    assert gc.observer.kind == kind
     run_in_process(rc, gc, 500, tmp_path / "run.mcap", lockstep=True)
     run = load_run(tmp_path / "run.mcap")
     assert len(run.cycle) > 400
-    shadow = fused_shadow_estimate(run, gc.nominal, 1e-3, gc.bus.layout, gc.friction_compensation,
+    shadow = fused_shadow_estimate(run, gc.nominal, 1e-3, gc.bus.layout, gc.controller.friction_compensation,
                                    stiffness=kind == "fused_k")
     if kind == "fused_k":  # it did re-design on the way (K_hat moved), and the replay followed it
         assert shadow["redesigns"][0] >= 1
