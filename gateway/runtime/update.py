@@ -20,7 +20,7 @@ from gateway.control.design import ControllerSettings, build_controller
 from gateway.control.moves import FEEDFORWARDS, PLAN_LEAD_S, MoveSpec
 from gateway.control.planner import MovePlanner
 from gateway.control.trajectory import ReferenceTable
-from gateway.engine import native_module, resolve_engine
+from gateway.engine import CycleFlag, CycleOutputLayout, StepStop, native_module, resolve_engine
 from gateway.estimation.observer import ObserverOutput, initial_state_from_rest
 from gateway.estimation.registry import Cycle, ObserverSettings, make_observer
 from robot_model.description import RobotDescription
@@ -49,6 +49,12 @@ def model_link_acceleration(model, data, xi: np.ndarray, K: np.ndarray, D: np.nd
     theta, q, dtheta, dq = xi[:n], xi[n:2 * n], xi[2 * n:3 * n], xi[3 * n:]
     tau_j = K * (theta - q) + D * (dtheta - dq)
     return np.asarray(pin.aba(model, data, q, dq, tau_j)).copy()
+
+
+# CycleFlag and StepStop as plain ints on the cycle's path: an IntFlag operation is a Python-level call
+_APPLIED_TORQUE, _DDQ_GIVEN, _NO_ACCELEROMETER = (int(f) for f in (CycleFlag.APPLIED_TORQUE, CycleFlag.DDQ_GIVEN,
+                                                                   CycleFlag.NO_ACCELEROMETER))
+_DONE = int(StepStop.DONE)
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,7 @@ class EstimationControl:
         self._native_xi: np.ndarray | None = None  # the native cycle's last estimate (q'' of a flagged sample)
         self._bound_revision = -1
         self._zeros = np.zeros(nominal.n)
+        self._layout = CycleOutputLayout(nominal.n)
 
     def _native_cycle(self):
         """The compiled cycle, given the matrices the Python design computed (observer (12)'s exact
@@ -222,7 +229,8 @@ class EstimationControl:
         if flagged:
             self.acc_flagged_cycles += 1
         if self._native is not None and self._fused:  # flagged or absent: encoder and torque alone (flags 4)
-            res = self._native_step(k, theta, tau_j, acc, ddq, tau_applied_prev, 4 if (flagged or acc is None) else 0)
+            res = self._native_step(k, theta, tau_j, acc, ddq, tau_applied_prev,
+                                    _NO_ACCELEROMETER if (flagged or acc is None) else 0)
             if flagged:
                 res = res._replace(estimate=res.estimate._replace(sigma_min=0.0, singular=True), acc_flagged=True)
             return res
@@ -261,7 +269,8 @@ class EstimationControl:
         return CycleResult(cmd, est, x_d, q_d, flagged)
 
     def _native_step(self, k: int, theta: np.ndarray, tau_j: np.ndarray, acc: np.ndarray | None,
-                     ddq: np.ndarray | None, tau_applied_prev: np.ndarray | None, extra_flags: int = 0) -> CycleResult:
+                     ddq: np.ndarray | None, tau_applied_prev: np.ndarray | None,
+                     extra_flags: int = 0) -> CycleResult:
         """``step`` on the native engine: the reference from Python (a table look-up), then observer
         and controller in one call. A fresh output array per cycle: callers may keep the results."""
         ctrl = self.controller
@@ -269,13 +278,14 @@ class EstimationControl:
             self._bind_controller()  # a run-time gain change
         n = self.nominal.n
         x_d, tau_d = self.reference_at(k)
-        out = np.empty(8 * n + 2)
+        lay = self._layout
+        out = np.empty(lay.size)
         z = self._zeros
-        flags = 1 | extra_flags
+        flags = _APPLIED_TORQUE | extra_flags
         if tau_applied_prev is None:
             tau_applied_prev, flags = z, extra_flags
         if ddq is not None:
-            flags |= 2
+            flags |= _DDQ_GIVEN
         st = self.stage_times
         t0 = time.perf_counter_ns() if st is not None else 0
         try:
@@ -285,13 +295,13 @@ class EstimationControl:
             args = (theta, tau_j, self._acc_zero if acc is None else acc, x_d, tau_d, tau_applied_prev,
                     z if ddq is None else ddq)
             waits = self._native.step(*(np.ascontiguousarray(a, dtype=float) for a in args), out, flags)
-        if waits:  # fused_k: K_hat moved at this block's end, or an off-cycle re-design is due
+        if waits != _DONE:  # fused_k: K_hat moved at this block's end, or an off-cycle re-design is due
             self.observer.native_block_end(waits)  # the re-design (Python), then this cycle's controller
             self._native.finish(out)
         if st is not None:
             st.native_ns = time.perf_counter_ns() - t0
-        est = ObserverOutput(out[:4 * n], out[4 * n:5 * n], float(out[8 * n]), bool(out[8 * n + 1]))
-        return CycleResult(out[5 * n:6 * n], est, x_d, x_d[n:2 * n])
+        est = ObserverOutput(out[lay.xi], out[lay.ddq], float(out[lay.sigma_min]), bool(out[lay.singular]))
+        return CycleResult(out[lay.tau_cmd], est, x_d, x_d[n:2 * n])
 
     _acc_zero = np.zeros(3)
     stage_times = None  # a gateway.runtime.stages.StageTimes while the gateway times its stages
