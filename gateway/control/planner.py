@@ -17,7 +17,7 @@ from gateway.control.moves import (
     PLAN_LEAD_S, MoveSpec, is_tracking, joint_limits, move_of, move_violations, reference_for_move, rest_reference,
 )
 from gateway.control.trajectory import ReferenceTable, move_kinematic_violations
-from plumbing.sink_worker import HoldOff
+from plumbing.cycle_gate import HoldOff
 from robot_model.description import RobotDescription
 
 

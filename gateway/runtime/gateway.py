@@ -35,7 +35,7 @@ from gateway.runtime.update import CycleResult, EstimationControl, EstimationSet
 from gateway.sinks.mcap_client import McapLog
 from gateway.sinks.records import CycleRecord
 from gateway.sinks.base import cycle_publisher
-from plumbing.sink_worker import CYCLE_GATE
+from plumbing.cycle_gate import CYCLE_GATE
 
 HEARTBEAT_PHASE = 5  # the periodic heartbeat goes out in cycles k with k % 10 == HEARTBEAT_PHASE
 _ACCEL_SATURATED = int(SampleFlag.ACCEL_SATURATED)  # a plain int: an IntFlag operation costs microseconds

@@ -37,7 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from plumbing.sink_worker import CYCLE_GATE  # noqa: E402
+from plumbing.cycle_gate import CYCLE_GATE  # noqa: E402
 from plumbing.zenoh_session import ZenohSettings  # noqa: E402
 from gateway.config import load_gateway_config  # noqa: E402
 from gateway.sinks.mcap_client import McapLog  # noqa: E402

@@ -323,10 +323,11 @@ def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
     """A cycle that never closes stops no sink: the worker goes on after HOLD_OFF_MAX_S at the latest."""
     import time as _time
 
+    from plumbing import cycle_gate as cg
     from plumbing import sink_worker as sw
 
     got = []
-    sw.CYCLE_GATE.busy = True
+    cg.CYCLE_GATE.busy = True
     try:
         w = sw.SinkWorker(got.append, "gate-test", 1000, 0.001)
         for i in range(500):
@@ -336,5 +337,5 @@ def test_the_cycle_gate_holds_sinks_off_only_for_a_bounded_while():
             _time.sleep(0.01)
         assert got == list(range(500))  # all of them, in order, with the gate never reopened
     finally:
-        sw.CYCLE_GATE.busy = False
+        cg.CYCLE_GATE.busy = False
     w.close(5.0)

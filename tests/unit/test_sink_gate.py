@@ -7,7 +7,8 @@ from __future__ import annotations
 import threading
 import time
 
-from plumbing.sink_worker import HOLD_OFF_MAX_S, CycleGate, SinkWorker
+from plumbing.cycle_gate import HOLD_OFF_MAX_S, CycleGate
+from plumbing.sink_worker import SinkWorker
 
 
 def _waiter(gate: CycleGate, timeout_s: float, out: list[float]) -> threading.Thread:
@@ -48,21 +49,22 @@ def test_an_open_gate_does_not_hold_off_and_opening_without_waiters_signals_noth
 
 
 def test_a_worker_held_off_by_the_module_gate_runs_its_items_once_the_gate_opens() -> None:
+    from plumbing import cycle_gate as cg
     from plumbing import sink_worker as sw
 
     got: list[int] = []
-    sw.CYCLE_GATE.busy = True
+    cg.CYCLE_GATE.busy = True
     w = SinkWorker(got.append, "gate-open-test", 100, 0.001)
     try:
         w.put(1)
         time.sleep(0.2)  # past HOLD_OFF_MAX_S: the first item goes on at its cap even with the gate closed
         assert HOLD_OFF_MAX_S < 0.2
-        sw.CYCLE_GATE.open()
+        cg.CYCLE_GATE.open()
         w.put(2)
         deadline = time.monotonic() + 20.0
         while len(got) < 2 and time.monotonic() < deadline:
             time.sleep(0.005)
         assert got == [1, 2]
     finally:
-        sw.CYCLE_GATE.open()
+        cg.CYCLE_GATE.open()
         w.close(5.0)
