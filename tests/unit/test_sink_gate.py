@@ -50,7 +50,6 @@ def test_an_open_gate_does_not_hold_off_and_opening_without_waiters_signals_noth
 
 def test_a_worker_held_off_by_the_module_gate_runs_its_items_once_the_gate_opens() -> None:
     from plumbing import cycle_gate as cg
-    from plumbing import sink_worker as sw
 
     got: list[int] = []
     cg.CYCLE_GATE.busy = True
