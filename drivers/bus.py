@@ -30,7 +30,8 @@ from drivers.busload import BusLoadReport, bus_load, check_bus_budget
 from plumbing.validation import ConfigError, as_block, check_keys, get_number
 from drivers.errors import BusConfigError
 from drivers.fast_io import FAST_IO_MODES, FastIOBus, fast_io_bus
-from drivers.frames import FrameDatabase, Layout, layout_by_name
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout, layout_by_name
 
 BUS_KEYS = frozenset({"interface", "channel", "bitrate", "data_bitrate", "fd", "layout", "cycle_hz",
                       "max_load", "receive_all", "rx_buffer_bytes", "fast_io", "options"})

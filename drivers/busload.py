@@ -23,7 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.errors import BusBudgetError
-from drivers.frames import FrameDatabase, Layout
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout
 
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 

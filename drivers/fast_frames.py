@@ -1,5 +1,5 @@
 """The frame path's fast codec: one decoder and one encoder per frame ID, generated once at start from
-the same compiled DBC codecs (``drivers.frames.MessageCodec``) that the reference ``FrameDatabase``
+the same compiled DBC codecs (``drivers.codec.MessageCodec``) that the reference ``FrameDatabase``
 uses, for the gateway's cycle (decode + assembly was the largest stage of its own work).
 
 What makes the reference slow per frame is generic work: a dict of signal values, a dict of keyword
@@ -49,9 +49,9 @@ if _native is not None and not hasattr(_native, "FramePacker"):  # built before 
           file=sys.stderr)
     _native = None
 from drivers.frames import (
-    ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, FrameDatabase, GatewayState, MessageCodec, RobotFault,
-    RobotMode, SignalLayout, TypedFrame, WatchdogState,
+    ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, GatewayState, RobotFault, RobotMode, TypedFrame, WatchdogState,
 )
+from drivers.codec import FrameDatabase, MessageCodec, SignalLayout
 
 # enum fields: their members by raw value (None where the value is not a member: the reference raises)
 _ENUM_FIELDS: dict[str, type] = {"mode": RobotMode, "faults": RobotFault, "watchdog": WatchdogState,

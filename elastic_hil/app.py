@@ -10,7 +10,7 @@ from pathlib import Path
 
 from drivers.bus import open_bus
 from drivers.can_log import CanLogSink, TappedBus
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from gateway.app import SinkSettings, build_gateway
 from gateway.config import GatewayConfig
 from gateway.runtime.gateway import Gateway

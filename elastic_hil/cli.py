@@ -38,7 +38,8 @@ def cmd_bus_load(args: argparse.Namespace) -> int:
 
     from drivers.bus import bus_settings_from_mapping, checked_bus_load
     from drivers.busload import bus_load, format_report
-    from drivers.frames import CLASSICAL, FD, FrameDatabase
+    from drivers.schedule import CLASSICAL, FD
+    from drivers.codec import FrameDatabase
 
     db = FrameDatabase()
     settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
@@ -71,7 +72,7 @@ def cmd_bus_check(args: argparse.Namespace) -> int:
 
     from drivers.bus import bus_settings_from_mapping, close_bus, open_bus
     from plumbing.cli_args import bus_overrides
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
 
     settings = bus_settings_from_mapping(_bus_block(args.config), f"{args.config}: bus")
     settings = settings.with_overrides(**bus_overrides(args, settings.options))
@@ -135,7 +136,7 @@ def _finish_bus_check(args: argparse.Namespace, report: dict) -> None:
 
 
 def cmd_frames(args: argparse.Namespace) -> int:
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
 
     db = FrameDatabase()
     if args.json:

@@ -13,7 +13,8 @@ from typing import Any, Callable
 
 import can
 
-from drivers.frames import DEFAULT_DBC, FrameDatabase
+from drivers.frames import DEFAULT_DBC
+from drivers.codec import FrameDatabase
 from gateway.config import GatewayConfig
 from gateway.runtime.gateway import Gateway, gateway_metadata
 from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from gateway.app import SinkSettings, build_gateway
     from gateway.config import load_gateway_config
     from gateway.sinks.mcap_client import check_log_path

@@ -25,7 +25,7 @@ from typing import Any, Iterator
 
 import can
 
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from plumbing.jsonenc import dumps
 from gateway.config import GatewayConfig, gateway_config_from_mapping
 from gateway.engine import resolve_engine

@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 
 
 def has_socketcan(channel: str = "vcan0") -> bool:

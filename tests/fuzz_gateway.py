@@ -18,7 +18,8 @@ import numpy as np
 
 from drivers.bus import open_bus
 from drivers.errors import FrameError
-from drivers.frames import ALIVE_MODULO, Accel, FrameDatabase, JointTorque, MotorPosition, Sync
+from drivers.frames import ALIVE_MODULO, Accel, JointTorque, MotorPosition, Sync
+from drivers.codec import FrameDatabase
 from gateway.config import load_gateway_config
 from gateway.runtime.requests import from_key, parse_payload
 from gateway.runtime.gateway import Gateway, State

@@ -7,7 +7,8 @@ from typing import Callable
 
 import can
 
-from drivers.frames import FrameDatabase, GatewayState, Heartbeat, Sync, TorqueCommand
+from drivers.codec import FrameDatabase
+from drivers.frames import GatewayState, Heartbeat, Sync, TorqueCommand
 
 
 class Responder(threading.Thread):

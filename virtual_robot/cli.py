@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.bus import checked_bus_load, close_bus, cross_process_refusal, open_bus
     from drivers.can_log import TappedBus, open_can_log
     from drivers.errors import BusConfigError
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from plumbing.zenoh_session import NonBlockingPublisher, open_session
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector

@@ -22,7 +22,8 @@ from functools import lru_cache
 from typing import Any, Mapping
 
 from plumbing.validation import ConfigError, check_keys, get_int, get_number, get_vector
-from drivers.frames import ALIVE_MODULO, FrameDatabase
+from drivers.frames import ALIVE_MODULO
+from drivers.codec import FrameDatabase
 
 FAULT_KINDS = {
     "drop_frame": {"frame", "every"},

@@ -24,9 +24,10 @@ from drivers.bus import TxMessages
 from drivers.errors import CrcError, FrameError
 from drivers.fast_frames import FastFrames
 from drivers.frames import (
-    ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, FrameDatabase, Heartbeat, JointTorque, Layout, MotorAbsolute,
-    MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
+    ALIVE_MODULO, Accel, FdSensors, FdTorqueCommand, Heartbeat, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
 )
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout
 from drivers.motor_wire import abs_joint_for_cycle
 from robot_model.description import RobotDescription
 from plumbing.stage_table import StageTable

@@ -28,9 +28,10 @@ import numpy as np
 from drivers.errors import CrcError, FrameError, FrameLengthError, UnknownFrameError
 from drivers.fast_frames import FastFrames
 from drivers.frames import (
-    ALIVE_MODULO, Accel, FdSensors, FrameDatabase, JointTorque, Layout, MotorAbsolute, MotorPosition, RobotFault,
-    RobotStatus, Sync,
+    ALIVE_MODULO, Accel, FdSensors, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotStatus, Sync,
 )
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout
 from drivers.motor_wire import COARSE_LSB_RAD, THETA_LSB_RAD, MotorUnwrapper
 
 

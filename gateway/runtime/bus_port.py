@@ -19,7 +19,9 @@ import numpy as np
 from drivers.bus import TxMessages  # one Message per ID reused only where send() keeps nothing
 from drivers.can_errors import ControllerState, decode_error_frame
 from drivers.fast_frames import FastFrames
-from drivers.frames import ALIVE_MODULO, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, Layout, TorqueCommand
+from drivers.frames import ALIVE_MODULO, FdTorqueCommand, GatewayState, Heartbeat, TorqueCommand
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout
 from gateway.runtime.stats import RECENT_TX_FRAMES, RecentFrames, Stats
 from gateway.runtime.supervisor import EventSink, Supervisor
 

@@ -21,7 +21,8 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from drivers.frames import ALIVE_MODULO, FrameDatabase
+from drivers.frames import ALIVE_MODULO
+from drivers.codec import FrameDatabase
 from gateway.config import GatewayConfig
 from gateway.runtime import stages as stg
 from gateway.runtime.assembler import CycleAssembler, Sample, SampleFlag

@@ -26,9 +26,10 @@ import numpy as np
 from drivers.crc import CRC8_INIT, CRC8_XOROUT, _TABLE
 from drivers.fast_frames import _ENUM_FIELDS, _members
 from drivers.frames import (
-    _CONVERTERS, _FIELD_SIGNALS, ALIVE_MODULO, FRAME_TYPES, Accel, FdSensors, FrameDatabase, JointTorque, Layout,
-    MotorAbsolute, MotorPosition, RobotFault, RobotStatus, Sync,
+    _CONVERTERS, _FIELD_SIGNALS, ALIVE_MODULO, FRAME_TYPES, Accel, FdSensors, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotStatus, Sync,
 )
+from drivers.codec import FrameDatabase
+from drivers.schedule import Layout
 from drivers.motor_wire import (
     ABS_MISMATCH_LIMIT, COARSE_LSB_RAD, COARSE_SHIFT, THETA_LSB_RAD, WRAP_COUNTS, MotorUnwrapper,
 )

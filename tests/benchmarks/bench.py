@@ -19,7 +19,8 @@ import numpy as np
 import pinocchio as pin
 
 from drivers.busload import classical_frame_bits_worst
-from drivers.frames import FrameDatabase, MotorPosition
+from drivers.codec import FrameDatabase
+from drivers.frames import MotorPosition
 from robot_model.accelerometer import AccelerometerKinematics
 from robot_model.description import load_robot_description
 from gateway.runtime.update import EstimationControl, EstimationSettings
@@ -133,7 +134,7 @@ def robot_frames_at_rest(cycles: int) -> list[list[can.Message]]:
     cycles of its plant held at rest, the sensor noise fresh every cycle: made before the clock
     starts, so the stand-in robot that sends them costs the gateway's process no more than the
     echo's sender does."""
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from virtual_robot.config import load_robot_config
     from virtual_robot.faults import FaultInjector
     from virtual_robot.node import RobotNode
@@ -155,7 +156,8 @@ def bench_gateway_on_time(seconds: float, log_mcap: bool) -> dict[str, float]:
     import tempfile
 
     from drivers.bus import open_bus
-    from drivers.frames import ALIVE_MODULO, FrameDatabase, TorqueCommand
+    from drivers.frames import ALIVE_MODULO, TorqueCommand
+    from drivers.codec import FrameDatabase
     from gateway.config import load_gateway_config
     from gateway.sinks.mcap_client import McapLog
     from gateway.runtime.gateway import Gateway, gateway_metadata

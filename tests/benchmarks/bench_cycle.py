@@ -55,7 +55,7 @@ def gateway_cycle_cpu_us(cycles: int, mcap_path: Path | None, stages: bool = Fal
     import can
     import yaml
 
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from gateway.config import load_gateway_config
     from gateway.sinks.foxglove_bridge import FoxgloveBridge, FoxgloveSettings
     from gateway.sinks.mcap_client import McapLog

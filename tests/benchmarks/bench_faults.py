@@ -20,7 +20,8 @@ from mcap.reader import make_reader
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drivers.bus import open_bus  # noqa: E402
-from drivers.frames import FrameDatabase, Sync, TorqueCommand  # noqa: E402
+from drivers.codec import FrameDatabase
+from drivers.frames import Sync, TorqueCommand  # noqa: E402
 from elastic_hil.app import run_in_process  # noqa: E402
 from gateway.config import load_gateway_config  # noqa: E402
 from virtual_robot.config import load_robot_config  # noqa: E402

@@ -33,10 +33,12 @@ import can
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drivers.fast_frames import FastFrames  # noqa: E402
+from drivers.codec import FrameDatabase  # noqa: E402
 from drivers.frames import (  # noqa: E402
-    CLASSICAL, FD, Accel, FdSensors, FdTorqueCommand, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition,
-    RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState,
+    Accel, FdSensors, FdTorqueCommand, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus,
+    Sync, TorqueCommand, WatchdogState,
 )
+from drivers.schedule import CLASSICAL, FD  # noqa: E402
 from drivers.motor_wire import ABS_PERIOD_CYCLES, ABS_PHASES # noqa: E402
 from gateway.runtime.assembler import CycleAssembler # noqa: E402
 

@@ -66,7 +66,8 @@ sys.path.insert(0, str(ROOT))
 from plumbing import rt_hygiene as realtime  # noqa: E402
 from drivers.bus import bus_settings_from_mapping, open_bus  # noqa: E402
 from drivers.fast_io import io_name  # noqa: E402
-from drivers.frames import ALIVE_MODULO, FdTorqueCommand, FrameDatabase, Heartbeat, GatewayState, TorqueCommand  # noqa: E402
+from drivers.frames import ALIVE_MODULO, FdTorqueCommand, Heartbeat, GatewayState, TorqueCommand
+from drivers.codec import FrameDatabase  # noqa: E402
 from elastic_hil import realtime_run as namespaces  # noqa: E402
 
 CONFIGS = ROOT / "configs"

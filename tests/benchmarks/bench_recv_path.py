@@ -51,7 +51,7 @@ def main() -> None:
 
     import tests.benchmarks.bench_realtime as br
     from drivers.bus import bus_settings_from_mapping, open_bus
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from gateway.runtime.assembler import CycleAssembler
 
     db = FrameDatabase()

@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from drivers.fast_frames import FastFrames  # noqa: E402
-from drivers.frames import (  # noqa: E402
-    FD, Accel, FdSensors, FdTorqueCommand, FrameDatabase, JointTorque, MotorPosition, Sync, TorqueCommand,
-)
+from drivers.codec import FrameDatabase  # noqa: E402
+from drivers.frames import Accel, FdSensors, FdTorqueCommand, JointTorque, MotorPosition, Sync, TorqueCommand  # noqa: E402
+from drivers.schedule import FD  # noqa: E402
 from robot_model.description import load_robot_description  # noqa: E402
 from virtual_robot.node import NodeConfig, RobotNode  # noqa: E402
 

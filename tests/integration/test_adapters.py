@@ -15,7 +15,7 @@ import can
 import pytest
 
 from drivers.bus import BusSettings, open_bus
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from elastic_hil.app import run_in_process
 from gateway.runtime.gateway import Gateway, State
 from tests.slcan_device import SlcanDevice

@@ -11,7 +11,8 @@ import numpy as np
 
 from drivers.bus import send_keeps_nothing
 from drivers.can_log import TappedBus
-from drivers.frames import FrameDatabase, TorqueCommand
+from drivers.codec import FrameDatabase
+from drivers.frames import TorqueCommand
 from gateway.config import load_gateway_config
 from gateway.runtime.gateway import Gateway
 from tests.keeping_bus import KeepingBus

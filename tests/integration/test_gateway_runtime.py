@@ -113,7 +113,8 @@ def test_bad_crc_and_bad_counter_frames_are_rejected_and_counted(tmp_path) -> No
     import can
     from drivers.bus import BusSettings, open_bus
     from drivers.errors import CrcError
-    from drivers.frames import Accel, FrameDatabase
+    from drivers.frames import Accel
+    from drivers.codec import FrameDatabase
 
     rc, gc = _configs()
     # cycle 210's accelerometer frame reaches the bus in cycle 211, after its SYNC: a valid CRC but

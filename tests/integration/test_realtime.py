@@ -278,7 +278,8 @@ def test_stage_times_are_off_unless_asked_for(tmp_path, monkeypatch):
 def test_the_command_goes_out_before_the_periodic_heartbeat_and_after_an_event_one(tmp_path, monkeypatch):
     """Only an event heartbeat (re-arm, E-stop) must reach the robot before the cycle's command; the
     periodic one (state only) waits until the command is out."""
-    from drivers.frames import FrameDatabase, Heartbeat
+    from drivers.codec import FrameDatabase
+    from drivers.frames import Heartbeat
 
     run, path = _lockstep_run(tmp_path, 60, monkeypatch, stages=False)
     db = FrameDatabase()

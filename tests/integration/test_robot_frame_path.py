@@ -15,9 +15,9 @@ import pytest
 
 from drivers.bus import send_keeps_nothing
 from drivers.can_log import TappedBus
-from drivers.frames import (
-    CLASSICAL, FD, FdTorqueCommand, FrameDatabase, GatewayState, Heartbeat, RobotMode,
-)
+from drivers.schedule import CLASSICAL, FD
+from drivers.frames import FdTorqueCommand, GatewayState, Heartbeat, RobotMode
+from drivers.codec import FrameDatabase
 from robot_model.description import load_robot_description
 from plumbing.stage_table import StageTable, parse_summary
 from virtual_robot.faults import FaultInjector, fault_from_mapping

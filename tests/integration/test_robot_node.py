@@ -11,7 +11,9 @@ import pinocchio as pin
 import pytest
 
 from drivers.bus import BusSettings, open_bus
-from drivers.frames import CLASSICAL, FrameDatabase, RobotFault, RobotMode, RobotStatus, WatchdogState
+from drivers.schedule import CLASSICAL
+from drivers.codec import FrameDatabase
+from drivers.frames import RobotFault, RobotMode, RobotStatus, WatchdogState
 from robot_model.description import load_robot_description
 from tests.responder import Responder
 from virtual_robot.faults import Fault, FaultInjector, fault_from_mapping

@@ -16,7 +16,8 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.frames import FrameDatabase, Sync
+from drivers.codec import FrameDatabase
+from drivers.frames import Sync
 from gateway.config import load_gateway_config
 from gateway.runtime.gateway import Gateway, State
 from gateway.runtime.stats import LogHistogram

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 
 from drivers.crc import frame_crc
+from drivers.schedule import CLASSICAL, FD, Layout
 from drivers.frames import (
-    CLASSICAL, FD, Accel, FdSensors, FrameDatabase, Heartbeat, GatewayState, JointTorque, Layout, MotorAbsolute,
-    MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, FdTorqueCommand, WatchdogState,
+    Accel, FdSensors, Heartbeat, GatewayState, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, FdTorqueCommand, WatchdogState,
 )
+from drivers.codec import FrameDatabase
 from drivers.motor_wire import ABS_PERIOD_CYCLES, ABS_PHASES, COARSE_LSB_RAD, abs_joint_for_cycle, max_unwrap_speed_rad_s
 from gateway.runtime.assembler import RESYNC_RUN, CycleAssembler, Sample, SampleFlag
 

@@ -237,7 +237,7 @@ def test_over_mutual_tls_only_the_operator_certificate_reaches_the_gateway(tmp_p
     enable_mtls: a client without a certificate is not let in, the viewer's requests never reach the
     gateway's request queue, the operator's do."""
     from drivers.bus import open_bus
-    from drivers.frames import FrameDatabase
+    from drivers.codec import FrameDatabase
     from gateway.runtime.gateway import Gateway
     from gateway.sinks.zenoh_sink import GatewayZenoh
 

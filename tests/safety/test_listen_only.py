@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from elastic_hil.app import run_in_process
 from gateway.runtime.gateway import Gateway, State
 from tests.integration.test_gateway_runtime import _configs

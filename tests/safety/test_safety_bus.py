@@ -12,8 +12,9 @@ import can
 import numpy as np
 
 from drivers.bus import open_bus
-from drivers.frames import (CLASSICAL, Accel, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition, RobotMode, Sync,
-                            TorqueCommand)
+from drivers.schedule import CLASSICAL
+from drivers.frames import Accel, JointTorque, MotorAbsolute, MotorPosition, RobotMode, Sync, TorqueCommand
+from drivers.codec import FrameDatabase
 from elastic_hil.app import run_in_process
 from gateway.runtime.assembler import CycleAssembler, SampleFlag
 from gateway.config import load_gateway_config

@@ -11,7 +11,8 @@ import pytest
 from drivers.bus import BusSettings, bus_settings_from_mapping, open_bus, python_can_kwargs
 from plumbing.validation import ConfigError
 from drivers.errors import BusConfigError
-from drivers.frames import FrameDatabase, Sync
+from drivers.codec import FrameDatabase
+from drivers.frames import Sync
 
 
 def test_virtual_bus_carries_a_typed_frame_between_two_nodes(db: FrameDatabase) -> None:
@@ -61,7 +62,8 @@ def test_unopenable_bus_is_one_clear_error() -> None:
 
 @pytest.mark.parametrize("receive_all", [False, True])
 def test_a_node_receives_only_the_contract_frames_meant_for_it(db: FrameDatabase, receive_all: bool) -> None:
-    from drivers.frames import CLASSICAL, TorqueCommand
+    from drivers.schedule import CLASSICAL
+    from drivers.frames import TorqueCommand
     s = BusSettings(interface="virtual", channel=f"test-filter-{receive_all}", receive_all=receive_all)
     with open_bus(s) as other, open_bus(s, db.received_by("GATEWAY", CLASSICAL)) as gateway:
         sync, cmd = db.encode(Sync(1, 1)), db.encode(TorqueCommand(1, (0.0, 0.0, 0.0), False))
@@ -75,7 +77,7 @@ def test_a_node_receives_only_the_contract_frames_meant_for_it(db: FrameDatabase
 
 def test_receive_ids_follow_the_dbc_senders(db: FrameDatabase) -> None:
     from drivers.errors import FrameError
-    from drivers.frames import CLASSICAL, FD
+    from drivers.schedule import CLASSICAL, FD
     assert db.received_by("GATEWAY", CLASSICAL) == (0x080, 0x0A0, 0x0A1, 0x0A2, 0x0A3, 0x0B0)
     assert db.received_by("ROBOT", CLASSICAL) == (0x090, 0x0B1)
     assert db.received_by("GATEWAY", FD) == (0x080, 0x0A8, 0x0B0) and db.received_by("ROBOT", FD) == (0x098, 0x0B1)

@@ -6,7 +6,7 @@ import pytest
 
 from drivers.busload import bus_load, check_bus_budget, classical_frame_bits_worst, fd_frame_bits_worst
 from drivers.errors import BusBudgetError
-from drivers.frames import CLASSICAL, FD
+from drivers.schedule import CLASSICAL, FD
 
 
 def test_classical_worst_case_bits_match_the_published_figures() -> None:

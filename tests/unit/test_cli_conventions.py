@@ -12,7 +12,7 @@ import time
 
 import can
 
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from elastic_hil.cli import build_parser
 from tests.integration.test_gateway_runtime import CONFIGS
 from virtual_robot.config import load_robot_config

@@ -10,7 +10,7 @@ import random
 from crccheck.crc import Crc8SaeJ1850
 
 from drivers.crc import crc8_j1850, frame_crc
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 
 
 def test_our_crc_equals_crccheck_on_random_data_and_every_contract_id() -> None:

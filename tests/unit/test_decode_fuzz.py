@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import given, settings, strategies as st
 
 from drivers.errors import FrameError
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 
 DB = FrameDatabase()
 KNOWN_IDS = sorted(DB.codecs_by_id)

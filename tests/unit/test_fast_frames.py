@@ -12,7 +12,9 @@ import pytest
 from drivers.crc import frame_crc
 from drivers.errors import CrcError, FrameError, FrameLengthError, SignalRangeError, UnknownFrameError
 from drivers.fast_frames import FastFrames
-from drivers.frames import CLASSICAL, FD, FRAME_TYPES, FrameDatabase, _FIELD_SIGNALS
+from drivers.schedule import CLASSICAL, FD
+from drivers.frames import FRAME_TYPES, _FIELD_SIGNALS
+from drivers.codec import FrameDatabase
 from tests.unit.test_frames import GOLDEN
 
 DB = FrameDatabase()

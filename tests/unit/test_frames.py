@@ -7,10 +7,11 @@ import pytest
 from drivers.crc import crc8_j1850, frame_crc
 from drivers.errors import CrcError, FrameError, FrameLengthError, SignalRangeError, UnknownFrameError, CounterError
 from drivers.frames import (
-    Accel, AliveCounterMonitor, CounterStatus, FdSensors, FdTorqueCommand, FrameDatabase, GatewayState,
-    Heartbeat, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand,
-    WatchdogState, FRAME_TYPES, CLASSICAL, FD,
+    Accel, FdSensors, FdTorqueCommand, GatewayState, Heartbeat, JointTorque, MotorAbsolute, MotorPosition, RobotFault, RobotMode, RobotStatus, Sync, TorqueCommand, WatchdogState, FRAME_TYPES,
 )
+from drivers.counters import AliveCounterMonitor, CounterStatus
+from drivers.codec import FrameDatabase
+from drivers.schedule import CLASSICAL, FD
 
 # values -> bytes, computed once and checked by hand for Sync and JointTorque (see comments) and
 # against cantools' own encoder for all: a change of layout must be a conscious change here.

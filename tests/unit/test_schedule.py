@@ -7,7 +7,8 @@ from __future__ import annotations
 import pytest
 
 from drivers.busload import bus_load, check_bus_budget
-from drivers.frames import CLASSICAL, FD, FrameDatabase
+from drivers.schedule import CLASSICAL, FD
+from drivers.codec import FrameDatabase
 from elastic_hil.app import run_in_process
 from tests.integration.test_gateway_runtime import _configs
 

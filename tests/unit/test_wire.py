@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from plumbing.validation import ConfigError
+from drivers.schedule import CLASSICAL, FD
 from drivers.frames import (
-    CLASSICAL, FD, MOTOR_COARSE_SHIFT, MOTOR_LSB_RAD, Accel, FrameDatabase, JointTorque, MotorAbsolute, MotorPosition,
-    Sync,
+    MOTOR_COARSE_SHIFT, MOTOR_LSB_RAD, Accel, JointTorque, MotorAbsolute, MotorPosition, Sync,
 )
+from drivers.codec import FrameDatabase
 from drivers.motor_wire import (
     ABS_PERIOD_CYCLES, ABS_PHASES, COARSE_BITS, COARSE_LSB_RAD, COARSE_SHIFT, FIRST_REFERENCED_CYCLE, LOW_BITS,
     THETA_LSB_RAD, UNWRAP_BRIDGE_CYCLES, WRAP_RAD, abs_joint_for_cycle, coarse_counts, low_counts, max_unwrap_speed_rad_s,

@@ -6,7 +6,7 @@ import can
 import pytest
 
 from drivers.bus import BusSettings, open_bus
-from drivers.frames import FrameDatabase
+from drivers.codec import FrameDatabase
 from tests.conftest import has_socketcan
 from tests.unit.test_frames import GOLDEN
 
@@ -85,7 +85,8 @@ def test_the_gateway_socket_holds_a_burst_that_python_cans_default_drops() -> No
     traffic. The gateway's socket (rx_buffer_bytes, kernel ID filters) keeps all of a burst its
     reader did not get to, and never sees the frames that are not meant for it."""
     from drivers.bus import raise_receive_buffer
-    from drivers.frames import CLASSICAL, Sync, TorqueCommand
+    from drivers.schedule import CLASSICAL
+    from drivers.frames import Sync, TorqueCommand
 
     db = FrameDatabase()
     settings = BusSettings(interface="socketcan", channel="vcan0")
@@ -119,7 +120,7 @@ def test_the_gateway_socket_holds_a_burst_that_python_cans_default_drops() -> No
 def test_the_controllers_error_frames_reach_the_gateway_through_its_filters() -> None:
     """The kernel passes error frames whatever the ID filters: the gateway's socket sees a bus-off."""
     from drivers.can_errors import ControllerState, decode_error_frame
-    from drivers.frames import CLASSICAL
+    from drivers.schedule import CLASSICAL
 
     db = FrameDatabase()
     gateway = open_bus(BusSettings(interface="socketcan", channel="vcan0"), db.received_by("GATEWAY", CLASSICAL))
