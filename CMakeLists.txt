@@ -1,6 +1,8 @@
-# The native cycle core: one small extension per side of the bus, sources next to the
-# Python they mirror. Built by scikit-build-core as part of `pip install -e .` (.ci/setup).
-#   gateway/native/        -> gateway._native        (observer (12), controllers, friction (4))
+# The native cycle core: one small extension per side of the bus, sources next to the Python they
+# mirror. Built by scikit-build-core as part of `pip install -e .` (.ci/setup).
+#   gateway/native/        -> gateway._native        (observer (12), controllers, friction (4), the fused
+#                             estimators, the cycle assembler: plain C++ headers, one bindings.cpp;
+#                             -DELASTIC_HIL_CHECK_HEADERS=ON compiles each header alone)
 #   virtual_robot/native/  -> virtual_robot._native  (the plant's kernels; added on its own branch)
 #   drivers/native/        -> drivers._native        (bus I/O fast path on python-can's sockets; no Pinocchio)
 # Neither side's kernels may call the other's: each directory builds its own module and links

@@ -1,9 +1,11 @@
+// The dense kernel of RowProduct (row_product.hpp): the matrix products that gateway/estimation/fused.py
+// and gateway/estimation/stiffness.py do in numpy (no Python module of its own). Plain C++: no Python.
 // y = M x for a constant dense M (column-major, rows padded to a multiple of 4) with AVX2 + FMA,
 // picked at run time (RowProduct::set) where the CPU has them: the module itself stays built for
 // baseline x86-64 (-O2, no -march=native: its Eigen types must keep the alignment ABI of
 // libpinocchio_default.so), only this function is compiled for AVX2. Why: the fused estimator's
 // posterior on six joints is 42 x 72..75 and 56-93 % nonzero; with SSE2 (two doubles an instruction,
-// a multiply and an add) or row-wise CSR (two loads an entry) it cost 0.3-0.6 us a cycle, with four
+// a multiply and an add) or row-wise CSR (two loads an entry) the arithmetic bounds it, with four
 // doubles a fused multiply-add and up to 12 independent accumulators (48 rows in registers) the
 // loads bound it: per column one load a 4-row vector (11 at 42 rows) and the broadcast. Rounding: each
 // row is one FMA chain over the columns in order (deterministic on one machine; differs from the SSE2
@@ -17,7 +19,7 @@
 #include <immintrin.h>
 #define ELASTIC_HIL_HAVE_AVX2_KERNEL 1
 
-namespace dense_avx2 {
+namespace elastic_hil::gateway::dense_avx2 {
 
 // ELASTIC_HIL_NO_AVX2 set to anything but empty or 0 (read when a product is set up: a cycle built, a
 // fused_k re-design applied; not per cycle) keeps the baseline kernels: the A/B of bench_fused.py in one
@@ -69,6 +71,6 @@ __attribute__((target("avx2,fma"))) inline void gemv(const double* M, long ld, l
   }
 }
 
-}  // namespace dense_avx2
+}  // namespace elastic_hil::gateway::dense_avx2
 
 #endif

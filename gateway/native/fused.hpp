@@ -1,134 +1,31 @@
-// The fused estimator of issue 12 (gateway/estimation/fused.py FusedEstimator.update) and the online
-// stiffness estimate of fused_k (gateway/estimation/stiffness.py StiffnessEstimator, (K3)/(K4) and its gate),
-// per cycle, for GatewayCycle (cycle.cpp includes this after its least-squares helpers). The design
-// (the DAREs, the folded matrices _prior_w / _fast_w, the block map of the regressor filters) stays
-// in Python and is handed in; here only the per-cycle products, the Pinocchio calls and the gate,
-// preallocated in the setters: nothing is allocated in a cycle.
+// Mirrors gateway/estimation/fused.py: FusedEstimator.update, the fused estimator run instead of
+// observer (12) by the fused observer kinds, per cycle inside GatewayCycle (cycle.hpp). The design
+// (the DAREs, the folded matrices _prior_w / _fast_w) stays in Python and is handed in; here only the
+// per-cycle products, the Pinocchio calls ((10), (11), the link row of (1)) and the finiteness check,
+// preallocated in the setters: nothing is allocated in a cycle. Plain C++: no Python.
 #pragma once
+
+#include "accelerometer.hpp"
+#include "least_squares.hpp"
+#include "row_product.hpp"
+#include "types.hpp"
 
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/crba.hpp>
 #include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
-
-
-#include "dense_avx2.hpp"
+#include <pinocchio/multibody/data.hpp>
+#include <pinocchio/multibody/model.hpp>
 
 #include <algorithm>
 #include <cmath>
-#include <cstdlib>
 #include <iterator>
 #include <limits>
-#include <memory>
-#include <new>
+#include <stdexcept>
+#include <string>
 #include <vector>
 
-// y = M x for a constant M (the prior's rows are 4-7 % nonzero, the posterior 18-56 % on three joints
-// and 56-93 % on six, the regressor filters' block map 14 %: the model is decentralized up to S and
-// M0): the AVX2 dense kernel above a quarter nonzero where the CPU has it (dense_avx2.hpp), else its
-// nonzero entries row by row (CSR) up to 75 % nonzero and Eigen's dense product above.
-// Skipping the exact zeros changes nothing but 0 * inf / NaN: a non-finite input still makes the
-// rows that use it non-finite, and the state's finiteness check flags the cycle as before.
-class RowProduct {
- public:
-  void set(const Mat& M) {
-    rows_ = M.rows();
-    cols_ = M.cols();
-    const Index nz = (M.array() != 0.0).count();
-    // CSR costs about two loads an entry; Eigen's SSE2 gemv pays for the zeros but not the indices
-    // (CSR measured faster up to 75 % nonzero); the AVX2 kernel loads 4 entries at once and wins
-    // from about a quarter nonzero (bench_fused.py, six joints)
-    avx2_ = false;
-#ifdef ELASTIC_HIL_HAVE_AVX2_KERNEL
-    avx2_ = dense_avx2::cpu_supports() && 4 * nz > rows_ * cols_;
-#endif
-    dense_ = !avx2_ && 4 * nz > 3 * rows_ * cols_;  // Eigen's dense product
-    ptr_.assign(static_cast<size_t>(rows_) + 1, 0);
-    col_.clear();
-    val_.clear();
-    M_.resize(0, 0);
-    Mp_.reset();
-    yp_.reset();
-    if (avx2_) {
-      ld_ = (rows_ + 3) / 4 * 4;
-      // 32-byte aligned (Eigen's own storage is only 16-byte aligned at SSE2), the padding rows zero
-      Mp_ = aligned_zeros(ld_ * cols_);
-      yp_ = aligned_zeros(ld_);
-      for (Index j = 0; j < cols_; ++j)
-        for (Index i = 0; i < rows_; ++i) Mp_[j * ld_ + i] = M(i, j);
-      return;
-    }
-    if (dense_) {
-      M_ = M;
-      return;
-    }
-    col_.reserve(static_cast<size_t>(nz));
-    val_.reserve(static_cast<size_t>(nz));
-    for (Index i = 0; i < rows_; ++i) {
-      for (Index j = 0; j < cols_; ++j)
-        if (M(i, j) != 0.0) {
-          col_.push_back(static_cast<int>(j));
-          val_.push_back(M(i, j));
-        }
-      ptr_[static_cast<size_t>(i) + 1] = static_cast<int>(col_.size());
-    }
-  }
-
-  Index rows() const { return rows_; }
-  Index cols() const { return cols_; }
-
-  void apply(const double* x, double* y) const {
-#ifdef ELASTIC_HIL_HAVE_AVX2_KERNEL
-    if (avx2_) {
-      dense_avx2::gemv(Mp_.get(), ld_, cols_, x, yp_.get());
-      std::copy(yp_.get(), yp_.get() + rows_, y);
-      return;
-    }
-#endif
-    if (dense_) {
-      Eigen::Map<Vec>(y, rows_).noalias() = M_ * Eigen::Map<const Vec>(x, cols_);
-      return;
-    }
-    const int* col = col_.data();
-    const double* val = val_.data();
-    for (Index i = 0; i < rows_; ++i) {
-      // four partial sums: one running sum waits on its previous add for every entry (the latency
-      // of the add bounds the loop, not its throughput); only the rounding's order differs
-      double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
-      int k = ptr_[static_cast<size_t>(i)];
-      const int end = ptr_[static_cast<size_t>(i) + 1];
-      for (; k + 4 <= end; k += 4) {
-        s0 += val[k] * x[col[k]];
-        s1 += val[k + 1] * x[col[k + 1]];
-        s2 += val[k + 2] * x[col[k + 2]];
-        s3 += val[k + 3] * x[col[k + 3]];
-      }
-      for (; k < end; ++k) s0 += val[k] * x[col[k]];
-      y[i] = (s0 + s1) + (s2 + s3);
-    }
-  }
-
- private:
-  struct Free {
-    void operator()(double* p) const { std::free(p); }
-  };
-  using Buffer = std::unique_ptr<double[], Free>;
-  static Buffer aligned_zeros(Index count) {
-    const size_t bytes = (static_cast<size_t>(count) * sizeof(double) + 31) / 32 * 32;
-    Buffer b(static_cast<double*>(std::aligned_alloc(32, bytes)));
-    if (!b) throw std::bad_alloc();
-    std::fill(b.get(), b.get() + bytes / sizeof(double), 0.0);
-    return b;
-  }
-
-  Index rows_ = 0, cols_ = 0, ld_ = 0;
-  bool dense_ = true, avx2_ = false;
-  Mat M_;
-  // the AVX2 kernel's column-major copy of M (ld_ rows) and its output
-  Buffer Mp_, yp_;
-  std::vector<int> ptr_, col_;
-  std::vector<double> val_;
-};
+namespace elastic_hil::gateway {
 
 // The joints whose motion subspace S is constant in the joint's own frame and whose bias c is zero
 // (1-dof revolute and prismatic): for them d/dt (world S) = ov x (world S), so the velocities and
@@ -194,8 +91,8 @@ inline void tree_pass(const pinocchio::Model& model, pinocchio::Data& data, cons
 }
 
 // x <- A^-1 x for a symmetric positive definite A = L L^T (Cholesky, L lower, into L; A kept): plain
-// loops for the few joints of an arm (Eigen's dynamic-size LLT and its two triangular solves took
-// ~0.2 us at 6 joints, mostly their own overhead). A pivot that is not positive (a matrix that is not
+// loops for the few joints of an arm (Eigen's dynamic-size LLT and its two triangular solves spend
+// their time mostly on their own overhead at these sizes). A pivot that is not positive (a matrix that is not
 // an inertia matrix, or a NaN in it) makes x NaN, and the state's finiteness check flags the cycle.
 inline void cholesky_solve(const Mat& A, Mat& L, Vec& x) {
   const Index n = A.rows();
@@ -295,8 +192,7 @@ class FusedCore {
     // the model q'' of the joints beyond the accelerometer's by M(q), n(q, q') and a Cholesky solve
     // where the link row's RNEA follows in the same cycle (from the same M and n: cheaper than ABA +
     // RNEA from 6 dof), and with the tree pass also where it does not: M, n(q, q') and (10)'s
-    // kinematics come from one pass over the world placements (6 dof, C++ cycle alone: 3.30 us
-    // against 3.68 us by ABA + the pass, when M was Pinocchio's CRBA)
+    // kinematics come from one pass over the world placements (cheaper than ABA + the pass)
     crba_ = n > m_ && (r_ > 0 || tree_);
     M_ = Mat::Zero(n, n);
     nle_ = Vec::Zero(n);
@@ -415,11 +311,11 @@ class FusedCore {
 
  private:
   // q'' = M(q)^-1 (tau_J - o - n(q, q')): the link row of (1) driven by the measured torque (ABA,
-  // Pinocchio's world convention: 20 % cheaper than its local one on 6 dof). With crba_ (set_design:
-  // the link row follows in the same cycle, or the tree pass serves): M(q) and n(q, q') from the tree
-  // pass over computeJointJacobians' placements (else Pinocchio's CRBA and NLE) and a Cholesky solve,
-  // M and n kept for link_torque (CRBA + NLE + LLT measured 2.5 us against ABA + RNEA's 3.9 us, 6
-  // dof; the tree pass's M and the plain Cholesky took 0.2-0.3 us more off the 6-joint cycle)
+  // Pinocchio's world convention: cheaper than its local one). With crba_ (set_design: the link row
+  // follows in the same cycle, or the tree pass serves): M(q) and n(q, q') from the tree pass over
+  // computeJointJacobians' placements (else Pinocchio's CRBA and NLE) and a Cholesky solve, M and n
+  // kept for link_torque (CRBA + NLE + LLT is cheaper than ABA + RNEA; the tree pass's M and the
+  // plain Cholesky cheaper still)
   void model_ddq(const CMap& tj) {
     tmp_ = tj - o_;
     if (!crba_) {
@@ -518,130 +414,4 @@ class FusedCore {
   long singular_cycles_ = 0, model_cycles_ = 0;
 };
 
-// StiffnessEstimator (gateway/estimation/stiffness.py): samples (q'', theta, tau_J of the identified joints)
-// stored per cycle; every block the filters over the block (block_maps, one product), the sums of
-// (K4) with their forgetting weights, and the gate (excitation, fit, steady ring, dead band, clamp)
-class StiffCore {
- public:
-  StiffCore(const Mat& block_map, int m, int n, int block, double c0, const Vec& weights, double lam_block,
-            const Vec& noise_block, const Vec& K_nom, const Vec& lo, const Vec& hi, double kappa, double fit_min,
-            double tol, double deadband, int settle, int steady)
-      : m_(m), n_(n), block_(block), c0_(c0), w_(weights), lam_block_(lam_block),
-        noise_block_(noise_block), K_nom_(K_nom), lo_(lo), hi_(hi), kappa_(kappa), fit_min_(fit_min), tol_(tol),
-        deadband_(deadband), settle_(settle), steady_(steady) {
-    cols_ = 3 * m;
-    nx_ = 5 * cols_;
-    map_.set(block_map);
-    if (map_.rows() != nx_ + block * 2 * m || map_.cols() != nx_ + block * cols_)
-      throw std::invalid_argument("stiffness: the block map has the wrong shape");
-    if (w_.size() != block || noise_block_.size() != m || K_nom_.size() != n || lo_.size() != n || hi_.size() != n)
-      throw std::invalid_argument("stiffness: parameter sizes");
-    buf_ = Vec::Zero(nx_ + block * cols_);
-    out_ = Vec::Zero(map_.rows());
-    sums_ = Vec::Zero(4 * m);
-    K_hat_ = K_nom_;
-    excited_.assign(n, 0);
-    ever_.assign(n, 0);
-    rejected_.assign(n, 0);
-    streak_.assign(m, 0);
-    ring_.assign(static_cast<size_t>(steady_) * m, 0.0);
-    Eb_.assign(m, 0.0);
-  }
-
-  // StiffnessEstimator.update (update_stacked / update_in_row): one sample; true when K_hat changed
-  // (at most once per block)
-  bool update(const Vec& a, const CMap& theta, const CMap& tj, bool measured) {
-    const int m = m_;
-    double* u = buf_.data() + nx_ + i_ * cols_;
-    for (int j = 0; j < m; ++j) {
-      u[j] = a[j];
-      u[m + j] = theta[j];
-      u[2 * m + j] = tj[j];
-    }
-    if (!started_) {  // the filters start at rest on the first sample
-      started_ = true;
-      for (int c = 0; c < cols_; ++c) buf_[c] = u[c] / c0_;
-    }
-    block_measured_ = block_measured_ && measured;
-    if (++i_ < block_) return false;
-    i_ = 0;
-    return end_of_block();
-  }
-
-  const Vec& sums() const { return sums_; }
-  const Vec& K_hat() const { return K_hat_; }
-  const std::vector<char>& excited() const { return excited_; }
-  const std::vector<char>& ever() const { return ever_; }
-  const std::vector<char>& rejected() const { return rejected_; }
-
- private:
-  bool end_of_block() {
-    const int m = m_;
-    map_.apply(buf_.data(), out_.data());
-    buf_.head(nx_) = out_.head(nx_);  // the filters' state at the block's end starts the next one
-    const bool measured = block_measured_;
-    block_measured_ = true;
-    quiet_ = measured ? quiet_ + 1 : 0;
-    if (quiet_ <= settle_) {
-      std::fill(excited_.begin(), excited_.end(), 0);
-      std::fill(streak_.begin(), streak_.end(), 0);
-      return false;
-    }
-    const double* reads = out_.data() + nx_;  // block x 2m, row-major
-    sums_ *= lam_block_;
-    for (int j = 0; j < m; ++j) {
-      double E = 0.0, r = 0.0, Y = 0.0;
-      for (int i = 0; i < block_; ++i) {
-        const double phi = reads[i * 2 * m + j], y = reads[i * 2 * m + m + j], w = w_[i];
-        E += phi * (w * phi);
-        r += phi * (w * y);
-        Y += y * (w * y);
-      }
-      sums_[j] += E;
-      sums_[m + j] += r;
-      sums_[2 * m + j] += Y;
-      sums_[3 * m + j] += noise_block_[j];
-    }
-    double* ring = ring_.data() + static_cast<size_t>(blocks_ % steady_) * m;
-    ++blocks_;
-    std::fill(excited_.begin(), excited_.end(), 0);
-    bool changed = false;
-    for (int j = 0; j < m; ++j) {
-      const double E = sums_[j], r = sums_[m + j], Y = sums_[2 * m + j], N = sums_[3 * m + j];
-      if (!(E > 0.0 && E >= kappa_ * N && r * r >= fit_min_ * E * Y)) {
-        streak_[j] = 0;
-        continue;
-      }
-      ++streak_[j];
-      const double k_ls = r / E;
-      const double old = ring[j];
-      ring[j] = k_ls;
-      const double k_nom = K_nom_[j];
-      if (streak_[j] <= steady_ || std::abs(k_ls - old) > tol_ * k_nom) continue;
-      excited_[j] = ever_[j] = 1;
-      if (std::abs(k_ls / k_nom - 1.0) > deadband_) rejected_[j] = 1;
-      if (rejected_[j]) {
-        const double k_new = std::min(std::max(k_ls, lo_[j]), hi_[j]);
-        changed = changed || k_new != K_hat_[j];
-        K_hat_[j] = k_new;
-      }
-    }
-    return changed;
-  }
-
-  RowProduct map_;
-  int m_, n_, block_, cols_ = 0, nx_ = 0;
-  double c0_;
-  Vec w_;
-  double lam_block_;
-  Vec noise_block_, K_nom_, lo_, hi_;
-  double kappa_, fit_min_, tol_, deadband_;
-  int settle_, steady_;
-  Vec buf_, out_, sums_, K_hat_;
-  std::vector<char> excited_, ever_, rejected_;
-  std::vector<int> streak_;
-  std::vector<double> ring_, Eb_;
-  int i_ = 0, quiet_ = 0;
-  long blocks_ = 0;
-  bool started_ = false, block_measured_ = true;
-};
+}  // namespace elastic_hil::gateway
