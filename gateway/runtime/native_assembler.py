@@ -1,5 +1,5 @@
 """The native engine's cycle assembler: gateway.runtime.assembler.CycleAssembler's per-frame path
-in C++ (gateway/native/assembler.cpp, in gateway._native), the reference's samples, counters and
+in C++ (gateway/native/assembler.hpp, in gateway._native), the reference's samples, counters and
 words frame by frame (tests/parity/test_native_assembler.py).
 
 Nothing of the bus contract is written in C++: ``assembler_plan`` hands it the frame IDs, lengths,
@@ -36,7 +36,7 @@ from drivers.motor_wire import (
 from gateway import _native
 from gateway.runtime.assembler import RESYNC_RUN, FrameErrorCounts, Sample, SampleFlag
 
-# the roles of gateway/native/assembler.cpp (enum Role): what a frame's fields mean there
+# the roles of gateway/native/assembler.hpp (enum Role): what a frame's fields mean there
 _ROLES: dict[type, int] = {Sync: 1, MotorPosition: 2, JointTorque: 3, Accel: 4, MotorAbsolute: 5, RobotStatus: 6,
                            FdSensors: 7}
 _JOINT_NUMBERS = (1, 2, 3)  # drivers.frames._joint_number: the joints a ROBOT_MOTOR_ABS may name
@@ -80,7 +80,7 @@ def _codec_plan(db: FrameDatabase, name: str, cls: type, layout: Layout) -> dict
 
 def assembler_plan(db: FrameDatabase, layout: Layout, joints: int, timeout_s: float, max_sync_gap: int,
                    errors: FrameErrorCounts, robot_fault_bits: int) -> dict:
-    """Everything gateway/native/assembler.cpp needs, from the DBC codecs and the reference's constants."""
+    """Everything gateway/native/assembler.hpp needs, from the DBC codecs and the reference's constants."""
     if set(db.codecs_by_name) != set(FRAME_TYPES):  # the reference's decode knows FRAME_TYPES' IDs only
         raise ValueError(f"{db.dbc_path}: frames {sorted(set(db.codecs_by_name) - set(FRAME_TYPES))} have no type")
     widest = max(len(sig) for sig in _FIELD_SIGNALS[FdSensors if layout.fd else MotorPosition].values()

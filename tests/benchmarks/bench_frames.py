@@ -11,7 +11,7 @@ the gateway runs, which returns the same frames and bytes (tests/unit/test_fast_
 - assembly, per cycle: ``feed`` of every frame of ``--cycles`` cycles (classical: SYNC, MOTOR_POS,
   JOINT_TORQUE, ACCEL, with STATUS and MOTOR_ABS on their slots; FD: SYNC, FD_SENSORS, STATUS):
   ``CycleAssembler`` with the reference decoder (``fast_decode=False``), with the fast one (what the
-  python engine runs), and ``NativeCycleAssembler`` (gateway/native/assembler.cpp: what the native
+  python engine runs), and ``NativeCycleAssembler`` (gateway/native/assembler.hpp: what the native
   engine runs; the same samples, tests/parity/test_native_assembler.py), each building its Samples.
 
 Each figure is the best of ``--repeats`` runs (the least disturbed by other load), the codecs

@@ -1,4 +1,4 @@
-"""The native cycle assembler (gateway/native/assembler.cpp through gateway.runtime.native_assembler) against
+"""The native cycle assembler (gateway/native/assembler.hpp through gateway.runtime.native_assembler) against
 the reference, gateway.runtime.assembler.CycleAssembler: both fed the same frames give the same samples
 (every field, the arrays bit for bit), the same error counters and the same attributes after every
 frame, on normal streams of both layouts and on seeded fuzzed ones; the reference's own behaviour
