@@ -18,7 +18,7 @@ bus:
   cycle_hz: 1000
   fast_io: auto                    # per-frame recv/send natively on socketcan and udp_multicast (drivers.fast_io); off: python-can's
 observer:
-  kind: deluca                     # deluca (12) | fused | fused_link | fused_k (README, "Observers")
+  kind: deluca                     # deluca (12) | fused | fused_link | fused_k (docs/estimators.md)
   omega_rad_s: 250                 # |lambda| of the four observer eigenvalues per joint (De Luca et al. Sec. V.A)
   sigma_min_threshold: 0.05        # below: T_A near singular, damped inverse and a flag
 controller:
