@@ -252,7 +252,7 @@ INTERFACE_NEEDS = {
     "ixxat": "IXXAT's VCI driver",
     "neovi": "pip install 'elastic-hil[neovi]' (python-ics)",
     "socketcan": "a Linux kernel with CAN (modprobe can_raw; vcan for a virtual one)",
-    "udp_multicast": "pip install msgpack; only inside a private network namespace (README, "Real time")",
+    "udp_multicast": "pip install msgpack; only inside a private network namespace (README, 'Real time')",
 }
 
 
