@@ -1,4 +1,4 @@
-"""The fused estimator (issue 12): encoder + torque sensor + accelerometer, disturbance, q''-bias
+"""The fused estimator: encoder + torque sensor + accelerometer, disturbance, q''-bias
 and torque-offset states.
 
 Its error dynamics are the designed (Kalman) ones, the torque sensor's offset is observable through
@@ -20,12 +20,13 @@ from plumbing.validation import ConfigError
 from drivers.frames import DEFAULT_DBC
 from robot_model.description import load_robot_description
 from gateway.config import gateway_config_from_mapping
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.estimation.registry import ObserverSettings
 from gateway.control.moves import MoveSpec
 from robot_model.dynamics import mass_matrix
 from gateway.estimation.fused import (
-    STATES, WIRE_LSB, FusedEstimator, designed_eigenvalues, error_map, fused_matrices, noise_figures,
-    observability_rank,
+    STATES, WIRE_LSB, FusedEstimator, Prior, correct, designed_eigenvalues, error_map, fused_matrices, noise_figures,
+    observability_rank, predict,
 )
 from gateway.estimation.observer import AccelerationObserver, initial_state_from_rest
 from virtual_robot.plant import ElasticJointPlant, joint_torque
@@ -50,17 +51,19 @@ def _match(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def implemented_error_map(est, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(the error map the update implements, column by column from linear_step, the Kalman design's
-    closed-loop eigenvalues, the held states' eigenvalues 1) for one mode; checks the map equals
+    """(the error map the update implements, column by column from its prediction and correction
+    applied to an error alone (inputs and outputs zero), the Kalman design's closed-loop
+    eigenvalues, the held states' eigenvalues 1) for one mode; checks the map equals
     error_map(Phi, H, L) on the way (test_stiffness uses it after a re-design too)."""
-    n, gs = est.n, est.design[mode]
+    n, design = est.n, est.design
+    gs = design.gains(mode)
     m = STATES * n
-    cols = [est.linear_step(mode, np.concatenate([np.eye(m)[i], np.zeros(3 * n)]), np.zeros(n),
-                            np.zeros(gs.H.shape[0])) for i in range(m)]
+    zero = np.zeros(n)
+    cols = [correct(gs, predict(design, np.eye(m)[i], zero, zero, zero), np.zeros(gs.H.shape[0])) for i in range(m)]
     implemented = np.column_stack(cols)
-    assert np.allclose(implemented, error_map(est.Phi, gs.H, gs.L), atol=1e-9)
+    assert np.allclose(implemented, error_map(design.Phi, gs.H, gs.L), atol=1e-9)
     k = gs.keep
-    designed = designed_eigenvalues(est.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
+    designed = designed_eigenvalues(design.Phi[np.ix_(k, k)], gs.H[:, k], gs.P, gs.R)
     return implemented, designed, np.ones(m - len(k))
 
 
@@ -80,16 +83,20 @@ def test_error_dynamics_equal_the_designed_ones_for_random_B_K_D(kr15, seed: int
         assert len(held) == (0 if mode == "accel" and link else n)
         assert _match(np.linalg.eigvals(implemented), np.concatenate([designed, held])) < 1e-9
         assert np.max(np.abs(designed)) < 1.0
-        assert _match(est.eigenvalues[mode], np.concatenate([designed, held])) < 1e-9
+        assert _match(est.design.gains(mode).eigenvalues, np.concatenate([designed, held])) < 1e-9
 
 
-def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) -> None:
-    """update() folds y3's linear terms (M0 b, S theta'') into one product; for random states and
-    inputs it equals linear_step on (theta, tau_J, link_row_residual(prior)) to rounding."""
+def test_one_cycle_is_the_prediction_with_the_foh_and_the_correction_on_the_link_row(kr15) -> None:
+    """update() for random states and inputs equals, to rounding, the equations written out once
+    more: the prediction T v + G1 (a_k - a_(k-1)) with T = [Phi Gu G0 G1] over
+    v = (z, u_(k-1), a_(k-1), a_(k-1)), y3 = link_row_residual at its q, q', d, b, o, and the
+    correction (I - L H) z- + L y."""
     rng = np.random.default_rng(11)
     n = kr15.n
     est = FusedEstimator(kr15, 1e-3, offset_state=True)
     ref = FusedEstimator(kr15, 1e-3, offset_state=True)
+    d, gs = ref.design, ref.design.accel
+    T = np.hstack([d.Phi, d.Gu, d.G0, d.G1])
     for _ in range(5):
         z = np.concatenate([kr15.q_initial_rad + rng.normal(0, 0.1, n), kr15.q_initial_rad, rng.normal(0, 0.3, 2 * n),
                             rng.normal(0, 10, n), rng.normal(0, 0.05, n), rng.normal(0, 2, n)])
@@ -99,26 +106,19 @@ def test_the_folded_cycle_equals_the_linear_step_on_the_link_row_residual(kr15) 
         est.state, est._a_prev = z.copy(), a_prev.copy()
         est.update(theta, u, tau_j, ddq=a)
         v = np.concatenate([z, u, a_prev, a_prev])
-        prior = ref._transition @ v
-        r = ref.link_row_residual(prior[n:2 * n], prior[3 * n:4 * n], a, tau_j, u, prior[4 * n:5 * n],
-                                  prior[6 * n:], prior[5 * n:6 * n])
-        want = ref.linear_step("accel", v, a - a_prev, np.concatenate([theta, tau_j, r]))
+        prior = T @ v
+        r = ref.link_row_residual(Prior.of(prior, n), a, tau_j, u)
+        y = np.concatenate([theta, tau_j, r])
+        z_pred = prior + d.G1 @ (a - a_prev)
+        want = (np.eye(STATES * n) - gs.L @ gs.H) @ z_pred + gs.L @ y
         assert np.max(np.abs(est.state - want) / (1.0 + np.abs(want))) < 1e-9
 
 
 @pytest.mark.parametrize("mode", ["accel", "model"])
-def test_the_sum_row_is_the_new_states_sum_and_a_nan_reading_is_flagged_in_its_cycle(kr15, mode: str) -> None:
-    """The cycle's product carries one row more, the column sums (the state's finiteness check
-    without a second product): for a finite input its last output is the sum of the new state's
-    entries (to rounding). In the cycle: at rest, a reading with a NaN encoder or torque value in a
-    cycle that runs that product (the third) is flagged singular in that cycle, and the same cycles
-    without it are not."""
-    est = FusedEstimator(kr15, 1e-3, offset_state=True)
-    F = est._fast_w[mode]
-    ns = F.shape[0] - 1
-    w = np.random.default_rng(4).normal(size=F.shape[1])
-    out = F @ w
-    assert abs(out[ns] - out[:ns].sum()) <= 1e-12 * np.abs(out[:ns]).sum()
+def test_a_nan_reading_is_flagged_in_its_cycle(kr15, mode: str) -> None:
+    """At rest, a reading with a NaN encoder or torque value in a cycle past the first (the third)
+    makes the new state non-finite and is flagged singular in that cycle; the same cycles without
+    it are not."""
     n = kr15.n
     xi0 = initial_state_from_rest(kr15.q_initial_rad, kr15.K, kr15.model)
     tau_rest = np.asarray(pin.computeGeneralizedGravity(kr15.model, kr15.model.createData(), xi0[n:2 * n]))
@@ -132,11 +132,12 @@ def test_the_sum_row_is_the_new_states_sum_and_a_nan_reading_is_flagged_in_its_c
                 theta[1] = np.nan
             if k == 2 and bad == "tau_j":
                 tau_j[2] = np.nan
-            # a given q'' runs the accel mode's product (measured), no accelerometer the model mode's
+            # a given q'' runs the accel mode's gains (measured), no accelerometer the model mode's
             with np.errstate(invalid="ignore"):
                 got = est.update(theta, np.zeros(n), tau_j, ddq=np.zeros(n) if mode == "accel" else None)
             flags.append(got.singular)
         assert flags[:3] == [False, False, bad is not None], (bad, flags)
+        assert (bad is None) == bool(np.all(np.isfinite(est.state)))
 
 
 def test_model_matrices_are_the_motor_row_with_d_and_the_sensors_with_the_offset(kr15) -> None:
@@ -170,9 +171,9 @@ def test_the_link_row_residual_measures_the_offset_less_M_times_the_q_ddot_bias(
         u, o, b = rng.normal(0, 200, n), rng.normal(0, 2, n), rng.normal(0, 0.05, n)
         ddq, _ = plant.accelerations(q, theta, dq, dtheta, u)
         tau_j = joint_torque(kr15.K, kr15.D, q, theta, dq, dtheta)
-        r = est.link_row_residual(q, dq, ddq + b, tau_j + o, u, np.zeros(n), o, b)
+        r = est.link_row_residual(Prior(q, dq, np.zeros(n), b, o), ddq + b, tau_j + o, u)
         assert np.max(np.abs(r - (o - est.M0 @ b))) < 1e-8
-        r0 = est.link_row_residual(q, dq, ddq + b, tau_j + o, u, np.zeros(n), o, np.zeros(n))
+        r0 = est.link_row_residual(Prior(q, dq, np.zeros(n), np.zeros(n), o), ddq + b, tau_j + o, u)
         M = mass_matrix(kr15.model, kr15.model.createData(), q)
         SBS = kr15.S @ np.diag(1.0 / kr15.B) @ kr15.S.T  # theta'' computed with a for q'' (3e-5 kg m^2)
         assert np.max(np.abs(r0 - (o - (M - SBS) @ b))) < 1e-8
@@ -194,8 +195,8 @@ def test_the_offset_is_observable_exactly_where_the_link_row_is_measured(kr15) -
     assert observability_rank(A, H3) == STATES * n
     # and the estimator's own gain sets: the model mode leaves the offsets out of its design
     est = FusedEstimator(kr15, 1e-3, offset_state=True)
-    assert len(est.design["accel"].keep) == STATES * n and len(est.design["model"].keep) == STATES * n - n
-    assert len(FusedEstimator(kr15, 1e-3).design["accel"].keep) == STATES * n - n  # kind fused: o held at 0
+    assert len(est.design.accel.keep) == STATES * n and len(est.design.model.keep) == STATES * n - n
+    assert len(FusedEstimator(kr15, 1e-3).design.accel.keep) == STATES * n - n  # kind fused: o held at 0
 
 
 def _at_rest(kr15, q0: np.ndarray, offset: np.ndarray, f: np.ndarray, cycles: int, **kw):
@@ -297,7 +298,7 @@ def _closed_loop(desc, move: MoveSpec, cycles: int, kind: str = "fused", flag: r
     if offsets is not None:  # the torque sensor's offset (and the accelerometer's bias) without the noise
         sensors.tau_offset = np.ascontiguousarray(desc.torque_offset_nm, dtype=float)
         sensors.acc_bias = np.ascontiguousarray(desc.accelerometer.bias_mps2, dtype=float)
-    ec = EstimationControl(desc, 1e-3, "full_state", move=move, observer_kind=kind, wire_layout=wire_layout)
+    ec = EstimationControl(desc, EstimationSettings(1e-3, observer=ObserverSettings(kind), move=move, wire_layout=wire_layout))
     err = []
     for k in range(cycles):
         s = plant.state
@@ -377,7 +378,7 @@ def test_six_joint_fd_closed_loop_estimates_all_six_joints() -> None:
     gc = gateway_config_from_mapping(
         {"robot": str(ROBOTS / "kr15_2.yaml"), "joints_observed": 6, "observer": {"kind": "fused"},
          "bus": {"fd": True, "layout": "fd"}}, ROBOTS, "test")
-    assert gc.observer_kind == "fused" and gc.nominal.n == 6
+    assert gc.observer.kind == "fused" and gc.nominal.n == 6
     move = MoveSpec(amplitudes_rad=(0.1, 0.1, -0.1, 0.3, 0.3, 0.3), duration_s=0.5, start_s=0.1, total_s=0.8)
     offsets: list = []
     err, ec = _closed_loop(desc, move, 800, kind="fused_link", substeps=8, wire_layout="fd", offsets=offsets)
@@ -423,7 +424,7 @@ def test_six_joint_fd_gateway_run_estimates_and_controls_all_six(tmp_path: Path)
 
     sc = load_scenario("fused_fd6")
     gc, rc = sc.gateway_config(), sc.robot_config()
-    assert gc.nominal.n == 6 and gc.observer_kind == "fused" and gc.bus.layout == "fd"
+    assert gc.nominal.n == 6 and gc.observer.kind == "fused" and gc.bus.layout == "fd"
     r = run_in_process(rc, gc, 800, tmp_path / "run.mcap", lockstep=True)
     assert r.gateway.fault_reason == ""
     run = load_run(tmp_path / "run.mcap")

@@ -14,10 +14,14 @@ import numpy as np
 import pytest
 
 from robot_model.description import load_robot_description
-from gateway.runtime.update import EstimationControl
+from gateway.runtime.update import EstimationControl, EstimationSettings
+from gateway.estimation.registry import ObserverSettings
 from gateway.control.moves import MoveSpec
 from gateway.estimation.observer import initial_state_from_rest
-from gateway.estimation.stiffness import StiffnessAdaptiveEstimator, StiffnessEstimator, regressor_filter
+from gateway.estimation.native_forms import stiffness_native_parameters
+from gateway.estimation.stiffness import (
+    StiffnessAdaptiveEstimator, StiffnessEstimator, StiffnessSettings, regressor_filter,
+)
 from tests.unit.test_fused import implemented_error_map
 from virtual_robot.plant import ElasticJointPlant, joint_torque
 from virtual_robot.sensors import SensorModel
@@ -41,7 +45,8 @@ def _closed_loop(nominal, plant_desc, move: MoveSpec, cycles: int, noise: bool, 
     sensors = SensorModel(plant_desc, seed=seed, noise=noise)
     if acc_bias is not None:
         sensors.acc_bias = np.ascontiguousarray(acc_bias, dtype=float)
-    ec = EstimationControl(nominal, 1e-3, "full_state", move=move, observer_kind="fused_k", wire_layout="classical")
+    ec = EstimationControl(nominal, EstimationSettings(1e-3, observer=ObserverSettings("fused_k"), move=move,
+                                                      wire_layout="classical"))
     stream = []
     for k in range(cycles):
         s = plant.state
@@ -137,7 +142,8 @@ def test_a_constant_accelerometer_bias_does_not_bias_the_estimate(kr15) -> None:
     for label, bias in (("none", None), ("bias", 10.0 * np.asarray(kr15.accelerometer.bias_mps2))):
         ec, stream = _closed_loop(kr15, true, ONE_JOINT, 1200, noise=False, acc_bias=bias)
         nf = ec.observer.noise
-        low = StiffnessEstimator(kr15.K, kr15.D, 1e-3, nf.theta_rad, nf.ddq_accel_rad_s2, band_pass=False)
+        low = StiffnessEstimator(kr15.K, kr15.D, 1e-3, nf.theta_rad, nf.ddq_accel_rad_s2,
+                                 settings=StiffnessSettings(band_pass=False))
         for theta, ddq, tau, _ in stream:
             low.update(theta, ddq, tau)
         k_ls_low = low.r / low.E  # ungated: what the low-pass least squares say
@@ -162,7 +168,7 @@ def test_after_a_redesign_the_error_dynamics_are_the_designed_ones(kr15, seed: i
     assert np.array_equal(est.K, K_new) and est.redesigns == 1
     for mode in ("accel", "model"):
         implemented, designed, held = implemented_error_map(est, mode)  # checks it against error_map too
-        assert np.allclose(est.design[mode].H[n:2 * n, :n], np.diag(K_new))  # y2 = K_new delta + ...
+        assert np.allclose(est.design.gains(mode).H[n:2 * n, :n], np.diag(K_new))  # y2 = K_new delta + ...
         got = np.sort_complex(np.linalg.eigvals(implemented))
         want = np.sort_complex(np.concatenate([designed, held]))
         assert np.max(np.abs(got - want)) < 1e-9
@@ -171,8 +177,11 @@ def test_after_a_redesign_the_error_dynamics_are_the_designed_ones(kr15, seed: i
 
 def test_an_off_cycle_redesign_is_applied_at_its_fixed_offset_and_equals_the_in_cycle_one(kr15) -> None:
     """The re-design off the cycle (a thread; REDESIGN_LAG_CYCLES): nothing changes for 9 cycles after
-    the request, in the 10th the thread's design is applied, bit for bit the design and the torsion's
-    rescaling that redesign() makes in the cycle."""
+    the request (the design in use is the same object), in the 10th the thread's design is swapped in,
+    bit for bit the design and the torsion's rescaling that redesign() makes in the cycle, and the
+    same matrices for the native cycle. A design is immutable: a re-design makes a new one."""
+    from dataclasses import FrozenInstanceError
+
     from gateway.estimation.stiffness import REDESIGN_LAG_CYCLES
 
     n = kr15.n
@@ -183,19 +192,25 @@ def test_an_off_cycle_redesign_is_applied_at_its_fixed_offset_and_equals_the_in_
     now.state, late.state = z.copy(), z.copy()
     K_new = kr15.K * 1.08
     now.stiffness._K_hat, late.stiffness._K_hat = K_new.copy(), K_new.copy()  # as a block's gate would set it
+    design0 = late.design
     assert now._maybe_redesign(K_new) and late._maybe_redesign(K_new)
     assert now.redesigns == 1 and late.redesigns == 0
-    fast0 = late._fast_w["accel"]
     for _ in range(REDESIGN_LAG_CYCLES - 1):
         late._tick()
-    assert late.redesigns == 0 and late._fast_w["accel"] is fast0 and np.array_equal(late.state, z)
+    assert late.redesigns == 0 and late.design is design0 and np.array_equal(late.state, z)
     late._tick()
-    assert late.redesigns == 1 and late._pending is None
+    assert late.redesigns == 1 and late._pending is None and late.design is not design0
+    assert np.array_equal(design0.K, kr15.K)  # the old design is untouched
     assert np.array_equal(late.K, now.K) and np.array_equal(late.state, now.state)
+    for name in ("K", "A", "Phi", "Gu", "G0", "G1"):
+        assert np.array_equal(getattr(late.design, name), getattr(now.design, name)), name
     for mode in ("accel", "model"):
-        assert np.array_equal(late._fast_w[mode], now._fast_w[mode])
-        assert np.array_equal(late.design[mode].L, now.design[mode].L)
-    assert np.array_equal(late._prior_w, now._prior_w)
+        for name in ("L", "H", "R", "P", "eigenvalues"):
+            assert np.array_equal(getattr(late.design.gains(mode), name), getattr(now.design.gains(mode), name))
+    for a, b in zip(late.native_design(), now.native_design()):
+        assert np.array_equal(a, b)
+    with pytest.raises(FrozenInstanceError):
+        late.design.K = kr15.K
     with pytest.raises(ValueError, match="redesign_lag_cycles"):
         StiffnessAdaptiveEstimator(kr15, 1e-3, redesign_lag_cycles=0)
 
@@ -208,46 +223,71 @@ def test_the_regressor_filter_is_the_discretized_fifth_order_pole() -> None:
     assert abs(x_inf[0] * 20.0 ** 5 - 1.0) < 1e-9 and np.allclose(x_inf[1:], 0.0, atol=1e-12)
 
 
-def test_three_blocks_are_the_per_sample_recursion_and_their_sums_the_forgetting_sums_of_K4() -> None:
-    """Three blocks of random samples from a random filter state (3 joints): the Python path
-    (the block run in readout space, its Gram matrix, the forgetting added in floats: _store_rows)
-    gives what running x_(i+1) = Ad x_i + Bd u_i sample by sample gives: the state at the end (as
-    the readouts see it, x Q), and
-    (K4)'s sums over all samples with the forgetting weights lambda^(N-1-i) across the blocks,
-    E = sum w phi^2, r = sum w phi y, Y = sum w y^2 (phi_K and y - D phi_D of (K3)) and N the
-    noise's share, each to 1e-12 relative; the native cycle's block map (block_maps) gives the first
-    block's end state and readouts."""
+def _filtered(f, x0: np.ndarray, U: np.ndarray, m: int, p: int, D: np.ndarray):
+    """x_(i+1) = Ad x_i + Bd u_i sample by sample (x[s] = s^s F u per signal column: q'', theta,
+    tau_J of each joint), and (K3)'s phi_K and y - D phi_D read from x_i: (states, phi, e)."""
+    x, xs, phi, e = x0.copy(), [], np.zeros((len(U), m)), np.zeros((len(U), m))
+    dd, th, tq = slice(0, m), slice(m, 2 * m), slice(2 * m, 3 * m)
+    for i in range(len(U)):
+        phi[i] = x[p + 2, th] - x[p, dd]
+        e[i] = x[p + 2, tq] - D * (x[p + 3, th] - x[p + 1, dd])
+        x = f.Ad @ x + np.outer(f.Bd, U[i])
+        xs.append(x.copy())
+    return xs, phi, e
+
+
+def test_the_recursive_sums_of_K4_are_the_batch_weighted_least_squares_with_forgetting() -> None:
+    """Three blocks of random samples from a random filter state (3 joints, no settling): (K4)'s
+    recursion gives the batch sums over all samples with the forgetting weights lambda^(N-1-i),
+    E = sum w phi^2, r = sum w phi y, Y = sum w y^2 (phi_K and y - D phi_D of (K3), from the filter
+    run sample by sample here), so K_ls = r / E is the weighted least-squares solution of
+    y - D phi_D = K phi_K; and N = sigma_phi^2 (1 - lambda^N) / (1 - lambda): the forgetting
+    factor's effective window, 1 / (1 - lambda) samples in the limit. Each to 1e-12 relative."""
     rng = np.random.default_rng(5)
     m, p = 3, 1
     D = np.array([120.0, 80.0, 60.0])
-    est = StiffnessEstimator(np.full(m, 1e5), D, 1e-3, np.full(m, 1e-7), np.full(m, 1e-3))
-    B, f, lam = est.block, est.filter, est.forgetting
+    est = StiffnessEstimator(np.full(m, 1e5), D, 1e-3, np.full(m, 1e-7), np.full(m, 1e-3),
+                             settings=StiffnessSettings(settle_time_constants=0.0))
+    B, f, lam = est.settings.block_cycles, est.filter, est.settings.forgetting
     x0, U = rng.normal(size=(5, 3 * m)), rng.normal(size=(3 * B, 3 * m))
-    est._started, est._quiet = True, est._settle  # past the start's settling: these blocks are accumulated
-    est.set_filter_state(x0)
+    est.x = x0.copy()
     for u in U:
-        est.update_stacked(u)
-    x, phi, y = x0.copy(), np.zeros((len(U), m)), np.zeros((len(U), m))
-    dd, th, tq = slice(0, m), slice(m, 2 * m), slice(2 * m, 3 * m)
-    for i in range(len(U)):  # x[s] = s^s F u per signal column (q'', theta, tau_J of each joint)
-        phi[i] = x[p + 2, th] - x[p, dd]
-        y[i] = x[p + 2, tq] - D * (x[p + 3, th] - x[p + 1, dd])
-        x = f.Ad @ x + np.outer(f.Bd, U[i])
-        if i == B - 1:
-            x_first_block = x.copy()
+        est.update(u[m:2 * m], u[:m], u[2 * m:])
+    xs, phi, y = _filtered(f, x0, U, m, p, D)
     w = lam ** np.arange(len(U) - 1, -1, -1.0)
     want = np.r_[w @ phi**2, w @ (phi * y), w @ y**2]
 
     def close(got, ref):
         return np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(ref))
 
-    assert close(est.filter_state_readouts, x @ est._readout_rows)  # the next block starts from the last one's end
-    sums = np.r_[est.E, est.r, est.Y]
-    assert close(sums, want) and close(est.N, est.noise_var[:m] * w.sum())
-    out = est._map @ np.concatenate([x0.ravel(), U[:B].ravel()])
+    assert close(est.x, xs[-1])
+    assert close(np.r_[est.E, est.r, est.Y], want)
+    k_wls = np.array([np.linalg.lstsq(np.sqrt(w)[:, None] * phi[:, [j]], np.sqrt(w) * y[:, j], rcond=None)[0][0]
+                      for j in range(m)])
+    assert np.max(np.abs(est.r / est.E - k_wls) / np.abs(k_wls)) < 1e-9
+    assert close(est.N, est.noise_var[:m] * (1.0 - lam ** len(U)) / (1.0 - lam))
+    assert abs(1.0 / (1.0 - lam) - 2000.0) < 1e-6  # the default memory: 2 s at 1 kHz
+
+
+def test_the_native_block_map_is_the_per_sample_filter_and_its_readouts() -> None:
+    """The native cycle's form of the regressor filter over one block (native_forms.block_maps, one
+    matrix from (x_0, u_0 .. u_(B-1))) gives the filter's state at the block's end and (K3)'s
+    readouts of every sample that running x_(i+1) = Ad x_i + Bd u_i sample by sample gives, to 1e-12."""
+    rng = np.random.default_rng(6)
+    m, p = 3, 1
+    D = np.array([120.0, 80.0, 60.0])
+    est = StiffnessEstimator(np.full(m, 1e5), D, 1e-3, np.full(m, 1e-7), np.full(m, 1e-3))
+    B = est.settings.block_cycles
+    x0, U = rng.normal(size=(5, 3 * m)), rng.normal(size=(B, 3 * m))
+    xs, phi, y = _filtered(est.filter, x0, U, m, p, D)
+    out = stiffness_native_parameters(est)["block_map"] @ np.concatenate([x0.ravel(), U.ravel()])
     reads = out[5 * 3 * m:].reshape(B, 2 * m)
-    assert close(out[:5 * 3 * m], x_first_block.ravel())
-    assert close(reads[:, :m], phi[:B]) and close(reads[:, m:], y[:B])
+
+    def close(got, ref):
+        return np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(ref))
+
+    assert close(out[:5 * 3 * m], xs[-1].ravel())
+    assert close(reads[:, :m], phi) and close(reads[:, m:], y)
 
 
 def test_a_nan_sample_never_reaches_K_hat() -> None:
@@ -279,7 +319,7 @@ def test_six_joint_fd_fused_k_identifies_joints_1_to_3_and_keeps_K_nom_on_4_to_6
     move = MoveSpec(amplitudes_rad=(0.2, -0.15, 0.25, 0.3, 0.3, 0.3), duration_s=0.6, start_s=0.2, total_s=1.0)
     plant = ElasticJointPlant(true, substeps=8)
     sensors = SensorModel(true, seed=3, noise=False)
-    ec = EstimationControl(desc, 1e-3, "full_state", move=move, observer_kind="fused_k", wire_layout="fd")
+    ec = EstimationControl(desc, EstimationSettings(1e-3, observer=ObserverSettings("fused_k"), move=move, wire_layout="fd"))
     err = []
     for k in range(1000):
         s = plant.state
@@ -311,8 +351,8 @@ def _fused_k(desc, stream) -> StiffnessAdaptiveEstimator:
 @pytest.mark.parametrize("flagged_at", [300, 304, 309])  # slots 0, 4 and 9 of the block that ends in cycle 309
 def test_a_cycle_on_the_models_q_dd_keeps_its_block_and_the_settling_blocks_out_of_K4(stream30, flagged_at) -> None:
     """(K3) is circular on the model's q'' (computed from tau_J): a block with one such cycle (the
-    accelerometer flagged in its first, fifth or last cycle; the fifth is one of the cycles that
-    only store their sample) adds nothing to (K4)'s sums, nor do the ``_settle`` blocks after it
+    accelerometer flagged in its first, fifth or last cycle) adds nothing to (K4)'s sums, nor do the
+    ``settle_blocks`` after it
     (10 / a for the filters to forget it); from the next block on they accumulate again. The same
     stream unflagged changes the sums at every block end (forgetting and new terms): the test can
     tell the two apart."""
@@ -323,9 +363,10 @@ def test_a_cycle_on_the_models_q_dd_keeps_its_block_and_the_settling_blocks_out_
         E = {}
         for k, (theta, tau_j, acc, u_prev) in enumerate(stream):
             est.update(theta, u_prev, tau_j, acc=acc, acc_usable=k != flag)
-            if k % est.stiffness.block == est.stiffness.block - 1:
+            block = est.stiffness.settings.block_cycles
+            if k % block == block - 1:
                 E[k] = est.stiffness.E.copy()
-        runs[flag] = (E, est.stiffness._settle)
+        runs[flag] = (E, est.stiffness.settle_blocks)
     E, settle = runs[flagged_at]
     ends = [299 + 10 * i for i in range(settle + 3)]  # the block before, the flagged one, the settling ones, the next
     assert settle >= 1 and np.all(E[299] > 0.0)
@@ -336,18 +377,17 @@ def test_a_cycle_on_the_models_q_dd_keeps_its_block_and_the_settling_blocks_out_
     assert all(np.all(E_plain[a] != E_plain[b]) for a, b in zip(ends, ends[1:]))
 
 
-def test_every_cycles_sample_reaches_its_row_through_a_reset_a_redesign_and_a_pending_one(stream30) -> None:
-    """The stiffness estimate reads each cycle's (q'', theta, tau_J) from the row of its slot, which
-    the fused update writes (fused_k's short path only moves the slot on). After every cycle that
-    row holds the cycle's q'' (the one the update used), theta and tau_J, also where the short path
-    could be wrong: the first cycle after a reset in mid-block (its update writes no row: copied),
-    after a re-design between two cycles (a new design, the same rows), and while an off-cycle
-    re-design submitted between cycles is pending, which is applied exactly ``redesign_lag_cycles``
-    cycles later (every cycle counts it down); K_hat (K_nom here) is then 2 % off the design, so the
-    next re-design, back to it, follows as many cycles after."""
+def test_every_cycles_sample_reaches_K4_through_a_reset_a_redesign_and_a_pending_one(stream30) -> None:
+    """The stiffness estimate takes each cycle's (q'' the update used, theta, tau_J) and whether that
+    q'' was measured: a separate StiffnessEstimator fed those per cycle has the same filter states and
+    sums after every cycle, bit for bit, also through a reset in mid-block, a re-design between two
+    cycles and an off-cycle re-design submitted between cycles, which is applied exactly
+    ``redesign_lag_cycles`` cycles later; K_hat (K_nom here) is then 2 % off the design, so the next
+    re-design, back to it, follows as many cycles after."""
     desc, stream = stream30
     est = _fused_k(desc, stream)
-    st, m = est.stiffness, est.stiffness.joints
+    st = est.stiffness
+    twin = StiffnessEstimator(desc.K, desc.D, 1e-3, est.noise.theta_rad, est.noise.ddq_accel_rad_s2, st.joints)
     applied = []  # the cycles whose update applied a design
     for k, (theta, tau_j, acc, u_prev) in enumerate(stream[:480]):
         if k == 203:
@@ -356,11 +396,13 @@ def test_every_cycles_sample_reaches_its_row_through_a_reset_a_redesign_and_a_pe
             est.redesign(est.K * 1.01)
         if k == 414:
             est._submit(est.K * 1.02)
-        slot, before = st.slot, est.redesigns
-        out = est.update(theta, u_prev, tau_j, acc=acc)
-        row = st.sample_row(slot)[st._cols]
-        assert np.array_equal(row, np.concatenate((out.ddq[:m], theta[:m], tau_j[:m]))), k
+        before, model_before = est.redesigns, est.model_cycles
+        out = est.update(theta, u_prev, tau_j, acc=acc, acc_usable=k != 250)
+        twin.update(theta, out.ddq, tau_j, est.model_cycles == model_before)
+        assert np.array_equal(twin.x, st.x) and twin.slot == st.slot, k
+        assert all(np.array_equal(getattr(twin, s), getattr(st, s)) for s in ("E", "r", "Y", "N")), k
         if est.redesigns > before:
             applied.append(k)
     lag = est.redesign_lag_cycles
     assert applied == [414 + lag - 1, 414 + 2 * lag - 1] and est.redesigns == 3  # 306's in its call
+    assert est.model_cycles == 1 and np.all(st.E > 0)
