@@ -60,7 +60,7 @@ fused estimator's design is made again for K_hat (fused_design.fused_design: two
 cycle in a thread, and swapped in REDESIGN_LAG_CYCLES cycles after the cycle whose block moved K_hat,
 that cycle waiting for it if it is not done: lock-step runs and replays stay bit for bit.
 
-Engines: this class is the reference of the native cycle's StiffCore (gateway/native/fused.hpp), to
+Engines: this class is the reference of the native cycle's StiffCore (gateway/native/stiffness.hpp), to
 which ``bind_native`` hands the same settings (native_forms.stiffness_native_parameters); K_hat, the
 sums and the flags are read from there once bound. The re-design stays in Python (native_block_end).
 """

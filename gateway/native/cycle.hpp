@@ -83,7 +83,7 @@ class GatewayCycle {
     pending_ = false;
   }
 
-  // The fused estimator instead of observer (12): FusedEstimator's design (_design_for), handed in
+  // The fused estimator instead of observer (12): the design of fused_design.fused_design in its native form (native_forms.fused_native_design), handed in
   // at the start and again after every re-design (the state is not touched here)
   void set_fused(const Mat& prior_w, const Mat& fast_accel, const Mat& fast_model, const Mat& L_accel,
                  const Mat& H_accel, const Mat& L_model, const Mat& H_model, const Mat& M0, const Mat& SB,

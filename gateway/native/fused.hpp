@@ -152,7 +152,7 @@ class FusedCore {
       if (j > 0) support_.push_back(model.joints[j].idx_v());
   }
 
-  // The design of FusedEstimator._design_for: prior_w (5n x 9n: q, q', d, b, o of the prior over
+  // The design of fused_design.fused_design in native_forms.fused_native_design's form: prior_w (5n x 9n: q, q', d, b, o of the prior over
   // (z, u_prev, a_prev)), fast_w per mode (7n x (12n + r): the posterior over the input w), the
   // first cycle's L, H per mode, M0, S B^-1 and S^T (zero without S), r link rows in accel mode
   void set_design(const Mat& prior_w, const Mat& fast_accel, const Mat& fast_model, const Mat& L_accel,

@@ -18,7 +18,7 @@
 namespace elastic_hil::gateway {
 
 // StiffnessEstimator (gateway/estimation/stiffness.py): samples (q'', theta, tau_J of the identified joints)
-// stored per cycle; every block the filters over the block (block_maps, one product), the sums of
+// stored per cycle; every block the filters over the block (native_forms.block_maps, one product), the sums of
 // (K4) with their forgetting weights, and the gate (excitation, fit, steady ring, dead band, clamp)
 class StiffCore {
  public:
@@ -47,7 +47,7 @@ class StiffCore {
     Eb_.assign(m, 0.0);
   }
 
-  // StiffnessEstimator.update (update_stacked / update_in_row): one sample; true when K_hat changed
+  // StiffnessEstimator.update: one sample; true when K_hat changed
   // (at most once per block)
   bool update(const Vec& a, const CMap& theta, const CMap& tj, bool measured) {
     const int m = m_;

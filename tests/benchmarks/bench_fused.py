@@ -4,11 +4,14 @@ Cost per cycle of the fused estimator against observer (12) on the same engine (
 Pinocchio, this process), on the same recorded sensor stream of a 30 deg move (3 joints, classical
 wire resolution) and on 6 joints (FD): observer.kind fused (no offset state) and fused_link
 (with the link row y3: one RNEA more per cycle) and fused_k (fused_link with the online stiffness
-estimate, gateway/estimation/stiffness.py: samples stored per cycle, its filters and (K4) once per 10-cycle
-block; a re-design of the gains, when K_hat moves, is a cycle of its own, a few ms). They run interleaved in blocks, so a stall of the shared
-host hits both. Figures: the ratio of the fastest blocks (least disturbed by other work on a shared
-host: the robust one there) and of the medians (goal: each kind <= 1.3x (12); ``--runs`` repeats the whole comparison, the summary gives the
-best run's fastest-block ratio, the median of the runs' medians and the load average).
+estimate, gateway/estimation/stiffness.py: the native cycle runs its filters and (K4) once per
+10-cycle block, the Python reference per sample; a re-design of the gains, when K_hat moves, is a
+cycle of its own). They run interleaved in blocks, so a stall of the shared host hits both.
+Figures: the ratio of the fastest blocks (least disturbed by other work on a shared host: the robust
+one there) and of the medians. The goal (each kind <= 1.3x (12)) is the native engine's: the Python
+engine is the readable reference and has no cost goal. ``--runs`` repeats the whole comparison; the
+summary gives the best run's fastest-block ratio, the median of the runs' medians and the load
+average.
 
 Two engines, each against its own (12): python (the estimator objects' ``update``, numpy + Pinocchio)
 and native (gateway._native.GatewayCycle.step, one call per cycle from Python, as the gateway makes it:
@@ -132,7 +135,7 @@ def bench(joints: int, cycles: int, layout: str, block: int = 50) -> tuple[list[
     return t12, tfu, tf0, tfk
 
 
-GOAL = 1.3  # the fused estimator's cost per cycle within 1.3x of (12)'s on the same engine
+GOAL = 1.3  # the native engine: the fused estimator's cost per cycle within 1.3x of (12)'s
 
 
 def main() -> None:
@@ -158,10 +161,10 @@ def main() -> None:
         # over the runs: the best run's fastest-block ratio and the median of the runs' median ratios
         for name, r in ratios.items():
             fastest, median = min(x[0] for x in r), float(np.median([x[1] for x in r]))
-            verdict = "goal met" if max(fastest, median) <= GOAL else "goal not met"
+            goal = (f" (goal <= {GOAL}): " + ("goal met" if max(fastest, median) <= GOAL else "goal not met")
+                    if engine == "native" else " (the reference: no cost goal)")
             print(f"{engine} engine, {joints} joints ({layout}), {name} over {a.runs} runs (1-min load average now "
-                  f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f} "
-                  f"(goal <= {GOAL}): {verdict}")
+                  f"{os.getloadavg()[0]:.2f}): ratio to (12) fastest {fastest:.2f}, median {median:.2f}{goal}")
         if engine == "native":
             # the same cycle with the baseline products (ELASTIC_HIL_NO_AVX2, read when a cycle is built):
             # what the AVX2 posterior kernel buys, A/B in this process, alternating
