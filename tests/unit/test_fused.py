@@ -18,6 +18,7 @@ import pytest
 
 from plumbing.validation import ConfigError
 from drivers.frames import DEFAULT_DBC
+from tests.conftest import folded_pose
 from robot_model.description import load_robot_description
 from gateway.config import gateway_config_from_mapping
 from gateway.runtime.update import EstimationControl, EstimationSettings
@@ -442,18 +443,9 @@ def test_at_a_singular_T_A_it_goes_on_with_encoder_and_torque_alone(kr15) -> Non
     """Folded so the sensor sits on axis 1 (sigma_min(T_A) -> 0, De Luca et al. Fig. 2), at rest in
     gravity: the cycle is flagged singular, q'' comes from the link row and the measured torque
     (no accelerometer), the model gains are used, and the estimate stays at the true rest state."""
-    import pinocchio as pin
-
     from virtual_robot.plant import rest_state
 
-    data = kr15.model.createData()
-    best = None
-    for q3 in np.linspace(0.0, 2.6, 261):
-        q = np.array([0.0, -1.5708, q3])
-        pin.framesForwardKinematics(kr15.model, data, q)
-        r = np.linalg.norm(data.oMf[kr15.accel_frame_id].translation[:2])
-        best = (r, q) if best is None or r < best[0] else best
-    rest = rest_state(kr15, best[1])
+    rest = rest_state(kr15, folded_pose(kr15))
     n = kr15.n
     tau_j = kr15.K * (rest.theta - rest.q)
     acc = SensorModel(kr15, noise=False).specific_force(rest.q, np.zeros(n), np.zeros(n)) + np.array([0.05, -0.05, 0.02])

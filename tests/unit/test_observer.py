@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 from scipy.signal import place_poles
 
+from tests.conftest import folded_pose
 from robot_model.description import load_robot_description
 from gateway.estimation.observer import (
     AccelerationObserver, char_poly_coefficients, default_observer_eigenvalues, gain_matrix,
@@ -133,15 +134,7 @@ def test_implementable_observer_flags_the_singular_pose_and_stays_bounded() -> N
     desc = load_robot_description(KR15)
     obs = AccelerationObserver(desc.B, desc.K, desc.D, 1e-3, S=desc.S, model=desc.model,
                                accel_frame_id=desc.accel_frame_id)
-    # fold the arm so the sensor sits near axis 1 (De Luca et al. Fig. 2): sigma_min(T_A) -> 0
-    data = desc.model.createData()
-    best = None
-    for q3 in np.linspace(0.0, 2.6, 261):
-        q = np.array([0.0, -1.5708, q3])
-        pin.framesForwardKinematics(desc.model, data, q)
-        r = np.linalg.norm(data.oMf[desc.accel_frame_id].translation[:2])
-        best = (r, q) if best is None or r < best[0] else best
-    q_sing = best[1]
+    q_sing = folded_pose(desc)  # the sensor near axis 1 (De Luca et al. Fig. 2): sigma_min(T_A) -> 0
     sensors = SensorModel(desc, noise=False)
     f = sensors.specific_force(q_sing, np.zeros(3), np.zeros(3))
     ddq, smin, singular = obs.ddq_from_accelerometer(f + np.array([0.05, -0.05, 0.02]), q_sing, np.zeros(3))
