@@ -8,44 +8,11 @@
 friction d(q, q') is zero; motor friction tau_F follows Albu-Schaeffer (4) with a Stribeck term.
 Links come from Pinocchio (ABA/CRBA/RNEA); integration is classical RK4 at a fixed substep with
 motor torque held over each cycle (zero-order hold, as a drive applies it) and friction (4) treated
-as events (below; ``friction_scheme="held"`` keeps main's friction held over each substep).
+as events (docs/plant.md; ``friction_scheme="held"`` holds friction over each substep instead).
 
-Substeps (why 6 joints now take 2, not 8). Stability never limited the step: the stiffest modes of
-(2) with its damping reach |lambda| = 127 rad/s for 3 joints and 650 rad/s for 6 (the wrist;
-``stiffest_mode_rad_s``), and RK4 is stable up to |lambda| h = 2.78, so one substep at 1 kHz (0.65)
-would do. Nor did RK4's accuracy: over 1 s of a motor-PD move that rings the wrist modes, 6 joints
-without friction, one substep stays within 0.002 encoder counts of a 32-substep reference. What set
-8 substeps was friction (4) as main discretized it: evaluated once per substep and held, with a
-stick band eps = tau_max h / B, both first order in h (18 / 3 / 1 counts off at 2 / 4 / 8 substeps).
-
-The event scheme (default) removes that first-order error instead of shrinking h:
- * between velocity reversals the friction of each moving motor is (4) itself with its direction
-   held (``sliding_friction``): smooth in the state, so it is evaluated in every RK4 stage and RK4
-   keeps its order;
- * a substep in which a moving motor's theta' changes sign is split at the reversal, located to
-   O(h^3) by the quadratic through theta'(0), theta''(0) (the first stage) and theta'(h)
-   (``first_zero_crossing``); there theta' = 0 and (4) decides: the motor sticks if the torque that
-   holds it, tau_m - tau_J - (S^T q'')_j, is within the stiction limit tau_S + mu |tau_J|, else it
-   slides on in the direction of that torque (``_contact``);
- * a stuck motor is integrated with theta' = 0 and theta'' = 0 exactly (it leaves the motor
-   equation; with S the Schur complement loses its column, still diagonal for the KR15/2's single
-   (2,3) entry, so ABA with an adjusted armature solves it) until its holding torque reaches the
-   limit: that break-away is located (linear in the holding torque at the step's start and last
-   stage) and the substep split there too. A stuck motor under a torque below the limit therefore
-   holds exactly, with no stick band and no chatter.
-Over the move above with friction on, 1 / 2 / 3 substeps stay within 0.020 / 0.007 / 0.002
-encoder counts, 0.008 / 0.0005 / 0.0002 of the torque noise and 0.03 / 0.002 / 0.0004 of the
-accelerometer noise of 32 event substeps (held: 10 / 19 / 8 counts); the held scheme at 32 / 128 /
-512 / 1024 substeps approaches that same trajectory (1.2 / 0.13 / 0.08 / 0.02 counts), so both
-discretize the same motion (tests/unit/test_plant.py, tests/benchmarks/bench_plant_accuracy.py). A located
-event costs two RK4 steps (the step that found it, and the step to it); the move has 8 a second over
-all six joints, so 2 substeps cost 2.016 RK4 steps a cycle. Candidates argued
-against: evaluating sliding friction in every stage without splitting at reversals (tried: 2.3
-counts at 2 substeps, the sign change inside a step is the error); a multirate split (motor side
-sub-stepped finely, links at 1-2 RK4 steps) would cut the 650 rad/s mode, which lives in both the
-motor and the link coordinates through K, into two integrators and leave the reversal unlocated.
-So 6 joints take 2 substeps (1 would do for the encoder; 2 leave margin for the stiff wrist modes
-under harder moves), and 3 joints keep 2.
+The integrator's design (why 2 substeps, friction as events: reversals and break-aways located
+inside a substep, a stuck motor held exactly) and the alternatives weighed: docs/plant.md; its
+accuracy against a 32-substep reference: tests/benchmarks/bench_plant_accuracy.py.
 
 Two engines run the same cycle: ``native`` (virtual_robot/native/plant_kernel.cpp, one C++ call
 per cycle with the GIL released, the default) and ``python`` (this file, the readable reference the
@@ -63,8 +30,9 @@ import numpy as np
 import pinocchio as pin
 
 from plumbing.engines import EngineChoice
-from robot_model.description import Friction, RobotDescription
+from robot_model.description import RobotDescription
 from robot_model.dynamics import link_position_at_rest, mass_matrix, motor_position_at_rest
+from virtual_robot.friction import first_zero_crossing, friction_torque, sliding_friction
 
 # Pinocchio's ABA with the spatial quantities in the world frame: the same recursion as LOCAL (the
 # default) to rounding, and cheaper on these 3- and 6-joint chains (tests/benchmarks/bench_plant.py). Both engines use it, so
@@ -154,65 +122,6 @@ def rest_state(desc: RobotDescription, q: np.ndarray) -> PlantState:
     theta = motor_position_at_rest(desc.model, desc.K, q)
     z = np.zeros(desc.n)
     return PlantState(q.copy(), theta, z.copy(), z.copy())
-
-
-def friction_torque(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, tau_drive: np.ndarray,
-                    B: np.ndarray, h_s: float) -> np.ndarray:
-    """Motor friction of Albu-Schaeffer (4), stick-slip without chattering.
-
-    Sliding: tau_F = (tau_C + mu |tau_J|) sign(theta') + (tau_S - tau_C) exp(-(theta'/v_s)^2) sign(theta')
-    + d_1 theta'. The paper's zero-velocity band |theta'| <= eps is taken as the band in which
-    friction could stop the motor within one substep h (eps = tau_F,max h / B): there the friction
-    is the torque that brings theta' to zero at the end of the substep, if that is within the
-    stiction limit tau_S + mu |tau_J| (stick); otherwise the limit itself opposes the drive (break away).
-    ``tau_drive`` is the net torque on the rotor without friction (tau_m - tau_J).
-    """
-    coulomb = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j)
-    static_max = fr.stiction_nm + fr.torque_coeff * np.abs(tau_j)
-    vs = np.maximum(fr.stribeck_velocity_rad_s, 1e-9)
-    sliding = (coulomb + (fr.stiction_nm - fr.coulomb_nm) * np.exp(-(dtheta / vs) ** 2)) * np.sign(dtheta) \
-        + fr.viscous_nms_per_rad * dtheta
-    stop = tau_drive + B * dtheta / h_s  # friction that zeroes theta' after h
-    eps = static_max * h_s / B
-    in_band = np.abs(dtheta) <= eps
-    stick = np.clip(stop, -static_max, static_max)
-    return np.where(in_band, stick, sliding)
-
-
-def sliding_friction(fr: Friction, dtheta: np.ndarray, tau_j: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """Sliding motor friction of Albu-Schaeffer (4) in a held direction of motion (+1 / -1):
-
-    tau_F = (tau_C + mu |tau_J| + (tau_S - tau_C) exp(-(theta'/v_s)^2)) direction + d_1 theta'.
-
-    With ``direction`` = sign(theta') this is (4) itself; held over a step between velocity reversals
-    it is smooth in the state (the event scheme's stages; at theta' = 0 it equals the stiction limit
-    tau_S + mu |tau_J| times the direction, so a break-away starts continuously).
-    """
-    vs = np.maximum(fr.stribeck_velocity_rad_s, 1e-9)
-    level = fr.coulomb_nm + fr.torque_coeff * np.abs(tau_j) + (fr.stiction_nm - fr.coulomb_nm) * np.exp(-(dtheta / vs) ** 2)
-    return level * direction + fr.viscous_nms_per_rad * dtheta
-
-
-def first_zero_crossing(v0: float, a0: float, v1: float, span: float) -> float:
-    """Time in (0, span] at which theta' of one motor crosses zero within an RK4 step (event scheme).
-
-    theta'(t) ~ v0 + a0 t + c t^2, the quadratic through the step's start value v0, start slope a0
-    (theta'' of the first RK4 stage) and end value v1 (v1 has the other sign than the motion): its
-    first root, located to O(h^3) (a secant on v0, v1 alone: O(h^2)). Falls back to the secant where
-    the quadratic has no root in the step (rounding).
-    """
-    c = (v1 - v0 - a0 * span) / (span * span)
-    best = span * v0 / (v0 - v1) if v0 != v1 else span
-    if c != 0.0:
-        disc = a0 * a0 - 4.0 * c * v0
-        if disc >= 0.0:
-            r = np.sqrt(disc)
-            for t in sorted(((-a0 - r) / (2.0 * c), (-a0 + r) / (2.0 * c))):
-                if 0.0 < t <= span:
-                    return float(t)
-    elif a0 != 0.0 and 0.0 < -v0 / a0 <= span:
-        return float(-v0 / a0)
-    return float(min(max(best, 0.0), span))
 
 
 FRICTION_SCHEMES = ("events", "held")

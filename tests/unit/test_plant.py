@@ -15,8 +15,8 @@ from robot_model.description import load_robot_description
 from robot_model.dynamics import mass_matrix
 from virtual_robot.modes import elastic_frequencies, linearized_matrices, workspace_mode_range
 from plumbing.engines import ENGINES
-from virtual_robot.plant import ElasticJointPlant, PlantState, first_zero_crossing, friction_torque, joint_torque, \
-    rest_state, static_link_position
+from virtual_robot.friction import first_zero_crossing, friction_torque
+from virtual_robot.plant import ElasticJointPlant, PlantState, joint_torque, rest_state, static_link_position
 from virtual_robot.sensors import SensorModel
 
 ROBOTS = Path(__file__).resolve().parents[2] / "configs" / "robots"

@@ -69,7 +69,7 @@ PlantKernel::PlantKernel(const PlantParams& p) : p_(p) {
 }
 
 void PlantKernel::friction_torque(const double* dtheta, const double* tj, const double* tau_drive) {
-  // Albu-Schaeffer (4) with the stick band of plant.friction_torque, element for element.
+  // Albu-Schaeffer (4) with the stick band of friction.friction_torque, element for element.
   const Friction& fr = p_.friction;
   for (int i = 0; i < n_; ++i) {
     const double abs_tj = std::abs(tj[i]);
@@ -222,7 +222,7 @@ void PlantKernel::derivative_events(const double* x, double* k, double* tau_c) {
   for (int i = 0; i < n; ++i) {
     tj_[i] = ((-p_.K[i] * q[i] + p_.K[i] * th[i]) + -p_.D[i] * dq[i]) + p_.D[i] * dth[i];
     double tau_f = 0.0;
-    if (p_.friction_enabled) {  // plant.sliding_friction
+    if (p_.friction_enabled) {  // friction.sliding_friction
       const double vs = std::max(fr.stribeck_velocity_rad_s[i], 1e-9);
       const double r = dth[i] / vs;
       const double level = (fr.coulomb_nm[i] + fr.torque_coeff[i] * std::abs(tj_[i])) +
@@ -331,7 +331,7 @@ void PlantKernel::rk4_stages(const double* x, double h, double* x_end) {
 namespace {
 
 double first_zero_crossing(double v0, double a0, double v1, double span) {
-  // plant.first_zero_crossing: first root in (0, span] of the quadratic through v0, a0 (slope) and v1
+  // friction.first_zero_crossing: first root in (0, span] of the quadratic through v0, a0 (slope) and v1
   const double c = (v1 - v0 - a0 * span) / (span * span);
   const double best = v0 != v1 ? span * v0 / (v0 - v1) : span;
   if (c != 0.0) {
