@@ -63,8 +63,12 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
             rec = {"cycle": t.cycle, "theta": t.theta[:n], "q": t.q[:n], "dtheta": t.dtheta[:n], "dq": t.dq[:n],
                    "ddq": t.ddq[:n], "tau_j": t.tau_j[:n]}
             app.truth(rec, time.time_ns())
-    robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg, FaultInjector(list(robot_cfg.faults)),
-                      truth_sink)
+    try:
+        robot = RobotNode(robot_cfg.description, rb, db, bus_r.bus_layout, node_cfg,
+                          FaultInjector(list(robot_cfg.faults)), truth_sink)
+    except BaseException:
+        app.close()
+        raise
     stop = threading.Event()
     t = threading.Thread(target=gateway.run, args=(stop.is_set,), name="gateway", daemon=True)
     t.start()

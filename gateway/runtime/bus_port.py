@@ -75,10 +75,6 @@ class BusPort:
                 time.sleep(BUS_RETRY_S)  # no frames can come: poll for the bus coming back, not spin
             return None
 
-    def is_foreign(self, can_id: int, data: bytes) -> bool:
-        """A frame with one of our IDs that we did not send: another master's."""
-        return can_id in self.own_ids and not self.recent_tx.seen(can_id, data)
-
     def controller_report(self, msg: can.Message) -> None:
         """A SocketCAN error frame: counted; a change of the controller's state is one event; bus-off
         is a FAULT (nothing we send reaches the robot until the controller restarts)."""

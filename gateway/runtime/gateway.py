@@ -258,7 +258,8 @@ class Gateway:
             self._log_frame("/can/rx", msg)
         if st is not None:
             st.mark(stg.RX_SINK)
-        if self.port.is_foreign(msg.arbitration_id, bytes(msg.data)):
+        cid, port = msg.arbitration_id, self.port
+        if cid in port.own_ids and not port.recent_tx.seen(cid, bytes(msg.data)):  # bytes only for our IDs
             assembler.errors.foreign += 1
             self.port.second_master("frames with the gateway's own IDs that it did not send")
         closed = assembler.feed(msg, now)
