@@ -80,7 +80,7 @@ def probes():
         ("E-stop request", req(("estop",)), (), {}),
         ("5000 arms, then E-stop", flood, (), {}),
         ("arm while E-stop latched", req(("estop",), ("arm",)), (), {}),
-        ("torque {tau_m: [NaN, 0, 0]} (external)", req(("torque", {"tau_m": [float("nan"), 0.0, 0.0]})), (), {"controller": "external"}),
+        ("torque {tau_m: [NaN, 0, 0]} (external)", req(("torque", {"tau_m": [float("nan"), 0.0, 0.0]})), (), {"controller_kind": "external"}),
         ('setpoint {"joint": "1"}', req(("setpoint", {"joint": "1", "amplitude_deg": 5.0})), (), {}),
         ("gains x1000 (full state)", gains, (), {}),
         ("SYNC(k+32768) forged, once", sync_forged, (), {}),
@@ -96,8 +96,11 @@ def run_one(name, hook, faults, gw_over) -> tuple[str, str, str, str]:
     rc = load_robot_config(CONFIGS / "robot.yaml")
     rc = replace(rc, faults=tuple(faults))
     gc = load_gateway_config(CONFIGS / "gateway.yaml")
-    if gw_over:
-        gc = replace(gc, **gw_over)
+    if gw_over:  # the controller's kind, or any other field of the gateway config
+        kind = gw_over.get("controller_kind")
+        gc = replace(gc, **{k: v for k, v in gw_over.items() if k != "controller_kind"})
+        if kind is not None:
+            gc = replace(gc, controller=replace(gc.controller, kind=kind))
     ch = f"faults-{next(_ch)}"
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "f.mcap"
