@@ -162,6 +162,12 @@ class FrameDatabase:
     def codec(self, name: str) -> MessageCodec:
         return self.codecs_by_name[name]
 
+    def torque_command_range_nm(self, layout: Layout) -> float:
+        """The largest |tau_m| the layout's command frame carries on every joint (N m): what a
+        torque limit above it could never send."""
+        (frame,) = layout.gateway_cycle_frames
+        return min(min(-s.minimum, s.maximum) for s in self.codec(frame).signals if s.name.startswith("TauCmd"))
+
     def frame_id(self, frame_type: type) -> int:
         return self.codecs_by_name[frame_type.NAME].frame_id  # type: ignore[attr-defined]
 

@@ -11,6 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from drivers.bus import BusSettings, bus_settings_from_mapping
+from drivers.codec import FrameDatabase
 from plumbing.engines import ENGINES
 from drivers.motor_wire import check_description_on_layout
 from plumbing.validation import (ConfigError, check_keys, get_block, get_bool, get_int, get_number, get_path,
@@ -18,7 +19,7 @@ from plumbing.validation import (ConfigError, check_keys, get_block, get_bool, g
 from robot_model.description import RobotDescription, load_robot_description, scaled_description
 from plumbing.zenoh_session import ZenohSettings, zenoh_settings_from_mapping
 from gateway.control.design import CONTROLLERS, ControllerSettings
-from gateway.control.moves import FEEDFORWARDS, MoveSpec, is_tracking, move_of, move_violations
+from gateway.control.moves import FEEDFORWARDS, MAX_MOVE_S, MoveSpec, is_tracking, move_of, move_violations
 from gateway.estimation.registry import OBSERVER_KINDS, ObserverSettings
 from gateway.engine import resolve_engine
 
@@ -34,6 +35,7 @@ SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_
 LOG = frozenset({"mcap", "flush_s"})
 AUTHORITY = frozenset({"lease_s", "required"})
 KINDS = CONTROLLERS + ("external",)
+MAX_SAMPLE_TIMEOUT_S = 1.0  # how long a cycle's frames may be waited for (lock-step runs set their own)
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,32 @@ def controller_settings(cb: Mapping[str, Any], cw: str, n: int) -> ControllerSet
                               get_bool(cb, "gain_scheduling", cw, False))
 
 
+def safety_settings(sb: Mapping[str, Any], sw: str, desc: RobotDescription, bus: BusSettings) -> SafetySettings:
+    """The ``safety`` block, every value under a ceiling: a torque limit within what the wire's
+    command frame carries and the robot file's own limit, a rate limit of at most one full swing per
+    cycle, and counts and timeouts of at most a second or so of the loop."""
+    check_keys(sb, SAFETY, sw)
+    wire_nm = FrameDatabase().torque_command_range_nm(bus.bus_layout)
+    if "torque_limit_nm" in sb:
+        limit = np.asarray(get_vector(sb, "torque_limit_nm", sw, desc.n, positive=True))
+        for j, (lim, robot_lim) in enumerate(zip(limit, desc.torque_limit_nm)):
+            if lim > min(wire_nm, robot_lim):
+                raise ConfigError(f"{sw}.torque_limit_nm[{j}]: {lim:g} N m is above the robot file's "
+                                  f"{robot_lim:g} N m or the {bus.layout} wire's {wire_nm:g} N m")
+    else:
+        limit = np.minimum(desc.torque_limit_nm, wire_nm)
+    cycles_per_s = int(round(bus.cycle_hz))
+    return SafetySettings(
+        limit, get_number(sb, "torque_rate_limit_nm_per_cycle", sw, 200.0, positive=True,
+                          maximum=2.0 * float(np.max(limit))),
+        get_int(sb, "stale_cycles", sw, 5, minimum=1, maximum=max(1, cycles_per_s // 10)),
+        get_bool(sb, "auto_arm", sw, True),
+        get_int(sb, "external_timeout_cycles", sw, 20, minimum=1, maximum=cycles_per_s),
+        get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True, maximum=MAX_SAMPLE_TIMEOUT_S),
+        get_int(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100),
+        get_number(sb, "max_gain_ratio", sw, 10.0, minimum=1.0, maximum=1e6))
+
+
 def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str) -> GatewayConfig:
     check_keys(data, TOP, where, required={"robot"})
     n = None if data.get("joints_observed") is None else get_int(data, "joints_observed", where, minimum=1)
@@ -131,8 +159,8 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
     mb = get_block(data, "move", where)
     mw = f"{where}: move"
     check_keys(mb, MOVE, mw)
-    duration = get_number(mb, "duration_s", mw, 1.0, positive=True)
-    start = get_number(mb, "start_s", mw, 0.2, minimum=0)
+    duration = get_number(mb, "duration_s", mw, 1.0, positive=True, maximum=MAX_MOVE_S)
+    start = get_number(mb, "start_s", mw, 0.2, minimum=0, maximum=MAX_MOVE_S)
     if isinstance(mb.get("amplitude_deg"), (list, tuple)):
         if "joint" in mb:
             raise ConfigError(f"{mw}: a list amplitude_deg moves every joint (one entry each); drop 'joint'")
@@ -142,18 +170,7 @@ def gateway_config_from_mapping(data: Mapping[str, Any], base: Path, where: str)
         joint = get_int(mb, "joint", mw, 1, minimum=1, maximum=desc.n)
         move = MoveSpec(joint, np.deg2rad(get_number(mb, "amplitude_deg", mw, 0.0, minimum=-180, maximum=180)),
                         duration, start, total_s=start + duration + 0.05)
-    sb = get_block(data, "safety", where)
-    sw = f"{where}: safety"
-    check_keys(sb, SAFETY, sw)
-    limit = np.asarray(get_vector(sb, "torque_limit_nm", sw, desc.n, positive=True)) if "torque_limit_nm" in sb \
-        else desc.torque_limit_nm.copy()
-    safety = SafetySettings(
-        limit, get_number(sb, "torque_rate_limit_nm_per_cycle", sw, 200.0, positive=True),
-        get_int(sb, "stale_cycles", sw, 5, minimum=1), get_bool(sb, "auto_arm", sw, True),
-        get_int(sb, "external_timeout_cycles", sw, 20, minimum=1),
-        get_number(sb, "sample_timeout_s", sw, 0.5 / bus.cycle_hz, positive=True),
-        get_int(sb, "max_sync_gap", sw, 1, minimum=1, maximum=100),
-        get_number(sb, "max_gain_ratio", sw, 10.0, minimum=1.0, maximum=1e6))
+    safety = safety_settings(get_block(data, "safety", where), f"{where}: safety", desc, bus)
     kind, ff = controller.kind, controller.feedforward
     kind_ff = ff or ("rigid" if kind == "motor_pd" else "elastic")
     refused = move_violations(desc, desc.q_initial_rad, move, 1.0 / bus.cycle_hz, is_tracking(kind, kind_ff))

@@ -42,9 +42,12 @@ def node_config_from_mapping(block: Mapping[str, Any] | None, cycle_hz: float, w
         raise ConfigError(f"{where}.engine: expected native or python, got {engine!r}")
     return NodeConfig(
         cycle_hz=cycle_hz,
-        watchdog_cycles=get_int(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1),
+        # ceilings: a watchdog of at most a second of lost commands, a lock-step wait of at most a minute
+        watchdog_cycles=get_int(block, "watchdog_cycles", where, d.watchdog_cycles, minimum=1,
+                                maximum=max(1, int(round(cycle_hz)))),
         lockstep=block.get("lockstep", d.lockstep),
-        lockstep_timeout_s=get_number(block, "lockstep_timeout_s", where, d.lockstep_timeout_s, positive=True),
+        lockstep_timeout_s=get_number(block, "lockstep_timeout_s", where, d.lockstep_timeout_s, positive=True,
+                                      maximum=60.0),
         substeps=get_int(block, "substeps", where, d.substeps, minimum=1, maximum=64),
         seed=get_int(block, "seed", where, d.seed, minimum=0),
         noise=block.get("noise", d.noise), friction=block.get("friction", d.friction), engine=engine,

@@ -17,6 +17,7 @@ from robot_model.description import RobotDescription
 
 FEEDFORWARDS = ("elastic", "rigid", "gravity")
 PLAN_LEAD_S = 0.1  # a move requested at run time starts this long after the request (its planning time)
+MAX_MOVE_S = 60.0  # the longest move (and configured start): its plan is a table of one row per cycle
 
 
 @dataclass(frozen=True)

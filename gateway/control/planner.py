@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.control.moves import (
-    PLAN_LEAD_S, MoveSpec, is_tracking, joint_limits, move_of, move_violations, reference_for_move, rest_reference,
+    MAX_MOVE_S, PLAN_LEAD_S, MoveSpec, is_tracking, joint_limits, move_of, move_violations, reference_for_move,
+    rest_reference,
 )
 from gateway.control.trajectory import ReferenceTable, move_kinematic_violations
 from plumbing.cycle_gate import HoldOff
@@ -74,9 +75,9 @@ class MovePlanner:
             delta = np.asarray(amplitudes_rad, dtype=float)
             if delta.shape != (n,):
                 raise ValueError(f"a multi-joint move has one amplitude per joint ({n}), got {len(delta)}")
-        if not (np.all(np.isfinite(delta)) and np.isfinite(duration_s) and duration_s > 0):
-            raise ValueError(f"a move needs a finite amplitude and a duration > 0 s, got {delta.tolist()} rad, "
-                             f"{duration_s} s")
+        if not (np.all(np.isfinite(delta)) and np.isfinite(duration_s) and 0 < duration_s <= MAX_MOVE_S):
+            raise ValueError(f"a move needs a finite amplitude and a duration in (0, {MAX_MOVE_S:g}] s, got "
+                             f"{delta.tolist()} rad, {duration_s} s")
         if self._busy_until is not None and k < self._busy_until:
             raise ValueError(f"busy: the move in progress runs until cycle {self._busy_until} (one move at a time; "
                              f"send this one again after it)")

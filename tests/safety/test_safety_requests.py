@@ -162,9 +162,11 @@ def test_the_latency_histogram_has_fixed_memory_and_percentiles_within_one_perce
 
 
 def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
-    """A 300 s move took 2.4 s to plan and held that cycle; now the reference holds, the move
-    starts whole once planned (its k0 shifted by the cycles it was late)."""
+    """The longest move (MAX_MOVE_S: tens of thousands of INVDYN rows, far more than a cycle) is not
+    planned by its start cycle: the reference holds, and the move starts whole once planned (its k0
+    shifted by the cycles it was late)."""
     from drivers.bus import open_bus
+    from gateway.control.moves import MAX_MOVE_S
     from gateway.runtime.gateway import Gateway
 
     _, gc = _configs()
@@ -176,7 +178,7 @@ def test_a_long_move_is_never_awaited_in_a_real_time_cycle() -> None:
         core.wait_planned()
         core.reference_at(399)  # past the configured move: one move at a time, so the next may come
         deferred_before = core.plans_deferred
-        k_start = core.plan_move(400, 1, np.deg2rad(10.0), 300.0)
+        k_start = core.plan_move(400, 1, np.deg2rad(10.0), MAX_MOVE_S)
         future = core.planner._pending[-1].future
         x, _ = core.reference_at(k_start)
         assert not future.done() and core.plans_deferred == deferred_before + 1
