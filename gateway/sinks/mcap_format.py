@@ -11,6 +11,7 @@ from typing import Any
 
 PIPE_FRAME = struct.Struct("<I")  # on the pipe: batch length, then the batch; length 0 ends the file
 WRITER_DISK_FAILED = 3  # the writer's exit status when the file could not be written
+LOG_CUT = "elastic-hil.log_cut"  # the Metadata record that closes a file cut by a disk failure (its reason)
 
 _NUM = {"type": "number"}
 _ARR = {"type": "array", "items": _NUM}

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gateway.sinks.mcap_format import LOG_CUT
+
 class McapFileError(ValueError):
     """An MCAP that cannot be read in full: the message says where and why (one line)."""
 
@@ -16,7 +18,8 @@ class McapFileError(ValueError):
 @dataclass
 class McapContents:
     """What ``read_mcap`` found: messages in file order, the metadata records, and whether the file
-    was finalized (a file cut short by a full disk or a kill has no summary)."""
+    was finalized (a file cut short by a full disk or a kill has no summary; one the writer cut after
+    a disk failure ends with a ``LOG_CUT`` metadata record saying why)."""
 
     messages: list[tuple[str, int, bytes]] = field(default_factory=list)  # (topic, log_time ns, data)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -90,7 +93,7 @@ def read_mcap(path: str | Path, topics: set[str] | None = None, allow_truncated:
                     check_index()
                 elif isinstance(record, Footer):
                     _check_summary_crc(path, record, size)
-                    out.finalized = True
+                    out.finalized = LOG_CUT not in out.metadata
     except McapFileError:
         raise
     except EndOfFile:
@@ -108,6 +111,9 @@ def read_mcap(path: str | Path, topics: set[str] | None = None, allow_truncated:
         raise McapFileError(f"{path}: corrupt record after {where()}: {type(exc).__name__}: {exc}") from None
     except OSError as exc:
         raise McapFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if LOG_CUT in out.metadata and not allow_truncated:  # closed by the writer after a disk failure
+        raise McapFileError(f"{path}: ends after {where()} without its summary: not finalized (the writer cut "
+                            f"it: {out.metadata[LOG_CUT].get('reason', '')}); {len(out.messages)} messages before it")
     return out
 
 

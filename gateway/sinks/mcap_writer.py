@@ -17,7 +17,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from gateway.sinks.foxglove_schemas import schema_for
-from gateway.sinks.mcap_format import PIPE_FRAME, WRITER_DISK_FAILED, schema_name
+from gateway.sinks.mcap_format import LOG_CUT, PIPE_FRAME, WRITER_DISK_FAILED, schema_name
 from gateway.sinks.mcap_format import schema as topic_schema
 
 WRITER_NICENESS = 10
@@ -117,10 +117,41 @@ def _disk_failed(path: str, f, good_end: int, exc: OSError) -> None:
     except OSError as exc2:
         cut = f"could not be cut back to {good_end} bytes ({exc2.strerror})"
     reason = f"writing {path} failed: {exc.strerror or exc} (errno {exc.errno}); recording stopped, the file {cut}"
+    _close_cut_file(f.fileno(), good_end, reason)
     print(f"mcap writer: {reason}; the gateway runs on without its log", file=sys.stderr, flush=True)
     sys.stdout.write(reason)
     sys.stdout.flush()
     os._exit(WRITER_DISK_FAILED)  # not sys.exit: closing the file would try to flush what did not fit
+
+
+def cut_file_tail(reason: str) -> bytes:
+    """What closes a file cut back after a disk failure, in the few bytes the cut freed: a Metadata
+    record ``LOG_CUT`` saying why, DataEnd, a Footer without a summary and the closing magic. Any MCAP
+    reader then reads it (the mcap package's defaults included: a footer without a summary sends
+    them through the file from its start), and ours names the cut."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Footer, Metadata
+    from mcap.writer import MCAP0_MAGIC
+
+    b = RecordBuilder()
+    Metadata(name=LOG_CUT, metadata={"reason": reason}).write(b)
+    DataEnd(data_section_crc=0).write(b)  # 0: not computed (the spec's value for "none")
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    return b.end() + MCAP0_MAGIC
+
+
+def _close_cut_file(fd: int, good_end: int, reason: str) -> None:
+    """Append the cut file's closing records; where even they do not fit, leave the file as cut."""
+    tail = cut_file_tail(reason[:512])
+    try:
+        if os.pwrite(fd, tail, good_end) != len(tail):
+            raise OSError("short write")
+        os.fsync(fd)
+    except OSError:
+        try:
+            os.ftruncate(fd, good_end)
+        except OSError:
+            pass
 
 
 def _write_batch(w: Writer, channels: dict[str, int], blob: bytes, lost: dict[str, Any],

@@ -67,6 +67,13 @@ def test_a_full_disk_stops_the_log_at_once_and_the_gateway_runs_on(tmp_path) -> 
     commands = [json.loads(d)["cycle"] for t, _, d in contents.messages if t == "/command"]
     assert contents.chunks >= 1 and len(commands) > 100 and commands == list(range(commands[0], commands[-1] + 1))
     assert commands[-1] < event["cycle"]
+    assert "recording stopped" in contents.metadata["elastic-hil.log_cut"]["reason"]
+    # a reader that is not ours, with its defaults, reads the same messages up to the cut
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        theirs = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+    assert sorted(theirs) == sorted(contents.messages)  # (the same records; their order within a chunk may differ)
 
 
 def test_a_record_that_cannot_be_serialized_loses_only_itself(tmp_path) -> None:
