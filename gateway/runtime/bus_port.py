@@ -58,6 +58,7 @@ class BusPort:
         # the torque the robot holds is our last command that arrived in time: what was sent, for which cycle
         self.sent_tau = np.zeros(n)
         self.sent_cycle = -2
+        self.sent_enable = False
         # alive counters of the zero commands answering rejected SYNCs since our last cycle's command
         self.safe_alives: set[int] = set()
 
@@ -151,7 +152,7 @@ class BusPort:
             t_s = self.clock()
         else:
             t_s = self.send_data(*self._pack_command(k % ALIVE_MODULO, full, enable))
-        self.sent_tau, self.sent_cycle = tau, k
+        self.sent_tau, self.sent_cycle, self.sent_enable = tau, k, enable
         self.safe_alives.clear()
         self._stats.commands_sent += 1
         return t_s

@@ -141,6 +141,7 @@ class Gateway:
         self._zeros_3.flags.writeable = False
         self._applied_prev = np.zeros(n)
         self._robot_held = np.zeros(n)  # the torque the robot holds: its last command that arrived in time
+        self._robot_applying = False  # since the last arm, the robot has applied an enabled command of ours
         self._hold: dict[str, np.ndarray] = {}
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
@@ -358,6 +359,7 @@ class Gateway:
             sup.fault("controller produced a non-finite torque")
         if sup.arm_due:
             sup.activate(k)  # before the limits: the first command after an arm is ramped too
+            self._robot_applying = False  # the robot applies again once re-armed: checked from then on
         limited = sup.limit(tau_list, self._last_tau_list)
         send = sup.state is State.ACTIVE
         cmd_list = limited if send else self._zero_list
@@ -419,6 +421,26 @@ class Gateway:
                 self.assembler.errors.foreign += 1
                 port.second_master("the robot took commands for cycles the gateway did not command")
         self._applied_prev = self._robot_held if s.prev_applied else np.zeros(self.n)
+        if not self.listen_only:
+            self._check_robot_report(s)
+
+    def _check_robot_report(self, s: Sample) -> None:
+        """The robot's report on cycle k-1 against the command we sent for it, where that command
+        arrived in time (a late one leaves the robot holding an older): torque applied that we sent
+        with enable off is a FAULT, and so is a robot that stops applying our enabled commands while
+        we are ACTIVE after it had applied them (its watchdog tripped, its drive disabled)."""
+        port, sup = self.port, self.supervisor
+        if not (s.prev_fresh and port.sent_cycle == s.cycle - 1):
+            return
+        if not port.sent_enable:
+            if s.prev_applied:
+                sup.fault("the robot applied torque the gateway commanded with enable off", s.cycle)
+        elif sup.state is State.ACTIVE:
+            if s.prev_applied:
+                self._robot_applying = True
+            elif self._robot_applying:
+                sup.fault("the robot stopped applying the gateway's enabled commands (its watchdog tripped or "
+                          "its drive was disabled)", s.cycle)
 
     def _with_hold(self, s: Sample) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
         """Missing values are replaced by the last valid ones (flagged in the sample, counted as stale)."""

@@ -56,9 +56,10 @@ class Supervisor:
         """An arm waits to be carried out (not while the E-stop is latched)."""
         return self.rearm_pending and not self.estop_latched
 
-    def fault(self, reason: str) -> bool:
+    def fault(self, reason: str, k: int | None = None) -> bool:
         """FAULT with its first cause kept as ``fault_reason``; each new cause is one event (a cause
-        that repeats every cycle, like a dead bus, is not). True if the cause was new."""
+        that repeats every cycle, like a dead bus, is not), logged in cycle k (None: the cycle being
+        assembled). True if the cause was new."""
         self.rearm_pending = False  # a FAULT raised while an arm is pending is not overwritten by it
         if self.state is State.FAULT and reason in self.fault_causes:
             return False
@@ -68,7 +69,7 @@ class Supervisor:
             self.fault_causes = []
         self.state = State.FAULT
         self.fault_causes.append(reason)
-        self._event(self._open_cycle(), "fault", {"reason": reason})
+        self._event(self._open_cycle() if k is None else k, "fault", {"reason": reason})
         return True
 
     def activate(self, k: int) -> None:
