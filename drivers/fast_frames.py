@@ -49,7 +49,8 @@ if _native is not None and not hasattr(_native, "FramePacker"):  # built before 
           file=sys.stderr)
     _native = None
 from drivers.frames import (
-    ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, GatewayState, RobotFault, RobotMode, TypedFrame, WatchdogState,
+    ALIVE_MODULO, FRAME_TYPES, _CONVERTERS, _FIELD_SIGNALS, GatewayState, RobotFault, RobotMode, TypedFrame,
+    WatchdogState,
 )
 from drivers.codec import FrameDatabase, MessageCodec, SignalLayout
 

@@ -52,8 +52,8 @@ def run_in_process(robot_cfg: RobotConfig, gw_cfg: GatewayConfig, cycles: int, m
     robot_meta = {"robot": {"description": robot_cfg.description.name, "engine": robot_engine(node_cfg.engine),
                             "substeps": str(node_cfg.substeps), "seed": str(node_cfg.seed),
                             "noise": str(node_cfg.noise), "friction": str(node_cfg.friction)}}
-    app = build_gateway(gw_cfg, gb, db, SinkSettings(mcap_path, extra_metadata=robot_meta, zenoh=zenoh, foxglove=foxglove),
-                        lockstep=lockstep)
+    sinks = SinkSettings(mcap_path, extra_metadata=robot_meta, zenoh=zenoh, foxglove=foxglove)
+    app = build_gateway(gw_cfg, gb, db, sinks, lockstep=lockstep)
     gateway, mcap = app.gateway, app.mcap
     truth_sink = None
     if (mcap is not None or app.foxglove is not None) and truth_to_mcap:
