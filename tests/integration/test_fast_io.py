@@ -193,13 +193,17 @@ def _udp_checks() -> dict:
 
     try:
         # 1. every kind of frame from one python-can sender, read by both paths
+        t_sent = time.time()
         for kw in FRAMES:
             tx.send(can.Message(**kw))
         a, b = drain(plain, len(FRAMES)), drain(fast, len(FRAMES))
+        t_read = time.time()
         out["recv_plain"], out["recv_fast"] = rows(a), rows(b)
         out["fast_type"] = sorted({type(m).__name__ for m in b})
         out["ts_exact"] = sum(x.timestamp == y.timestamp for x, y in zip(a, b))
         out["ts_max_diff"] = max(abs(x.timestamp - y.timestamp) for x, y in zip(a, b))
+        out["ts_window_s"] = t_read - t_sent
+        out["ts_in_window"] = all(t_sent - 1e-3 <= m.timestamp <= t_read + 1e-3 for m in a + b)
         # a classical bus drops FD frames, either way
         out["classic_plain"], out["classic_fast"] = rows(drain(plain_classic, 8)), rows(drain(fast_classic, 8))
         # 2. sent by the fast path (Messages and (id, data, fd)), read by python-can
@@ -293,8 +297,11 @@ def test_udp_buses_open_on_the_fast_path_by_default(udp):
 def test_udp_every_kind_of_frame_is_received_equal_by_both_paths(udp):
     assert len(udp["recv_plain"]) == len(FRAMES)
     assert udp["recv_fast"] == udp["recv_plain"]
-    # both read the kernel's SO_TIMESTAMPNS of their own copy of the datagram: equal, or within 1 ms
-    assert udp["ts_max_diff"] < 1e-3, udp
+    # both read the kernel's SO_TIMESTAMPNS of their own copy of the datagram, on the wall clock. On
+    # loopback the kernel stamps a datagram that had no stamp when its reader takes it, so the two
+    # copies differ by at most the time between the two reads (a loaded host: tens of ms), never by more
+    assert udp["ts_in_window"], udp
+    assert udp["ts_max_diff"] <= udp["ts_window_s"] + 1e-3, udp
 
 
 def test_udp_a_classical_bus_drops_fd_frames_on_both_paths(udp):
