@@ -48,3 +48,7 @@ class Responder(threading.Thread):
             if k in self.corrupt_cycles:
                 data = bytes([data[0] ^ 0xFF]) + data[1:]
             self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        # the frames the robot sent after the last SYNC this answered (the rest of that cycle's) are
+        # still queued when the stop comes: kept, so a test sees every frame the robot sent
+        while (msg := self.bus.recv(0)) is not None:
+            self.received.append(msg)
