@@ -35,7 +35,7 @@ SAFETY = frozenset({"torque_limit_nm", "torque_rate_limit_nm_per_cycle", "stale_
 LOG = frozenset({"mcap", "flush_s"})
 AUTHORITY = frozenset({"lease_s", "required"})
 KINDS = CONTROLLERS + ("external",)
-MAX_SAMPLE_TIMEOUT_S = 1.0  # how long a cycle's frames may be waited for (lock-step runs set their own)
+MAX_SAMPLE_TIMEOUT_S = 30.0  # how long a cycle's frames may be waited for: half the longest lock-step wait
 
 
 @dataclass(frozen=True)
