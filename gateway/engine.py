@@ -4,7 +4,7 @@ reference of the same equations."""
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from plumbing.engines import EngineChoice
 
@@ -46,33 +46,18 @@ class StepStop(enum.IntEnum):
     REDESIGN_DUE = 2  # the cycle an off-cycle re-design was due in
 
 
-@dataclass(frozen=True)
-class CycleOutputLayout:
+class CycleOutputLayout(NamedTuple):
     """The native cycle's output vector for n joints: xi (4n), q'' (n), the command tau + tau_f (n),
-    the controller's tau (n), friction tau_f (n), sigma_min, singular (0/1): 8n + 2 numbers."""
+    the controller's tau (n), friction tau_f (n), sigma_min, singular (0/1): 8n + 2 numbers. Made
+    once per engine (``cycle_output_layout``): the cycle only indexes with it."""
 
-    n: int
+    size: int
+    xi: slice
+    ddq: slice
+    tau_cmd: slice
+    sigma_min: int
+    singular: int
 
-    @property
-    def size(self) -> int:
-        return 8 * self.n + 2
 
-    @property
-    def xi(self) -> slice:
-        return slice(0, 4 * self.n)
-
-    @property
-    def ddq(self) -> slice:
-        return slice(4 * self.n, 5 * self.n)
-
-    @property
-    def tau_cmd(self) -> slice:
-        return slice(5 * self.n, 6 * self.n)
-
-    @property
-    def sigma_min(self) -> int:
-        return 8 * self.n
-
-    @property
-    def singular(self) -> int:
-        return 8 * self.n + 1
+def cycle_output_layout(n: int) -> CycleOutputLayout:
+    return CycleOutputLayout(8 * n + 2, slice(0, 4 * n), slice(4 * n, 5 * n), slice(5 * n, 6 * n), 8 * n, 8 * n + 1)

@@ -143,6 +143,7 @@ class Gateway:
         self._robot_held = np.zeros(n)  # the torque the robot holds: its last command that arrived in time
         self._robot_applying = False  # since the last arm, the robot has applied an enabled command of ours
         self._hold: dict[str, np.ndarray] = {}
+        self._stale_cycles = config.safety.stale_cycles  # read per frame (read): looked up once
         self._last_rx_s = clock()
         self._busy_until_s = self._last_rx_s
 
@@ -268,7 +269,7 @@ class Gateway:
             samples = samples + closed if samples else closed
         if st is not None:
             st.mark(stg.DECODE)
-        if assembler.sync_rejects_in_row == self.cfg.safety.stale_cycles:  # persists: FAULT, once
+        if assembler.sync_rejects_in_row == self._stale_cycles:  # persists: FAULT, once
             self.supervisor.fault(f"{assembler.sync_rejects_in_row} SYNCs in a row rejected, the last: "
                                   f"{assembler.last_sync_rejection}")
         alive = assembler.last_rejected_alive

@@ -20,7 +20,7 @@ from gateway.control.design import ControllerSettings, build_controller
 from gateway.control.moves import FEEDFORWARDS, PLAN_LEAD_S, MoveSpec
 from gateway.control.planner import MovePlanner
 from gateway.control.trajectory import ReferenceTable
-from gateway.engine import CycleFlag, CycleOutputLayout, StepStop, native_module, resolve_engine
+from gateway.engine import CycleFlag, StepStop, cycle_output_layout, native_module, resolve_engine
 from gateway.estimation.observer import ObserverOutput, initial_state_from_rest
 from gateway.estimation.registry import Cycle, ObserverSettings, make_observer
 from robot_model.description import RobotDescription
@@ -109,7 +109,7 @@ class EstimationControl:
         self._native_xi: np.ndarray | None = None  # the native cycle's last estimate (q'' of a flagged sample)
         self._bound_revision = -1
         self._zeros = np.zeros(nominal.n)
-        self._layout = CycleOutputLayout(nominal.n)
+        self._layout = cycle_output_layout(nominal.n)
 
     def _native_cycle(self):
         """The compiled cycle, given the matrices the Python design computed (observer (12)'s exact
